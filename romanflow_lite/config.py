@@ -1,0 +1,66 @@
+"""One small dataclass per stage, each with `smoke`, `lite` and `full` presets.
+
+`smoke` only proves that every code path runs (CI, minutes); `lite` is the default
+reproduction on a 2-core CPU (hours); `full` is as close to the paper as a CPU allows.
+Get a preset with `preset(FlowConfig, "lite")` or `FlowConfig.at("lite")`.
+"""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import ClassVar
+
+SCALES = ("smoke", "lite", "full")
+
+
+def check_scale(scale: str) -> str:
+    """Return `scale` if it is known, else raise a ValueError that lists the valid ones."""
+    if scale not in SCALES:
+        raise ValueError(f"unknown scale {scale!r}: choose one of {', '.join(SCALES)}")
+    return scale
+
+
+class _Preset:
+    """Mixin: `PRESETS[scale]` holds the overrides of the dataclass defaults at that scale."""
+
+    PRESETS: ClassVar[dict[str, dict]] = {}
+
+    @classmethod
+    def at(cls, scale: str, **overrides):
+        check_scale(scale)
+        fields = {f.name for f in dataclasses.fields(cls)}
+        values = {**cls.PRESETS.get(scale, {}), **overrides}
+        unknown = sorted(set(values) - fields)
+        if unknown:
+            raise TypeError(f"{cls.__name__} has no field(s) {unknown}; fields are {sorted(fields)}")
+        return cls(**values)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+def preset(cls, scale: str, **overrides):
+    """`preset(FlowConfig, "smoke", n_blocks=2)`: the scale's preset with a few fields changed."""
+    return cls.at(scale, **overrides)
+
+
+@dataclass(frozen=True)
+class FlowConfig(_Preset):
+    """Sizes of the conditional AR-NF (paper eq. 2-5, DESIGN.md section 4)."""
+
+    action_dim: int = 4          # d: MetaWorld 4, robosuite 7
+    chunk: int = 5               # H: MetaWorld 5, robosuite 10
+    context_dim: int = 64        # width of each incoming context token
+    n_context: int = 2           # number of context tokens
+    n_blocks: int = 4            # L flow blocks
+    width: int = 128             # transformer width inside a block
+    depth: int = 2               # transformer layers per block
+    heads: int = 4
+    log_scale_bound: float = 5.0  # |s| <= bound (tanh soft clip)
+    train_noise: float = 0.05    # Gaussian noise added to dataset actions during NLL training
+
+    PRESETS: ClassVar[dict[str, dict]] = {
+        "smoke": dict(n_blocks=2, width=32, depth=1, heads=2),
+        "lite": dict(n_blocks=4, width=128, depth=2, heads=4),
+        "full": dict(n_blocks=6, width=256, depth=2, heads=8),
+    }

@@ -1,0 +1,118 @@
+"""Files that are never half-written: atomic writes, JSON, checkpoints, run-folder layout.
+
+Every artifact goes to a temporary file in the same folder and is renamed into place, so a
+crash or Ctrl-C leaves either the old file or the new one, never a truncated mix.
+"""
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Iterator
+
+import torch
+
+
+@contextmanager
+def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
+    """Yield a temporary path beside `path`; on success rename it over `path`."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    tmp = Path(tmp)
+    try:
+        yield tmp
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+def write_text(path: str | os.PathLike, text: str) -> Path:
+    with atomic_path(path) as tmp:
+        tmp.write_text(text)
+    return Path(path)
+
+
+def write_json(path: str | os.PathLike, obj: Any) -> Path:
+    return write_text(path, json.dumps(obj, indent=2, sort_keys=True, default=_jsonable) + "\n")
+
+
+def read_json(path: str | os.PathLike) -> Any:
+    path = Path(path)
+    try:
+        return json.loads(path.read_text())
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{path}: file not found") from None
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{path}: not valid JSON ({e})") from None
+
+
+def _jsonable(x):
+    if hasattr(x, "tolist"):  # numpy arrays and scalars, torch tensors
+        return x.tolist()
+    if isinstance(x, Path):
+        return str(x)
+    raise TypeError(f"cannot write {type(x).__name__} to JSON")
+
+
+def save_checkpoint(obj: dict, path: str | os.PathLike) -> Path:
+    """Save a dict of state dicts, tensors and plain values (loadable with weights_only=True)."""
+    with atomic_path(path) as tmp:
+        torch.save(obj, tmp)
+    return Path(path)
+
+
+def load_checkpoint(path: str | os.PathLike, map_location: str = "cpu") -> dict:
+    """Load a checkpoint without unpickling arbitrary objects (weights_only=True)."""
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"{path}: checkpoint not found")
+    try:
+        return torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as e:  # truncated zip, foreign pickle, ...
+        raise ValueError(f"{path}: not a loadable checkpoint ({type(e).__name__}: {e})") from None
+
+
+@dataclass(frozen=True)
+class RunPaths:
+    """The layout of a run folder `runs/<scale>/` that every notebook writes into."""
+
+    root: Path
+
+    @property
+    def figures(self) -> Path:
+        return self.root / "figures"
+
+    @property
+    def tables(self) -> Path:
+        return self.root / "tables"
+
+    @property
+    def checkpoints(self) -> Path:
+        return self.root / "checkpoints"
+
+    @property
+    def results(self) -> Path:
+        return self.root / "results"
+
+    @property
+    def videos(self) -> Path:
+        return self.root / "videos"
+
+    @property
+    def notebooks(self) -> Path:
+        return self.root / "notebooks"
+
+
+def run_paths(run_dir: str | os.PathLike, create: bool = True) -> RunPaths:
+    """Return the run folder layout, creating its sub-folders (figures, tables, ...)."""
+    paths = RunPaths(Path(run_dir))
+    if create:
+        for sub in ("figures", "tables", "checkpoints", "results", "videos", "notebooks"):
+            getattr(paths, sub).mkdir(parents=True, exist_ok=True)
+    return paths
