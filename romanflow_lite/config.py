@@ -64,3 +64,28 @@ class FlowConfig(_Preset):
         "lite": dict(n_blocks=4, width=128, depth=2, heads=4),
         "full": dict(n_blocks=6, width=256, depth=2, heads=8),
     }
+
+
+@dataclass(frozen=True)
+class EvalConfig(_Preset):
+    """Evaluation protocol (evaluate.py): held-out goal ids 40-49, success at any step.
+
+    `None` task lists mean every task of the benchmark (MT50: 50, robosuite: 3).
+    Episodes beyond the 10 held-out goal variations cycle them again (see envs.eval_goal_ids).
+    """
+
+    episodes_per_task: int = 20             # MetaWorld episodes per task
+    robosuite_episodes_per_task: int = 20   # robosuite episodes per task (500 steps each)
+    metaworld_tasks: tuple | None = None
+    robosuite_tasks: tuple | None = None
+    seeds: tuple = (0, 1, 2)                # evaluation seeds (policy sampling noise)
+    max_envs: int = 50                      # envs stepped together in one batched loop
+    video_episodes: int = 1                 # episodes per task recorded as mp4
+
+    PRESETS: ClassVar[dict[str, dict]] = {
+        "smoke": dict(episodes_per_task=2, robosuite_episodes_per_task=1, seeds=(0,),
+                      metaworld_tasks=("reach", "basketball", "pick-place", "shelf-place"),
+                      robosuite_tasks=("Lift",)),
+        "lite": dict(episodes_per_task=20, robosuite_episodes_per_task=20, seeds=(0, 1, 2)),
+        "full": dict(episodes_per_task=50, robosuite_episodes_per_task=50, seeds=(0, 1, 2)),
+    }

@@ -1,0 +1,254 @@
+"""The conditional autoregressive normalizing flow (AR-NF) policy, paper eq. 2-6.
+
+    h^0 = a,   h^l = f_l(h^{l-1}; C),   z = h^L                          (ar_nf_blocks)
+    (mu_j, s_j) = T_l(C, h^{l-1}_{<j})                                   (ar_nf_parameters)
+    h^l_j = (h^{l-1}_j - mu_j) * exp(-s_j)                               (ar_nf_affine)
+    log pi(a | c) = log N(z; 0, I) - sum_{l, j, dims} s^l_j               (ar_nf_likelihood)
+    a = f_1^{-1}( ... f_L^{-1}(z; C) ... )                               (ar_nf_inverse)
+
+Each block is a small transformer over [context tokens ; action tokens] with the prefix-causal
+mask of `nets.prefix_causal_mask`. Odd blocks (1, 3, ...) run over the time-reversed chunk, so
+every position gets to depend on every other one somewhere in the stack. All tensors that
+leave a block (outputs, log-scales, states) are in natural time order; the reversal is a
+block-internal detail.
+
+Context: every block receives the raw context tokens C (B, n_context, context_dim) and embeds
+them with its own linear projection and position embedding. Sharing one projection across
+blocks would save L-1 small matrices (context_dim x width each, ~1% of a block) but tie the
+input layers of otherwise independent transformers; keeping them per block also means
+`flow.blocks[l](h, context)` takes the same `context` as the flow itself.
+
+The module knows nothing about simulators, files or notebooks.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor, nn
+
+from .config import FlowConfig
+from .nets import Transformer, prefix_causal_mask
+
+
+@dataclass
+class FlowOutput:
+    """What the forward pass a -> z returns."""
+
+    z: Tensor                 # (B, H, d) the latent h^L
+    log_prob: Tensor          # (B,) exact log pi(a | c), including -D/2 log(2 pi)
+    states: list[Tensor]      # [h^0, ..., h^{L-1}], each (B, H, d); h^0 is the (noised) input
+    log_scales: list[Tensor]  # [s^1, ..., s^L], each (B, H, d), natural time order
+
+
+def standard_normal_log_prob(z: Tensor) -> Tensor:
+    """log N(z; 0, I) summed over the chunk: (B, H, d) -> (B,)."""
+    D = z.shape[1] * z.shape[2]
+    return -0.5 * z.pow(2).sum(dim=(1, 2)) - 0.5 * D * math.log(2 * math.pi)
+
+
+def soft_clip(x: Tensor, bound: float) -> Tensor:
+    """bound * tanh(x / bound): the identity near 0, smooth, and never beyond +-bound."""
+    return bound * torch.tanh(x / bound)
+
+
+class ARBlock(nn.Module):
+    """One flow block f_l: h_out = (h_in - mu) * exp(-s), autoregressive in its own order.
+
+    Shift right by one: action token k carries h_{k-1} (token 0 carries a learned start
+    token), so the output at token k, which sees the context and tokens <= k, depends only on
+    C and h_{<k}. Without the start token there would be nothing at position 0 to read
+    (mu_0, s_0) from, and position 0 would pass through the block untouched; in a chunk of
+    length 1 the whole flow would then ignore the context. With it, position 0 gets an affine
+    transform that is a function of the context alone (a context-conditioned Gaussian base).
+    """
+
+    def __init__(self, cfg: FlowConfig, reverse: bool):
+        super().__init__()
+        W = cfg.width
+        self.reverse = reverse
+        self.chunk, self.action_dim, self.n_context = cfg.chunk, cfg.action_dim, cfg.n_context
+        self.bound = cfg.log_scale_bound
+        self.context_in = nn.Linear(cfg.context_dim, W)
+        self.action_in = nn.Linear(cfg.action_dim, W)
+        self.context_pos = nn.Parameter(0.02 * torch.randn(cfg.n_context, W))
+        self.action_pos = nn.Parameter(0.02 * torch.randn(cfg.chunk, W))
+        self.start = nn.Parameter(0.02 * torch.randn(W))
+        self.transformer = Transformer(W, cfg.depth, cfg.heads)
+        self.head = nn.Linear(W, 2 * cfg.action_dim)
+        # zero output projection: mu = s = 0, so the block (and the flow) starts as the identity
+        nn.init.zeros_(self.head.weight)
+        nn.init.zeros_(self.head.bias)
+        self.register_buffer("mask", prefix_causal_mask(cfg.n_context, cfg.chunk),
+                             persistent=False)
+
+    # -- pieces -------------------------------------------------------------------------
+    def _order(self, h: Tensor) -> Tensor:
+        """Natural time order <-> this block's order (an involution)."""
+        return h.flip(1) if self.reverse else h
+
+    def _context_tokens(self, context: Tensor) -> Tensor:
+        return self.context_in(context) + self.context_pos
+
+    def _action_tokens(self, x: Tensor, n: int) -> Tensor:
+        """Tokens 0..n-1 of [start, x_0, ..., x_{n-2}] (shifted right), x in block order."""
+        B = x.shape[0]
+        start = self.start.expand(B, 1, -1)
+        return torch.cat([start, self.action_in(x[:, : n - 1])], dim=1) + self.action_pos[:n]
+
+    def _affine(self, out: Tensor) -> tuple[Tensor, Tensor]:
+        mu, s = self.head(out).chunk(2, dim=-1)
+        return mu, soft_clip(s, self.bound)
+
+    # -- forward: all positions in parallel ---------------------------------------------
+    def affine_params(self, h_in: Tensor, context: Tensor) -> tuple[Tensor, Tensor]:
+        """(mu, s) for every position in one masked pass, (B, H, d) each, natural order."""
+        x = self._order(h_in)
+        seq = torch.cat([self._context_tokens(context), self._action_tokens(x, self.chunk)], 1)
+        out = self.transformer(seq, self.mask)[:, self.n_context:]
+        mu, s = self._affine(out)
+        return self._order(mu), self._order(s)
+
+    def forward(self, h_in: Tensor, context: Tensor) -> tuple[Tensor, Tensor]:
+        """h_out = (h_in - mu) * exp(-s) and the log-scales s, both (B, H, d)."""
+        mu, s = self.affine_params(h_in, context)
+        return (h_in - mu) * torch.exp(-s), s
+
+    # -- inverse: position by position ----------------------------------------------------
+    def inverse(self, h_out: Tensor, context: Tensor, cache: bool = True) -> Tensor:
+        """h_in from h_out, recovering one position at a time in this block's order.
+
+        cache=True: the context goes through the transformer once into a key-value cache,
+        then each step feeds one new token (one token's work per step).
+        cache=False: each step recomputes the whole prefix [context ; tokens 0..j].
+        """
+        y = self._order(h_out)
+        B, H = y.shape[:2]
+        ctx = self._context_tokens(context)
+        xs: list[Tensor] = []
+        if cache:
+            kv = self.transformer.new_cache(self.n_context + H)
+            self.transformer(ctx, cache=kv)  # context never sees actions: prefill is exact
+            token = (self.start + self.action_pos[0]).expand(B, 1, -1)
+            for j in range(H):
+                mu, s = self._affine(self.transformer(token, cache=kv)[:, 0])
+                xs.append(y[:, j] * torch.exp(s) + mu)
+                if j + 1 < H:
+                    token = (self.action_in(xs[-1]) + self.action_pos[j + 1])[:, None]
+        else:
+            for j in range(H):
+                n = self.n_context + j + 1
+                known = torch.stack(xs, 1) if xs else y[:, :0]
+                seq = torch.cat([ctx, self._action_tokens(known, j + 1)], 1)
+                mu, s = self._affine(self.transformer(seq, self.mask[:n, :n])[:, -1])
+                xs.append(y[:, j] * torch.exp(s) + mu)
+        return self._order(torch.stack(xs, 1))
+
+
+class ARFlow(nn.Module):
+    """The conditional AR-NF F_theta = f_L o ... o f_1 over action chunks (B, H, d)."""
+
+    def __init__(self, cfg: FlowConfig):
+        super().__init__()
+        if not isinstance(cfg, FlowConfig):
+            raise TypeError(f"ARFlow: cfg must be a FlowConfig, got {type(cfg).__name__}")
+        for name in ("action_dim", "chunk", "context_dim", "n_context", "n_blocks", "width",
+                     "depth", "heads"):
+            if getattr(cfg, name) < 1:
+                raise ValueError(f"FlowConfig.{name} must be >= 1, got {getattr(cfg, name)}")
+        if cfg.width % cfg.heads:
+            raise ValueError(f"FlowConfig.width {cfg.width} is not divisible by "
+                             f"FlowConfig.heads {cfg.heads}")
+        if not cfg.log_scale_bound > 0:
+            raise ValueError(f"FlowConfig.log_scale_bound must be > 0, got {cfg.log_scale_bound}")
+        self.cfg = cfg
+        # alternate identity / time reversal between blocks
+        self.blocks = nn.ModuleList(ARBlock(cfg, reverse=l % 2 == 1) for l in range(cfg.n_blocks))
+
+    # -- input checks -----------------------------------------------------------------------
+    def _param(self) -> Tensor:
+        return self.blocks[0].start
+
+    def _check_chunk(self, name: str, x, batch: int | None = None) -> Tensor:
+        p = self._param()
+        x = torch.as_tensor(x, dtype=p.dtype, device=p.device)
+        H, d = self.cfg.chunk, self.cfg.action_dim
+        if x.ndim != 3 or tuple(x.shape[1:]) != (H, d) or (batch is not None and
+                                                          x.shape[0] != batch):
+            B = "B" if batch is None else batch
+            raise ValueError(f"{name}: expected shape ({B}, {H}, {d}) = (batch, chunk H, "
+                             f"action_dim d), got {tuple(x.shape)}")
+        if not torch.isfinite(x).all():
+            raise ValueError(f"{name}: NaN or Inf in {int((~torch.isfinite(x)).sum())} of "
+                             f"{x.numel()} entries")
+        return x
+
+    def _check_context(self, context, batch: int | None = None) -> Tensor:
+        p = self._param()
+        context = torch.as_tensor(context, dtype=p.dtype, device=p.device)
+        n, c = self.cfg.n_context, self.cfg.context_dim
+        if context.ndim != 3 or tuple(context.shape[1:]) != (n, c) or (
+                batch is not None and context.shape[0] != batch):
+            B = "B" if batch is None else batch
+            raise ValueError(f"context: expected shape ({B}, {n}, {c}) = (batch, n_context, "
+                             f"context_dim), got {tuple(context.shape)}")
+        if not torch.isfinite(context).all():
+            raise ValueError(f"context: NaN or Inf in {int((~torch.isfinite(context)).sum())} of "
+                             f"{context.numel()} entries")
+        return context
+
+    # -- density ------------------------------------------------------------------------------
+    def forward(self, actions: Tensor, context: Tensor, noise: bool = False,
+                generator: torch.Generator | None = None) -> FlowOutput:
+        """a -> z in one parallel pass per block, with the exact log-likelihood.
+
+        noise=True adds N(0, cfg.train_noise^2) to the actions first (likelihood training on
+        dataset actions: it keeps the density from collapsing onto repeated actions).
+        """
+        actions = self._check_chunk("actions", actions)
+        context = self._check_context(context, actions.shape[0])
+        h = actions
+        if noise:
+            h = h + self.cfg.train_noise * torch.randn(h.shape, generator=generator,
+                                                       dtype=h.dtype, device=h.device)
+        states, log_scales = [], []
+        for block in self.blocks:
+            states.append(h)
+            h, s = block(h, context)
+            log_scales.append(s)
+        log_det = sum(s.sum(dim=(1, 2)) for s in log_scales)  # log|det dz/da| = -sum s
+        return FlowOutput(z=h, log_prob=standard_normal_log_prob(h) - log_det,
+                          states=states, log_scales=log_scales)
+
+    def log_prob(self, actions: Tensor, context: Tensor) -> Tensor:
+        """log pi(a | c), (B,)."""
+        return self.forward(actions, context).log_prob
+
+    # -- generation ---------------------------------------------------------------------------
+    def inverse(self, z: Tensor, context: Tensor, cache: bool = True) -> tuple[Tensor, list]:
+        """z -> a through f_1^{-1} o ... o f_L^{-1}; also the states [h^0, ..., h^{L-1}].
+
+        The states are the ones the forward pass would produce for the returned actions
+        (h^0 = actions), which is what the one-step distillation trains on.
+        Gradient tracking is left to the caller (wrap in torch.no_grad() for sampling).
+        """
+        z = self._check_chunk("z", z)
+        context = self._check_context(context, z.shape[0])
+        h, states = z, []
+        for block in reversed(self.blocks):
+            h = block.inverse(h, context, cache=cache)
+            states.append(h)
+        states.reverse()
+        return h, states
+
+    def sample(self, context: Tensor, temperature: float = 1.0,
+               generator: torch.Generator | None = None, cache: bool = True) -> Tensor:
+        """Actions (B, H, d) from z ~ N(0, temperature^2 I); temperature 0 gives z = 0."""
+        if not temperature >= 0:
+            raise ValueError(f"temperature must be >= 0, got {temperature}")
+        context = self._check_context(context)
+        p = self._param()
+        shape = (context.shape[0], self.cfg.chunk, self.cfg.action_dim)
+        z = temperature * torch.randn(shape, generator=generator, dtype=p.dtype, device=p.device)
+        return self.inverse(z, context, cache=cache)[0]

@@ -1,0 +1,43 @@
+"""Every notebook of the series, executed top to bottom by the pipeline at smoke scale.
+
+The series runs once, in order (later notebooks read what earlier ones wrote), into a temporary
+run folder and data folder; each notebook then gets its own test result. The executed notebooks
+and timings.json are copied to $ROMANFLOW_SMOKE_ARTIFACTS when that is set (CI keeps them).
+"""
+import json
+import os
+import shutil
+
+import pytest
+
+from romanflow_lite import pipeline
+
+NOTEBOOKS = [nb.name for nb in pipeline.discover()]
+SMOKE_BUDGET_S = 180  # the series' convention: each notebook runs in at most 3 minutes at smoke
+
+
+@pytest.fixture(scope="module")
+def smoke_run(tmp_path_factory):
+    root = tmp_path_factory.mktemp("smoke")
+    error = None
+    try:
+        pipeline.run_pipeline(scale="smoke", run_dir=root / "run", data_dir=root / "data")
+    except pipeline.PipelineError as e:
+        error = str(e)
+    timings = json.loads((root / "run" / "timings.json").read_text())
+    keep = os.environ.get("ROMANFLOW_SMOKE_ARTIFACTS")
+    if keep:
+        shutil.copytree(root / "run", keep, dirs_exist_ok=True)
+    return timings, error
+
+
+@pytest.mark.notebook
+@pytest.mark.parametrize("name", NOTEBOOKS)
+def test_notebook_runs_at_smoke_scale(smoke_run, name):
+    timings, error = smoke_run
+    entry = timings["notebooks"].get(name)
+    if entry is None:
+        pytest.fail(f"{name} did not run; the series stopped earlier: {error}")
+    assert entry["ok"], error
+    assert entry["wall_s"] <= SMOKE_BUDGET_S, (
+        f"{name} took {entry['wall_s']:.0f} s at smoke scale (budget {SMOKE_BUDGET_S} s)")
