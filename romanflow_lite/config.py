@@ -89,3 +89,59 @@ class EvalConfig(_Preset):
         "lite": dict(episodes_per_task=20, robosuite_episodes_per_task=20, seeds=(0, 1, 2)),
         "full": dict(episodes_per_task=50, robosuite_episodes_per_task=50, seeds=(0, 1, 2)),
     }
+
+
+@dataclass(frozen=True)
+class CollectConfig(_Preset):
+    """Offline data generation (collect.py, notebook 00): episodes, calibration, workers.
+
+    The operator mix and the perturbation strengths at multiplier 1 live in collect.py; the
+    calibration finds one multiplier per task by `cal_iters` bisection probes of `cal_episodes`
+    episodes each (0 probes: multiplier 1, uncalibrated).
+    """
+
+    tasks: tuple = ()                        # MetaWorld tasks; () means all 50 of MT50
+    episodes_per_task: int = 50              # MetaWorld episodes per task
+    robosuite_tasks: tuple = ("lift", "can", "square")
+    robosuite_episodes: int = 60             # robosuite episodes per task (500 steps at most)
+    target_success: float = 0.5              # per-task success the calibration aims at
+    cal_episodes: int = 10                   # MetaWorld episodes per bisection probe
+    cal_iters: int = 4                       # MetaWorld bisection probes
+    robosuite_cal_episodes: int = 6
+    robosuite_cal_iters: int = 3
+    workers: int = 2                         # generation processes
+    seed: int = 0
+
+    PRESETS: ClassVar[dict[str, dict]] = {
+        "smoke": dict(tasks=("reach", "drawer-open", "pick-place"), episodes_per_task=3,
+                      robosuite_tasks=("lift",), robosuite_episodes=2, cal_episodes=4, cal_iters=2,
+                      robosuite_cal_iters=0),
+        "lite": dict(),
+        "full": dict(episodes_per_task=100, robosuite_episodes=200, cal_episodes=20, cal_iters=5,
+                     robosuite_cal_episodes=10, robosuite_cal_iters=4),
+    }
+
+
+@dataclass(frozen=True)
+class ILConfig(_Preset):
+    """Stage I, likelihood training of a chunk policy (paper eq. 6; train.py, il.py)."""
+
+    steps: int = 20000
+    batch_size: int = 256
+    lr: float = 3e-4
+    warmup: int = 500            # linear warm-up steps, then cosine decay to lr_floor * lr
+    lr_floor: float = 0.05
+    grad_clip: float = 1.0
+    val_fraction: float = 0.1    # episodes held out for validation NLL
+    val_every: int = 1000
+    val_batches: int = 8
+    ckpt_every: int = 2000
+    encoder_hidden: int = 256
+    temperature: float = 0.5     # sampling temperature of the AR-NF at evaluation (z = T * eps)
+
+    PRESETS: ClassVar[dict[str, dict]] = {
+        "smoke": dict(steps=30, batch_size=64, warmup=5, val_every=10, val_batches=2,
+                      ckpt_every=10, encoder_hidden=64),
+        "lite": dict(steps=20000, batch_size=256),
+        "full": dict(steps=100000, batch_size=256, warmup=2000, ckpt_every=5000),
+    }
