@@ -1,0 +1,118 @@
+"""Stage I of Algorithm 1: imitation learning of the AR-NF policy and of a Gaussian-BC baseline.
+
+Joins the pieces: a dataset file (data.py) -> chunk windows D_H split by episode -> a policy
+(policy.py) trained by `train.fit` (eq. 6) -> rollouts on held-out goal variations
+(evaluate.py) -> per-task success counts in the shared results schema.
+
+Benchmark shapes follow the paper: MetaWorld MT50 chunks of H = 5 four-dim actions, one
+multitask network for the 50 tasks (the task id is a context token); robosuite chunks of
+H = 10 seven-dim actions, one network per task (Lift, Can and Square observe objects of
+different sizes, like RoboMimic's per-task training).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from . import envs as mw
+from .config import FlowConfig, ILConfig
+from .data import ChunkDataset, Dataset, obs_stats, split_episodes
+from .io import load_checkpoint
+from .policy import FlowPolicy, GaussianBC
+from .train import fit
+
+SHAPES = {"metaworld": dict(chunk=5, action_dim=4), "robosuite": dict(chunk=10, action_dim=7)}
+METHODS = {"flow": "RoMAN-Flow IL", "bc": "BC (Gaussian MLP)"}
+
+
+def flow_config(benchmark: str, scale: str, **overrides) -> FlowConfig:
+    """The scale's FlowConfig with the benchmark's chunk length and action size."""
+    if benchmark not in SHAPES:
+        raise ValueError(f"unknown benchmark {benchmark!r}: choose one of {sorted(SHAPES)}")
+    return FlowConfig.at(scale, **{**SHAPES[benchmark], **overrides})
+
+
+def task_index(benchmark: str) -> dict[str, int]:
+    """Task name -> the id the policy sees; the same ids evaluate.py passes at rollout time."""
+    if benchmark == "metaworld":
+        return {t: mw.task_id(t) for t in mw.MT50_TASKS}
+    from .robosuite_tasks import ROBOSUITE_TASKS
+    return {t: i for i, t in enumerate(ROBOSUITE_TASKS)}
+
+
+@dataclass
+class StageData:
+    """Train/validation windows of one benchmark's dataset, and what a policy needs to know."""
+
+    train: ChunkDataset
+    val: ChunkDataset
+    obs_keys: list[str]
+    task_index: dict[str, int]
+    stats: dict[str, np.ndarray]
+    tasks: list[str]
+
+    @property
+    def obs_dim(self) -> int:
+        return self.train.obs_dim
+
+    @property
+    def n_tasks(self) -> int:
+        return max(self.task_index.values()) + 1
+
+
+def prepare(dataset: Dataset, benchmark: str, chunk: int, val_fraction: float,
+            seed: int = 0) -> StageData:
+    """Split by episode (per task), window both parts, and take state statistics from train."""
+    index = task_index(benchmark)
+    train_eps, val_eps = split_episodes(dataset.episodes, val_fraction, seed)
+    if not val_eps:
+        raise ValueError(f"{dataset.path}: too few episodes per task for a validation split")
+    keys = dataset.obs_keys
+    return StageData(train=ChunkDataset(train_eps, chunk, keys, index),
+                     val=ChunkDataset(val_eps, chunk, keys, index), obs_keys=keys,
+                     task_index=index, stats=obs_stats(train_eps, keys), tasks=dataset.tasks)
+
+
+def build_policy(kind: str, data: StageData, flow_cfg: FlowConfig, il_cfg: ILConfig,
+                 seed: int = 0) -> torch.nn.Module:
+    """A fresh FlowPolicy ("flow") or GaussianBC ("bc") with the data's state normalisation."""
+    torch.manual_seed(seed)
+    if kind == "flow":
+        model = FlowPolicy(data.obs_dim, data.n_tasks, flow_cfg, hidden=il_cfg.encoder_hidden)
+    elif kind == "bc":
+        model = GaussianBC(data.obs_dim, data.n_tasks, flow_cfg.chunk, flow_cfg.action_dim,
+                           n_context=flow_cfg.n_context, context_dim=flow_cfg.context_dim,
+                           hidden=il_cfg.encoder_hidden)
+    else:
+        raise ValueError(f"unknown policy kind {kind!r}: choose one of {sorted(METHODS)}")
+    model.encoder.set_normalization(data.stats["mean"], data.stats["std"])
+    return model
+
+
+def train_policy(kind: str, data: StageData, flow_cfg: FlowConfig, il_cfg: ILConfig,
+                 ckpt_path: str | Path, seed: int = 0, progress: bool = True):
+    """Train to il_cfg.steps (resuming, or returning at once if the checkpoint is finished)."""
+    model = build_policy(kind, data, flow_cfg, il_cfg, seed)
+    history = fit(model, data.train, data.val, il_cfg, ckpt_path, seed=seed,
+                  desc=f"IL {kind}", progress=progress)
+    return model, history
+
+
+def load_policy(kind: str, data: StageData, flow_cfg: FlowConfig, il_cfg: ILConfig,
+                ckpt_path: str | Path) -> torch.nn.Module:
+    """Rebuild a trained policy from its checkpoint (weights_only load)."""
+    model = build_policy(kind, data, flow_cfg, il_cfg)
+    model.load_state_dict(load_checkpoint(ckpt_path)["model"])
+    return model.eval()
+
+
+def policy_fn(model: torch.nn.Module, temperature: float, seed: int = 0):
+    """The evaluate.py policy callable: (obs (N, D), task ids (N,)) -> chunks (N, H, d)."""
+    generator = torch.Generator().manual_seed(seed)
+
+    def policy(obs, task_ids):
+        return model.act(obs, task_ids, temperature=temperature, generator=generator)
+    return policy
