@@ -46,6 +46,10 @@ OUTPUTS: dict[str, list[str]] = {
         "{run_dir}/checkpoints/01_toy_flow.pt",
         "{run_dir}/tables/01_inverse_timing.csv",
     ],
+    "02": [
+        "{run_dir}/results/il_results.json",
+        "{run_dir}/results/il_summary.json",
+    ],
 }
 
 VERSIONED_PACKAGES = (

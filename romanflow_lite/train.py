@@ -107,7 +107,7 @@ def fit(model: nn.Module, train, val, cfg: ILConfig, ckpt_path: str | Path, seed
         optimizer.step()
         schedule.step()
         step += 1
-        running.append(float(loss))
+        running.append(loss.item())
         if step % cfg.val_every == 0 or step == cfg.steps:
             history["step"].append(step)
             history["train_nll"].append(float(np.mean(running)))

@@ -1,0 +1,363 @@
+# ---
+# jupyter:
+#   jupytext:
+#     cell_metadata_filter: tags,-all
+#     formats: ipynb,py:percent
+#     notebook_metadata_filter: kernelspec,jupytext
+#     text_representation:
+#       extension: .py
+#       format_name: percent
+#       format_version: '1.3'
+#       jupytext_version: 1.19.8
+#   kernelspec:
+#     display_name: Python 3 (ipykernel)
+#     language: python
+#     name: python3
+# ---
+
+# %% [markdown]
+# # 02 · Imitation learning: maximum likelihood on action chunks
+#
+# Stage I of RoMAN-Flow's Algorithm 1 fits the conditional AR-NF of notebook 01 to the offline
+# chunks of notebook 00 by maximum likelihood, then measures the policy in the simulators.
+#
+# **What you will learn**
+#
+# - the imitation objective (eq. 6) and that the package computes exactly it;
+# - how training and validation NLL (nats per action dimension) evolve, and what they do and
+#   do not tell you about success;
+# - what the flow buys over the classic Gaussian behaviour-cloning policy where operators
+#   disagree: samples against the dataset's actions at the same state;
+# - how to evaluate honestly: held-out goal variations, the whole chunk executed before
+#   re-planning, success at any step, episode counts and Wilson 95% intervals.
+#
+# The objective, for chunks $(c_t, \mathbf a_t) \sim \mathcal D_H$:
+#
+# $$\mathcal L_{\mathrm{IL}} = -\,\mathbb E_{(c_t,\mathbf a_t)\sim\mathcal D_H}
+#   \big[\log \pi_\theta(\mathbf a_t \mid c_t)\big],\qquad
+#   \log \pi_\theta(\mathbf a \mid c) = \log \mathcal N(\mathbf z; 0, I)
+#   - \sum_{l=1}^{L}\sum_{j=1}^{H} \mathbf 1^\top \mathbf s^{(l)}_{j}.$$
+#
+# Because the whole chunk is observed, every $(\boldsymbol\mu, \mathbf s)$ comes out of one
+# masked transformer pass per block: training never runs the sequential inverse.
+
+# %% tags=["parameters"]
+SCALE = "lite"
+SEED = 0
+RUN_DIR = "runs/lite"
+DATA_DIR = "data"
+BENCHMARKS = ["metaworld", "robosuite"]   # which benchmarks this run trains and evaluates
+EVAL_SEEDS = {"smoke": 1, "lite": 1, "full": 3}  # evaluation seeds per method (sampling noise)
+TEMPERATURE = None                        # AR-NF sampling temperature; None: ILConfig default
+TORCH_THREADS = 2
+
+# %%
+import json
+import time
+
+import matplotlib.pyplot as plt
+import numpy as np
+import torch
+
+import romanflow_lite  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)
+from romanflow_lite import collect, envs, evaluate, il
+from romanflow_lite.config import CollectConfig, EvalConfig, ILConfig, check_scale
+from romanflow_lite.data import load_dataset
+from romanflow_lite.flow import standard_normal_log_prob
+from romanflow_lite.io import run_paths, write_json, write_text
+from romanflow_lite.train import nll_per_dim
+
+check_scale(SCALE)
+torch.set_num_threads(TORCH_THREADS)
+paths = run_paths(RUN_DIR)
+il_cfg = ILConfig.at(SCALE)
+eval_cfg = EvalConfig.at(SCALE)
+temperature = il_cfg.temperature if TEMPERATURE is None else TEMPERATURE
+seeds = list(eval_cfg.seeds[: EVAL_SEEDS[SCALE]])
+stage_start = time.perf_counter()
+print(f"scale {SCALE}: {il_cfg.steps} steps at batch {il_cfg.batch_size}, "
+      f"evaluation temperature {temperature}, seeds {seeds}, torch threads {torch.get_num_threads()}")
+
+# %% [markdown]
+# ## 1 · The data
+#
+# The datasets come from notebook 00 (mixed-quality operators on training goal variations
+# 0-39). If they are not there yet they are generated now with the same command. Windows of
+# $H$ steps never cross episodes; validation NLL uses whole episodes held out per task.
+
+# %%
+collect_cfg = CollectConfig.at(SCALE)
+
+
+def dataset_for(benchmark, task=None):
+    """Load notebook 00's dataset, generating it first (same command, same settings) if absent."""
+    path = collect.dataset_path(DATA_DIR, SCALE, benchmark, task)
+    if not path.exists():
+        if benchmark == "metaworld":
+            tasks, n = list(collect_cfg.tasks) or envs.MT50_TASKS, collect_cfg.episodes_per_task
+        else:
+            tasks, n = [task], collect_cfg.robosuite_episodes
+        collect.collect(benchmark, tasks, n, collect_cfg, path, SCALE, quiet=True)
+    return load_dataset(path, progress=False)
+
+
+datasets = {}
+if "metaworld" in BENCHMARKS:
+    datasets["metaworld"] = dataset_for("metaworld")
+if "robosuite" in BENCHMARKS:
+    for short in collect_cfg.robosuite_tasks:
+        datasets[f"robosuite/{short}"] = dataset_for("robosuite", short)
+for name, ds in datasets.items():
+    ok = sum(ep.succeeded for ep in ds.episodes)
+    print(f"{name}: {len(ds.episodes)} episodes, {ds.num_steps} steps, {len(ds.tasks)} task(s), "
+          f"success {ok / len(ds.episodes):.2f}")
+assert datasets, "BENCHMARKS selects no dataset"
+
+# %% [markdown]
+# ## 2 · Eq. 6 by hand, equal to the package
+#
+# Before training anything: the loss the trainer minimises is the mean of
+# $-\log\pi_\theta$ over a batch, divided by $H\cdot d$ to report nats per action dimension.
+# Rebuild it from the flow's latent and log-scales and compare.
+
+# %%
+def stage_data(name):
+    benchmark = name.split("/")[0]
+    shape = il.SHAPES[benchmark]
+    return il.prepare(datasets[name], benchmark, shape["chunk"], il_cfg.val_fraction, SEED)
+
+
+first = next(iter(datasets))
+check_data = stage_data(first)
+check_cfg = il.flow_config(first.split("/")[0], SCALE)
+policy = il.build_policy("flow", check_data, check_cfg, il_cfg, SEED).double()
+for p in policy.flow.parameters():  # leave the identity init, so the check is not trivial
+    p.data.add_(0.05 * torch.randn_like(p))
+batch = {k: (v.double() if v.is_floating_point() else v)
+         for k, v in check_data.train.sample(32, np.random.default_rng(SEED)).items()}
+out = policy.flow(batch["actions"], policy.encoder(batch["obs"], batch["task"]))
+by_hand = -(standard_normal_log_prob(out.z) - sum(s.sum(dim=(1, 2)) for s in out.log_scales))
+by_hand = by_hand.mean() / (check_cfg.chunk * check_cfg.action_dim)
+package = nll_per_dim(policy, batch, noise=False)
+print(f"NLL per dim: by hand {by_hand.item():.12f}, package {package.item():.12f}")
+assert torch.allclose(by_hand, package, atol=1e-10, rtol=0)
+del policy
+
+# %% [markdown]
+# ## 3 · Train the AR-NF and the Gaussian-BC baseline
+#
+# Same windows, same context encoder, same optimiser (Adam, gradient clipping at 1.0, linear
+# warm-up then cosine decay), same number of steps. The flow trains on dataset actions plus
+# Gaussian noise of std 0.05 (it keeps the density from collapsing onto repeated actions).
+# Checkpoints go to `RUN_DIR/checkpoints/`; a finished checkpoint is loaded instead of
+# retrained, and an interrupted one resumes where it stopped, to the same result.
+
+# %%
+trained = {}
+for name in datasets:
+    benchmark = name.split("/")[0]
+    data = stage_data(name)
+    flow_cfg = il.flow_config(benchmark, SCALE)
+    tag = name.replace("/", "_")
+    for kind in il.METHODS:
+        t0 = time.perf_counter()
+        model, history = il.train_policy(kind, data, flow_cfg, il_cfg,
+                                         paths.checkpoints / f"02_il_{kind}_{tag}.pt", SEED)
+        trained[(name, kind)] = dict(model=model, history=history, data=data,
+                                     seconds=time.perf_counter() - t0)
+        print(f"{name} {kind}: final val NLL {history['val_nll'][-1]:.3f} nats/dim "
+              f"({trained[(name, kind)]['seconds']:.0f} s this session)")
+        assert np.isfinite(history["val_nll"]).all()
+
+# %%
+fig, axes = plt.subplots(1, len(datasets), figsize=(5.5 * len(datasets), 4), squeeze=False)
+for ax, name in zip(axes[0], datasets):
+    for kind, colour in (("flow", "C0"), ("bc", "C1")):
+        h = trained[(name, kind)]["history"]
+        ax.plot(h["step"], h["train_nll"], color=colour, alpha=0.5, label=f"{il.METHODS[kind]} train")
+        ax.plot(h["val_step"], h["val_nll"], color=colour, ls="--", label=f"{il.METHODS[kind]} val")
+    ax.set(title=f"{name}: NLL of action chunks", xlabel="gradient step",
+           ylabel="NLL (nats per action dimension)")
+    ax.legend(fontsize=8)
+fig.tight_layout()
+fig.savefig(paths.figures / "02_nll_curves.png", dpi=120)
+plt.show()
+
+# %% [markdown]
+# A lower NLL means the model puts more density on the demonstrated chunks, *all* of them:
+# good and bad operators alike. That is exactly what imitation does, and why notebook 03 will
+# re-weight the same likelihood by advantage.
+#
+# ## 4 · Where operators disagree
+#
+# Take a state from a clean-expert episode and the dataset's states closest to it (same task,
+# standardised state distance). Their first actions, coloured by operator, show the spread the
+# policy has to model. The flow's samples spread over those actions; the Gaussian puts one
+# ellipse in the middle.
+
+# %%
+mw_name = "metaworld" if "metaworld" in datasets else first
+data = trained[(mw_name, "flow")]["data"]
+ds = datasets[mw_name]
+episodes = ds.episodes
+operators = np.array([episodes[e].attrs.get("operator", "?") for e in data.train.episode])
+clean_steps = np.flatnonzero(operators == "clean")
+anchor_pool = clean_steps if len(clean_steps) else np.arange(len(data.train.obs))
+rng = np.random.default_rng(SEED)
+anchors = rng.choice(anchor_pool, size=min(3, len(anchor_pool)), replace=False)
+x = (data.train.obs - data.stats["mean"]) / data.stats["std"]
+n_samples = 200
+fig, axes = plt.subplots(1, len(anchors), figsize=(5 * len(anchors), 4.5), squeeze=False)
+for ax, i in zip(axes[0], anchors):
+    same_task = np.flatnonzero(data.train.task == data.train.task[i])
+    dist = np.linalg.norm(x[same_task] - x[i], axis=1)
+    near = same_task[np.argsort(dist)[:40]]
+    for op in sorted(set(operators[near])):
+        sel = near[operators[near] == op]
+        ax.scatter(data.train.actions[sel, 0], data.train.actions[sel, 1], s=25, label=f"data: {op}")
+    obs = np.repeat(data.train.obs[i : i + 1], n_samples, 0)
+    task = np.repeat(data.train.task[i : i + 1], n_samples, 0)
+    gen = torch.Generator().manual_seed(SEED)
+    for kind, marker in (("flow", "."), ("bc", "x")):
+        a = trained[(mw_name, kind)]["model"].act(obs, task, temperature=1.0, generator=gen)
+        ax.scatter(a[:, 0, 0], a[:, 0, 1], s=6, marker=marker, alpha=0.35,
+                   label=f"{il.METHODS[kind]} samples (T=1)")
+    task_name = [t for t, k in data.task_index.items() if k == data.train.task[i]][0]
+    ax.set(title=f"{task_name}: first action of the chunk", xlabel="action dim 0 (dx, scaled)",
+           ylabel="action dim 1 (dy, scaled)", xlim=(-1.1, 1.1), ylim=(-1.1, 1.1))
+    ax.legend(fontsize=7)
+fig.tight_layout()
+fig.savefig(paths.figures / "02_samples_vs_data.png", dpi=120)
+plt.show()
+
+# %% [markdown]
+# ## 5 · Evaluation on held-out goal variations
+#
+# Every method is rolled out on the same goal variations (MetaWorld ids 40-49, never seen in
+# training; robosuite placements from their own id range) with the same seeds. The policy is
+# asked for a chunk, all $H$ actions are executed, then it is asked again. An episode succeeds
+# if the task is solved at any step within 200 (MetaWorld) or 500 (robosuite) steps. The flow
+# samples at temperature `temperature` (stated in the table); BC acts with its mean.
+#
+# The scripted expert is a sanity row: it is what the clean operator of the data does.
+
+# %%
+results = {}
+eval_log = []
+for name in datasets:
+    benchmark = name.split("/")[0]
+    tasks = datasets[name].tasks
+    n_eps = eval_cfg.episodes_per_task if benchmark == "metaworld" else eval_cfg.robosuite_episodes_per_task
+    chunk = il.SHAPES[benchmark]["chunk"]
+    pool = {t: [evaluate.make_env(t) for _ in range(max(1, min(n_eps, eval_cfg.max_envs // len(tasks))))]
+            for t in tasks}
+    rows = [("flow", temperature), ("bc", 0.0)]
+    for seed in seeds:
+        for kind, temp in rows:
+            model = trained[(name, kind)]["model"]
+            run = evaluate.evaluate(il.policy_fn(model, temp, seed), tasks, n_eps, seed=seed,
+                                    chunk=chunk, max_envs=eval_cfg.max_envs, envs=pool)
+            evaluate.add_result(results, benchmark, il.METHODS[kind], seed, run.counts)
+            eval_log.append(dict(dataset=name, method=il.METHODS[kind], seed=seed, temperature=temp,
+                                 env_steps=run.env_steps, wall_s=run.wall_s))
+            print(f"{name} {kind} seed {seed}: {sum(c['successes'] for c in run.counts.values())}/"
+                  f"{sum(c['episodes'] for c in run.counts.values())} in {run.wall_s:.0f} s")
+    if benchmark == "metaworld":
+        run = evaluate.evaluate(evaluate.expert_policy(tasks), tasks, n_eps, seed=seeds[0], chunk=1,
+                                max_envs=eval_cfg.max_envs, envs=pool)
+        evaluate.add_result(results, benchmark, "scripted expert", seeds[0], run.counts)
+
+evaluate.save_results(paths.results / "il_results.json", results)
+write_json(paths.results / "il_eval_log.json", eval_log)
+
+# %% [markdown]
+# ## 6 · The tables
+#
+# MetaWorld is shaped like the paper's Table 1 (difficulty groups of Seo et al. 2022 and their
+# unweighted mean); robosuite like Table 4 (one column per task). Each cell is the success rate
+# over the seed-pooled episodes with its Wilson 95% interval (a normal interval for the mean of
+# group means); `episodes` is the total behind the row.
+
+# %%
+tables = {}
+for benchmark in results:
+    order = [m for m in ("scripted expert", il.METHODS["bc"], il.METHODS["flow"]) if m in results[benchmark]]
+    tables[benchmark] = evaluate.markdown_table(results, benchmark, methods=order)
+    header = (f"IL results, {benchmark}, scale {SCALE}, AR-NF temperature {temperature}, "
+              f"seeds {seeds}\n\n")
+    write_text(paths.tables / f"02_il_{benchmark}.md", header + tables[benchmark])
+    print(header + tables[benchmark])
+
+# %%
+fig, axes = plt.subplots(1, len(results), figsize=(6 * len(results), 4), squeeze=False)
+for ax, benchmark in zip(axes[0], results):
+    methods = list(results[benchmark])
+    tasks = sorted({t for m in methods for c in results[benchmark][m].values() for t in c})
+    groups = evaluate.default_groups(benchmark, tasks)
+    cols = list(groups) + ["Mean"]
+    width = 0.8 / len(methods)
+    for k, m in enumerate(methods):
+        s = evaluate.method_summary(results[benchmark][m], groups)
+        means = np.array([s[c]["mean"] for c in cols])
+        lo = means - np.array([s[c]["ci"][0] for c in cols])
+        hi = np.array([s[c]["ci"][1] for c in cols]) - means
+        ax.bar(np.arange(len(cols)) + k * width, means, width, yerr=[lo, hi], capsize=3, label=m)
+    ax.set_xticks(np.arange(len(cols)) + 0.4 - width / 2, cols, rotation=20)
+    ax.set(title=f"{benchmark}: success on held-out goals", ylabel="success rate", ylim=(0, 1.05))
+    ax.legend(fontsize=8)
+fig.tight_layout()
+fig.savefig(paths.figures / "02_success.png", dpi=120)
+plt.show()
+
+# %% [markdown]
+# ## 7 · What we measured, and checks
+#
+# The summary below is also written to `RUN_DIR/results/il_summary.json` (wall time, final NLL,
+# success per group) for the report of notebook 07.
+
+# %%
+summary = {"scale": SCALE, "seed": SEED, "temperature": temperature,
+           "stage_wall_s": time.perf_counter() - stage_start, "torch_threads": torch.get_num_threads(),
+           "il_config": il_cfg.to_dict(), "train": {}, "groups": {}}
+for (name, kind), t in trained.items():
+    summary["train"][f"{name}/{kind}"] = dict(final_val_nll=t["history"]["val_nll"][-1],
+                                              final_train_nll=t["history"]["train_nll"][-1],
+                                              seconds_this_session=t["seconds"])
+for benchmark in results:
+    tasks = sorted({t for m in results[benchmark].values() for c in m.values() for t in c})
+    groups = evaluate.default_groups(benchmark, tasks)
+    summary["groups"][benchmark] = {m: evaluate.method_summary(results[benchmark][m], groups)
+                                    for m in results[benchmark]}
+write_json(paths.results / "il_summary.json", summary)
+print(json.dumps(summary["train"], indent=1))
+print(f"stage wall time {summary['stage_wall_s'] / 60:.1f} min")
+
+for benchmark in results:
+    for method, per_seed in results[benchmark].items():
+        for counts in per_seed.values():
+            assert all(c["episodes"] > 0 for c in counts.values()), (benchmark, method)
+if SCALE != "smoke" and "metaworld" in results:
+    s = summary["groups"]["metaworld"]
+    flow_mean = s[il.METHODS["flow"]]["Mean"]["mean"]
+    expert_mean = s["scripted expert"]["Mean"]["mean"]
+    print(f"MetaWorld mean success: AR-NF IL {flow_mean:.3f}, expert {expert_mean:.3f}")
+    # A trained policy must be far above random (0.00-0.02 on MT50) and no better than the expert.
+    assert 0.05 < flow_mean <= expert_mean + 0.05
+
+# %% [markdown]
+# ## Summary
+#
+# - Eq. 6 is the mean negative log-likelihood of whole chunks, computed in one parallel pass
+#   per block; the package's loss equals the hand-built one.
+# - Both policies imitate *everybody* in the data. The flow can represent the spread of the
+#   operators' actions at a state, the Gaussian cannot; whether that helps success depends on
+#   how the modes differ (a multimodal sample is only useful if each mode is a good action).
+# - Success is measured on goal variations the policy never saw, with counts and intervals.
+#
+# **Exercises**
+#
+# 1. Evaluate the flow at temperature 0 (z = 0, its "mode") and 1.0. Which is better, and why
+#    might the answer differ between the flow and a Gaussian?
+# 2. Train on the clean operator's episodes only (`ep.attrs["operator"] == "clean"`). Does the
+#    success go up or down, and what does that say about the value of the rest of the data?
+# 3. Plot validation NLL per operator. Which operators does the model find most surprising?
