@@ -1,9 +1,16 @@
 # ---
 # jupyter:
 #   jupytext:
+#     cell_metadata_filter: tags,-all
 #     formats: ipynb,py:percent
+#     notebook_metadata_filter: kernelspec,jupytext
+#     text_representation:
+#       extension: .py
+#       format_name: percent
+#       format_version: '1.3'
+#       jupytext_version: 1.19.8
 #   kernelspec:
-#     display_name: Python 3
+#     display_name: Python 3 (ipykernel)
 #     language: python
 #     name: python3
 # ---
@@ -29,10 +36,11 @@
 # - how the sequential inverse scales with chunk length $H$ and number of blocks $L$.
 #
 # **Why it matters later.** Notebook 02 trains the flow by maximising $\log\pi_\theta(\mathbf a
-# \mid c)$ on demonstration chunks (eq. 6). Notebook 03 (NF-IQL) *weights* that same
-# $\log\pi_\theta$ by $\exp(\beta A)$ (eq. 12): no sampling is needed, only the exact, parallel
-# likelihood of dataset chunks. Acting, though, needs the inverse $F_\theta^{-1}$, which is
-# sequential; notebook 05 distils it into a one-step student and notebook 06 times the two.
+# \mid c)$ on demonstration chunks (eq. 6, `ar_nf_il`). Notebook 03 (NF-IQL) *weights* that
+# same $\log\pi_\theta$ by $\exp(\beta A)$ (`nf_iql_policy`): no sampling is needed, only the
+# exact, parallel likelihood of dataset chunks. Acting, though, needs the inverse
+# $F_\theta^{-1}$, which is sequential; notebook 05 distils it into a one-step student and
+# notebook 06 times the two.
 
 # %% tags=["parameters"]
 SCALE = "lite"
@@ -40,27 +48,34 @@ SEED = 0
 RUN_DIR = "runs/lite"
 DATA_DIR = "data"  # unused here: the toy data is generated in memory
 # Notebook knobs, one value per scale.
-TRAIN_STEPS = {"smoke": 60, "lite": 2500, "full": 6000}   # gradient steps per toy model
+TRAIN_STEPS = {"smoke": 60, "lite": 1500, "full": 5000}   # gradient steps per toy model
 N_TRAIN = {"smoke": 2048, "lite": 8192, "full": 32768}    # toy demonstrations
-TIMING_REPEATS = {"smoke": 3, "lite": 15, "full": 31}     # timed calls per cell (median)
+BATCH = 128
+TIMING_REPEATS = {"smoke": 5, "lite": 15, "full": 31}     # timed calls per cell (median)
+# Small models on a shared CPU: one thread avoids oversubscription (measured here: 2 threads
+# were ~10x slower than 1 with other jobs running). The timing table records the count.
+TORCH_THREADS = 1
 
 # %%
 import math
 
-import matplotlib
 import matplotlib.pyplot as plt
+import matplotlib.ticker
 import numpy as np
 import torch
 from torch.distributions import Normal
+from tqdm.auto import tqdm
 
 import romanflow_lite  # noqa: F401  (sets MUJOCO_GL before anything else could import mujoco)
 from romanflow_lite import toy
+from romanflow_lite.bench import median_seconds_interleaved
 from romanflow_lite.config import FlowConfig, check_scale
 from romanflow_lite.flow import ARFlow
-from romanflow_lite.io import load_checkpoint, run_paths, save_checkpoint, write_text
+from romanflow_lite.io import atomic_path, load_checkpoint, run_paths, save_checkpoint, write_text
 
 check_scale(SCALE)
 torch.manual_seed(SEED)
+torch.set_num_threads(TORCH_THREADS)
 paths = run_paths(RUN_DIR)
 LITE_OR_BIGGER = SCALE != "smoke"   # quality claims are asserted only when training is long enough
 print(f"scale={SCALE} seed={SEED} run_dir={paths.root} torch threads={torch.get_num_threads()}")
@@ -69,7 +84,6 @@ print(f"scale={SCALE} seed={SEED} run_dir={paths.root} torch threads={torch.get_
 def save_figure(fig, name):
     """Save a figure as RUN_DIR/figures/01_<name>.png (atomically) and show it."""
     target = paths.figures / f"01_{name}.png"
-    from romanflow_lite.io import atomic_path
     with atomic_path(target) as tmp:
         fig.savefig(tmp, dpi=110, bbox_inches="tight", format="png")
     print("saved", target)
@@ -119,7 +133,7 @@ assert max_gap < 1e-10
 assert hist_gap < 0.05 * density.max().item()
 
 # %%
-fig, (ax_z, ax_a) = plt.subplots(1, 2, figsize=(10, 3.4))
+fig, (ax_z, ax_a) = plt.subplots(1, 2, figsize=(10, 3.6), layout="constrained")
 zg = torch.linspace(-4, 4, 400)
 ax_z.plot(zg, Normal(0.0, 1.0).log_prob(zg).exp(), color="C0")
 ax_z.set(title="latent: $p_0(z)=\\mathcal{N}(0,1)$", xlabel="latent z (standard units)",
@@ -204,7 +218,8 @@ assert abs(mass_2d - 1) < 1e-4
 assert roundtrip < 1e-10
 
 # %%
-fig, (ax_p, ax_j) = plt.subplots(1, 2, figsize=(10, 4), gridspec_kw=dict(width_ratios=[1.4, 1]))
+fig, (ax_p, ax_j) = plt.subplots(1, 2, figsize=(10, 4.2), layout="constrained",
+                                gridspec_kw=dict(width_ratios=[1.4, 1]))
 im = ax_p.contourf(A1.numpy(), A2.numpy(), p_grid.numpy(), levels=30, cmap="viridis")
 fig.colorbar(im, ax=ax_p, label="density (1 / task unit$^2$)")
 draws = two_position_inverse(z_test[:300], c0)
@@ -220,3 +235,526 @@ ax_j.set(title="Jacobian $\\partial z / \\partial a$ (autograd)", xticks=[0, 1],
          xlabel="input position", ylabel="output position")
 fig.suptitle("A triangular Jacobian: log det = $-(s_1+s_2)$")
 save_figure(fig, "two_position_flow")
+
+# %% [markdown]
+# ## 3. A multimodal action problem: pass the obstacle above or below
+#
+# A point travels left to right through $H = 8$ waypoints; the action chunk is the $8\times 2$
+# array of waypoints $(x_j, y_j)$. A round obstacle of radius $r$ sits at $(0, o)$ and the context
+# is its offset $o$ (one context token, scaled to $[-1, 1]$). The demonstrator goes **over** it
+# with probability $\sigma(-o/T)$ and **under** it otherwise: an obstacle shifted up is usually
+# passed below, but near $o = 0$ both sides are about equally likely. So $\pi(\mathbf a\mid c)$
+# is bimodal, with context-dependent mode weights.
+#
+# Two policies, both trained by maximum likelihood on the same chunks:
+#
+# - a **Gaussian MLP**: $\pi(\mathbf a\mid c) = \mathcal N(\mathbf a; m(c), \mathrm{diag}\,
+#   \sigma(c)^2)$, the classic unimodal policy head;
+# - the package **AR-NF** `ARFlow`: $L$ blocks of the autoregressive affine map of section 2,
+#   with a prefix-causal transformer producing $(\mu_j, s_j)$ and alternating time order.
+#
+# The loss is the negative log-likelihood per action number, in **nats per dimension**:
+# $-\frac{1}{Hd}\log\pi(\mathbf a\mid c)$ (eq. 6 divided by $Hd = 16$). As in the package, a small
+# Gaussian noise of standard deviation `FlowConfig.train_noise` is added to training actions (here
+# equal to the demonstrator's own jitter). We add it in `minibatch` rather than through
+# `flow(a, c, noise=True)` so that both models see exactly the same noisy chunks.
+
+# %%
+task = toy.ObstacleTask()
+DIMS = task.chunk * 2
+data_gen = torch.Generator().manual_seed(SEED)
+train_set = toy.sample_obstacle_paths(N_TRAIN[SCALE], task, data_gen)
+test_set = toy.sample_obstacle_paths(4096, task, data_gen)   # held out: fresh offsets and sides
+print(f"train {tuple(train_set.actions.shape)}, test {tuple(test_set.actions.shape)}; "
+      f"passes above in train: {train_set.above.float().mean():.2f}")
+assert not toy.hits_obstacle(test_set.actions, test_set.offset, task).any(), \
+    "the demonstrator itself should never touch the obstacle"
+
+# The toy flow is smaller than the MetaWorld policy: 16 numbers per chunk, two modes.
+TOY_FLOW = {"smoke": dict(n_blocks=2, width=32, depth=1, heads=2),
+            "lite": dict(n_blocks=4, width=64, depth=1, heads=4),
+            "full": dict(n_blocks=6, width=64, depth=2, heads=4)}
+flow_cfg = FlowConfig.at(SCALE, action_dim=2, chunk=task.chunk, context_dim=1, n_context=1,
+                         train_noise=task.noise, **TOY_FLOW[SCALE])
+flow = ARFlow(flow_cfg)
+gauss = toy.GaussianMLP(context_numel=1, chunk=task.chunk, action_dim=2, width=64, depth=2)
+print(flow_cfg)
+print(f"flow parameters: {sum(p.numel() for p in flow.parameters()):,}; "
+      f"Gaussian MLP parameters: {sum(p.numel() for p in gauss.parameters()):,}")
+
+
+def minibatch(step):
+    """A training minibatch that depends only on (SEED, step), so both models see the same."""
+    g = torch.Generator().manual_seed(SEED * 1_000_003 + step)
+    idx = torch.randint(len(train_set.actions), (BATCH,), generator=g)
+    noisy = train_set.actions[idx] + flow_cfg.train_noise * torch.randn(BATCH, task.chunk, 2,
+                                                                          generator=g)
+    return noisy, train_set.context[idx]
+
+
+@torch.no_grad()
+def held_out_nats(log_prob_fn):
+    """Held-out NLL in nats per dimension (no training noise)."""
+    return toy.nats_per_dim(log_prob_fn(test_set.actions, test_set.context), DIMS)
+
+
+def flow_loss(step):
+    a, c = minibatch(step)
+    return -flow(a, c).log_prob.mean() / DIMS
+
+
+def gauss_loss(step):
+    a, c = minibatch(step)
+    return -gauss.log_prob(a, c).mean() / DIMS
+
+
+# %% [markdown]
+# Training (or loading the checkpoint written by an earlier run of this notebook into the same
+# `RUN_DIR`). The checkpoint holds both models' weights, the flow's `FlowConfig` and the curves.
+# The training curve lies above the held-out one because training chunks carry the extra
+# `train_noise`; held-out chunks are scored as they are.
+
+# %%
+ckpt_path = paths.checkpoints / "01_toy_flow.pt"
+steps = TRAIN_STEPS[SCALE]
+if ckpt_path.exists():
+    ckpt = load_checkpoint(ckpt_path)
+    for key in ("flow_state_dict", "flow_config", "gauss_state_dict", "curves"):
+        if key not in ckpt:
+            raise KeyError(f"{ckpt_path}: checkpoint has no {key!r}; delete it to retrain")
+    want = flow_cfg.to_dict()
+    differ = {k: (ckpt["flow_config"].get(k), v) for k, v in want.items()
+              if ckpt["flow_config"].get(k) != v}
+    if differ:
+        raise ValueError(f"{ckpt_path}: its flow_config differs from this notebook's in "
+                         f"(checkpoint, notebook) = {differ}; delete the file or use another "
+                         "RUN_DIR")
+    flow.load_state_dict(ckpt["flow_state_dict"])
+    gauss.load_state_dict(ckpt["gauss_state_dict"])
+    curves = ckpt["curves"]
+    print(f"loaded {ckpt_path} (trained {len(curves['flow_train'])} steps)")
+else:
+    every = max(steps // 20, 1)
+    flow_train, flow_eval = toy.fit(flow_loss, flow.parameters(), steps, lr=1e-3, desc="AR-NF",
+                                    evaluate=lambda: held_out_nats(flow.log_prob),
+                                    eval_every=every)
+    gauss_train, gauss_eval = toy.fit(gauss_loss, gauss.parameters(), steps, lr=1e-3,
+                                      desc="Gaussian MLP",
+                                      evaluate=lambda: held_out_nats(gauss.log_prob),
+                                      eval_every=every)
+    curves = dict(flow_train=flow_train, flow_eval=flow_eval,
+                  gauss_train=gauss_train, gauss_eval=gauss_eval)
+    save_checkpoint(dict(flow_state_dict=flow.state_dict(), flow_config=flow_cfg.to_dict(),
+                         gauss_state_dict=gauss.state_dict(), curves=curves,
+                         task=dict(vars(task)), seed=SEED, scale=SCALE), ckpt_path)
+    print("saved", ckpt_path)
+flow.eval()
+gauss.eval()
+
+# %%
+nll_flow = held_out_nats(flow.log_prob)
+nll_gauss = held_out_nats(gauss.log_prob)
+print(f"held-out NLL: AR-NF {nll_flow:.3f} nats/dim, Gaussian MLP {nll_gauss:.3f} nats/dim")
+assert math.isfinite(nll_flow) and math.isfinite(nll_gauss)
+if LITE_OR_BIGGER:
+    assert nll_flow < nll_gauss - 0.1, "the flow should model the two modes the Gaussian averages"
+
+fig, ax = plt.subplots(figsize=(7, 3.8))
+for name, color in (("flow", "C0"), ("gauss", "C3")):
+    label = "AR-NF" if name == "flow" else "Gaussian MLP"
+    train_curve = np.asarray(curves[f"{name}_train"])
+    window = max(len(train_curve) // 50, 1)   # running mean: minibatch losses are noisy
+    smooth = np.convolve(train_curve, np.ones(window) / window, mode="valid")
+    ax.plot(np.arange(len(smooth)) + window - 1, smooth, color=color, alpha=0.5,
+            label=f"{label}, train (running mean of {window})")
+    ev = np.asarray(curves[f"{name}_eval"])
+    ax.plot(ev[:, 0], ev[:, 1], "o-", ms=3, color=color, label=f"{label}, held out")
+ax.set(title="Toy obstacle task: negative log-likelihood", xlabel="gradient step",
+       ylabel="NLL (nats per action dimension)")
+ax.legend(fontsize=8)
+save_figure(fig, "training_curves")
+
+# %% [markdown]
+# ### Where do the samples go?
+#
+# The likelihood is one number; the picture explains it. For three obstacle offsets we draw
+# 200 chunks from each policy (flow: $\mathbf z\sim\mathcal N(0, I)$ through the inverse) and
+# plot them over the demonstrations at nearby offsets. The Gaussian's mean (dashed) runs
+# between the two modes, which near $o = 0$ means straight through the obstacle.
+
+# %%
+def passes_above(actions, offset):
+    """Which side of the obstacle a path is on where it passes it (the middle waypoints)."""
+    mid = actions[:, task.chunk // 2 - 1: task.chunk // 2 + 1, 1].mean(1)
+    return mid > offset
+
+
+show_offsets = [-0.15, 0.0, 0.15]
+sample_gen = torch.Generator().manual_seed(SEED + 1)
+fig, axes = plt.subplots(1, 3, figsize=(14, 4.4), sharey=True, layout="constrained")
+for ax, o in zip(axes, show_offsets):
+    near = (train_set.offset - o).abs() < 0.02
+    ctx = toy.context_of(torch.full((200,), o), task)
+    with torch.no_grad():
+        a_flow = flow.sample(ctx, generator=sample_gen)
+        a_gauss = gauss.sample(ctx, generator=sample_gen)
+        mean_path = gauss(ctx[:1])[0][0]
+    for i, path in enumerate(train_set.actions[near][:60]):
+        ax.plot(path[:, 0], path[:, 1], color="0.55", lw=3, alpha=0.25,
+                label="demonstrations" if i == 0 else None)
+    for name, draws, color in (("Gaussian MLP", a_gauss, "C3"), ("AR-NF", a_flow, "C0")):
+        for i, path in enumerate(draws[:40]):
+            ax.plot(path[:, 0], path[:, 1], ".-", ms=2, lw=0.6, color=color, alpha=0.5,
+                    label=f"{name} samples" if i == 0 else None)
+    ax.plot(mean_path[:, 0], mean_path[:, 1], "--", color="darkred", lw=2, label="Gaussian mean")
+    ax.add_patch(plt.Circle((0, o), task.radius, color="k", alpha=0.3, label="obstacle"))
+    hit_f = toy.hits_obstacle(a_flow, torch.full((200,), o), task).float().mean()
+    hit_g = toy.hits_obstacle(a_gauss, torch.full((200,), o), task).float().mean()
+    ax.set(title=f"obstacle offset o = {o:+.2f}\nhit rate: AR-NF {hit_f:.0%}, Gaussian {hit_g:.0%}",
+           xlabel="x (task units)", xlim=(-0.9, 0.9), ylim=(-0.75, 0.75), aspect="equal")
+axes[0].set_ylabel("y (task units)")
+axes[0].legend(fontsize=7, loc="lower left")
+fig.suptitle("Samples over the demonstrations (grey): the Gaussian averages the two modes",
+             y=1.06)
+save_figure(fig, "toy_samples")
+
+# %% [markdown]
+# Now over the whole held-out set: one sampled chunk per held-out context. We count how often
+# a path enters the obstacle disc (segments between waypoints included), look at the height at
+# which paths pass the obstacle, and, binned by offset, how often they pass above, against the
+# demonstrator's $\sigma(-o/T)$. Note what the last panel alone would hide: a Gaussian whose mean
+# sits between the modes also puts roughly the right share of samples on each side. Its problem
+# is the mass in between, which the height histogram and the hit rate show.
+
+# %%
+with torch.no_grad():
+    flow_draw = flow.sample(test_set.context, generator=sample_gen)
+    gauss_draw = gauss.sample(test_set.context, generator=sample_gen)
+    gauss_mean = gauss(test_set.context)[0]
+hit_rate = {name: toy.hits_obstacle(a, test_set.offset, task).float().mean().item()
+            for name, a in (("AR-NF samples", flow_draw), ("Gaussian samples", gauss_draw),
+                            ("Gaussian mean", gauss_mean), ("demonstrations", test_set.actions))}
+for name, rate in hit_rate.items():
+    print(f"obstacle hit rate, {name:17s}: {rate:6.1%}")
+
+bins = torch.linspace(-task.offset_range, task.offset_range, 11)
+which = torch.bucketize(test_set.offset, bins[1:-1])
+centres_o = 0.5 * (bins[:-1] + bins[1:])
+above_flow = torch.stack([passes_above(flow_draw, test_set.offset)[which == k].float().mean()
+                          for k in range(10)])
+above_gauss = torch.stack([passes_above(gauss_draw, test_set.offset)[which == k].float().mean()
+                           for k in range(10)])
+above_true = torch.stack([toy.p_above(test_set.offset[which == k], task).mean()
+                          for k in range(10)])
+mode_gap = (above_flow - above_true).abs().max().item()
+print(f"max over offset bins |P_flow(above) - P_demo(above)| = {mode_gap:.3f}")
+assert flow_draw.shape == gauss_draw.shape == test_set.actions.shape
+assert torch.isfinite(flow_draw).all() and torch.isfinite(gauss_draw).all()
+if LITE_OR_BIGGER:
+    assert hit_rate["AR-NF samples"] < 0.5 * hit_rate["Gaussian mean"], hit_rate
+    assert hit_rate["AR-NF samples"] < 0.5 * hit_rate["Gaussian samples"], hit_rate
+    assert mode_gap < 0.15, "the flow should also get the context-dependent mode weights right"
+
+x_mid = toy.waypoint_x(task)[task.chunk // 2]
+half_chord = math.sqrt(max(task.radius**2 - x_mid.item() ** 2, 0.0))   # obstacle half-height there
+fig, (ax_hist, ax_p) = plt.subplots(1, 2, figsize=(12, 3.8), layout="constrained")
+height_bins = np.linspace(-0.6, 0.6, 61)
+for name, a, color in (("demonstrations", test_set.actions, "0.4"),
+                       ("AR-NF samples", flow_draw, "C0"),
+                       ("Gaussian MLP samples", gauss_draw, "C3")):
+    height = a[:, task.chunk // 2 - 1: task.chunk // 2 + 1, 1].mean(1) - test_set.offset
+    ax_hist.hist(height.numpy(), bins=height_bins, density=True, histtype="step", lw=1.5,
+                 color=color, label=name)
+ax_hist.axvspan(-half_chord, half_chord, color="k", alpha=0.15, label="inside the obstacle")
+ax_hist.set(title="Height of the path where it passes the obstacle",
+            xlabel="mean y of the two middle waypoints minus o (task units)",
+            ylabel="density (1 / task unit)")
+ax_hist.legend(fontsize=8)
+o_fine = torch.linspace(-task.offset_range, task.offset_range, 200)
+ax_p.plot(o_fine, toy.p_above(o_fine, task), color="k", label="demonstrator $\\sigma(-o/T)$")
+ax_p.plot(centres_o, above_flow, "o-", color="C0", label="AR-NF samples")
+ax_p.plot(centres_o, above_gauss, "s-", color="C3", label="Gaussian MLP samples")
+ax_p.plot(centres_o, above_true, "x", color="k", label="demonstrator, same bins")
+ax_p.set(title="Which side? Mode weights as a function of the context",
+         xlabel="obstacle offset o (task units)", ylabel="P(pass above) (fraction)",
+         ylim=(-0.05, 1.05))
+ax_p.legend(fontsize=8)
+fig.suptitle("Held-out contexts, one sampled chunk each")
+save_figure(fig, "mode_probability")
+
+# %% [markdown]
+# ## 4. The package `ARFlow` is exactly this math
+#
+# `romanflow_lite.flow.ARFlow` stacks $L$ blocks. Block $l$ maps $\mathbf h^{(l-1)}$ to
+# $\mathbf h^{(l)}$ with (eq. 3-4, `ar_nf_parameters`, `ar_nf_affine`)
+# $$(\boldsymbol\mu_j, \mathbf s_j) = T_l(\mathbf C, \mathbf h^{(l-1)}_{<j}), \qquad
+#   \mathbf h^{(l)}_j = (\mathbf h^{(l-1)}_j - \boldsymbol\mu_j)\odot e^{-\mathbf s_j},$$
+# and the likelihood is (eq. 5, `ar_nf_likelihood`)
+# $$\log\pi_\theta(\mathbf a\mid c) = \log\mathcal N(\mathbf z; 0, I) - \sum_{l=1}^{L}\sum_{j=1}^{H}
+#   \sum_{k=1}^{d} s^{(l)}_{j,k}.$$
+# How $T_l$ sees only $\mathbf h_{<j}$: the action tokens are **shifted right by one**, token
+# $j$ carries $\mathbf h_{j-1}$ and token 0 carries a learned start token, and a prefix-causal
+# mask lets token $j$ attend to the context and to tokens $\le j$. Position 0 therefore gets
+# $(\mu_0, s_0)$ from the context alone. Odd blocks work on the time-reversed chunk, so that
+# every position can depend on every other one somewhere in the stack. The log-scale is soft
+# clipped, $s = b \tanh(\tilde s / b)$ with $b$ = `log_scale_bound`.
+#
+# Below, `block_by_hand` recomputes a block from its own weights **without the mask**: for
+# position $j$ it feeds the transformer only the prefix it is allowed to see
+# $[\mathbf C; \text{start}, \mathbf h_0, \dots, \mathbf h_{j-1}]$, so it cannot leak the future
+# by construction. It must reproduce the block's parallel, masked output, the per-block
+# log-scales, and `log_prob`.
+
+# %%
+from romanflow_lite.nets import prefix_causal_mask  # noqa: E402  (the mask of the context rows)
+
+
+def block_by_hand(block, h_in, context):
+    """One flow block, position by position, from the prefix each position may see."""
+    H, n_ctx, bound = h_in.shape[1], context.shape[1], block.bound
+    x = h_in.flip(1) if block.reverse else h_in          # the block's own time order
+    ctx_tokens = block.context_in(context) + block.context_pos
+    mu, s = [], []
+    for j in range(H):
+        # shift right by one: token 0 is the start token, token i carries x_{i-1}
+        prev = block.action_in(x[:, :j])
+        start = block.start.expand(len(x), 1, -1)
+        tokens = torch.cat([start, prev], 1) + block.action_pos[: j + 1]
+        seq = torch.cat([ctx_tokens, tokens], 1)
+        # only the context rows need a mask (context never attends to actions); the prefix
+        # itself contains nothing from position j or later
+        out_j = block.transformer(seq, prefix_causal_mask(n_ctx, j + 1))[:, -1]
+        mu_j, raw_s = block.head(out_j).chunk(2, dim=-1)
+        mu.append(mu_j)
+        s.append(bound * torch.tanh(raw_s / bound))
+    mu, s = torch.stack(mu, 1), torch.stack(s, 1)
+    if block.reverse:
+        mu, s = mu.flip(1), s.flip(1)
+    return (h_in - mu) * torch.exp(-s), s
+
+
+a_ex, c_ex = test_set.actions[:64], test_set.context[:64]
+with torch.no_grad():
+    out = flow(a_ex, c_ex)
+    h, log_det_by_hand = a_ex, torch.zeros(len(a_ex))
+    for l, block in enumerate(flow.blocks):
+        torch.testing.assert_close(h, out.states[l], atol=1e-5, rtol=1e-5)
+        h_pkg, s_pkg = block(h, c_ex)
+        h_next, s_hand = block_by_hand(block, h, c_ex)
+        torch.testing.assert_close(h_next, h_pkg, atol=1e-5, rtol=1e-5)
+        torch.testing.assert_close(s_hand, out.log_scales[l], atol=1e-5, rtol=1e-5)
+        log_det_by_hand -= s_hand.sum(dim=(1, 2))
+        print(f"block {l} ({'reversed' if block.reverse else 'natural'} order): "
+              f"max |by hand - package| = {(h_next - h_pkg).abs().max():.1e}, "
+              f"|s| up to {s_hand.abs().max():.2f}")
+        h = h_next
+    log_prob_by_hand = Normal(0.0, 1.0).log_prob(h).sum(dim=(1, 2)) + log_det_by_hand
+torch.testing.assert_close(h, out.z, atol=1e-5, rtol=1e-5)
+torch.testing.assert_close(log_prob_by_hand, out.log_prob, atol=1e-4, rtol=1e-5)
+print(f"log_prob by hand vs package: max gap {(log_prob_by_hand - out.log_prob).abs().max():.1e}")
+
+# %% [markdown]
+# The same facts through autograd: the Jacobian of one block, flattened to
+# $(Hd)\times(Hd)$, is triangular (lower in natural order, upper for a reversed block) with
+# diagonal $e^{-s}$, and the log-determinant of the whole flow's Jacobian is $-\sum s$.
+# Within one position the $d\times d$ sub-block is diagonal: $\mu_j$ and $s_j$ do not see
+# $\mathbf h_j$ at all, so no dimension of position $j$ depends on another one.
+
+# %%
+a1, c1 = a_ex[:1], c_ex[:1]
+shape = a1.shape
+
+
+def flat_block(l, h_in):
+    """h^{l-1} -> h^l for one example, flattened to a vector (for autograd's jacobian)."""
+    return flow.blocks[l](h_in.reshape(shape), c1)[0].reshape(-1)
+
+
+def flat_flow(a):
+    return flow(a.reshape(shape), c1).z.reshape(-1)
+
+
+pos = torch.arange(DIMS) // 2          # chunk position of each flattened entry
+same = pos[:, None] == pos[None, :]
+jacobians = []
+for l in range(min(2, flow_cfg.n_blocks)):
+    h_in = out.states[l][:1]
+    Jl = torch.autograd.functional.jacobian(lambda v: flat_block(l, v), h_in.reshape(-1))
+    s_l = out.log_scales[l][:1].reshape(-1)
+    allowed = (pos[None, :] > pos[:, None]) if flow.blocks[l].reverse else \
+        (pos[None, :] < pos[:, None])                        # rows: outputs, columns: inputs
+    allowed = allowed | torch.eye(DIMS, dtype=torch.bool)
+    assert Jl[~allowed].abs().max() == 0, f"block {l}: an output sees a position it must not"
+    torch.testing.assert_close(torch.diagonal(Jl), torch.exp(-s_l), atol=1e-5, rtol=1e-4)
+    jacobians.append(Jl)
+J_flow = torch.autograd.functional.jacobian(flat_flow, a1.reshape(-1))
+sign, logabsdet = torch.linalg.slogdet(J_flow)
+print(f"whole flow: log|det dz/da| (autograd) = {logabsdet:.5f}, "
+      f"-sum s = {-sum(s[:1].sum() for s in out.log_scales):.5f}")
+torch.testing.assert_close(logabsdet, -sum(s[:1].sum() for s in out.log_scales),
+                           atol=1e-3, rtol=1e-4)
+
+# %%
+fig, axes = plt.subplots(1, len(jacobians), figsize=(5.5 * len(jacobians), 4.6),
+                         layout="constrained")
+for l, (ax, Jl) in enumerate(zip(np.atleast_1d(axes), jacobians)):
+    lim = Jl.abs().max().item()
+    im = ax.imshow(Jl.numpy(), cmap="coolwarm", vmin=-lim, vmax=lim)
+    order = "reversed order" if flow.blocks[l].reverse else "natural order"
+    ax.set(title=f"block {l} ({order}): $\\partial h^{{{l + 1}}} / \\partial h^{{{l}}}$",
+           xlabel="input entry (position x 2 + dim)", ylabel="output entry (position x 2 + dim)")
+    ax.set(xticks=range(0, DIMS, 2), yticks=range(0, DIMS, 2))
+    fig.colorbar(im, ax=ax, fraction=0.046, label="derivative (dimensionless)")
+fig.suptitle("Jacobians of trained flow blocks are triangular (autograd)")
+save_figure(fig, "block_jacobians")
+
+# %% [markdown]
+# Finally the inverse: blocks in reverse order, positions one at a time within each block.
+# `cache=True` keeps a key-value cache of the context and the recovered positions, so each step
+# feeds one new token; `cache=False` recomputes the whole prefix at every step. Both must
+# return the original chunk and the same intermediate states as the forward pass.
+
+# %%
+with torch.no_grad():
+    a_cached, states_cached = flow.inverse(out.z, c_ex, cache=True)
+    a_naive, states_naive = flow.inverse(out.z, c_ex, cache=False)
+gap_rt = (a_cached - a_ex).abs().max().item()
+gap_cn = (a_cached - a_naive).abs().max().item()
+print(f"max |F^-1(F(a)) - a| = {gap_rt:.1e};  max |cached - naive| = {gap_cn:.1e}")
+assert gap_rt < 1e-4 and gap_cn < 1e-4
+for l in range(flow_cfg.n_blocks):
+    torch.testing.assert_close(states_cached[l], out.states[l], atol=1e-4, rtol=1e-4)
+    torch.testing.assert_close(states_naive[l], out.states[l], atol=1e-4, rtol=1e-4)
+
+# %% [markdown]
+# ## 5. The price of sampling: the sequential inverse
+#
+# The forward pass (likelihood) is one masked transformer pass per block: $L$ passes, however
+# long the chunk. The inverse needs $\mu_j$ before it can recover $\mathbf h_j$, so it makes
+# $H$ sequential steps in each of the $L$ blocks: $H\cdot L$ steps, each one a (small)
+# transformer call. With the cache a step costs one token's work; without it, step $j$
+# reprocesses the whole prefix. We time the three at batch 1 (one robot, one decision) on the
+# MetaWorld-sized policy of this scale ($d = 4$, two context tokens of width 64, the
+# `FlowConfig` preset), untrained: the time does not depend on the weights. Medians over repeats,
+# after warm-up; the three are timed in interleaved rounds so that load from other processes
+# hits them alike.
+
+# %%
+import csv  # noqa: E402
+import io  # noqa: E402
+
+CHUNKS, BLOCKS = (2, 4, 8, 16), (1, 2, 4, 8)
+H_FIXED, L_FIXED = 8, 4
+repeats = TIMING_REPEATS[SCALE]
+threads = torch.get_num_threads()
+timing_gen = torch.Generator().manual_seed(SEED)
+cells = sorted({(H, L_FIXED) for H in CHUNKS} | {(H_FIXED, L) for L in BLOCKS})
+rows = []
+for H, L in tqdm(cells, desc="timing (H, L) cells"):
+    cfg = FlowConfig.at(SCALE, chunk=H, n_blocks=L)
+    f = ARFlow(cfg).eval()
+    with torch.no_grad():
+        for block in f.blocks:   # leave the identity init: give cached and naive work to agree on
+            torch.nn.init.normal_(block.head.weight, std=0.05, generator=timing_gen)
+        ctx = torch.randn(1, cfg.n_context, cfg.context_dim, generator=timing_gen)
+        z = torch.randn(1, H, cfg.action_dim, generator=timing_gen)
+        a_c, a_n = f.inverse(z, ctx, cache=True)[0], f.inverse(z, ctx, cache=False)[0]
+        assert (a_c - a_n).abs().max() < 1e-4, f"cached and naive inverse disagree at H={H}, L={L}"
+        t = median_seconds_interleaved({"forward": lambda: f(a_c, ctx),
+                                        "cached": lambda: f.inverse(z, ctx, cache=True),
+                                        "naive": lambda: f.inverse(z, ctx, cache=False)},
+                                       repeats)
+    rows.append(dict(chunk=H, n_blocks=L, sequential_steps=H * L, forward_ms=1e3 * t["forward"],
+                     inverse_cached_ms=1e3 * t["cached"], inverse_naive_ms=1e3 * t["naive"],
+                     batch=1, threads=threads, repeats=repeats, width=cfg.width,
+                     depth=cfg.depth, action_dim=cfg.action_dim))
+
+buf = io.StringIO()
+writer = csv.DictWriter(buf, fieldnames=list(rows[0]), lineterminator="\n")
+writer.writeheader()
+for r in rows:
+    writer.writerow({k: (f"{v:.4f}" if isinstance(v, float) else v) for k, v in r.items()})
+write_text(paths.tables / "01_inverse_timing.csv", buf.getvalue())
+print(f"threads={threads}, batch=1, median of {repeats}; "
+      f"saved {paths.tables / '01_inverse_timing.csv'}")
+print(buf.getvalue())
+
+# %%
+def cell(H, L):
+    return next(r for r in rows if r["chunk"] == H and r["n_blocks"] == L)
+
+
+fig, (ax_h, ax_l) = plt.subplots(1, 2, figsize=(11, 4), sharey=True, layout="constrained")
+for ax, sweep, fixed, xlabel in ((ax_h, [(H, L_FIXED) for H in CHUNKS], f"L = {L_FIXED} blocks",
+                                  "chunk length H (positions)"),
+                                 (ax_l, [(H_FIXED, L) for L in BLOCKS], f"H = {H_FIXED}",
+                                  "number of blocks L")):
+    xs = [H if ax is ax_h else L for H, L in sweep]
+    for key, label, style in (("forward_ms", "forward (log-likelihood)", "o-"),
+                              ("inverse_cached_ms", "inverse, KV cache", "s-"),
+                              ("inverse_naive_ms", "inverse, naive recompute", "^-")):
+        ax.plot(xs, [cell(H, L)[key] for H, L in sweep], style, label=label)
+    ax.set(xscale="log", yscale="log", title=f"{fixed}, batch 1, {threads} thread(s)",
+           xlabel=xlabel)
+    ax.xaxis.set_major_locator(matplotlib.ticker.FixedLocator(xs))
+    ax.xaxis.set_major_formatter(matplotlib.ticker.ScalarFormatter())
+    ax.xaxis.set_minor_locator(matplotlib.ticker.NullLocator())
+ax_h.set_ylabel("median wall time (ms)")
+ax_h.legend(fontsize=8)
+fig.suptitle(f"Sampling is H*L sequential steps; the likelihood is L parallel passes "
+             f"({SCALE} FlowConfig, width {rows[0]['width']})")
+save_figure(fig, "inverse_timing")
+
+big = cell(max(CHUNKS), L_FIXED)
+per_step = [r["inverse_cached_ms"] / r["sequential_steps"] for r in rows]
+print(f"H={big['chunk']}, L={big['n_blocks']}: inverse (cached) / forward = "
+      f"{big['inverse_cached_ms'] / big['forward_ms']:.1f}x, "
+      f"naive / cached = {big['inverse_naive_ms'] / big['inverse_cached_ms']:.2f}x")
+print(f"cached inverse cost per sequential step: median {np.median(per_step):.3f} ms "
+      f"(range {min(per_step):.3f}-{max(per_step):.3f})")
+assert all(math.isfinite(r[k]) and r[k] > 0 for r in rows
+           for k in ("forward_ms", "inverse_cached_ms", "inverse_naive_ms"))
+# H*L = 64 one-token steps against 4 passes: even a noisy shared CPU keeps this ordering
+assert big["inverse_cached_ms"] > 2 * big["forward_ms"], big
+
+# %% [markdown]
+# **Reading the timings** (the numbers depend on the machine and its load; the assertion above
+# only checks the ordering). The forward pass hardly grows with $H$: one pass handles all
+# positions at once. Both inverses grow with $H\cdot L$. At batch 1 a call into a small
+# transformer is dominated by fixed per-call cost (Python, operator dispatch), not arithmetic, so
+# one sequential step costs about as much as a whole block's forward pass, and the key-value
+# cache gains little here: it saves arithmetic on a prefix of at most `n_context` $+ H$ tokens.
+# It pays off for longer sequences, wider models and larger batches (notebook 06 measures it).
+# Either way the $H\cdot L$ sequential steps remain; only a model that outputs the whole chunk
+# in one pass, the one-step student of notebook 05, removes them.
+
+# %% [markdown]
+# ## Summary
+#
+# - For an affine map $z = (a-\mu)e^{-s}$ the change of variables gives
+#   $\log p(a) = \log\mathcal N(z) - s$; checked by integration, against
+#   `torch.distributions`, and against a histogram.
+# - An autoregressive affine map has a triangular Jacobian whose diagonal is $e^{-s}$, so
+#   $\log|\det| = -\sum s$ however complicated $\mu$ and $s$ are; checked with autograd on a
+#   two-position flow, on trained package blocks, and on the whole flow.
+# - With exact likelihood an AR-NF learns a *bimodal* conditional action distribution
+#   (over or under the obstacle, with the right context-dependent odds), where a Gaussian
+#   policy trained on the same data averages the modes and its mean path drives into the
+#   obstacle. At `lite` scale the notebook asserts a lower held-out NLL and a much lower hit
+#   rate for the flow.
+# - The package `ARFlow` reproduces the inline equations on its own weights (shift-by-one with a
+#   start token, prefix-causal mask, soft-clipped $s$, alternating time order), and its cached
+#   and naive inverses recover the chunk and the forward pass's intermediate states.
+# - The likelihood costs $L$ parallel passes; sampling costs $H\cdot L$ sequential steps. This is
+#   why NF-IQL (notebook 03) is built to need only the likelihood of dataset chunks, and why
+#   notebook 05 distils the inverse into a one-step student.
+#
+# ## Exercises
+#
+# 1. Set `log_scale_bound` to 0.5 in the toy `FlowConfig` and retrain (use a fresh `RUN_DIR`).
+#    Which of the quality checks fail, and why does a tight bound on $s$ hurt a two-mode fit?
+# 2. Train the toy flow with `n_blocks=1`. A single block is Gaussian at every position given
+#    the earlier ones: where along the path can it still put two modes, and what does the sample
+#    figure show?
+# 3. In `block_by_hand`, feed position $j$ the prefix *including* $\mathbf h_j$ (drop the shift
+#    by one). Which assertion breaks first, and what happens to the block's Jacobian diagonal?

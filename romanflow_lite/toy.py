@@ -11,7 +11,6 @@ Nothing here knows about files, simulators or notebooks; the flow itself lives i
 from __future__ import annotations
 
 import math
-import time
 from dataclasses import dataclass
 from typing import Callable, Iterable, NamedTuple
 
@@ -134,7 +133,7 @@ class GaussianMLP(nn.Module):
         if min(context_numel, chunk, action_dim, width, depth) < 1:
             raise ValueError("GaussianMLP: context_numel, chunk, action_dim, width and depth "
                              "must all be >= 1")
-        self.chunk, self.action_dim = chunk, action_dim
+        self.context_numel, self.chunk, self.action_dim = context_numel, chunk, action_dim
         self.min_log_std, self.max_log_std = min_log_std, max_log_std
         layers, d_in = [], context_numel
         for _ in range(depth):
@@ -145,6 +144,9 @@ class GaussianMLP(nn.Module):
 
     def forward(self, context: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Return (mean, log_std), each (B, H, d)."""
+        if context.ndim < 2 or context[0].numel() != self.context_numel:
+            raise ValueError(f"GaussianMLP: context must be (B, ...) with {self.context_numel} "
+                             f"numbers per example, got shape {tuple(context.shape)}")
         out = self.net(context.reshape(context.shape[0], -1))
         mean, log_std = out.reshape(-1, 2, self.chunk, self.action_dim).unbind(1)
         # Bound the log-std so a collapsed dimension cannot send the NLL to -infinity.
@@ -174,17 +176,25 @@ def nats_per_dim(log_prob: torch.Tensor, dims: int) -> float:
 
 
 def fit(loss_fn: Callable[[int], torch.Tensor], parameters: Iterable[torch.nn.Parameter],
-        steps: int, lr: float = 1e-3, clip: float = 1.0, desc: str = "train") -> list[float]:
-    """Adam on `loss_fn(step)` for `steps` steps with gradient clipping; returns the losses."""
-    if steps < 0:
-        raise ValueError(f"fit: steps must be >= 0, got {steps}")
+        steps: int, lr: float = 1e-3, clip: float = 1.0, desc: str = "train",
+        evaluate: Callable[[], float] | None = None,
+        eval_every: int = 100) -> tuple[list[float], list[tuple[int, float]]]:
+    """Adam on `loss_fn(step)` for `steps` steps with gradient clipping and cosine decay.
+
+    Returns the training losses and, when `evaluate` is given, (step, evaluate()) pairs taken
+    before step 0, every `eval_every` steps and after the last step.
+    """
+    if steps < 0 or eval_every < 1:
+        raise ValueError(f"fit: need steps >= 0 and eval_every >= 1, got {steps}, {eval_every}")
     parameters = list(parameters)
     opt = torch.optim.Adam(parameters, lr=lr)
     # Cosine decay: the last steps polish the fit instead of bouncing around the optimum.
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(steps, 1))
-    losses = []
+    losses, evals = [], []
     bar = tqdm(range(steps), desc=desc, mininterval=1.0)
     for step in bar:
+        if evaluate is not None and step % eval_every == 0:
+            evals.append((step, float(evaluate())))
         loss = loss_fn(step)
         if not torch.isfinite(loss):
             raise FloatingPointError(f"fit({desc}): loss became {loss.item()} at step {step}")
@@ -196,21 +206,6 @@ def fit(loss_fn: Callable[[int], torch.Tensor], parameters: Iterable[torch.nn.Pa
         losses.append(loss.item())
         if step % 50 == 0:
             bar.set_postfix(loss=f"{loss.item():.3f}")
-    return losses
-
-
-def median_seconds(fn: Callable[[], object], repeats: int = 20, warmup: int = 3) -> float:
-    """Median wall time of fn() over `repeats` calls, after `warmup` untimed calls."""
-    if repeats < 1 or warmup < 0:
-        raise ValueError(f"median_seconds: need repeats >= 1 and warmup >= 0, "
-                         f"got {repeats}, {warmup}")
-    for _ in range(warmup):
-        fn()
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    times.sort()
-    mid = len(times) // 2
-    return times[mid] if len(times) % 2 else 0.5 * (times[mid - 1] + times[mid])
+    if evaluate is not None:
+        evals.append((steps, float(evaluate())))
+    return losses, evals

@@ -96,28 +96,23 @@ def test_gaussian_rejects_wrong_action_shape():
     model = GaussianMLP(1, 4, 2)
     with pytest.raises(ValueError, match=r"\(B, 4, 2\)"):
         model.log_prob(torch.zeros(3, 4, 3), torch.zeros(3, 1, 1))
+    with pytest.raises(ValueError, match="context"):
+        model(torch.zeros(3, 1, 2))
 
 
 def test_fit_reduces_a_quadratic_and_stops_on_nan():
     w = torch.nn.Parameter(torch.tensor([3.0]))
-    losses = toy.fit(lambda step: ((w - 1) ** 2).sum(), [w], steps=300, lr=0.1)
+    losses, evals = toy.fit(lambda step: ((w - 1) ** 2).sum(), [w], steps=300, lr=0.1,
+                            evaluate=lambda: abs(w.item() - 1), eval_every=100)
     assert len(losses) == 300 and losses[-1] < 1e-3 < losses[0]
+    assert [step for step, _ in evals] == [0, 100, 200, 300]
+    assert evals[0][1] == pytest.approx(2.0) and evals[-1][1] < 0.05
     with pytest.raises(FloatingPointError, match="step 0"):
         toy.fit(lambda step: w.sum() * float("nan"), [w], steps=5)
 
 
 def test_nats_per_dim():
     assert toy.nats_per_dim(torch.tensor([-4.0, -8.0]), 2) == pytest.approx(3.0)
-
-
-def test_median_seconds_uses_the_median_after_warmup(monkeypatch):
-    ticks = iter([0.0, 1.0, 10.0, 13.0, 20.0, 22.0, 30.0, 40.0])  # durations 1, 3, 2, 10
-    monkeypatch.setattr(toy.time, "perf_counter", lambda: next(ticks))
-    calls = []
-    assert toy.median_seconds(lambda: calls.append(1), repeats=4, warmup=2) == pytest.approx(2.5)
-    assert len(calls) == 6
-    with pytest.raises(ValueError, match="repeats"):
-        toy.median_seconds(lambda: None, repeats=0)
 
 
 def test_bad_task_and_inputs_are_named():
