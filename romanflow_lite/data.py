@@ -129,8 +129,9 @@ def _as_flag(arr, where: str) -> np.ndarray:
     arr = np.asarray(arr)
     if arr.dtype.kind not in "biuf":
         raise DataError(f"{where}: dtype {arr.dtype}, expected 0/1 flags (bool, int or float)")
-    if arr.size and not np.isin(arr, (0, 1)).all():
-        bad = arr[~np.isin(arr, (0, 1))].flat[0]
+    is_flag = (arr == 0) | (arr == 1)
+    if not is_flag.all():
+        bad = arr[~is_flag].flat[0]
         raise DataError(f"{where}: value {bad!r} is not a 0/1 flag")
     return arr.astype(np.uint8)
 
@@ -174,7 +175,7 @@ def manifest_path(path: str | os.PathLike) -> Path:
 
 
 def write_dataset(path: str | os.PathLike, episodes: list[Episode], attrs: dict,
-                  compression: str | None = "gzip", progress: bool = True) -> dict:
+                  compression: str | None = None, progress: bool = True) -> dict:
     """Validate and write `episodes` atomically in the robomimic layout; return the manifest.
 
     `attrs` become attributes of the `data` group (dicts and lists of strings as JSON text);
@@ -308,8 +309,8 @@ def load_dataset(path: str | os.PathLike, obs_keys: list[str] | None = None,
                  progress: bool = True) -> Dataset:
     """Read and validate a robomimic-layout HDF5 file (ours, or a real robomimic low-dim file).
 
-    `obs_keys` picks observation keys (default: the file's `obs_keys` attr, else all keys of the
-    first demo, sorted). With `verify_checksum`, a manifest beside the file must match its sha256.
+    `obs_keys` picks observation keys (default: the file's `obs_keys` attr, else every obs key
+    found in any demo, sorted; pass it for files that also hold image keys). With `verify_checksum`, a manifest beside the file must match its sha256.
     Every problem raises DataError naming the file, demo and key.
     """
     path = Path(path)
@@ -377,11 +378,11 @@ def _read_demo(path: Path, data, name: str, obs_keys: list[str], defaults: dict,
         raise DataError(f"{where}: is a dataset, expected a demo group")
 
     def read(key: str, required: bool = True):
-        if key not in group:
+        node = group.get(key)
+        if node is None:
             if required:
                 raise DataError(f"{where}/{key}: missing")
             return None
-        node = group[key]
         if not isinstance(node, h5py.Dataset):
             raise DataError(f"{where}/{key}: is a group, expected a dataset")
         try:
@@ -553,7 +554,7 @@ class ChunkDataset(torch.utils.data.Dataset):
             task = ep.attrs.get("task")
             if task not in self.task_index:
                 raise KeyError(f"ChunkDataset: episode {i} ({ep.attrs.get('demo', 'no demo name')}) has task "
-                               f"{task!r}, not in task_index (known: {sorted(self.task_index)[:8]}...)")
+                               f"{task!r}, not in task_index ({len(self.task_index)} tasks, e.g. {sorted(self.task_index)[:5]})")
             tasks.append(self.task_index[task])
         where = [f"ChunkDataset episode {i} ({ep.attrs.get('demo', '')})" for i, ep in enumerate(episodes)]
         lengths = np.array([len(ep) for ep in episodes])
@@ -576,7 +577,7 @@ class ChunkDataset(torch.utils.data.Dataset):
         n = len(self.actions)
         ep_end = np.repeat(np.cumsum(lengths), lengths)
         terminals = np.append(np.flatnonzero(self.dones), n)  # sentinel n: "no terminal ahead"
-        k = np.searchsorted(terminals, np.arange(n), side="right")  # first terminal at or after s
+        k = np.searchsorted(terminals, np.arange(n))  # first terminal at or after s
         next_term = terminals[k]
         stop = np.minimum(ep_end, next_term + 1)
         n_valid = np.minimum(self.H, stop - np.arange(n))

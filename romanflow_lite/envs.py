@@ -312,7 +312,10 @@ class ScriptedExpert:
         obs = np.asarray(obs, dtype=np.float64)
         if obs.shape != (39,):
             raise ValueError(f"{self.task} expert: obs must have shape (39,), got {obs.shape}")
-        return np.clip(self._policy.get_action(obs), -1.0, 1.0).astype(np.float32)
+        with warnings.catch_warnings():  # pytest and notebooks reset the module-level filter
+            warnings.simplefilter("ignore", UserWarning)
+            action = self._policy.get_action(obs)
+        return np.clip(action, -1.0, 1.0).astype(np.float32)
 
 
 def scripted_expert(task: str) -> ScriptedExpert:

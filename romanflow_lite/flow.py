@@ -129,7 +129,7 @@ class ARBlock(nn.Module):
         xs: list[Tensor] = []
         if cache:
             kv = self.transformer.new_cache(self.n_context + H)
-            self.transformer(ctx, cache=kv)  # context never sees actions: prefill is exact
+            self.transformer.prefill(ctx, kv)  # context never sees actions: this is exact
             token = (self.start + self.action_pos[0]).expand(B, 1, -1)
             for j in range(H):
                 mu, s = self._affine(self.transformer(token, cache=kv)[:, 0])

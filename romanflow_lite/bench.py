@@ -1,0 +1,141 @@
+"""Micro-benchmarks: `python -m romanflow_lite.bench flow [--scale lite] [--repeats N]`.
+
+A small dispatcher: BENCHES maps a sub-command name to a function(args) -> dict of figures.
+Every timing is the median over `repeats` calls after warm-up calls, on this machine's CPU
+threads (the count is printed with the figures, DESIGN.md section 8).
+"""
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+from typing import Callable
+
+import torch
+from tqdm.auto import tqdm
+
+from .config import SCALES, FlowConfig
+from .io import write_json
+
+
+def median_seconds(fn: Callable[[], object], repeats: int, warmup: int = 3) -> float:
+    """Median wall time of fn() over `repeats` calls, after `warmup` untimed calls."""
+    for _ in range(warmup):
+        fn()
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+def median_seconds_interleaved(fns: dict[str, Callable[[], object]], repeats: int,
+                               warmup: int = 3) -> dict[str, float]:
+    """Median wall time of each fn, timing them in turn within every repeat.
+
+    On a shared machine the load changes from second to second; interleaving exposes the
+    compared paths to the same load, so their ratio is fairer than two separate runs.
+    """
+    for _ in range(warmup):
+        for fn in fns.values():
+            fn()
+    times: dict[str, list[float]] = {name: [] for name in fns}
+    for _ in range(repeats):
+        for name, fn in fns.items():
+            t0 = time.perf_counter()
+            fn()
+            times[name].append(time.perf_counter() - t0)
+    return {name: statistics.median(ts) for name, ts in times.items()}
+
+
+def bench_flow(args) -> dict:
+    """Size, training step, log-prob throughput and inverse latency (cached vs naive)."""
+    from .flow import ARFlow  # the model is only imported by the sub-command that needs it
+
+    torch.manual_seed(0)
+    overrides = {k: v for k, v in (("chunk", args.chunk), ("action_dim", args.action_dim))
+                 if v is not None}
+    cfg = FlowConfig.at(args.scale, **overrides)
+    flow = ARFlow(cfg)
+    # random (not zero) output heads, so the timed flow is a generic one, not the identity
+    for block in flow.blocks:
+        torch.nn.init.normal_(block.head.weight, std=0.02)
+
+    def batch(B):
+        return (torch.rand(B, cfg.chunk, cfg.action_dim) * 2 - 1,
+                torch.randn(B, cfg.n_context, cfg.context_dim))
+
+    r = {"scale": args.scale, "chunk": cfg.chunk, "action_dim": cfg.action_dim,
+         "threads": torch.get_num_threads(), "repeats": args.repeats,
+         "params": sum(p.numel() for p in flow.parameters())}
+
+    progress = tqdm(total=4, desc="bench flow", leave=False)
+    opt = torch.optim.Adam(flow.parameters(), lr=1e-4)
+    a, c = batch(256)
+
+    def train_step():
+        loss = -flow(a, c, noise=True).log_prob.mean()
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+
+    r["train_step_ms_b256"] = 1e3 * median_seconds(train_step, args.repeats)
+    progress.update()
+
+    a, c = batch(1024)
+    with torch.inference_mode():
+        t = median_seconds(lambda: flow.log_prob(a, c), args.repeats)
+    r["log_prob_samples_per_s_b1024"] = 1024 / t
+    progress.update()
+
+    for B in (1, 64):
+        _, c = batch(B)
+        z = torch.randn(B, cfg.chunk, cfg.action_dim)
+        with torch.inference_mode():
+            # a speed-up only counts between correct paths: they must give the same chunk
+            diff = (flow.inverse(z, c, cache=True)[0] - flow.inverse(z, c, cache=False)[0])
+            r[f"max_abs_diff_cached_naive_b{B}"] = diff.abs().max().item()
+            t = median_seconds_interleaved(
+                {"cached": lambda: flow.inverse(z, c, cache=True),
+                 "naive": lambda: flow.inverse(z, c, cache=False)}, args.repeats)
+        for name, seconds in t.items():
+            r[f"inverse_{name}_ms_b{B}"] = 1e3 * seconds
+        r[f"speedup_cached_over_naive_b{B}"] = r[f"inverse_naive_ms_b{B}"] / r[
+            f"inverse_cached_ms_b{B}"]
+        progress.update()
+    progress.close()
+    return r
+
+
+BENCHES: dict[str, Callable] = {"flow": bench_flow}
+
+
+def main(argv=None) -> dict:
+    parser = argparse.ArgumentParser(prog="python -m romanflow_lite.bench",
+                                     description=__doc__.splitlines()[0])
+    parser.add_argument("bench", choices=sorted(BENCHES), help="what to benchmark")
+    parser.add_argument("--scale", default="lite", choices=SCALES)
+    parser.add_argument("--repeats", type=int, default=20, help="timed calls per figure")
+    parser.add_argument("--chunk", type=int, default=None, help="override FlowConfig.chunk H")
+    parser.add_argument("--action-dim", type=int, default=None,
+                        help="override FlowConfig.action_dim d")
+    parser.add_argument("--threads", type=int, default=None, help="torch.set_num_threads")
+    parser.add_argument("--json", default=None, help="also write the figures to this file")
+    args = parser.parse_args(argv)
+    if args.repeats < 1:
+        parser.error(f"--repeats must be >= 1, got {args.repeats}")
+    if args.threads is not None:
+        torch.set_num_threads(args.threads)
+    result = BENCHES[args.bench](args)
+    width = max(map(len, result))
+    for key, value in result.items():
+        shown = f"{value:.3g}" if isinstance(value, float) else str(value)
+        print(f"{key:<{width}}  {shown}")
+    if args.json:
+        write_json(args.json, result)
+    return result
+
+
+if __name__ == "__main__":
+    main()
