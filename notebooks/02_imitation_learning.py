@@ -75,7 +75,8 @@ eval_cfg = EvalConfig.at(SCALE)
 temperature = il_cfg.temperature if TEMPERATURE is None else TEMPERATURE
 seeds = list(eval_cfg.seeds[: EVAL_SEEDS[SCALE]])
 stage_start = time.perf_counter()
-print(f"scale {SCALE}: {il_cfg.steps} steps at batch {il_cfg.batch_size}, "
+print(f"scale {SCALE}: {il_cfg.steps} MetaWorld / {il_cfg.robosuite_steps} robosuite steps at "
+      f"batch {il_cfg.batch_size}, "
       f"evaluation temperature {temperature}, seeds {seeds}, torch threads {torch.get_num_threads()}")
 
 # %% [markdown]
@@ -159,9 +160,10 @@ for name in datasets:
     data = stage_data(name)
     flow_cfg = il.flow_config(benchmark, SCALE)
     tag = name.replace("/", "_")
+    cfg = il.stage_config(il_cfg, benchmark)
     for kind in il.METHODS:
         t0 = time.perf_counter()
-        model, history = il.train_policy(kind, data, flow_cfg, il_cfg,
+        model, history = il.train_policy(kind, data, flow_cfg, cfg,
                                          paths.checkpoints / f"02_il_{kind}_{tag}.pt", SEED)
         trained[(name, kind)] = dict(model=model, history=history, data=data,
                                      seconds=time.perf_counter() - t0)

@@ -126,7 +126,8 @@ class CollectConfig(_Preset):
 class ILConfig(_Preset):
     """Stage I, likelihood training of a chunk policy (paper eq. 6; train.py, il.py)."""
 
-    steps: int = 20000
+    steps: int = 8000            # MetaWorld MT50: one multitask network
+    robosuite_steps: int = 3000  # robosuite: one network per task, ~10x less data
     batch_size: int = 256
     lr: float = 3e-4
     warmup: int = 500            # linear warm-up steps, then cosine decay to lr_floor * lr
@@ -140,8 +141,8 @@ class ILConfig(_Preset):
     temperature: float = 0.5     # sampling temperature of the AR-NF at evaluation (z = T * eps)
 
     PRESETS: ClassVar[dict[str, dict]] = {
-        "smoke": dict(steps=30, batch_size=64, warmup=5, val_every=10, val_batches=2,
-                      ckpt_every=10, encoder_hidden=64),
-        "lite": dict(steps=20000, batch_size=256),
-        "full": dict(steps=100000, batch_size=256, warmup=2000, ckpt_every=5000),
+        "smoke": dict(steps=30, robosuite_steps=20, batch_size=64, warmup=5, val_every=10,
+                      val_batches=2, ckpt_every=10, encoder_hidden=64),
+        "lite": dict(steps=8000, robosuite_steps=3000, val_every=500, ckpt_every=1000),
+        "full": dict(steps=50000, robosuite_steps=20000, warmup=2000, ckpt_every=5000),
     }

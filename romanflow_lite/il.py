@@ -11,6 +11,7 @@ different sizes, like RoboMimic's per-task training).
 """
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -26,6 +27,15 @@ from .train import fit
 
 SHAPES = {"metaworld": dict(chunk=5, action_dim=4), "robosuite": dict(chunk=10, action_dim=7)}
 METHODS = {"flow": "RoMAN-Flow IL", "bc": "BC (Gaussian MLP)"}
+
+
+def stage_config(il_cfg: ILConfig, benchmark: str) -> ILConfig:
+    """The IL settings for one benchmark: robosuite trains per task, for `robosuite_steps`."""
+    if benchmark not in SHAPES:
+        raise ValueError(f"unknown benchmark {benchmark!r}: choose one of {sorted(SHAPES)}")
+    if benchmark == "robosuite":
+        return dataclasses.replace(il_cfg, steps=il_cfg.robosuite_steps)
+    return il_cfg
 
 
 def flow_config(benchmark: str, scale: str, **overrides) -> FlowConfig:

@@ -52,3 +52,9 @@ def test_bad_benchmark_and_kind():
     data = il.prepare(fake_metaworld_dataset(), "metaworld", chunk=5, val_fraction=0.25)
     with pytest.raises(ValueError, match="unknown policy kind 'diffusion'"):
         il.build_policy("diffusion", data, il.flow_config("metaworld", "smoke"), ILConfig.at("smoke"))
+
+
+def test_stage_config_per_benchmark():
+    cfg = ILConfig.at("lite")
+    assert il.stage_config(cfg, "metaworld").steps == cfg.steps
+    assert il.stage_config(cfg, "robosuite").steps == cfg.robosuite_steps
