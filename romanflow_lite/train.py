@@ -57,7 +57,7 @@ def validation_nll(model: nn.Module, val, cfg: ILConfig, seed: int) -> float:
 
 def _check_finite(value: torch.Tensor, step: int, term: str) -> None:
     if not torch.isfinite(value).all():
-        raise NonFiniteError(f"step {step}: {term} is not finite ({float(value)}); "
+        raise NonFiniteError(f"step {step}: {term} is not finite ({float(value.detach())}); "
                              "training stopped (lower the learning rate or check the data)")
 
 
