@@ -192,9 +192,9 @@ plt.show()
 #
 # ## 4 · Where operators disagree
 #
-# Take a state from a clean-expert episode and the dataset's states closest to it (same task,
-# standardised state distance). Their first actions, coloured by operator, show the spread the
-# policy has to model. The flow's samples spread over those actions; the Gaussian puts one
+# Take a state from a clean-expert episode and, from every other episode of the same task, the
+# state closest to it (standardised state distance). Their first actions, coloured by operator,
+# show the spread the policy has to model. The flow's samples spread over those actions; the Gaussian puts one
 # ellipse in the middle.
 
 # %%
@@ -211,9 +211,17 @@ x = (data.train.obs - data.stats["mean"]) / data.stats["std"]
 n_samples = 200
 fig, axes = plt.subplots(1, len(anchors), figsize=(5 * len(anchors), 4.5), squeeze=False)
 for ax, i in zip(axes[0], anchors):
-    same_task = np.flatnonzero(data.train.task == data.train.task[i])
-    dist = np.linalg.norm(x[same_task] - x[i], axis=1)
-    near = same_task[np.argsort(dist)[:40]]
+    # one state per other episode of the task: its closest to the anchor (consecutive states of
+    # one episode would otherwise fill the neighbourhood with a single operator)
+    others = (data.train.task == data.train.task[i]) & (data.train.episode != data.train.episode[i])
+    cand = np.flatnonzero(others)
+    dist = np.linalg.norm(x[cand] - x[i], axis=1)
+    best = {}
+    for k in np.argsort(dist):
+        best.setdefault(int(data.train.episode[cand[k]]), int(cand[k]))
+    near = np.array(list(best.values())[:30], dtype=int)
+    if len(near) == 0:
+        continue
     for op in sorted(set(operators[near])):
         sel = near[operators[near] == op]
         ax.scatter(data.train.actions[sel, 0], data.train.actions[sel, 1], s=25, label=f"data: {op}")
@@ -269,7 +277,11 @@ for name in datasets:
                                 max_envs=eval_cfg.max_envs, envs=pool)
         evaluate.add_result(results, benchmark, "scripted expert", seeds[0], run.counts)
 
-evaluate.save_results(paths.results / "il_results.json", results)
+# Runs restricted to some BENCHMARKS keep the other benchmarks' rows of an earlier run.
+results_path = paths.results / "il_results.json"
+earlier = evaluate.load_results(results_path) if results_path.exists() else {}
+results = {**{b: v for b, v in earlier.items() if b not in results}, **results}
+evaluate.save_results(results_path, results)
 write_json(paths.results / "il_eval_log.json", eval_log)
 
 # %% [markdown]
@@ -330,7 +342,12 @@ for benchmark in results:
     groups = evaluate.default_groups(benchmark, tasks)
     summary["groups"][benchmark] = {m: evaluate.method_summary(results[benchmark][m], groups)
                                     for m in results[benchmark]}
-write_json(paths.results / "il_summary.json", summary)
+summary_path = paths.results / "il_summary.json"
+if summary_path.exists():  # keep the rows of benchmarks this run did not train
+    earlier = json.loads(summary_path.read_text())
+    summary["train"] = {**{k: v for k, v in earlier.get("train", {}).items()
+                           if k.split("/")[0] not in BENCHMARKS}, **summary["train"]}
+write_json(summary_path, summary)
 print(json.dumps(summary["train"], indent=1))
 print(f"stage wall time {summary['stage_wall_s'] / 60:.1f} min")
 
