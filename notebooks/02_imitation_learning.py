@@ -87,7 +87,7 @@ print(f"scale {SCALE}: {il_cfg.steps} MetaWorld / {il_cfg.robosuite_steps} robos
 # $H$ steps never cross episodes; validation NLL uses whole episodes held out per task.
 
 # %%
-collect_cfg = CollectConfig.at(SCALE)
+collect_cfg = CollectConfig.at(SCALE, seed=SEED)  # the settings notebook 00 uses
 
 
 def dataset_for(benchmark, task=None):

@@ -585,6 +585,7 @@ def collect(benchmark: str, tasks: Sequence[str], episodes_per_task: int, cfg: C
     out = Path(out)
     if out.exists() and not force:
         from .data import load_dataset
+        check_existing(out, benchmark, tasks, episodes_per_task, cfg.seed)
         ds = load_dataset(out)
         report = dict(out=str(out), skipped=True, table=success_table(ds.episodes))
         if not quiet:
@@ -639,6 +640,35 @@ def collect_robosuite(tasks: Sequence[str], episodes_per_task: int, cfg: Collect
         recalibrate = False
     return {t: collect("robosuite", [t], episodes_per_task, cfg, outs[t], scale, force, recalibrate, quiet)
             for t in names}
+
+
+def check_existing(out: Path, benchmark: str, tasks: Sequence[str], episodes_per_task: int,
+                   seed: int) -> None:
+    """Refuse to reuse a dataset made with other settings (its manifest says which)."""
+    from .data import DataError, manifest_path
+    mpath = manifest_path(out)
+    if not mpath.exists():
+        return  # a file without a manifest (e.g. a real robomimic file) is the user's choice
+    manifest = rio.read_json(mpath)
+    attrs = manifest.get("attrs", {})
+    sim = simulator(benchmark)
+    want = sorted(sim.check_task(t) for t in tasks)
+    have = sorted(manifest.get("per_task", {}))
+    counts = sorted({v["episodes"] for v in manifest.get("per_task", {}).values()})
+    diff = []
+    if attrs.get("env") != benchmark:
+        diff.append(f"env {attrs.get('env')!r} != {benchmark!r}")
+    if attrs.get("seed") != seed:
+        diff.append(f"seed {attrs.get('seed')!r} != {seed!r}")
+    if attrs.get("generator_version") != GENERATOR_VERSION:
+        diff.append(f"generator_version {attrs.get('generator_version')!r} != {GENERATOR_VERSION!r}")
+    if have != want:
+        diff.append(f"tasks {have[:4]}... ({len(have)}) != requested {want[:4]}... ({len(want)})")
+    if counts != [episodes_per_task]:
+        diff.append(f"episodes per task {counts} != {episodes_per_task}")
+    if diff:
+        raise DataError(f"{out}: exists but was made with other settings ({'; '.join(diff)}); "
+                        "use --force (force=True) to regenerate it, or another --out")
 
 
 def bench(tasks: Sequence[str], episodes: int, strength: float = 1.0, workers: Sequence[int] = (1, 2),

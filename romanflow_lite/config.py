@@ -2,7 +2,7 @@
 
 `smoke` only proves that every code path runs (CI, minutes); `lite` is the default
 reproduction on a 2-core CPU (hours); `full` is as close to the paper as a CPU allows.
-Get a preset with `preset(FlowConfig, "lite")` or `FlowConfig.at("lite")`.
+Get a preset with `FlowConfig.at("lite")`, changing a few fields with `FlowConfig.at("lite", n_blocks=2)`.
 """
 from __future__ import annotations
 
@@ -39,11 +39,6 @@ class _Preset:
         return dataclasses.asdict(self)
 
 
-def preset(cls, scale: str, **overrides):
-    """`preset(FlowConfig, "smoke", n_blocks=2)`: the scale's preset with a few fields changed."""
-    return cls.at(scale, **overrides)
-
-
 @dataclass(frozen=True)
 class FlowConfig(_Preset):
     """Sizes of the conditional AR-NF (paper eq. 2-5, DESIGN.md section 4)."""
@@ -68,24 +63,20 @@ class FlowConfig(_Preset):
 
 @dataclass(frozen=True)
 class EvalConfig(_Preset):
-    """Evaluation protocol (evaluate.py): held-out goal ids 40-49, success at any step.
+    """Evaluation protocol (evaluate.py): held-out goal variations, success at any step.
 
-    `None` task lists mean every task of the benchmark (MT50: 50, robosuite: 3).
-    Episodes beyond the 10 held-out goal variations cycle them again (see envs.eval_goal_ids).
+    Every episode of a task gets its own held-out layout (MetaWorld ids 40, 41, ...: see
+    envs.eval_goal_ids; robosuite placements 40 + k), so episode counts are distinct episodes.
     """
 
     episodes_per_task: int = 20             # MetaWorld episodes per task
     robosuite_episodes_per_task: int = 20   # robosuite episodes per task (500 steps each)
-    metaworld_tasks: tuple | None = None
-    robosuite_tasks: tuple | None = None
     seeds: tuple = (0, 1, 2)                # evaluation seeds (policy sampling noise)
     max_envs: int = 50                      # envs stepped together in one batched loop
-    video_episodes: int = 1                 # episodes per task recorded as mp4
+    video_episodes: int = 1                 # episodes per task recorded as mp4 (notebook 07)
 
     PRESETS: ClassVar[dict[str, dict]] = {
-        "smoke": dict(episodes_per_task=2, robosuite_episodes_per_task=1, seeds=(0,),
-                      metaworld_tasks=("reach", "basketball", "pick-place", "shelf-place"),
-                      robosuite_tasks=("Lift",)),
+        "smoke": dict(episodes_per_task=2, robosuite_episodes_per_task=1, seeds=(0,)),
         "lite": dict(episodes_per_task=20, robosuite_episodes_per_task=20, seeds=(0, 1, 2)),
         "full": dict(episodes_per_task=50, robosuite_episodes_per_task=50, seeds=(0, 1, 2)),
     }
@@ -127,7 +118,7 @@ class ILConfig(_Preset):
     """Stage I, likelihood training of a chunk policy (paper eq. 6; train.py, il.py)."""
 
     steps: int = 8000            # MetaWorld MT50: one multitask network
-    robosuite_steps: int = 3000  # robosuite: one network per task, ~10x less data
+    robosuite_steps: int = 1000  # robosuite: one network per task, ~30x less data
     batch_size: int = 256
     lr: float = 3e-4
     warmup: int = 500            # linear warm-up steps, then cosine decay to lr_floor * lr
@@ -143,6 +134,6 @@ class ILConfig(_Preset):
     PRESETS: ClassVar[dict[str, dict]] = {
         "smoke": dict(steps=30, robosuite_steps=20, batch_size=64, warmup=5, val_every=10,
                       val_batches=2, ckpt_every=10, encoder_hidden=64),
-        "lite": dict(steps=8000, robosuite_steps=3000, val_every=500, ckpt_every=1000),
+        "lite": dict(steps=8000, robosuite_steps=1000, val_every=500, ckpt_every=1000),
         "full": dict(steps=50000, robosuite_steps=20000, warmup=2000, ckpt_every=5000),
     }

@@ -10,7 +10,11 @@ What this module fixes for the whole project (DESIGN.md section 2, notes/env_mea
 * Goal variations. Each task has 50 goal variations (the initial object and goal layout),
   made as `metaworld.MT1(task, seed=GOAL_SEED).train_tasks` and numbered 0..49. Ids 0-39
   are reserved for training data (`train_goal_ids`), ids 40-49 for evaluation
-  (`eval_goal_ids`), so held-out evaluation never sees a training layout. Building the 50
+  (`eval_goal_ids`), so held-out evaluation never sees a training layout. Evaluations with
+  more than 10 episodes per task go on with ids 50, 51, ...: id 50 + 50 m + i is variation i
+  of `MT1(task, seed=GOAL_SEED + 1 + m)`, fresh random layouts that no training episode uses,
+  so that every evaluation episode is a distinct layout (a deterministic policy would
+  otherwise replay the same 10 episodes and inflate the episode count). Building the 50
   variations costs about 1 s per task (MT50() would cost 39 s for all), so their `rand_vec`s
   are cached as .npy files under `cache_dir()` (a plain float array, no pickle).
 * Episodes. MetaWorld's `reset` ignores its seed: an episode is fully fixed by its goal
@@ -129,16 +133,20 @@ def train_goal_ids(n: int | str | None = None) -> list[int]:
 
 
 def eval_goal_ids(n: int | str | None = None) -> list[int]:
-    """Goal-variation ids reserved for evaluation: 40..49 (disjoint from `train_goal_ids`).
+    """Goal-variation ids reserved for evaluation, never used for training data.
 
-    `n=None` gives all 10; an integer n gives n ids cycling 40..49; a scale name gives
-    `EvalConfig.at(scale).episodes_per_task` ids. Repeated ids are the same layout: with a
-    deterministic policy they replay the same episode (see the module docstring).
+    `n=None` gives the 10 held-out variations 40..49; an integer n gives 40, 41, ... up to
+    40 + n - 1, all distinct: ids from 50 on are extra layouts from further MT1 seeds (see the
+    module docstring); a scale name gives `EvalConfig.at(scale).episodes_per_task` ids.
     """
     if isinstance(n, str):
         from .config import EvalConfig
         n = EvalConfig.at(n).episodes_per_task
-    return _split_ids(list(range(N_TRAIN_GOALS, N_GOALS)), n, "eval_goal_ids")
+    if n is None:
+        return list(range(N_TRAIN_GOALS, N_GOALS))
+    if int(n) != n or n < 0:
+        raise ValueError(f"eval_goal_ids: n must be a non-negative integer or a scale name, got {n!r}")
+    return list(range(N_TRAIN_GOALS, N_TRAIN_GOALS + int(n)))
 
 
 def cache_dir() -> Path:
@@ -146,14 +154,14 @@ def cache_dir() -> Path:
     return Path(os.environ.get("ROMANFLOW_CACHE", Path.home() / ".cache" / "romanflow_lite"))
 
 
-def goal_rand_vecs(task: str) -> np.ndarray:
+def goal_rand_vecs(task: str, seed: int = GOAL_SEED) -> np.ndarray:
     """(50, k) float64: the `rand_vec` (initial object/goal layout) of each goal variation.
 
-    The same numbers as `metaworld.MT1(task + "-v3", seed=GOAL_SEED).train_tasks`, computed
+    The same numbers as `metaworld.MT1(task + "-v3", seed=seed).train_tasks`, computed
     once and cached (atomically, as .npy) because building them resets the env 50 times.
     """
     name = check_task(task)
-    path = cache_dir() / f"metaworld_goals_seed{GOAL_SEED}" / f"{name}.npy"
+    path = cache_dir() / f"metaworld_goals_seed{seed}" / f"{name}.npy"
     if path.exists():
         try:
             vecs = np.load(path, allow_pickle=False)
@@ -162,12 +170,22 @@ def goal_rand_vecs(task: str) -> np.ndarray:
         except (ValueError, OSError):
             pass  # a corrupt cache entry is rebuilt below
     import metaworld
-    tasks = metaworld.MT1(f"{name}-v3", seed=GOAL_SEED).train_tasks
+    tasks = metaworld.MT1(f"{name}-v3", seed=seed).train_tasks
     vecs = np.stack([pickle.loads(t.data)["rand_vec"] for t in tasks]).astype(np.float64)
     with _io.atomic_path(path) as tmp:
         with open(tmp, "wb") as f:
             np.save(f, vecs, allow_pickle=False)
     return vecs
+
+
+def goal_rand_vec(task: str, goal_id: int) -> np.ndarray:
+    """The layout of goal id `goal_id`: ids 0..49 from MT1 seed GOAL_SEED, then 50 per seed."""
+    if not (isinstance(goal_id, (int, np.integer)) and goal_id >= 0):
+        raise ValueError(f"{task}: goal_id must be a non-negative integer, got {goal_id!r}")
+    if goal_id < N_GOALS:
+        return goal_rand_vecs(task)[goal_id]
+    extra, i = divmod(int(goal_id) - N_GOALS, N_GOALS)
+    return goal_rand_vecs(task, GOAL_SEED + 1 + extra)[i]
 
 
 # ----------------------------------------------------------------------------- protocol
@@ -220,7 +238,7 @@ class MetaWorldEnv:
         self.task = check_task(self.task)
         self._env_cls = ALL_V3_ENVIRONMENTS[f"{self.task}-v3"]
         self.env = self._env_cls()
-        self._rand_vecs = goal_rand_vecs(self.task)
+        goal_rand_vecs(self.task)  # build (or load) the cache now, not in the first reset
         self._Task = metaworld.Task
         self._renderer = None
         if self.horizon > self.env.max_path_length:
@@ -228,9 +246,7 @@ class MetaWorldEnv:
                              f"max_path_length {self.env.max_path_length}")
 
     def _set_goal(self, goal_id: int) -> None:
-        if not (isinstance(goal_id, (int, np.integer)) and 0 <= goal_id < N_GOALS):
-            raise ValueError(f"{self.task}: goal_id must be an integer in [0, {N_GOALS}), got {goal_id!r}")
-        data = dict(rand_vec=self._rand_vecs[goal_id], env_cls=self._env_cls,
+        data = dict(rand_vec=goal_rand_vec(self.task, goal_id), env_cls=self._env_cls,
                     partially_observable=False)  # MT50 convention: the goal is in obs[36:39]
         self.env.set_task(self._Task(env_name=f"{self.task}-v3", data=pickle.dumps(data)))
 

@@ -10,10 +10,10 @@ its first success (counted as success: "success at any step") or at the env's ho
 (MetaWorld 200 steps, robosuite 500), which is a failure. Task ids are the task's index in
 its benchmark's list (`envs.MT50_TASKS` or `robosuite_tasks.ROBOSUITE_TASKS`).
 
-Goal variations (`default_goal_ids`). MetaWorld: the held-out ids 40-49 (`envs.eval_goal_ids`),
-never the training ids 0-39; with more than 10 episodes per task the ids cycle. MetaWorld resets
-are fixed by the goal id alone, so with a deterministic policy a repeated id replays the same
-episode; a stochastic policy draws fresh noise for it. robosuite: placements are continuous
+Goal variations (`default_goal_ids`). MetaWorld: the held-out ids 40, 41, ... (`envs.eval_goal_ids`:
+40-49, then extra layouts from further MT1 seeds), never the training ids 0-39, one distinct id
+per episode. MetaWorld resets are fixed by the goal id alone, so a repeated id would replay the
+same episode under a deterministic policy: that is why ids do not cycle. robosuite: placements are continuous
 (the goal id seeds them), so episode k gets its own id 40 + k; training data uses ids from
 10000 up (collect.ROBOSUITE_TRAIN_GOAL_BASE), so the two never meet. `seed` seeds Python's, numpy's and (if imported)
 torch's global generators once at the start of the call, so a sampling policy that uses them
@@ -173,6 +173,11 @@ def evaluate(policy: Policy, tasks: Sequence[str], episodes_per_task: int, goal_
     per_task = max(1, min(episodes_per_task, max_envs // len(tasks)))
     if envs is None:
         envs = {t: [make_env(t, render=render, size=size) for _ in range(per_task)] for t in tasks}
+    missing = [t for t in tasks if not envs.get(t)]
+    if missing:
+        raise ValueError(f"evaluate: the envs pool has no env for task(s) {missing}; it covers {sorted(envs)}")
+    if render and not all(getattr(e, "render_enabled", True) for t in tasks for e in envs[t]):
+        raise ValueError("evaluate: render=True needs envs built with render=True")
     pool = [(t, e) for t in tasks for e in envs[t]]
     action_dim = pool[0][1].action_dim
     queue = {t: list(range(episodes_per_task)) for t in tasks}  # episode indices still to play
@@ -279,19 +284,28 @@ def wilson_interval(successes: int, episodes: int, z: float = Z95) -> tuple[floa
     return max(0.0, centre - half), min(1.0, centre + half)
 
 
+def agresti_coull_var(successes: int, episodes: int) -> float:
+    """Variance of a success-rate estimate with two pseudo-successes and two pseudo-failures."""
+    p = (successes + 2) / (episodes + 4)
+    return p * (1 - p) / (episodes + 4)
+
+
 def _check_counts(counts: Mapping, where: str) -> None:
     for task, c in counts.items():
         if not isinstance(c, Mapping) or set(c) != {"successes", "episodes"}:
             raise ValueError(f"{where}: task {task!r} must map to {{'successes', 'episodes'}}, got {c!r}")
         s, n = c["successes"], c["episodes"]
-        if not (isinstance(s, int) and isinstance(n, int) and 0 <= s <= n and n > 0):
+        ints = all(isinstance(x, int) and not isinstance(x, bool) for x in (s, n))
+        if not (ints and 0 <= s <= n and n > 0):
             raise ValueError(f"{where}: task {task!r} has invalid counts {s}/{n}")
 
 
 def group_summary(counts: Mapping[str, Mapping], groups: Mapping[str, Sequence[str]]) -> dict:
     """Per group: mean of its tasks' success rates, pooled counts and their Wilson interval;
     "Mean": the unweighted mean over groups (Table 1), with a normal-approximation 95% interval
-    from the per-task binomial variances (a mean of means has no Wilson form).
+    from per-task binomial variances (a mean of means has no Wilson form). Each task's variance
+    uses the Agresti-Coull rate (s + 2) / (n + 4) over n + 4 trials, so tasks at 0/n or n/n
+    still count as uncertain (the plug-in p(1 - p)/n would give them zero width).
 
     Every task of every group must be in `counts`.
     """
@@ -306,7 +320,8 @@ def group_summary(counts: Mapping[str, Mapping], groups: Mapping[str, Sequence[s
         n = sum(counts[t]["episodes"] for t in ts)
         out[g] = dict(mean=float(np.mean(rates)), successes=s, episodes=n, tasks=len(ts),
                       ci=wilson_interval(s, n))
-        var_of_mean += sum(r * (1 - r) / counts[t]["episodes"] for r, t in zip(rates, ts)) / len(ts) ** 2
+        var_of_mean += sum(agresti_coull_var(counts[t]["successes"], counts[t]["episodes"])
+                           for t in ts) / len(ts) ** 2
     G = len(groups)
     mean = float(np.mean([v["mean"] for v in out.values()]))
     half = Z95 * math.sqrt(var_of_mean) / G

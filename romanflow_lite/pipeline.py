@@ -5,8 +5,10 @@
 
 Notebooks run in order (00, 01, ...), each with the parameters SCALE, SEED, RUN_DIR and
 DATA_DIR injected by papermill and the repository root as working directory. The executed copy
-of each notebook lands in RUN_DIR/notebooks/. A notebook whose declared outputs (OUTPUTS below)
-all exist is skipped unless --force. On failure the runner stops, names the notebook and the
+of each notebook lands in RUN_DIR/notebooks/. A notebook is skipped (unless --force) when its
+declared outputs (OUTPUTS below) all exist and its stamp RUN_DIR/notebooks/<name>.done.json says
+it last finished without error under the same scale, seed, data folder and notebook source, and
+no notebook before it ran in this invocation (a rerun upstream makes everything after it stale). On failure the runner stops, names the notebook and the
 failing cell, and keeps the partially executed notebook. RUN_DIR/timings.json records each
 notebook's wall time and peak memory, and the package versions used.
 
@@ -17,6 +19,7 @@ reaped, instead of being sampled.
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import os
 import platform
@@ -35,7 +38,7 @@ REPO_ROOT = Path(__file__).resolve().parent.parent
 NOTEBOOKS_DIR = REPO_ROOT / "notebooks"
 
 # Declared outputs per notebook number, as templates over {run_dir}, {data_dir} and {scale}.
-# When every one of them exists the notebook is skipped (unless --force). A notebook in
+# They and the notebook's stamp decide whether it is done (see the module docstring). A notebook in
 # notebooks/ without an entry here is an error: the runner would not know when it is done.
 OUTPUTS: dict[str, list[str]] = {
     "00": [
@@ -140,6 +143,21 @@ def declared_outputs(nb: Notebook, run_dir: Path, data_dir: Path, scale: str) ->
     return [Path(t.format(run_dir=run_dir, data_dir=data_dir, scale=scale)) for t in OUTPUTS[nb.number]]
 
 
+def stamp_for(nb: Notebook, scale: str, seed: int, data_dir: Path) -> dict:
+    """What a finished run of `nb` depended on; a different stamp means its outputs are stale."""
+    return {"scale": scale, "seed": seed, "data_dir": str(data_dir),
+            "notebook_sha256": hashlib.sha256(nb.path.read_bytes()).hexdigest()}
+
+
+def is_done(nb: Notebook, outputs: list[Path], stamp: dict, stamp_path: Path) -> bool:
+    if not all(p.exists() for p in outputs) or not stamp_path.exists():
+        return False
+    try:
+        return read_json(stamp_path) == stamp
+    except ValueError:  # a damaged stamp proves nothing
+        return False
+
+
 def package_versions() -> dict[str, str]:
     versions = {"python": platform.python_version()}
     for name in VERSIONED_PACKAGES:
@@ -220,13 +238,19 @@ def run_pipeline(scale: str = "lite", only: str | None = None, run_dir: str | Pa
     parameters = {"SCALE": scale, "SEED": seed, "RUN_DIR": str(run_dir), "DATA_DIR": str(data_dir)}
 
     bar = tqdm(notebooks, desc=f"pipeline ({scale})", unit="notebook")
+    upstream_ran = False
     for nb in bar:
         bar.set_postfix_str(nb.name)
         outputs = declared_outputs(nb, run_dir, data_dir, scale)
-        if not force and all(p.exists() for p in outputs):
-            tqdm.write(f"skip {nb.name}: outputs exist (use --force to rerun)", file=sys.stderr)
+        stamp = stamp_for(nb, scale, seed, data_dir)
+        stamp_path = paths.notebooks / f"{nb.name}.done.json"
+        if not force and not upstream_ran and is_done(nb, outputs, stamp, stamp_path):
+            tqdm.write(f"skip {nb.name}: done with these settings (use --force to rerun)",
+                       file=sys.stderr)
             record["notebooks"].setdefault(nb.name, {})["skipped_last_run"] = True
             continue
+        upstream_ran = True
+        stamp_path.unlink(missing_ok=True)
         out_path = paths.notebooks / nb.path.name
         result = run_one(nb.path, out_path, parameters, cwd)
         entry = {"wall_s": result["wall_s"], "peak_rss_mb": result.get("peak_rss_mb"),
@@ -246,6 +270,7 @@ def run_pipeline(scale: str = "lite", only: str | None = None, run_dir: str | Pa
         if missing:
             raise PipelineError(f"notebook {nb.path.name} ran but did not write its declared "
                                 f"outputs: {', '.join(missing)}")
+        write_json(stamp_path, stamp)
         tqdm.write(f"done {nb.name}: {result['wall_s']:.1f} s, peak {result.get('peak_rss_mb')} MB", file=sys.stderr)
     write_json(timings_path, record)
     return record

@@ -55,6 +55,22 @@ def validation_nll(model: nn.Module, val, cfg: ILConfig, seed: int) -> float:
     return float(np.mean(values))
 
 
+# The settings that shape the optimisation trajectory: resuming under other values would give a
+# run that neither configuration describes, so it is refused.
+RESUME_FIELDS = ("steps", "batch_size", "lr", "warmup", "lr_floor", "grad_clip")
+
+
+def _check_resumable(state: dict, cfg: ILConfig, seed: int, ckpt_path: Path) -> None:
+    saved = state.get("config", {})
+    diff = [f"{k}: checkpoint {saved.get(k)!r}, now {getattr(cfg, k)!r}"
+            for k in RESUME_FIELDS if saved.get(k) != getattr(cfg, k)]
+    if state.get("seed") != seed:
+        diff.append(f"seed: checkpoint {state.get('seed')!r}, now {seed!r}")
+    if diff:
+        raise ValueError(f"{ckpt_path}: cannot resume, the run's settings changed ({'; '.join(diff)}); "
+                         "delete the checkpoint to train afresh")
+
+
 def _check_finite(value: torch.Tensor, step: int, term: str) -> None:
     if not torch.isfinite(value).all():
         raise NonFiniteError(f"step {step}: {term} is not finite ({float(value.detach())}); "
@@ -81,7 +97,12 @@ def fit(model: nn.Module, train, val, cfg: ILConfig, ckpt_path: str | Path, seed
     step, running = 0, []  # running: train losses since the last log point
     if ckpt_path.exists():
         state = load_checkpoint(ckpt_path)
-        model.load_state_dict(state["model"])
+        _check_resumable(state, cfg, seed, ckpt_path)
+        try:
+            model.load_state_dict(state["model"])
+        except RuntimeError as e:
+            raise ValueError(f"{ckpt_path}: the checkpoint's weights do not fit this model "
+                             f"(another size or benchmark?): {str(e).splitlines()[0]}") from None
         optimizer.load_state_dict(state["optimizer"])
         schedule.load_state_dict(state["schedule"])
         rng.bit_generator.state = state["rng"]

@@ -286,7 +286,7 @@ def test_tiny_generation_writes_reloads_and_replays(tmp_path, monkeypatch):
     _, _, frames = collect.replay(render_env, ep.attrs["goal_id"], ep.actions[:3], frames_at=[0, 2])
     assert len(frames) == 2 and frames[0].shape == (32, 32, 3) and frames[0].dtype == np.uint8
     # an existing file is kept; the calibration cache is reused (no calibration job runs)
-    assert collect.collect("metaworld", ["reach"], 4, cfg, out, "smoke", quiet=True)["skipped"]
+    assert collect.collect("metaworld", ["drawer-open", "reach"], 4, cfg, out, "smoke", quiet=True)["skipped"]
     monkeypatch.setattr(collect, "_calibrate_job", lambda job: pytest.fail("recalibrated"))
     again = collect.collect("metaworld", ["reach", "drawer-open"], 4, cfg, out, "smoke", force=True, quiet=True)
     assert again["strengths"] == report["strengths"]
@@ -348,3 +348,16 @@ def test_robosuite_operator_path():
     np.testing.assert_allclose(shifted["object"][:3] - plain["object"][:3], offset, atol=1e-6)
     np.testing.assert_allclose(shifted["object"][3:], plain["object"][3:])
     np.testing.assert_allclose(shifted["robot0_eef_pos"], plain["robot0_eef_pos"])
+
+
+def test_existing_dataset_with_other_settings_is_refused(tmp_path):
+    import json
+    from romanflow_lite.data import DataError
+    out = tmp_path / "metaworld_mt50.hdf5"
+    out.write_bytes(b"")
+    manifest = {"attrs": {"env": "metaworld", "seed": 0, "generator_version": collect.GENERATOR_VERSION},
+                "per_task": {"reach": {"episodes": 3}, "push": {"episodes": 3}}}
+    (tmp_path / "metaworld_mt50.hdf5.manifest.json").write_text(json.dumps(manifest))
+    collect.check_existing(out, "metaworld", ["push", "reach"], 3, 0)  # same settings: fine
+    with pytest.raises(DataError, match=r"metaworld_mt50.hdf5: exists but was made with other settings \(seed 0 != 2; episodes per task \[3\] != 5"):
+        collect.check_existing(out, "metaworld", ["reach", "push"], 5, 2)

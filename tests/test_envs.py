@@ -24,7 +24,7 @@ def test_goal_ids_are_disjoint_and_cycle():
     train, ev = envs.train_goal_ids(), envs.eval_goal_ids()
     assert train == list(range(40)) and ev == list(range(40, 50))
     assert not set(train) & set(ev)
-    assert envs.eval_goal_ids(23) == [40 + i % 10 for i in range(23)]
+    assert envs.eval_goal_ids(23) == list(range(40, 63))  # distinct layouts, no cycling
     assert envs.train_goal_ids(45)[40:] == [0, 1, 2, 3, 4]
     from romanflow_lite.config import EvalConfig
     assert len(envs.eval_goal_ids("lite")) == EvalConfig.at("lite").episodes_per_task
@@ -45,6 +45,13 @@ def test_goal_variations_match_metaworld_mt1(tmp_path, monkeypatch):
     assert cached.exists()
     cached.write_bytes(b"truncated")          # a corrupt cache entry is rebuilt, not trusted
     np.testing.assert_array_equal(envs.goal_rand_vecs("reach"), vecs)
+    # evaluation ids past 49 are further MT1 seeds' variations, none equal to a training layout
+    ref1 = pickle.loads(metaworld.MT1("reach-v3", seed=envs.GOAL_SEED + 1).train_tasks[5].data)["rand_vec"]
+    np.testing.assert_array_equal(envs.goal_rand_vec("reach", 55), ref1)
+    extra = np.stack([envs.goal_rand_vec("reach", g) for g in envs.eval_goal_ids(60)])
+    assert len(np.unique(np.concatenate([extra, vecs[:40]]), axis=0)) == 100
+    with pytest.raises(ValueError, match="non-negative integer"):
+        envs.goal_rand_vec("reach", -1)
 
 
 @pytest.fixture(scope="module")
@@ -61,8 +68,10 @@ def test_reset_is_fixed_by_goal_id(reach):
     np.testing.assert_array_equal(a, b)
     assert not np.allclose(a[36:39], c[36:39])      # goal position lives in obs[36:39] (MT50)
     assert reach.obs_dict(np.stack([a, c]))["state"].shape == (2, 39)
+    assert not np.allclose(reach.reset(50)[36:39], reach.reset(0)[36:39])  # an extra held-out layout
     with pytest.raises(ValueError, match="goal_id"):
-        reach.reset(50)
+        reach.reset(-1)
+
 
 
 def test_step_checks_action_and_horizon(reach):
@@ -130,5 +139,5 @@ def test_render_is_the_upright_corner_view_and_envs_do_not_corrupt_each_other():
 
 def _task_of(env):
     import metaworld
-    data = dict(rand_vec=env._rand_vecs[env.goal_id], env_cls=env._env_cls, partially_observable=False)
+    data = dict(rand_vec=envs.goal_rand_vec(env.task, env.goal_id), env_cls=env._env_cls, partially_observable=False)
     return metaworld.Task(env_name=f"{env.task}-v3", data=pickle.dumps(data))

@@ -42,13 +42,20 @@ def test_group_summary_is_the_unweighted_mean_of_group_means():
     assert s["Mean"]["mean"] == pytest.approx((0.7 + 0.05) / 2)  # not the pooled 15/40
     assert s["Mean"]["episodes"] == 40
     # normal-approximation half width from the per-task binomial variances, by hand
-    var = ((0.9 * 0.1 / 10 + 0.5 * 0.5 / 10) / 4 + 0.05 * 0.95 / 20) / 4
+    ac = lambda s, n: (s + 2) / (n + 4) * (1 - (s + 2) / (n + 4)) / (n + 4)  # noqa: E731
+    var = ((ac(9, 10) + ac(5, 10)) / 4 + ac(1, 20)) / 4
     lo, hi = s["Mean"]["ci"]
     assert hi - lo == pytest.approx(2 * 1.959963984540054 * math.sqrt(var))
     with pytest.raises(KeyError, match="push"):
         ev.group_summary(COUNTS, {"Hard": ["push"]})
     with pytest.raises(ValueError, match="reach"):
         ev.group_summary({"reach": {"successes": 3, "episodes": 2}}, {"Easy": ["reach"]})
+    with pytest.raises(ValueError, match="reach"):
+        ev.group_summary({"reach": {"successes": True, "episodes": 2}}, {"Easy": ["reach"]})
+    # all-or-nothing tasks still give the mean an interval of non-zero width
+    s = ev.group_summary({"reach": {"successes": 10, "episodes": 10},
+                          "push": {"successes": 0, "episodes": 10}}, {"Easy": ["reach"], "Hard": ["push"]})
+    assert s["Mean"]["ci"][1] - s["Mean"]["ci"][0] > 0.1
 
 
 def test_seeds_pool_and_spread_and_table(tmp_path):
@@ -164,9 +171,9 @@ def test_scripted_expert_succeeds_and_random_fails_on_held_out_goals():
     assert run.counts == {t: {"successes": 2, "episodes": 2} for t in tasks}
     assert {r["goal_id"] for r in run.episodes} == {40, 41}             # held-out ids
     assert all(0 < r["first_success_step"] < 200 for r in run.episodes)
-    rnd = ev.evaluate(ev.random_policy(4, 5), ["door-open"], 1, chunk=5, progress=False)
-    assert rnd.counts["door-open"]["episodes"] == 1
-    assert rnd.episodes[0]["success"] or rnd.episodes[0]["steps"] == 200
+    rnd = ev.evaluate(ev.random_policy(4, 5), ["door-open"], 2, chunk=5, progress=False)
+    assert rnd.counts["door-open"] == {"successes": 0, "episodes": 2}  # random never opens it
+    assert all(r["steps"] == 200 for r in rnd.episodes)
 
 
 def test_robosuite_env_runs_through_the_harness_with_its_own_horizon():
@@ -180,7 +187,7 @@ def test_robosuite_env_runs_through_the_harness_with_its_own_horizon():
 
 def test_default_goal_ids_are_held_out():
     from romanflow_lite import collect
-    assert ev.default_goal_ids("metaworld", 12) == [40 + i % 10 for i in range(12)]
+    assert ev.default_goal_ids("metaworld", 12) == list(range(40, 52))  # distinct, no cycling
     rs = ev.default_goal_ids("robosuite", 50)
     assert rs == list(range(40, 90))                     # distinct placements, no cycling
     assert not set(rs) & set(collect.robosuite_train_goal_ids(200))

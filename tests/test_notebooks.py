@@ -24,7 +24,10 @@ def smoke_run(tmp_path_factory):
         pipeline.run_pipeline(scale="smoke", run_dir=root / "run", data_dir=root / "data")
     except pipeline.PipelineError as e:
         error = str(e)
-    timings = json.loads((root / "run" / "timings.json").read_text())
+    timings_path = root / "run" / "timings.json"
+    if not timings_path.exists():  # the runner refused before running anything
+        pytest.fail(f"the pipeline did not start: {error}")
+    timings = json.loads(timings_path.read_text())
     keep = os.environ.get("ROMANFLOW_SMOKE_ARTIFACTS")
     if keep:
         shutil.copytree(root / "run", keep, dirs_exist_ok=True)

@@ -92,6 +92,35 @@ def test_skips_done_notebooks_unless_forced(series, tmp_path, capsys):
     assert marker.read_text().startswith("smoke")
 
 
+def test_stale_outputs_are_rerun(series, tmp_path):
+    run(series, tmp_path, scale="smoke")
+    first = tmp_path / "run" / "tables" / "first.txt"
+    second = tmp_path / "run" / "tables" / "second.txt"
+    first.write_text("old")
+    second.write_text("old")
+    run(series, tmp_path, scale="smoke", seed=3)  # another seed: both are stale
+    assert first.read_text().startswith("smoke 3") and second.read_text().startswith("smoke 3")
+    second.write_text("old")
+    run(series, tmp_path, scale="smoke", seed=3, force=True, only="00")
+    run(series, tmp_path, scale="smoke", seed=3)  # 00 unchanged, 01 still done: both skipped
+    assert second.read_text() == "old"
+    run(series, tmp_path, scale="smoke", seed=3, force=True)  # upstream rerun: downstream too
+    assert second.read_text().startswith("smoke 3")
+    second.write_text("old")
+    write_notebook(series, "01_second", GOOD.format(name="second") + "\n# edited\n")
+    run(series, tmp_path, scale="smoke", seed=3)  # the notebook's source changed
+    assert second.read_text().startswith("smoke 3")
+
+
+def test_failed_notebook_is_not_done_even_if_it_wrote_outputs(series, tmp_path, monkeypatch):
+    write_notebook(series, "02_broken", GOOD.format(name="never") + "\n# %%\nassert False, 'late'\n")
+    with pytest.raises(pipeline.PipelineError, match="late"):
+        run(series, tmp_path, scale="smoke")
+    assert (tmp_path / "run" / "tables" / "never.txt").exists()
+    with pytest.raises(pipeline.PipelineError, match="late"):  # tried again, not skipped
+        run(series, tmp_path, scale="smoke")
+
+
 def test_only_selects_by_number(series, tmp_path):
     run(series, tmp_path, scale="smoke", only="1")
     assert not (tmp_path / "run" / "tables" / "first.txt").exists()

@@ -136,3 +136,15 @@ def test_non_finite_loss_names_step_and_term(tmp_path):
     policy.log_prob = sometimes_nan
     with pytest.raises(NonFiniteError, match=r"step 2: the NLL loss is not finite"):
         fit(policy, train, val, CFG, tmp_path / "c.pt", progress=False)
+
+
+def test_resume_refuses_changed_settings(tmp_path):
+    train, val = toy_data()
+    fit(make_policy(), train, val, CFG, tmp_path / "d.pt", stop_after=4, progress=False)
+    with pytest.raises(ValueError, match=r"d.pt: cannot resume.*lr: checkpoint 0.0003, now 0.001"):
+        fit(make_policy(), train, val, ILConfig.at("smoke", **{**CFG.to_dict(), "lr": 1e-3}),
+            tmp_path / "d.pt", progress=False)
+    with pytest.raises(ValueError, match="seed: checkpoint 0, now 1"):
+        fit(make_policy(), train, val, CFG, tmp_path / "d.pt", seed=1, progress=False)
+    with pytest.raises(ValueError, match="weights do not fit this model"):
+        fit(make_policy("bc"), train, val, CFG, tmp_path / "d.pt", progress=False)
