@@ -259,8 +259,7 @@ for name in datasets:
     tasks = datasets[name].tasks
     n_eps = eval_cfg.episodes_per_task if benchmark == "metaworld" else eval_cfg.robosuite_episodes_per_task
     chunk = il.SHAPES[benchmark]["chunk"]
-    pool = {t: [evaluate.make_env(t) for _ in range(max(1, min(n_eps, eval_cfg.max_envs // len(tasks))))]
-            for t in tasks}
+    pool = evaluate.make_env_pool(tasks, n_eps, eval_cfg.max_envs)
     rows = [("flow", temperature), ("bc", 0.0)]
     for seed in seeds:
         for kind, temp in rows:

@@ -118,6 +118,15 @@ class EvalRun:
     policy_calls: int = 0
 
 
+def make_env_pool(tasks: Sequence[str], episodes_per_task: int, max_envs: int = 50,
+                  render: bool = False, size: int = 224) -> dict[str, list]:
+    """{task: [TaskEnv, ...]}: max(1, min(episodes, max_envs // n_tasks)) envs per task, which
+    play that task's episodes in turn. Build it once to reuse across methods and seeds."""
+    per_task = max(1, min(episodes_per_task, max_envs // len(tasks)))
+    return {canonical_task(t): [make_env(t, render=render, size=size) for _ in range(per_task)]
+            for t in tasks}
+
+
 def seed_everything(seed: int) -> None:
     random.seed(seed)
     np.random.seed(seed)
@@ -170,9 +179,8 @@ def evaluate(policy: Policy, tasks: Sequence[str], episodes_per_task: int, goal_
     if len(goal_ids) < episodes_per_task:
         goal_ids = [goal_ids[i % len(goal_ids)] for i in range(episodes_per_task)]
 
-    per_task = max(1, min(episodes_per_task, max_envs // len(tasks)))
     if envs is None:
-        envs = {t: [make_env(t, render=render, size=size) for _ in range(per_task)] for t in tasks}
+        envs = make_env_pool(tasks, episodes_per_task, max_envs, render, size)
     missing = [t for t in tasks if not envs.get(t)]
     if missing:
         raise ValueError(f"evaluate: the envs pool has no env for task(s) {missing}; it covers {sorted(envs)}")

@@ -19,6 +19,7 @@ import numpy as np
 import torch
 
 from . import envs as mw
+from . import evaluate
 from .config import FlowConfig, ILConfig
 from .data import ChunkDataset, Dataset, obs_stats, split_episodes
 from .io import load_checkpoint
@@ -46,11 +47,12 @@ def flow_config(benchmark: str, scale: str, **overrides) -> FlowConfig:
 
 
 def task_index(benchmark: str) -> dict[str, int]:
-    """Task name -> the id the policy sees; the same ids evaluate.py passes at rollout time."""
+    """Task name -> the id the policy sees: evaluate.task_index, which rollouts pass too."""
     if benchmark == "metaworld":
-        return {t: mw.task_id(t) for t in mw.MT50_TASKS}
-    from .robosuite_tasks import ROBOSUITE_TASKS
-    return {t: i for i, t in enumerate(ROBOSUITE_TASKS)}
+        tasks = mw.MT50_TASKS
+    else:
+        from .robosuite_tasks import ROBOSUITE_TASKS as tasks
+    return {t: evaluate.task_index(t) for t in tasks}
 
 
 @dataclass
