@@ -58,7 +58,7 @@ from romanflow_lite import collect, envs
 from romanflow_lite.config import CollectConfig, check_scale
 from romanflow_lite.data import load_dataset, mc_returns
 from romanflow_lite.evaluate import wilson_interval
-from romanflow_lite.io import run_paths
+from romanflow_lite.io import run_paths, write_csv
 
 check_scale(SCALE)
 cfg = CollectConfig.at(SCALE, seed=SEED)
@@ -176,7 +176,7 @@ print("reward / done contract holds for", len(mw.episodes) + len(robo_episodes),
 # %%
 rows = collect.summary_rows(mw.episodes, "metaworld", envs.GROUP_OF)
 rows += collect.summary_rows(robo_episodes, "robosuite")
-collect.write_csv(paths.tables / "00_dataset_summary.csv", rows)
+write_csv(paths.tables / "00_dataset_summary.csv", rows)
 print(collect.format_success_table(collect.success_table(mw.episodes)))
 if robo_episodes:
     print()

@@ -71,7 +71,7 @@ from romanflow_lite import toy
 from romanflow_lite.bench import median_seconds_interleaved
 from romanflow_lite.config import FlowConfig, check_scale
 from romanflow_lite.flow import ARFlow
-from romanflow_lite.io import atomic_path, load_checkpoint, run_paths, save_checkpoint, write_text
+from romanflow_lite.io import atomic_path, load_checkpoint, run_paths, save_checkpoint, write_csv
 
 check_scale(SCALE)
 torch.manual_seed(SEED)
@@ -640,9 +640,6 @@ for l in range(flow_cfg.n_blocks):
 # hits them alike.
 
 # %%
-import csv  # noqa: E402
-import io  # noqa: E402
-
 CHUNKS, BLOCKS = (2, 4, 8, 16), (1, 2, 4, 8)
 H_FIXED, L_FIXED = 8, 4
 repeats = TIMING_REPEATS[SCALE]
@@ -669,15 +666,11 @@ for H, L in tqdm(cells, desc="timing (H, L) cells"):
                      batch=1, threads=threads, repeats=repeats, width=cfg.width,
                      depth=cfg.depth, action_dim=cfg.action_dim))
 
-buf = io.StringIO()
-writer = csv.DictWriter(buf, fieldnames=list(rows[0]), lineterminator="\n")
-writer.writeheader()
-for r in rows:
-    writer.writerow({k: (f"{v:.4f}" if isinstance(v, float) else v) for k, v in r.items()})
-write_text(paths.tables / "01_inverse_timing.csv", buf.getvalue())
+write_csv(paths.tables / "01_inverse_timing.csv",
+          [{k: (f"{v:.4f}" if isinstance(v, float) else v) for k, v in r.items()} for r in rows])
 print(f"threads={threads}, batch=1, median of {repeats}; "
       f"saved {paths.tables / '01_inverse_timing.csv'}")
-print(buf.getvalue())
+print((paths.tables / "01_inverse_timing.csv").read_text())
 
 # %%
 def cell(H, L):

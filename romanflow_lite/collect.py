@@ -49,8 +49,6 @@ This module knows the simulators (through envs / robosuite_tasks) and the datase
 from __future__ import annotations
 
 import argparse
-import csv
-import io as _stdio
 import json
 import math
 import multiprocessing as mp
@@ -533,17 +531,6 @@ def summary_rows(episodes: Iterable, benchmark: str, group_of: dict[str, str] | 
             perturbed_fraction=round(float(np.mean([e.attrs.get("perturbed_fraction", 0.0) for e in eps])), 4),
             strength=round(float(np.mean([e.attrs.get("strength", 0.0) for e in eps])), 4)))
     return rows
-
-
-def write_csv(path, rows: list[dict]) -> Path:
-    """Write dict rows as CSV atomically (columns from the first row)."""
-    if not rows:
-        raise ValueError(f"{path}: no rows to write")
-    buf = _stdio.StringIO()
-    writer = csv.DictWriter(buf, fieldnames=list(rows[0]))
-    writer.writeheader()
-    writer.writerows(rows)
-    return rio.write_text(path, buf.getvalue())
 
 
 def replay(env, goal_id: int, actions: np.ndarray, frames_at: Iterable[int] = ()):
