@@ -217,8 +217,8 @@ class ARFlow(nn.Module):
             states.append(h)
             h, s = block(h, context)
             log_scales.append(s)
-        log_det = sum(s.sum(dim=(1, 2)) for s in log_scales)  # log|det dz/da| = -sum s
-        return FlowOutput(z=h, log_prob=standard_normal_log_prob(h) - log_det,
+        sum_s = sum(s.sum(dim=(1, 2)) for s in log_scales)  # log|det dz/da| = -sum_s
+        return FlowOutput(z=h, log_prob=standard_normal_log_prob(h) - sum_s,
                           states=states, log_scales=log_scales)
 
     def log_prob(self, actions: Tensor, context: Tensor) -> Tensor:
