@@ -383,9 +383,15 @@ def markdown_table(results: Mapping, benchmark: str, groups: Mapping[str, Sequen
 # ----------------------------------------------------------------------------- results files
 
 def add_result(results: dict, benchmark: str, method: str, seed: int, counts: Mapping) -> dict:
-    """Insert one evaluation's per-task counts into the nested results dict (in place)."""
+    """Insert one evaluation's per-task counts into the nested results dict (in place).
+
+    Tasks already there for the same benchmark, method and seed are kept, so per-task runs
+    (robosuite: one network and one evaluation per task) add up to one row; a task evaluated
+    again replaces its earlier counts.
+    """
     _check_counts(counts, f"{benchmark}/{method}/seed {seed}")
-    results.setdefault(benchmark, {}).setdefault(method, {})[str(seed)] = {t: dict(c) for t, c in counts.items()}
+    row = results.setdefault(benchmark, {}).setdefault(method, {}).setdefault(str(seed), {})
+    row.update({t: dict(c) for t, c in counts.items()})
     return results
 
 

@@ -233,3 +233,12 @@ def test_rendered_expert_rollout_becomes_a_video(tmp_path):
     assert frames.std() > 5                    # a picture, not a blank buffer
     back = video.read_video(video.write_video(tmp_path / "reach.mp4", frames, fps=30))
     assert back.shape == frames.shape
+
+
+def test_add_result_accumulates_tasks_of_one_row():
+    results = {}
+    ev.add_result(results, "robosuite", "il", 0, {"Lift": {"successes": 18, "episodes": 20}})
+    ev.add_result(results, "robosuite", "il", 0, {"PickPlaceCan": {"successes": 0, "episodes": 20}})
+    assert set(results["robosuite"]["il"]["0"]) == {"Lift", "PickPlaceCan"}
+    ev.add_result(results, "robosuite", "il", 0, {"Lift": {"successes": 17, "episodes": 20}})
+    assert results["robosuite"]["il"]["0"]["Lift"]["successes"] == 17
