@@ -170,33 +170,27 @@ class ARFlow(nn.Module):
     def _param(self) -> Tensor:
         return self.blocks[0].start
 
-    def _check_chunk(self, name: str, x, batch: int | None = None) -> Tensor:
+    def _check(self, name: str, x, tail: tuple[int, int], labels: str,
+               batch: int | None = None) -> Tensor:
+        """x as a (batch, *tail) tensor of the flow's dtype, finite, or a ValueError saying why."""
         p = self._param()
         x = torch.as_tensor(x, dtype=p.dtype, device=p.device)
-        H, d = self.cfg.chunk, self.cfg.action_dim
-        if x.ndim != 3 or tuple(x.shape[1:]) != (H, d) or (batch is not None and
-                                                          x.shape[0] != batch):
+        if x.ndim != 3 or tuple(x.shape[1:]) != tail or (batch is not None and x.shape[0] != batch):
             B = "B" if batch is None else batch
-            raise ValueError(f"{name}: expected shape ({B}, {H}, {d}) = (batch, chunk H, "
-                             f"action_dim d), got {tuple(x.shape)}")
+            raise ValueError(f"{name}: expected shape ({B}, {tail[0]}, {tail[1]}) = (batch, "
+                             f"{labels}), got {tuple(x.shape)}")
         if not torch.isfinite(x).all():
             raise ValueError(f"{name}: NaN or Inf in {int((~torch.isfinite(x)).sum())} of "
                              f"{x.numel()} entries")
         return x
 
+    def _check_chunk(self, name: str, x, batch: int | None = None) -> Tensor:
+        return self._check(name, x, (self.cfg.chunk, self.cfg.action_dim),
+                           "chunk H, action_dim d", batch)
+
     def _check_context(self, context, batch: int | None = None) -> Tensor:
-        p = self._param()
-        context = torch.as_tensor(context, dtype=p.dtype, device=p.device)
-        n, c = self.cfg.n_context, self.cfg.context_dim
-        if context.ndim != 3 or tuple(context.shape[1:]) != (n, c) or (
-                batch is not None and context.shape[0] != batch):
-            B = "B" if batch is None else batch
-            raise ValueError(f"context: expected shape ({B}, {n}, {c}) = (batch, n_context, "
-                             f"context_dim), got {tuple(context.shape)}")
-        if not torch.isfinite(context).all():
-            raise ValueError(f"context: NaN or Inf in {int((~torch.isfinite(context)).sum())} of "
-                             f"{context.numel()} entries")
-        return context
+        return self._check("context", context, (self.cfg.n_context, self.cfg.context_dim),
+                           "n_context, context_dim", batch)
 
     # -- density ------------------------------------------------------------------------------
     def forward(self, actions: Tensor, context: Tensor, noise: bool = False,
