@@ -1,0 +1,100 @@
+"""The NF-IQL objectives of the paper (eq. 7-12), as short pure functions.
+
+Shapes: B windows, H positions (action prefixes j = 0..H-1), M critics.
+
+    prefix_targets     y_j = sum_{i<=j} gamma^i r_{t+i} + gamma^{j+1} prod_{i<=j}(1 - d_{t+i}) sg[V(c_{t+j+1})]   (eq. 7)
+    critic_loss        1/(M H) sum_m sum_j (Q_m^(j) - y_j)^2, averaged over the batch                    (eq. 8)
+    chunk_q            Q-bar = 1/(M H) sum_m sum_j Q-target_m^(j)                                          (eq. 9)
+    expectile_loss     rho_tau(u) = |tau - 1[u < 0]| u^2 with u = sg[Q-bar] - V(c)                          (eq. 10)
+    advantage_weights  w = min(exp(beta A), clip), A = Q-bar - V                                           (eq. 11)
+    weighted_nll       - mean(sg[w] log pi(a | c))                                                         (eq. 12)
+
+The paper writes eq. 7 without the done factor; a terminal inside the chunk (a success ends
+the episode) must cut the bootstrap, and the product of (1 - d) does that. Rewards after a
+terminal are dropped by the same product, so padded positions of D_H keep the terminal's
+target (an absorbing state).
+"""
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor
+
+
+def prefix_targets(rewards: Tensor, dones: Tensor, next_values: Tensor, gamma: float) -> Tensor:
+    """Eq. 7 for every prefix j: (B, H) rewards, done flags and V(c_{t+j+1}) -> targets (B, H)."""
+    if not (rewards.shape == dones.shape == next_values.shape) or rewards.ndim != 2:
+        raise ValueError(f"prefix_targets: rewards, dones and next_values must share one (B, H) "
+                         f"shape, got {tuple(rewards.shape)}, {tuple(dones.shape)}, "
+                         f"{tuple(next_values.shape)}")
+    H = rewards.shape[1]
+    discount = gamma ** torch.arange(H + 1, dtype=rewards.dtype, device=rewards.device)
+    alive_after = torch.cumprod(1 - dones, dim=1)                  # prod_{i<=j} (1 - d_i)
+    alive_before = torch.cat([torch.ones_like(alive_after[:, :1]), alive_after[:, :-1]], dim=1)
+    reward_sum = torch.cumsum(discount[:H] * alive_before * rewards, dim=1)
+    return reward_sum + discount[1:] * alive_after * next_values.detach()
+
+
+def critic_loss(q: Tensor, targets: Tensor) -> Tensor:
+    """Eq. 8: squared error averaged over critics (M), prefixes (H) and the batch; q is (M, B, H)."""
+    if q.ndim != 3 or q.shape[1:] != targets.shape:
+        raise ValueError(f"critic_loss: q must be (M, B, H) and targets (B, H), got "
+                         f"{tuple(q.shape)} and {tuple(targets.shape)}")
+    return (q - targets.detach()).pow(2).mean()
+
+
+def chunk_q(q_target: Tensor) -> Tensor:
+    """Eq. 9: the mean over target critics and prefixes, (M, B, H) -> (B,)."""
+    return q_target.mean(dim=(0, 2))
+
+
+def expectile_loss(u: Tensor, tau: float) -> Tensor:
+    """Eq. 10: mean of |tau - 1[u < 0]| u^2 over the batch, u = sg[Q-bar] - V."""
+    if not 0.0 < tau < 1.0:
+        raise ValueError(f"expectile_loss: tau must lie in (0, 1), got {tau}")
+    weight = torch.where(u < 0, 1.0 - tau, tau)
+    return (weight * u.pow(2)).mean()
+
+
+def advantage_weights(advantages: Tensor, beta: float, clip: float) -> Tensor:
+    """Eq. 11 with the weight clipped from above: min(exp(beta A), clip), no gradient.
+
+    exp is taken of min(beta A, ln clip), which is the same number and cannot overflow.
+    The weight saturates for A >= ln(clip) / beta.
+    """
+    if beta < 0 or clip <= 0:
+        raise ValueError(f"advantage_weights: need beta >= 0 and clip > 0, got beta={beta}, clip={clip}")
+    advantages = torch.as_tensor(advantages)
+    return torch.exp((beta * advantages.detach()).clamp(max=math.log(clip)))
+
+
+def saturation_point(beta: float, clip: float) -> float:
+    """The advantage above which the weight is clipped: ln(clip) / beta."""
+    return math.log(clip) / beta if beta > 0 else math.inf
+
+
+def effective_sample_size(weights: Tensor) -> float:
+    """(sum w)^2 / sum w^2: how many equally weighted samples the weights are worth."""
+    weights = torch.as_tensor(weights, dtype=torch.float64)
+    total = weights.sum()
+    return float(total * total / weights.pow(2).sum()) if weights.numel() else 0.0
+
+
+def weighted_nll(log_prob: Tensor, weights: Tensor, dims: int = 1) -> Tensor:
+    """Eq. 12: -mean(sg[w] log pi(a | c)), divided by `dims` to read in nats per action dim."""
+    if log_prob.shape != weights.shape:
+        raise ValueError(f"weighted_nll: log_prob {tuple(log_prob.shape)} and weights "
+                         f"{tuple(weights.shape)} must have one shape")
+    return -(weights.detach() * log_prob).mean() / dims
+
+
+@torch.no_grad()
+def polyak_update(target: torch.nn.Module, online: torch.nn.Module, rate: float) -> None:
+    """target <- (1 - rate) target + rate online, parameter by parameter (buffers copied)."""
+    if not 0.0 <= rate <= 1.0:
+        raise ValueError(f"polyak_update: rate must lie in [0, 1], got {rate}")
+    for t, o in zip(target.parameters(), online.parameters()):
+        t.lerp_(o, rate)
+    for t, o in zip(target.buffers(), online.buffers()):
+        t.copy_(o)
