@@ -137,3 +137,54 @@ class ILConfig(_Preset):
         "lite": dict(steps=8000, robosuite_steps=1000, val_every=500, ckpt_every=1000),
         "full": dict(steps=50000, robosuite_steps=20000, warmup=2000, ckpt_every=5000),
     }
+
+
+@dataclass(frozen=True)
+class NFIQLConfig(_Preset):
+    """Stage II, NF-IQL post-training (paper eq. 7-12, Algorithm 1; offline_rl.py, notebook 03).
+
+    Paper values for MT50 (appendix table): tau 0.75, beta 45, clip 5, gamma 0.995, critic
+    warm-up 5k, critic lr 5e-5, actor lr 5e-6, batch 128. At lite scale the stage is about 20x
+    shorter, so the learning rates are larger. The weight's sharpness is set by beta * std(A),
+    not by beta alone (the std of A depends on the reward scale and on how far the critic has
+    converged): with `adv_norm` the advantage is divided by a running std of A before the
+    weight, so `beta` reads on that normalised scale and means the same at every scale and
+    reward. beta 1 weights a chunk one std above V e = 2.7 times one at V; see notebook 03.
+    """
+
+    n_critics: int = 2           # M
+    critic_width: int = 128
+    critic_depth: int = 2
+    critic_heads: int = 4
+    value_hidden: int = 256
+    gamma: float = 0.995
+    robosuite_gamma: float = 0.997
+    tau: float = 0.75            # expectile of V
+    beta: float = 1.0            # advantage temperature (on the normalised scale if adv_norm)
+    clip: float = 5.0            # weights clipped from above at this value
+    robosuite_clip: float = 20.0
+    adv_norm: bool = True        # divide A by a running std before exp(beta A)
+    adv_norm_decay: float = 0.99  # EMA decay of that std
+    reward_scale: float = 1.0    # r <- reward_scale * r (sparse 0/1 success reward)
+    polyak: float = 0.005        # target critics: w_bar <- (1 - polyak) w_bar + polyak w
+    critic_lr: float = 3e-4
+    actor_lr: float = 5e-5
+    actor_warmup: int = 100      # linear actor lr warm-up after the critic warm-up
+    warmup_steps: int = 1000     # critics and V only, actor frozen
+    steps: int = 2000            # joint updates after the warm-up
+    robosuite_warmup_steps: int = 500
+    robosuite_steps: int = 500
+    batch_size: int = 256
+    grad_clip: float = 1.0
+    log_every: int = 100
+    ckpt_every: int = 500
+
+    PRESETS: ClassVar[dict[str, dict]] = {
+        "smoke": dict(critic_width=32, critic_depth=1, critic_heads=2, value_hidden=64,
+                      warmup_steps=10, steps=10, robosuite_warmup_steps=5, robosuite_steps=5,
+                      actor_warmup=2, batch_size=32, log_every=5, ckpt_every=5),
+        "lite": dict(),
+        "full": dict(warmup_steps=5000, steps=30000, robosuite_warmup_steps=5000,
+                     robosuite_steps=20000, critic_lr=1e-4, actor_lr=2e-5, actor_warmup=1000,
+                     ckpt_every=2000, log_every=200),
+    }

@@ -76,15 +76,18 @@ class StageData:
 
 
 def prepare(dataset: Dataset, benchmark: str, chunk: int, val_fraction: float,
-            seed: int = 0) -> StageData:
-    """Split by episode (per task), window both parts, and take state statistics from train."""
+            seed: int = 0, **window_options) -> StageData:
+    """Split by episode (per task), window both parts, and take state statistics from train.
+
+    window_options go to ChunkDataset (gamma, drop_truncated): the split depends only on the
+    episodes and the seed, so every stage trained with one seed sees the same episodes."""
     index = task_index(benchmark)
     train_eps, val_eps = split_episodes(dataset.episodes, val_fraction, seed)
     if not val_eps:
         raise ValueError(f"{dataset.path}: too few episodes per task for a validation split")
     keys = dataset.obs_keys
-    return StageData(train=ChunkDataset(train_eps, chunk, keys, index),
-                     val=ChunkDataset(val_eps, chunk, keys, index), obs_keys=keys,
+    return StageData(train=ChunkDataset(train_eps, chunk, keys, index, **window_options),
+                     val=ChunkDataset(val_eps, chunk, keys, index, **window_options), obs_keys=keys,
                      task_index=index, stats=obs_stats(train_eps, keys), tasks=dataset.tasks)
 
 

@@ -60,10 +60,11 @@ def validation_nll(model: nn.Module, val, cfg: ILConfig, seed: int) -> float:
 RESUME_FIELDS = ("steps", "batch_size", "lr", "warmup", "lr_floor", "grad_clip")
 
 
-def _check_resumable(state: dict, cfg: ILConfig, seed: int, ckpt_path: Path) -> None:
+def check_resumable(state: dict, cfg, seed: int, ckpt_path: Path, fields=RESUME_FIELDS) -> None:
+    """Refuse to resume `ckpt_path` under other values of `fields` of cfg, or another seed."""
     saved = state.get("config", {})
     diff = [f"{k}: checkpoint {saved.get(k)!r}, now {getattr(cfg, k)!r}"
-            for k in RESUME_FIELDS if saved.get(k) != getattr(cfg, k)]
+            for k in fields if saved.get(k) != getattr(cfg, k)]
     if state.get("seed") != seed:
         diff.append(f"seed: checkpoint {state.get('seed')!r}, now {seed!r}")
     if diff:
@@ -71,7 +72,7 @@ def _check_resumable(state: dict, cfg: ILConfig, seed: int, ckpt_path: Path) -> 
                          "delete the checkpoint to train afresh")
 
 
-def _check_finite(value: torch.Tensor, step: int, term: str) -> None:
+def check_finite(value: torch.Tensor, step: int, term: str) -> None:
     if not torch.isfinite(value).all():
         raise NonFiniteError(f"step {step}: {term} is not finite ({float(value.detach())}); "
                              "training stopped (lower the learning rate or check the data)")
@@ -97,7 +98,7 @@ def fit(model: nn.Module, train, val, cfg: ILConfig, ckpt_path: str | Path, seed
     step, running = 0, []  # running: train losses since the last log point
     if ckpt_path.exists():
         state = load_checkpoint(ckpt_path)
-        _check_resumable(state, cfg, seed, ckpt_path)
+        check_resumable(state, cfg, seed, ckpt_path)
         try:
             model.load_state_dict(state["model"])
         except RuntimeError as e:
@@ -120,11 +121,11 @@ def fit(model: nn.Module, train, val, cfg: ILConfig, ckpt_path: str | Path, seed
     bar = tqdm(range(step, end), desc=desc, initial=step, total=cfg.steps, disable=not progress)
     for _ in bar:
         loss = nll_per_dim(model, train.sample(cfg.batch_size, rng), True, noise_gen)
-        _check_finite(loss, step, "the NLL loss")
+        check_finite(loss, step, "the NLL loss")
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         grad_norm = nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
-        _check_finite(grad_norm, step, "the gradient norm")
+        check_finite(grad_norm, step, "the gradient norm")
         optimizer.step()
         schedule.step()
         step += 1

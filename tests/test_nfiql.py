@@ -1,0 +1,322 @@
+"""NF-IQL (eq. 7-12): each objective against an independent computation, the critics' causality,
+and the training loop's warm-up, resume and non-finite stop."""
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from romanflow_lite import offline_rl
+from romanflow_lite.config import FlowConfig, NFIQLConfig
+from romanflow_lite.critics import CriticEnsemble, PrefixCritic, ValueNet
+from romanflow_lite.data import ChunkDataset, Episode
+from romanflow_lite.nfiql import (advantage_weights, chunk_q, critic_loss, effective_sample_size,
+                                  expectile_loss, polyak_update, prefix_targets,
+                                  saturation_point, weighted_nll)
+from romanflow_lite.policy import FlowPolicy, GaussianBC
+from romanflow_lite.train import NonFiniteError
+
+OBS_DIM, ACT_DIM, H = 5, 2, 4
+
+
+def brute_force_targets(rewards, dones, next_values, gamma):
+    """Eq. 7 with a Python loop: walk the prefix, stop adding (and bootstrapping) at a terminal."""
+    B, H = len(rewards), len(rewards[0])
+    out = np.zeros((B, H))
+    for b in range(B):
+        for j in range(H):
+            total, ended = 0.0, False
+            for i in range(j + 1):
+                total += gamma ** i * rewards[b][i]
+                if dones[b][i]:
+                    ended = True
+                    break
+            if not ended:
+                total += gamma ** (j + 1) * next_values[b][j]
+            out[b, j] = total
+    return out
+
+
+def test_prefix_targets_equal_a_brute_force_loop_with_a_terminal_inside_the_chunk():
+    # row 0: success (r 1, done) at position 2, then padding; row 1: no terminal; row 2: reward
+    # and terminal at position 0
+    rewards = [[0.0, 0.0, 1.0, 0.0], [0.5, 0.0, 0.25, 0.0], [1.0, 0.0, 0.0, 0.0]]
+    dones = [[0, 0, 1, 1], [0, 0, 0, 0], [1, 1, 1, 1]]
+    next_v = [[0.3, 0.6, 9.0, 9.0], [0.1, 0.2, 0.3, 0.4], [7.0, 7.0, 7.0, 7.0]]
+    gamma = 0.9
+    got = prefix_targets(torch.tensor(rewards, dtype=torch.float64),
+                         torch.tensor(dones, dtype=torch.float64),
+                         torch.tensor(next_v, dtype=torch.float64), gamma)
+    expected = brute_force_targets(rewards, dones, next_v, gamma)
+    np.testing.assert_allclose(got.numpy(), expected, atol=1e-12)
+    # by hand: row 0, prefix 1 bootstraps 0.9^2 * 0.6; prefixes 2, 3 end at the success: 0.81
+    assert got[0, 1].item() == pytest.approx(0.81 * 0.6)
+    assert got[0, 2].item() == pytest.approx(0.81) and got[0, 3].item() == pytest.approx(0.81)
+    assert got[2].tolist() == pytest.approx([1.0] * 4)
+
+
+def episode(T, rewards, dones, seed=0, task="t0"):
+    rng = np.random.default_rng(seed)
+    obs = rng.normal(size=(T + 1, OBS_DIM)).astype(np.float32)
+    r = np.asarray(rewards, np.float32)
+    d = np.asarray(dones, np.uint8)
+    return Episode(obs={"state": obs[:-1]}, next_obs={"state": obs[1:]},
+                   actions=rng.uniform(-1, 1, (T, ACT_DIM)).astype(np.float32), rewards=r, dones=d,
+                   success=d.copy(), dense_rewards=r,
+                   attrs={"task": task, "operator": "clean", "goal_id": seed, "seed": seed})
+
+
+def test_prefix_targets_on_chunk_windows_match_a_loop_over_the_episode():
+    """D_H padding + eq. 7 against a loop over the raw episode: the window starting 2 steps
+    before a success keeps the success's value after it (an absorbing state)."""
+    ep = episode(5, [0, 0, 0, 0, 1], [0, 0, 0, 0, 1])  # success at the last step
+    ds = ChunkDataset([ep], H, ["state"], {"t0": 0}, drop_truncated=True)
+    v_of = {i: 0.1 * (i + 1) for i in range(6)}  # V(c_i): a made-up function of the step index
+    gamma = 0.95
+    for w in range(len(ds)):
+        batch = ds.batch([w])
+        t = int(batch["t"][0])
+        next_v = torch.tensor([[v_of[min(t + j + 1, 5)] for j in range(H)]], dtype=torch.float64)
+        got = prefix_targets(batch["rewards"].double(), batch["dones"].double(), next_v, gamma)[0]
+        for j in range(H):  # the loop walks the episode itself
+            total, k = 0.0, 0
+            while k <= j and t + k < 5:
+                total += gamma ** k * float(ep.rewards[t + k])
+                if ep.dones[t + k]:
+                    break
+                k += 1
+            else:
+                total += gamma ** (j + 1) * v_of[t + j + 1]
+            assert got[j].item() == pytest.approx(total), (t, j)
+
+
+def test_prefix_targets_reject_mismatched_shapes():
+    with pytest.raises(ValueError, match="share one"):
+        prefix_targets(torch.zeros(2, 3), torch.zeros(2, 3), torch.zeros(2, 4), 0.9)
+
+
+def test_critic_loss_and_chunk_q_by_loops():
+    torch.manual_seed(0)
+    q, y = torch.randn(3, 4, H, dtype=torch.float64), torch.randn(4, H, dtype=torch.float64)
+    loop = sum((q[m, b, j] - y[b, j]) ** 2 for m in range(3) for b in range(4) for j in range(H))
+    assert critic_loss(q, y).item() == pytest.approx(loop.item() / (3 * 4 * H))
+    q_bar = chunk_q(q)
+    for b in range(4):
+        assert q_bar[b].item() == pytest.approx(sum(q[m, b, j].item() for m in range(3)
+                                                     for j in range(H)) / (3 * H))
+    with pytest.raises(ValueError, match=r"\(M, B, H\)"):
+        critic_loss(q[0], y)
+
+
+def test_expectile_loss_closed_form():
+    u = torch.tensor([-2.0, -0.5, 0.0, 1.0, 3.0], dtype=torch.float64)
+    tau = 0.8
+    by_hand = (0.2 * 4 + 0.2 * 0.25 + 0.0 + 0.8 * 1 + 0.8 * 9) / 5
+    assert expectile_loss(u, tau).item() == pytest.approx(by_hand)
+    with pytest.raises(ValueError, match="tau"):
+        expectile_loss(u, 1.0)
+
+
+def sample_expectile(x, tau, iters=200):
+    """The tau-expectile of a sample by bisection on its first-order condition
+    tau * sum (x - m)_+ = (1 - tau) * sum (m - x)_+ (independent of the loss code)."""
+    lo, hi = float(np.min(x)), float(np.max(x))
+    for _ in range(iters):
+        m = 0.5 * (lo + hi)
+        g = tau * np.clip(x - m, 0, None).sum() - (1 - tau) * np.clip(m - x, 0, None).sum()
+        lo, hi = (m, hi) if g > 0 else (lo, m)
+    return 0.5 * (lo + hi)
+
+
+@pytest.mark.parametrize("tau", [0.5, 0.75, 0.9])
+def test_expectile_minimiser_over_a_constant_is_the_sample_expectile(tau):
+    x = torch.as_tensor(np.random.default_rng(1).exponential(size=400), dtype=torch.float64)
+    v = torch.zeros((), dtype=torch.float64, requires_grad=True)
+    opt = torch.optim.LBFGS([v], lr=1, max_iter=200, tolerance_grad=1e-14, tolerance_change=1e-16)
+
+    def closure():
+        opt.zero_grad()
+        loss = expectile_loss(x - v, tau)
+        loss.backward()
+        return loss
+    opt.step(closure)
+    expected = sample_expectile(x.numpy(), tau)
+    assert v.item() == pytest.approx(expected, abs=1e-6)
+    if tau == 0.5:
+        assert v.item() == pytest.approx(x.mean().item(), abs=1e-8)
+    else:
+        assert v.item() > x.mean().item()  # an upper expectile
+
+
+def test_advantage_weights_clip_saturation_and_no_gradient():
+    adv = torch.tensor([-1.0, 0.0, 0.02, 0.05, 50.0], requires_grad=True)
+    beta, clip = 45.0, 5.0
+    w = advantage_weights(adv, beta, clip)
+    expected = [clip if beta * a > 700 else min(math.exp(beta * a), clip) for a in adv.tolist()]
+    assert w.tolist() == pytest.approx(expected, rel=1e-6)
+    assert not w.requires_grad and torch.isfinite(w).all()  # exp(2250) would overflow
+    s = saturation_point(beta, clip)
+    assert s == pytest.approx(math.log(5) / 45)
+    assert w[adv.detach() >= s].eq(clip).all() and w[adv.detach() < s].lt(clip).all()
+    assert saturation_point(0.0, clip) == math.inf
+    with pytest.raises(ValueError, match="clip"):
+        advantage_weights(adv, 1.0, 0.0)
+
+
+def test_effective_sample_size_by_hand():
+    assert effective_sample_size(torch.ones(7)) == pytest.approx(7)
+    assert effective_sample_size(torch.tensor([1.0, 0.0, 0.0])) == pytest.approx(1)
+    assert effective_sample_size(torch.tensor([3.0, 1.0])) == pytest.approx(16 / 10)
+
+
+def test_weighted_nll_holds_the_weight_fixed():
+    log_prob = torch.tensor([-1.0, -2.0, -3.0], requires_grad=True)
+    adv = torch.tensor([0.1, -0.2, 0.3], requires_grad=True)
+    w = torch.exp(2 * adv)  # a weight that *would* carry a gradient to A
+    loss = weighted_nll(log_prob, w, dims=2)
+    loss.backward()
+    assert loss.item() == pytest.approx(-(w.detach() * log_prob.detach()).mean().item() / 2)
+    assert log_prob.grad.tolist() == pytest.approx((-w.detach() / 6).tolist())
+    assert adv.grad is None  # sg[w]: nothing flows back into the critic side
+
+
+def test_polyak_update_arithmetic():
+    torch.manual_seed(0)
+    online, target = torch.nn.Linear(3, 2), torch.nn.Linear(3, 2)
+    before = [p.detach().clone() for p in target.parameters()]
+    polyak_update(target, online, 0.1)
+    for t, b, o in zip(target.parameters(), before, online.parameters()):
+        torch.testing.assert_close(t, 0.9 * b + 0.1 * o.detach())
+    polyak_update(target, online, 1.0)
+    for t, o in zip(target.parameters(), online.parameters()):
+        assert torch.equal(t, o)
+    with pytest.raises(ValueError, match="rate"):
+        polyak_update(target, online, 1.5)
+
+
+def small_critic(seed=0):
+    torch.manual_seed(seed)
+    return PrefixCritic(OBS_DIM, 2, H, ACT_DIM, n_context=2, width=16, depth=2, heads=2, hidden=16)
+
+
+def test_prefix_q_does_not_depend_on_later_actions():
+    critic = small_critic().double()
+    for p in critic.parameters():  # move off the init so that every path carries signal
+        p.data.add_(0.1 * torch.randn_like(p))
+    obs, task = torch.randn(3, OBS_DIM, dtype=torch.float64), torch.tensor([0, 1, 0])
+    a = torch.rand(3, H, ACT_DIM, dtype=torch.float64) * 2 - 1
+    q = critic(obs, task, a)
+    assert q.shape == (3, H)
+    for j in range(H):
+        changed = a.clone()
+        changed[:, j] += 0.5
+        q2 = critic(obs, task, changed)
+        torch.testing.assert_close(q2[:, :j], q[:, :j], atol=1e-12, rtol=0)  # prefixes before j
+        assert (q2[:, j:] - q[:, j:]).abs().min() > 1e-8  # Q^(j) and later do see a_j
+
+
+def test_ensemble_members_differ_and_stack():
+    torch.manual_seed(0)
+    ens = CriticEnsemble(2, obs_dim=OBS_DIM, n_tasks=2, chunk=H, action_dim=ACT_DIM, width=16,
+                         depth=1, heads=2, hidden=16)
+    q = ens(torch.randn(5, OBS_DIM), torch.zeros(5, dtype=torch.long), torch.zeros(5, H, ACT_DIM))
+    assert q.shape == (2, 5, H) and not torch.allclose(q[0], q[1])
+    with pytest.raises(ValueError, match="actions must be"):
+        ens(torch.randn(5, OBS_DIM), torch.zeros(5, dtype=torch.long), torch.zeros(5, H + 1, ACT_DIM))
+
+
+# ----------------------------------------------------------------------------- the loop
+
+def toy_chunks():
+    eps = []
+    for i in range(6):
+        T = 10
+        success = i % 2 == 0
+        r = np.zeros(T)
+        d = np.zeros(T)
+        if success:
+            r[-1] = d[-1] = 1
+        eps.append(episode(T, r, d, seed=i, task=f"t{i % 2}"))
+    return ChunkDataset(eps, H, ["state"], {"t0": 0, "t1": 1}, drop_truncated=True)
+
+
+FLOW = FlowConfig(action_dim=ACT_DIM, chunk=H, context_dim=8, n_context=2, n_blocks=2, width=16,
+                  depth=1, heads=2)
+CFG = NFIQLConfig.at("smoke", warmup_steps=4, steps=6, batch_size=8, log_every=2, ckpt_every=3,
+                     critic_width=16, critic_heads=2, value_hidden=16, actor_warmup=2)
+
+
+def build(seed=0):
+    data = toy_chunks()
+    stats = {"mean": data.obs.mean(0), "std": data.obs.std(0)}
+    critics, value = offline_rl.build_critics(OBS_DIM, 2, H, ACT_DIM, CFG, stats, seed=seed)
+    torch.manual_seed(seed)
+    actors = {"flow": offline_rl.Actor(FlowPolicy(OBS_DIM, 2, FLOW, hidden=16), 1.0, 5.0),
+              "gauss": offline_rl.Actor(GaussianBC(OBS_DIM, 2, H, ACT_DIM, 2, 8, 16), 1.0, 5.0)}
+    return data, critics, value, actors
+
+
+def state_of(*modules):
+    return [t.detach().clone() for m in modules for t in m.state_dict().values()]
+
+
+def test_warm_up_keeps_the_actor_frozen_and_trains_the_critics(tmp_path):
+    data, critics, value, actors = build()
+    actor0, critic0 = state_of(actors["flow"].model), state_of(critics)
+    cfg = NFIQLConfig.at("smoke", **{**CFG.to_dict(), "steps": 0})
+    hist = offline_rl.fit_nfiql(critics, value, actors, data, cfg, tmp_path / "w.pt", 0.9,
+                                progress=False)
+    assert all(torch.equal(a, b) for a, b in zip(actor0, state_of(actors["flow"].model)))
+    assert not all(torch.equal(a, b) for a, b in zip(critic0, state_of(critics)))
+    assert set(hist["phase"]) == {"warm-up"} and np.isfinite(hist["q_loss"]).all()
+
+
+def test_resume_gives_the_uninterrupted_run(tmp_path):
+    data, critics, value, actors = build()
+    full = offline_rl.fit_nfiql(critics, value, actors, data, CFG, tmp_path / "a.pt", 0.9,
+                                progress=False)
+    reference = state_of(critics, value, actors["flow"].model, actors["gauss"].model)
+
+    data, critics, value, actors = build()
+    offline_rl.fit_nfiql(critics, value, actors, data, CFG, tmp_path / "b.pt", 0.9,
+                         progress=False, stop_after=5)  # stops after the first joint step
+    data, critics, value, actors = build()
+    offline_rl.fit_nfiql(critics, value, actors, data, CFG, tmp_path / "b.pt", 0.9,
+                         progress=False, stop_after=1)
+    data, critics, value, actors = build()
+    resumed = offline_rl.fit_nfiql(critics, value, actors, data, CFG, tmp_path / "b.pt", 0.9,
+                                   progress=False)
+    again = state_of(critics, value, actors["flow"].model, actors["gauss"].model)
+    assert all(torch.equal(a, b) for a, b in zip(reference, again))
+    assert resumed == full or json_equal(resumed, full)
+    assert {"flow/w_mean", "gauss/ess", "adv_std"} <= set(full)
+    joint = [i for i, p in enumerate(full["phase"]) if p == "joint"]
+    assert joint and all(np.isfinite(full["flow/loss"][i]) for i in joint)
+
+
+def json_equal(a, b):
+    return all(np.allclose(np.asarray(a[k], float), np.asarray(b[k], float), equal_nan=True)
+               for k in a if k != "phase") and a["phase"] == b["phase"]
+
+
+def test_resume_refuses_changed_settings(tmp_path):
+    data, critics, value, actors = build()
+    offline_rl.fit_nfiql(critics, value, actors, data, CFG, tmp_path / "c.pt", 0.9,
+                         progress=False, stop_after=2)
+    other = NFIQLConfig.at("smoke", **{**CFG.to_dict(), "tau": 0.9})
+    with pytest.raises(ValueError, match="tau"):
+        offline_rl.fit_nfiql(critics, value, actors, data, other, tmp_path / "c.pt", 0.9,
+                             progress=False)
+
+
+def test_non_finite_values_stop_with_the_term_named(tmp_path):
+    data, critics, value, actors = build()
+    data.rewards[:] = np.nan
+    with pytest.raises(NonFiniteError, match="step 0: the critic loss"):
+        offline_rl.fit_nfiql(critics, value, actors, data, CFG, tmp_path / "d.pt", 0.9,
+                             progress=False)
+
+
+def test_value_net_shape():
+    v = ValueNet(OBS_DIM, 2, 2, 8, 16)
+    assert v(torch.randn(3, OBS_DIM), torch.tensor([0, 1, 1])).shape == (3,)
