@@ -149,7 +149,8 @@ class NFIQLConfig(_Preset):
     not by beta alone (the std of A depends on the reward scale and on how far the critic has
     converged): with `adv_norm` the advantage is divided by a running std of A before the
     weight, so `beta` reads on that normalised scale and means the same at every scale and
-    reward. beta 1 weights a chunk one std above V e = 2.7 times one at V; see notebook 03.
+    reward. beta 0.5 weights a chunk one std above V 1.65 times one at V and one std below
+    0.61 times (ESS about 0.8 of the batch for Gaussian-shaped A); notebook 03 shows the choice.
     """
 
     n_critics: int = 2           # M
@@ -160,7 +161,7 @@ class NFIQLConfig(_Preset):
     gamma: float = 0.995
     robosuite_gamma: float = 0.997
     tau: float = 0.75            # expectile of V
-    beta: float = 1.0            # advantage temperature (on the normalised scale if adv_norm)
+    beta: float = 0.5            # advantage temperature (on the normalised scale if adv_norm)
     clip: float = 5.0            # weights clipped from above at this value
     robosuite_clip: float = 20.0
     adv_norm: bool = True        # divide A by a running std before exp(beta A)
@@ -174,7 +175,7 @@ class NFIQLConfig(_Preset):
     steps: int = 2000            # joint updates after the warm-up
     robosuite_warmup_steps: int = 500
     robosuite_steps: int = 500
-    batch_size: int = 256
+    batch_size: int = 128        # the paper's MT50 batch
     grad_clip: float = 1.0
     log_every: int = 100
     ckpt_every: int = 500

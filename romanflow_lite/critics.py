@@ -61,17 +61,20 @@ class CriticEnsemble(nn.Module):
 
 
 class ValueNet(nn.Module):
-    """V(c): context tokens flattened, then an MLP to a scalar, (B,)."""
+    """V(c): context tokens flattened, then an MLP to a scalar, (B,); or to `outputs` values
+    (B, outputs), one per expectile, for the tau slider of notebook 03."""
 
     def __init__(self, obs_dim: int, n_tasks: int, n_context: int = 2, context_dim: int = 64,
-                 hidden: int = 256):
+                 hidden: int = 256, outputs: int = 1):
         super().__init__()
         self.encoder = ContextEncoder(obs_dim, n_tasks, n_context, context_dim, hidden)
         self.head = nn.Sequential(nn.Linear(n_context * context_dim, hidden), nn.GELU(),
-                                  nn.Linear(hidden, 1))
+                                  nn.Linear(hidden, outputs))
+        self.outputs = outputs
 
     def forward(self, obs: Tensor, task: Tensor) -> Tensor:
-        return self.head(self.encoder(obs, task).flatten(1)).squeeze(-1)
+        v = self.head(self.encoder(obs, task).flatten(1))
+        return v.squeeze(-1) if self.outputs == 1 else v
 
     def set_normalization(self, mean, std) -> None:
         self.encoder.set_normalization(mean, std)

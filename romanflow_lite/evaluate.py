@@ -361,6 +361,29 @@ def method_summary(per_seed: Mapping[str, Mapping], groups: Mapping[str, Sequenc
     return out
 
 
+def seed_difference(per_seed_a: Mapping[str, Mapping], per_seed_b: Mapping[str, Mapping],
+                    groups: Mapping[str, Sequence[str]], column: str = "Mean") -> dict:
+    """Paired difference a - b of one column's group mean over the seeds both have.
+
+    Returns the per-seed differences, their mean, sample std and a Student-t 95% interval over
+    seeds (n - 1 degrees of freedom; none for a single seed). The seed is the unit of
+    replication: with 3 seeds the interval is wide, as it should be.
+    """
+    from scipy import stats
+
+    seeds = sorted(set(per_seed_a) & set(per_seed_b), key=str)
+    diffs = [group_summary(per_seed_a[s], groups)[column]["mean"]
+             - group_summary(per_seed_b[s], groups)[column]["mean"] for s in seeds]
+    if not diffs:
+        raise ValueError("seed_difference: the two methods share no seed")
+    mean = float(np.mean(diffs))
+    if len(diffs) < 2:
+        return dict(seeds=seeds, diffs=diffs, mean=mean, std=math.nan, ci=(math.nan, math.nan))
+    std = float(np.std(diffs, ddof=1))
+    half = float(stats.t.ppf(0.975, len(diffs) - 1)) * std / math.sqrt(len(diffs))
+    return dict(seeds=seeds, diffs=diffs, mean=mean, std=std, ci=(mean - half, mean + half))
+
+
 def markdown_table(results: Mapping, benchmark: str, groups: Mapping[str, Sequence[str]] | None = None,
                    methods: Sequence[str] | None = None) -> str:
     """One row per method, one column per group and the unweighted mean:

@@ -26,6 +26,7 @@ import math
 from dataclasses import dataclass
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
 from .config import FlowConfig
@@ -119,8 +120,8 @@ class ARBlock(nn.Module):
     def inverse(self, h_out: Tensor, context: Tensor, cache: bool = True) -> Tensor:
         """h_in from h_out, recovering one position at a time in this block's order.
 
-        cache=True: the context goes through the transformer once into a key-value cache,
-        then each step feeds one new token (one token's work per step).
+        cache=True: the context and the start token go through the transformer once, into a
+        key-value cache, then each step feeds one new token (one token's work per step).
         cache=False: each step recomputes the whole prefix [context ; tokens 0..j].
         """
         y = self._order(h_out)
@@ -128,14 +129,20 @@ class ARBlock(nn.Module):
         ctx = self._context_tokens(context)
         xs: list[Tensor] = []
         if cache:
+            n = self.n_context + 1
             kv = self.transformer.new_cache(self.n_context + H)
-            self.transformer.prefill(ctx, kv)  # context never sees actions: this is exact
-            token = (self.start + self.action_pos[0]).expand(B, 1, -1)
-            for j in range(H):
-                mu, s = self._affine(self.transformer(token, cache=kv)[:, 0])
-                xs.append(y[:, j] * torch.exp(s) + mu)
+            # token 0 (the start token) depends on nothing recovered, so it goes in with the
+            # context (which never sees it: the mask keeps this exact): one step less
+            start = (self.start + self.action_pos[0]).expand(B, 1, -1)
+            out = self.transformer.prefill(torch.cat([ctx, start], 1), kv, self.mask[:n, :n])
+            # action_in's bias plus the position embeddings, summed once instead of every step
+            bias = self.action_in.bias + self.action_pos
+            for j, y_j in enumerate(y.unbind(1)):
+                mu, s = self._affine(out)
+                xs.append(y_j * torch.exp(s) + mu)
                 if j + 1 < H:
-                    token = (self.action_in(xs[-1]) + self.action_pos[j + 1])[:, None]
+                    token = F.linear(xs[-1], self.action_in.weight, bias[j + 1])
+                    out = self.transformer.step(token, kv)
         else:
             for j in range(H):
                 n = self.n_context + j + 1

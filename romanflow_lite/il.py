@@ -65,6 +65,9 @@ class StageData:
     task_index: dict[str, int]
     stats: dict[str, np.ndarray]
     tasks: list[str]
+    train_episodes: list = dataclasses.field(default_factory=list)  # ChunkDataset.episode indexes these
+    val_episodes: list = dataclasses.field(default_factory=list)
+    window_options: dict = dataclasses.field(default_factory=dict)
 
     @property
     def obs_dim(self) -> int:
@@ -85,10 +88,27 @@ def prepare(dataset: Dataset, benchmark: str, chunk: int, val_fraction: float,
     train_eps, val_eps = split_episodes(dataset.episodes, val_fraction, seed)
     if not val_eps:
         raise ValueError(f"{dataset.path}: too few episodes per task for a validation split")
-    keys = dataset.obs_keys
+    return _stage_data(train_eps, val_eps, chunk, dataset.obs_keys, index, window_options)
+
+
+def _stage_data(train_eps, val_eps, chunk, keys, index, window_options) -> StageData:
     return StageData(train=ChunkDataset(train_eps, chunk, keys, index, **window_options),
                      val=ChunkDataset(val_eps, chunk, keys, index, **window_options), obs_keys=keys,
-                     task_index=index, stats=obs_stats(train_eps, keys), tasks=dataset.tasks)
+                     task_index=index, stats=obs_stats(train_eps, keys),
+                     tasks=sorted({str(ep.attrs["task"]) for ep in train_eps + val_eps}),
+                     train_episodes=train_eps, val_episodes=val_eps, window_options=window_options)
+
+
+def restrict(data: StageData, keep) -> StageData:
+    """The same split with only the episodes where keep(episode) is true (filtered BC: the
+    successful ones), so a baseline on a subset never trains on another stage's validation."""
+    train_eps = [ep for ep in data.train_episodes if keep(ep)]
+    val_eps = [ep for ep in data.val_episodes if keep(ep)]
+    if not train_eps or not val_eps:
+        raise ValueError(f"restrict: {len(train_eps)} training and {len(val_eps)} validation episodes "
+                         "pass the filter; both parts need at least one")
+    return _stage_data(train_eps, val_eps, data.train.H, data.obs_keys, data.task_index,
+                       data.window_options)
 
 
 def build_policy(kind: str, data: StageData, flow_cfg: FlowConfig, il_cfg: ILConfig,

@@ -106,9 +106,10 @@ def fit_nfiql(critics: CriticEnsemble, value: ValueNet, actors: dict[str, Actor]
     if ckpt_path.exists():
         state = load_checkpoint(ckpt_path)
         check_resumable(state, cfg, seed, ckpt_path, RESUME_FIELDS)
-        if sorted(state["actors"]) != sorted(actors):
-            raise ValueError(f"{ckpt_path}: the checkpoint trained actors {sorted(state['actors'])}, "
-                             f"now {sorted(actors)}; delete it to train afresh")
+        settings = {n: [a.beta, a.clip] for n, a in actors.items()}
+        if state["actor_settings"] != settings:
+            raise ValueError(f"{ckpt_path}: the checkpoint trained actors (name: [beta, clip]) "
+                             f"{state['actor_settings']}, now {settings}; delete it to train afresh")
         critics.load_state_dict(state["critics"])
         target.load_state_dict(state["target"])
         value.load_state_dict(state["value"])
@@ -129,6 +130,7 @@ def fit_nfiql(critics: CriticEnsemble, value: ValueNet, actors: dict[str, Actor]
                          "a_opt": {n: o.state_dict() for n, o in a_opt.items()},
                          "rng": rng.bit_generator.state, "noise_rng": noise_gen.get_state(),
                          "history": history, "step": step, "running": running, "adv_var": adv_var,
+                         "actor_settings": {n: [a.beta, a.clip] for n, a in actors.items()},
                          "config": cfg.to_dict(), "gamma": gamma, "seed": seed}, ckpt_path)
 
     def log(key, value_):
@@ -222,3 +224,45 @@ def load_nfiql(ckpt_path: str | Path, critics: CriticEnsemble, value: ValueNet,
     for net in (critics, value, target, *actors.values()):
         net.eval()
     return target
+
+
+@torch.no_grad()
+def dataset_advantages(target: CriticEnsemble, value: ValueNet, data, idx,
+                       batch_size: int = 1024) -> dict[str, np.ndarray]:
+    """Q-bar, V and A = Q-bar - V for the windows `idx` of a ChunkDataset, in batches."""
+    out = {"q_bar": [], "v": []}
+    for i in range(0, len(idx), batch_size):
+        batch = data.batch(idx[i:i + batch_size])
+        out["q_bar"].append(chunk_q(target(batch["obs"], batch["task"], batch["actions"])).numpy())
+        out["v"].append(value(batch["obs"], batch["task"]).numpy())
+    res = {k: np.concatenate(v) for k, v in out.items()}
+    res["adv"] = res["q_bar"] - res["v"]
+    return res
+
+
+def fit_expectiles(obs: np.ndarray, task: np.ndarray, q_bar: np.ndarray, taus, stats: dict,
+                   n_tasks: int, steps: int = 500, batch_size: int = 512, lr: float = 1e-3,
+                   hidden: int = 256, seed: int = 0) -> dict[float, np.ndarray]:
+    """V_tau(c) for several tau at once: eq. 10 on frozen (c, Q-bar) pairs, one output per tau.
+
+    A diagnostic for the advantage-weight widget (how the baseline moves with tau without
+    retraining the critics), not part of training. Returns {tau: V_tau at the given pairs}.
+    """
+    torch.manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    taus = [float(t) for t in taus]
+    net = ValueNet(obs.shape[1], n_tasks, hidden=hidden, outputs=len(taus))
+    net.set_normalization(stats["mean"], stats["std"])
+    opt = torch.optim.Adam(net.parameters(), lr=lr)
+    obs_t, task_t = torch.as_tensor(obs), torch.as_tensor(task)
+    q_t = torch.as_tensor(q_bar, dtype=torch.float32)
+    for _ in range(steps):
+        i = torch.as_tensor(rng.integers(len(q_t), size=batch_size))
+        v = net(obs_t[i], task_t[i])
+        loss = sum(expectile_loss(q_t[i] - v[:, k], tau) for k, tau in enumerate(taus))
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+    with torch.no_grad():
+        v = torch.cat([net(obs_t[i:i + 4096], task_t[i:i + 4096]) for i in range(0, len(q_t), 4096)])
+    return {tau: v[:, k].numpy() for k, tau in enumerate(taus)}

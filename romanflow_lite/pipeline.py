@@ -53,6 +53,10 @@ OUTPUTS: dict[str, list[str]] = {
         "{run_dir}/results/il_results.json",
         "{run_dir}/results/il_summary.json",
     ],
+    "03": [
+        "{run_dir}/results/nfiql_results.json",
+        "{run_dir}/results/nfiql_summary.json",
+    ],
 }
 
 VERSIONED_PACKAGES = (

@@ -307,6 +307,10 @@ def test_resume_refuses_changed_settings(tmp_path):
     with pytest.raises(ValueError, match="tau"):
         offline_rl.fit_nfiql(critics, value, actors, data, other, tmp_path / "c.pt", 0.9,
                              progress=False)
+    actors["flow"].beta = 3.0
+    with pytest.raises(ValueError, match=r"\[beta, clip\]"):
+        offline_rl.fit_nfiql(critics, value, actors, data, CFG, tmp_path / "c.pt", 0.9,
+                             progress=False)
 
 
 def test_non_finite_values_stop_with_the_term_named(tmp_path):

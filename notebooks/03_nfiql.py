@@ -1,0 +1,572 @@
+# ---
+# jupyter:
+#   jupytext:
+#     cell_metadata_filter: tags,-all
+#     formats: ipynb,py:percent
+#     notebook_metadata_filter: kernelspec,jupytext
+#     text_representation:
+#       extension: .py
+#       format_name: percent
+#       format_version: '1.3'
+#       jupytext_version: 1.19.8
+#   kernelspec:
+#     display_name: Python 3 (ipykernel)
+#     language: python
+#     name: python3
+# ---
+
+# %% [markdown]
+# # 03 · NF-IQL with prefix critics
+#
+# Stage II of RoMAN-Flow's Algorithm 1 improves the imitation policy of notebook 02 from the
+# rewards in the offline data, **without ever sampling from the autoregressive policy**. It
+# learns which dataset chunks are better than the policy's average at their state, then
+# re-weights the exact likelihood of eq. 6 towards them.
+#
+# **What you will learn**
+#
+# - prefix critics: one causal transformer pass gives a Q value for every action prefix
+#   $Q^{(j)}(c_t, a_{t:t+j})$, each with its own TD target (eq. 7-8);
+# - expectile regression: a state value $V$ that sits near the *upper* end of the dataset's
+#   chunk values (eq. 9-10);
+# - advantage-weighted likelihood: $w = \min(e^{\beta A}, \text{clip})$ and why only
+#   $\beta\cdot\mathrm{std}(A)$ matters (eq. 11-12), with an interactive widget;
+# - how to tell whether the stage did anything: weights per operator, paired seeds, intervals.
+#
+# **The equations** (B windows from $\mathcal D_H$, $M$ critics, prefixes $j = 0..H-1$):
+#
+# $$y_{t,j} = \sum_{i=0}^{j}\gamma^i r_{t+i} + \gamma^{j+1}\prod_{i\le j}(1-d_{t+i})\,
+#   \mathrm{sg}[V_\phi(c_{t+j+1})] \qquad\text{(7)}$$
+# $$\mathcal L_Q = \mathbb E\Big[\tfrac{1}{MH}\sum_{m,j}\big(Q^{(j)}_{\omega_m}(c_t,a_{t:t+j})
+#   - y_{t,j}\big)^2\Big] \qquad\text{(8)}\qquad
+#   \bar Q = \tfrac{1}{MH}\sum_{m,j} Q^{(j)}_{\bar\omega_m} \qquad\text{(9)}$$
+# $$\mathcal L_V = \mathbb E\big[\rho_\tau(\mathrm{sg}[\bar Q] - V_\phi(c_t))\big],\quad
+#   \rho_\tau(u) = |\tau - \mathbb 1[u<0]|\,u^2 \qquad\text{(10)}$$
+# $$A_t = \bar Q - V_\phi(c_t),\quad w_t = \min(e^{\beta A_t}, \text{clip}) \qquad\text{(11)}
+#   \qquad \mathcal L_\pi = -\mathbb E\big[\mathrm{sg}[w_t]\log\pi_\theta(\mathbf a_t\mid c_t)\big]
+#   \qquad\text{(12)}$$
+#
+# The paper writes eq. 7 without the done factor; a success ends our episodes, so the product
+# of $(1-d)$ cuts the bootstrap at a terminal inside the chunk.
+#
+# **Pseudocode** (`romanflow_lite/offline_rl.py`):
+#
+# ```
+# load pi_theta from the IL checkpoint; init critics Q_1..Q_M, targets, V
+# repeat N_warm times:   batch -> y (eq. 7) -> update Q (eq. 8), V (eq. 10) -> Polyak targets
+# repeat N_iql times:    the same, then A (eq. 11) -> update pi_theta with eq. 12 (w fixed)
+# ```
+
+# %% tags=["parameters"]
+SCALE = "lite"
+SEED = 0
+RUN_DIR = "runs/lite"
+DATA_DIR = "data"
+BENCHMARKS = ["metaworld", "robosuite"]  # which benchmarks this run post-trains and evaluates
+RL_SEEDS = None          # NF-IQL seeds (critic init, batches, evaluation); None: the scale's
+ROBOSUITE_SEEDS = None   # None: the first of RL_SEEDS (robosuite evaluation is 500-step episodes)
+ROBOSUITE_TASKS = None   # None: every robosuite task with data (notebook 00)
+BASELINES = True         # evaluate BC and train/evaluate filtered BC (off in a parallel run)
+CONTROL_SEEDS = []       # seeds that also train a plain-NLL control (beta 0): same extra steps
+TEMPERATURE = None       # AR-NF sampling temperature; None: ILConfig default (same as notebook 02)
+TORCH_THREADS = 2
+
+# %%
+import json
+import math
+import time
+
+import matplotlib.pyplot as plt
+import numpy as np
+import torch
+from IPython.display import display
+
+import romanflow_lite  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)
+from romanflow_lite import collect, envs, evaluate, il, offline_rl, widgets
+from romanflow_lite.config import CollectConfig, EvalConfig, ILConfig, NFIQLConfig, check_scale
+from romanflow_lite.data import load_dataset
+from romanflow_lite.io import load_checkpoint, read_json, run_paths, write_json, write_text
+from romanflow_lite.nfiql import (advantage_weights, chunk_q, expectile_loss, prefix_targets,
+                                  saturation_point)
+
+check_scale(SCALE)
+torch.set_num_threads(TORCH_THREADS)
+paths = run_paths(RUN_DIR)
+il_cfg, rl_cfg, eval_cfg = ILConfig.at(SCALE), NFIQLConfig.at(SCALE), EvalConfig.at(SCALE)
+temperature = il_cfg.temperature if TEMPERATURE is None else TEMPERATURE
+rl_seeds = list(RL_SEEDS if RL_SEEDS is not None else {"smoke": [0], "lite": [0, 1, 2], "full": [0, 1, 2]}[SCALE])
+robosuite_seeds = list(ROBOSUITE_SEEDS if ROBOSUITE_SEEDS is not None else rl_seeds[:1])
+stage_start = time.perf_counter()
+print(f"scale {SCALE}: warm-up {rl_cfg.warmup_steps} + joint {rl_cfg.steps} steps (MetaWorld), "
+      f"{rl_cfg.robosuite_warmup_steps} + {rl_cfg.robosuite_steps} (robosuite), batch {rl_cfg.batch_size}; "
+      f"beta {rl_cfg.beta} ({'on A / std(A)' if rl_cfg.adv_norm else 'on raw A'}), clip {rl_cfg.clip}, "
+      f"tau {rl_cfg.tau}; seeds {rl_seeds}; AR-NF temperature {temperature}; threads {torch.get_num_threads()}")
+
+# %% [markdown]
+# ## 1 · Data and the IL checkpoints
+#
+# NF-IQL starts from the IL policy of notebook 02 and trains on the same training episodes
+# (the same split, seed `SEED`). Windows that a time limit cuts short are dropped here: the
+# value after a time limit is unknown, so their prefix targets would be guesses. Windows cut
+# by a success stay (the terminal's value is known: the episode is over).
+
+# %%
+collect_cfg = CollectConfig.at(SCALE, seed=SEED)
+robosuite_short = list(ROBOSUITE_TASKS or collect_cfg.robosuite_tasks)
+
+
+def dataset_for(benchmark, task=None):
+    """Notebook 00's dataset, generated with the same command if it is missing."""
+    path = collect.dataset_path(DATA_DIR, SCALE, benchmark, task)
+    if not path.exists():
+        tasks = (list(collect_cfg.tasks) or envs.MT50_TASKS) if benchmark == "metaworld" else [task]
+        n = collect_cfg.episodes_per_task if benchmark == "metaworld" else collect_cfg.robosuite_episodes
+        collect.collect(benchmark, tasks, n, collect_cfg, path, SCALE, quiet=True)
+    return load_dataset(path, progress=False)
+
+
+def gamma_of(benchmark):
+    return rl_cfg.gamma if benchmark == "metaworld" else rl_cfg.robosuite_gamma
+
+
+def stage_data(name, ds):
+    benchmark = name.split("/")[0]
+    return il.prepare(ds, benchmark, il.SHAPES[benchmark]["chunk"], il_cfg.val_fraction, SEED,
+                      gamma=gamma_of(benchmark), drop_truncated=True)
+
+
+datasets = {}
+if "metaworld" in BENCHMARKS:
+    datasets["metaworld"] = dataset_for("metaworld")
+if "robosuite" in BENCHMARKS:
+    for short in robosuite_short:
+        datasets[f"robosuite/{short}"] = dataset_for("robosuite", short)
+assert datasets, "BENCHMARKS selects no dataset"
+stage = {name: stage_data(name, ds) for name, ds in datasets.items()}
+
+
+def il_checkpoint(kind, name):
+    path = paths.checkpoints / f"02_il_{kind}_{name.replace('/', '_')}.pt"
+    if not path.exists():
+        raise FileNotFoundError(f"{path}: no IL checkpoint; run notebook 02 first (same RUN_DIR, "
+                                f"SCALE and BENCHMARKS)")
+    return path
+
+
+for name, data in stage.items():
+    ok = sum(ep.succeeded for ep in datasets[name].episodes)
+    print(f"{name}: {len(data.train)} training windows, {len(datasets[name].episodes)} episodes, "
+          f"{ok} successful; IL checkpoints {il_checkpoint('flow', name).name}, "
+          f"{il_checkpoint('bc', name).name}")
+
+# %% [markdown]
+# ## 2 · Eq. 7 on a real window, by hand
+#
+# Take a training window that ends in a success inside the chunk. Walk it step by step: add
+# discounted rewards, and bootstrap from $V(c_{t+j+1})$ only if the episode is still running.
+# The package's vectorised `prefix_targets` must give the same numbers.
+
+# %%
+first = next(iter(stage))
+d0 = stage[first].train
+term = np.flatnonzero(d0.dones[d0.starts] == 0)  # windows that start before a terminal...
+cut = [w for w in term[:5000] if d0.window(w)["dones"][:-1].any()]  # ...and contain one
+w = cut[0] if cut else 0
+win = d0.window(w)
+fake_v = np.linspace(0.2, 0.8, d0.H)  # any V values will do for the arithmetic check
+gamma = gamma_of(first.split("/")[0])
+by_hand = []
+for j in range(d0.H):
+    total, alive = 0.0, True
+    for i in range(j + 1):
+        total += gamma ** i * win["rewards"][i]
+        if win["dones"][i]:
+            alive = False
+            break
+    by_hand.append(total + (gamma ** (j + 1) * fake_v[j] if alive else 0.0))
+package = prefix_targets(torch.tensor(win["rewards"][None], dtype=torch.float64),
+                         torch.tensor(win["dones"][None], dtype=torch.float64),
+                         torch.tensor(fake_v[None]), gamma)[0].numpy()
+print("rewards ", win["rewards"], "\ndones   ", win["dones"], "\nV(next) ", fake_v.round(3))
+print("by hand ", np.round(by_hand, 4), "\npackage ", package.round(4))
+assert np.allclose(by_hand, package, atol=1e-9)
+
+# %% [markdown]
+# ## 3 · Train: critic warm-up, then joint updates
+#
+# Per seed, one run trains the critics and V and, after the warm-up, two actors from the same
+# batches and the same weights: the **AR-NF** (RoMAN-Flow NF-IQL, from the IL flow) and a
+# **Gaussian-MLP IQL** baseline (from the IL Gaussian BC), so the only difference between them
+# is the policy class. Checkpoints resume; a finished run is loaded instead of retrained.
+#
+# Choices at this scale, and why:
+# - **reward** 0/1 at success, the data's sparse reward; $\gamma$ = 0.995 (MetaWorld) and 0.997
+#   (robosuite) as in the paper's table.
+# - **weight sharpness.** With this reward the advantages are a few hundredths, so the paper's
+#   $\beta$ = 45 lands somewhere that depends on how converged the critic is. We divide $A$ by a
+#   running std of $A$ and set $\beta$ on that scale (`adv_norm`): $\beta$ = 1 gives a chunk one
+#   std above $V$ a weight $e^{0.5} \approx 1.65$ and one std below $0.61$ at $\beta$ = 0.5 (the
+#   notes of a prototype found $\beta\cdot\mathrm{std}(A)$ near 0.4 best for low-temperature
+#   decoding, and sharper weights helping only sampled actions). Clip 5 (MetaWorld) and 20
+#   (robosuite) as in the paper.
+# - **control** (seeds in `CONTROL_SEEDS`): a third actor from the IL flow with $\beta$ = 0, plain
+#   NLL for the same extra steps, so a gain can be told apart from "trained longer".
+
+# %%
+def actors_for(name, data, seed):
+    benchmark = name.split("/")[0]
+    flow_cfg = il.flow_config(benchmark, SCALE)
+    cfg = il.stage_config(il_cfg, benchmark)
+    clip = rl_cfg.clip if benchmark == "metaworld" else rl_cfg.robosuite_clip
+    flow = il.load_policy("flow", data, flow_cfg, cfg, il_checkpoint("flow", name))
+    gauss = il.load_policy("bc", data, flow_cfg, cfg, il_checkpoint("bc", name))
+    actors = {"flow": offline_rl.Actor(flow, rl_cfg.beta, clip),
+              "gauss": offline_rl.Actor(gauss, rl_cfg.beta, clip)}
+    if benchmark == "metaworld" and seed in CONTROL_SEEDS:
+        control = il.load_policy("flow", data, flow_cfg, cfg, il_checkpoint("flow", name))
+        actors["control"] = offline_rl.Actor(control, 0.0, clip)
+    return actors
+
+
+def stage_cfg(benchmark):
+    if benchmark == "metaworld":
+        return rl_cfg
+    return NFIQLConfig.at(SCALE, warmup_steps=rl_cfg.robosuite_warmup_steps, steps=rl_cfg.robosuite_steps)
+
+
+runs = {}
+for name, data in stage.items():
+    benchmark = name.split("/")[0]
+    chunk, action_dim = il.SHAPES[benchmark]["chunk"], il.SHAPES[benchmark]["action_dim"]
+    for seed in (rl_seeds if benchmark == "metaworld" else robosuite_seeds):
+        t0 = time.perf_counter()
+        critics, value = offline_rl.build_critics(data.obs_dim, data.n_tasks, chunk, action_dim,
+                                                  stage_cfg(benchmark), data.stats, seed=seed)
+        actors = actors_for(name, data, seed)
+        ckpt = paths.checkpoints / f"03_nfiql_{name.replace('/', '_')}_s{seed}.pt"
+        history = offline_rl.fit_nfiql(critics, value, actors, data.train, stage_cfg(benchmark), ckpt,
+                                       gamma_of(benchmark), seed=seed, desc=f"NF-IQL {name} s{seed}")
+        target = offline_rl.load_nfiql(ckpt, critics, value, {k: a.model for k, a in actors.items()})
+        runs[(name, seed)] = dict(critics=critics, target=target, value=value, actors=actors,
+                                  history=history, ckpt=ckpt, seconds=time.perf_counter() - t0,
+                                  adv_std=math.sqrt(load_checkpoint(ckpt)["adv_var"]))
+        h = history
+        print(f"{name} seed {seed}: critic loss {h['q_loss'][-1]:.2e}, V mean {h['v_mean'][-1]:.3f}, "
+              f"std(A) {h['adv_std'][-1]:.4f}, flow weighted NLL {h['flow/loss'][-1]:.3f}, "
+              f"ESS/n {h['flow/ess'][-1]:.2f}, clipped {h['flow/clipped'][-1]:.3f} "
+              f"({runs[(name, seed)]['seconds']:.0f} s this session)")
+        assert all(np.isfinite(h[k][-1]) for k in ("q_loss", "v_loss", "flow/loss", "gauss/loss"))
+
+# %% [markdown]
+# ## 4 · Losses and weights during training
+#
+# The critic loss (eq. 8) falls as the prefix values fit their targets; the mean of $V$
+# rises as value propagates back from successes (bootstrapping moves it $H$ steps per
+# update, not one). After the warm-up (grey line), the actor's weighted NLL (eq. 12) and the
+# weight statistics: mean weight, fraction clipped, and the effective sample size
+# $(\sum w)^2/\sum w^2$ as a fraction of the batch.
+
+# %%
+fig, axes = plt.subplots(len(stage), 4, figsize=(19, 3.6 * len(stage)), squeeze=False)
+for row, name in zip(axes, stage):
+    for (n, seed), r in runs.items():
+        if n != name:
+            continue
+        h = r["history"]
+        row[0].semilogy(h["step"], h["q_loss"], label=f"critic, seed {seed}")
+        row[0].semilogy(h["step"], h["v_loss"], ls="--", label=f"V expectile, seed {seed}")
+        row[1].plot(h["step"], h["v_mean"], label=f"mean V, seed {seed}")
+        row[1].plot(h["step"], h["adv_std"], ls=":", label=f"std(A), seed {seed}")
+        row[2].plot(h["step"], h["flow/loss"], label=f"AR-NF weighted NLL, seed {seed}")
+        row[2].plot(h["step"], h["flow/nll"], ls="--", label=f"AR-NF plain NLL, seed {seed}")
+        row[3].plot(h["step"], h["flow/ess"], label=f"ESS / n, seed {seed}")
+        row[3].plot(h["step"], h["flow/clipped"], ls="--", label=f"clipped, seed {seed}")
+    warm = stage_cfg(name.split("/")[0]).warmup_steps
+    titles = [("critic and V losses (eq. 8, 10)", "squared error (reward units²)"),
+              ("value scale", "V, std(A) (reward units)"),
+              ("actor loss (eq. 12)", "nats per action dimension"),
+              ("weight statistics (eq. 11)", "fraction of the batch")]
+    for ax, (title, ylabel) in zip(row, titles):
+        ax.axvline(warm, color="grey", lw=0.8)
+        ax.set(title=f"{name}: {title}", xlabel="gradient step", ylabel=ylabel)
+        ax.legend(fontsize=7)
+fig.tight_layout()
+fig.savefig(paths.figures / "03_training.png", dpi=120)
+plt.show()
+
+# %% [markdown]
+# ## 5 · Who gets the weight? Advantages per operator
+#
+# The data was played by five operators (notebook 00): a clean expert, Gaussian noise,
+# random actions with probability $\epsilon$, sloppy segments, and a miscalibrated gain. If
+# the critics learned something, chunks of the clean operator should carry higher advantages
+# than those of the noisy ones, and chunks of episodes that succeeded more than those that
+# failed. We compute $A$ with the trained critics on a sample of training windows.
+
+# %%
+name0 = "metaworld" if "metaworld" in stage else first
+data0 = stage[name0]
+run0 = runs[(name0, rl_seeds[0] if name0 == "metaworld" else robosuite_seeds[0])]
+rng = np.random.default_rng(SEED)
+n_sample = min(len(data0.train), {"smoke": 2000, "lite": 30000, "full": 60000}[SCALE])
+idx = rng.choice(len(data0.train), size=n_sample, replace=False)
+adv = offline_rl.dataset_advantages(run0["target"], run0["value"], data0.train, idx)
+train_eps = data0.train_episodes
+ep_of = data0.train.episode[data0.train.starts[idx]]
+operator = np.array([train_eps[e].attrs["operator"] for e in ep_of])
+succeeded = np.array([train_eps[e].succeeded for e in ep_of])
+task_names = {v: k for k, v in data0.task_index.items()}
+task = np.array([task_names[int(t)] for t in data0.train.task[data0.train.starts[idx]]])
+a_norm = adv["adv"] / run0["adv_std"]  # the scale the weights were computed on in training
+clip0 = run0["actors"]["flow"].clip
+w = advantage_weights(torch.as_tensor(a_norm), rl_cfg.beta, clip0).numpy()
+ops = sorted(set(operator))
+per_op = {op: dict(share=float(np.mean(operator == op)), mean_adv=float(a_norm[operator == op].mean()),
+                   mean_w=float(w[operator == op].mean()), mass=float(w[operator == op].sum() / w.sum()))
+          for op in ops}
+print(f"{name0}: {n_sample} windows, std(A) {adv['adv'].std():.4f} (running std in training "
+      f"{run0['adv_std']:.4f}); mean weight {w.mean():.3f}")
+for op, s in per_op.items():
+    print(f"  {op:7s} share {s['share']:.3f}  mean A/std {s['mean_adv']:+.3f}  mean w {s['mean_w']:.3f}  "
+          f"weight mass {s['mass']:.3f}")
+print(f"  successful episodes: mean w {w[succeeded].mean():.3f}; failed: {w[~succeeded].mean():.3f}")
+
+fig, axes = plt.subplots(1, 2, figsize=(12, 4))
+for op in ops:
+    axes[0].hist(a_norm[operator == op], bins=60, histtype="step", density=True, label=op)
+axes[0].axvline(saturation_point(rl_cfg.beta, clip0), color="k", ls="--", lw=0.8,
+                label="saturation ln(clip)/beta")
+axes[0].set(title=f"{name0}: advantage of dataset chunks per operator", xlabel="A / std(A)",
+            ylabel="density")
+axes[0].legend(fontsize=8)
+x = np.arange(len(ops))
+axes[1].bar(x - 0.2, [per_op[o]["share"] for o in ops], 0.4, label="share of chunks")
+axes[1].bar(x + 0.2, [per_op[o]["mass"] for o in ops], 0.4, label="share of weight mass")
+axes[1].set_xticks(x, ops)
+axes[1].set(title=f"{name0}: weight mass per operator (beta {rl_cfg.beta}, clip {clip0})",
+            xlabel="operator", ylabel="fraction")
+axes[1].legend(fontsize=8)
+fig.tight_layout()
+fig.savefig(paths.figures / "03_advantage_per_operator.png", dpi=120)
+plt.show()
+# The critics should rank the clean expert's chunks above the noisy operators' and successful
+# episodes above failed ones, or the weights are noise. Asserted in section 10 (at lite), after
+# the evaluation has been written.
+weight_checks = {"clean above every other operator": bool(
+                     "clean" in per_op and per_op["clean"]["mean_w"] > max(
+                         [per_op[o]["mean_w"] for o in ops if o != "clean"], default=-1)),
+                 "successful above failed episodes": bool(
+                     succeeded.any() and (~succeeded).any() and w[succeeded].mean() > w[~succeeded].mean())}
+print(weight_checks)
+
+# %% [markdown]
+# ## 6 · The advantage-weight widget
+#
+# How sharp should the weights be? Move $\beta$, $\tau$ and the clip and watch the histogram
+# of weights, the fraction clipped, the saturation point $\ln(\text{clip})/\beta$ (every
+# advantage above it gets the same weight: the weighting becomes a filter), the effective
+# sample size, and the weight mass each operator receives. Filter by task or operator.
+#
+# $\tau$ changes $V$, so each $\tau$ needs its own baseline: below, one small network fits
+# $V_\tau$ for several $\tau$ at once on the frozen $(c, \bar Q)$ pairs (eq. 10 per output).
+# Higher $\tau$ moves $V$ up, so advantages shift down and fewer chunks are up-weighted.
+#
+# Under papermill (no live kernel) the widget cannot be used, so the same cell also draws a
+# static figure at a few fixed settings.
+
+# %%
+taus = [0.5, 0.6, 0.7, 0.75, 0.8, 0.9]
+obs_s = data0.train.obs[data0.train.starts[idx]]
+task_s = data0.train.task[data0.train.starts[idx]]
+v_tau = offline_rl.fit_expectiles(obs_s, task_s, adv["q_bar"], taus, data0.stats, data0.n_tasks,
+                                  steps={"smoke": 50, "lite": 800, "full": 1500}[SCALE], seed=SEED)
+adv_by_tau = {tau: (adv["q_bar"] - v) / run0["adv_std"] for tau, v in v_tau.items()}
+corr = np.corrcoef(v_tau[rl_cfg.tau], adv["v"])[0, 1] if n_sample > 2 else float("nan")
+print(f"V_tau fit: mean V per tau {[round(float(v.mean()), 4) for v in v_tau.values()]}; "
+      f"correlation of V_{rl_cfg.tau} with the trained V: {corr:.3f}")
+assert all(np.mean(v_tau[a]) <= np.mean(v_tau[b]) + 1e-3 for a, b in zip(taus, taus[1:]))
+
+settings = [(rl_cfg.beta, rl_cfg.tau, clip0), (0.3, rl_cfg.tau, clip0), (3.0, rl_cfg.tau, clip0),
+            (rl_cfg.beta, 0.9, clip0)]
+fig = widgets.static_figure(adv_by_tau, task, operator, settings, adv_label="A / std(A)")
+fig.savefig(paths.figures / "03_weights_static.png", dpi=110)
+plt.show()
+explorer = widgets.AdvantageExplorer(adv_by_tau, task, operator, beta=rl_cfg.beta, tau=rl_cfg.tau,
+                                     clip=clip0, adv_label="A / std(A)")
+display(explorer.widget)
+
+# %% [markdown]
+# ## 7 · Filtered BC: the baseline that only needs success labels
+#
+# Clone only the episodes that succeeded. It is the cheapest way to use rewards, and on data
+# where the clean operator is the main source of successes it is hard to beat: NF-IQL has to
+# do better than this to justify its critics. Same Gaussian MLP, same steps as BC.
+
+# %%
+filtered = {}
+if BASELINES:
+    for name, ds in datasets.items():
+        benchmark = name.split("/")[0]
+        flow_cfg = il.flow_config(benchmark, SCALE)
+        cfg = il.stage_config(il_cfg, benchmark)
+        # IL's split, successful episodes only (all windows kept, as for BC)
+        base = il.prepare(ds, benchmark, il.SHAPES[benchmark]["chunk"], il_cfg.val_fraction, SEED)
+        sub = il.restrict(base, lambda ep: ep.succeeded)
+        model, hist = il.train_policy("bc", sub, flow_cfg, cfg,
+                                      paths.checkpoints / f"03_filtered_bc_{name.replace('/', '_')}.pt", SEED)
+        filtered[name] = model
+        print(f"{name}: filtered BC on {len(sub.train_episodes)} successful training episodes, final val NLL "
+              f"{hist['val_nll'][-1]:.3f} nats/dim")
+
+# %% [markdown]
+# ## 8 · Evaluation on held-out goal variations
+#
+# The same protocol as notebook 02: held-out layouts, whole chunks executed, success at any
+# step; the flows sample at the stated temperature, the Gaussians act with their mean. IL
+# and NF-IQL are evaluated with the same seeds, so each seed gives a paired difference.
+
+# %%
+METHOD = {"bc": il.METHODS["bc"], "filtered": "filtered BC (Gaussian MLP)",
+          "gauss": "IQL (Gaussian MLP)", "il": il.METHODS["flow"], "flow": "RoMAN-Flow NF-IQL",
+          "control": "AR-NF plain NLL, same extra steps (control)"}
+results, eval_log = {}, []
+
+
+def run_eval(name, method, model, temp, seed):
+    benchmark = name.split("/")[0]
+    tasks = datasets[name].tasks
+    n_eps = eval_cfg.episodes_per_task if benchmark == "metaworld" else eval_cfg.robosuite_episodes_per_task
+    if name not in pools:
+        pools[name] = evaluate.make_env_pool(tasks, n_eps, eval_cfg.max_envs)
+    run = evaluate.evaluate(il.policy_fn(model, temp, seed), tasks, n_eps, seed=seed,
+                            chunk=il.SHAPES[benchmark]["chunk"], max_envs=eval_cfg.max_envs,
+                            envs=pools[name])
+    evaluate.add_result(results, benchmark, METHOD[method], seed, run.counts)
+    s = sum(c["successes"] for c in run.counts.values())
+    n = sum(c["episodes"] for c in run.counts.values())
+    eval_log.append(dict(dataset=name, method=METHOD[method], seed=seed, temperature=temp,
+                         successes=s, episodes=n, env_steps=run.env_steps, wall_s=run.wall_s))
+    print(f"{name} {METHOD[method]} seed {seed}: {s}/{n} in {run.wall_s:.0f} s")
+
+
+pools = {}
+for name, data in stage.items():
+    benchmark = name.split("/")[0]
+    seeds = rl_seeds if benchmark == "metaworld" else robosuite_seeds
+    il_flow = actors_for(name, data, -1)  # fresh copies of the IL policies (the runs moved theirs)
+    for seed in seeds:
+        run_eval(name, "il", il_flow["flow"].model, temperature, seed)
+        run_eval(name, "flow", runs[(name, seed)]["actors"]["flow"].model, temperature, seed)
+        run_eval(name, "gauss", runs[(name, seed)]["actors"]["gauss"].model, 0.0, seed)
+        if "control" in runs[(name, seed)]["actors"]:
+            run_eval(name, "control", runs[(name, seed)]["actors"]["control"].model, temperature, seed)
+    if BASELINES:  # deterministic policies trained once: one evaluation seed
+        run_eval(name, "bc", il_flow["gauss"].model, 0.0, seeds[0])
+        run_eval(name, "filtered", filtered[name], 0.0, seeds[0])
+    del pools[name]
+
+# A parallel run (other RL_SEEDS, BASELINES off) writes into the same file: merge at write time.
+results_path = paths.results / "nfiql_results.json"
+merged = evaluate.load_results(results_path) if results_path.exists() else {}
+for b, methods in results.items():
+    for m, per_seed in methods.items():
+        for s, counts in per_seed.items():
+            evaluate.add_result(merged, b, m, int(s), counts)
+evaluate.save_results(results_path, merged)
+log_path = paths.results / "nfiql_eval_log.json"
+write_json(log_path, (read_json(log_path) if log_path.exists() else []) + eval_log)
+results = merged
+
+# %% [markdown]
+# ## 9 · Tables and the paired difference
+#
+# Rows as in the paper's Table 1 (MetaWorld, difficulty groups and their unweighted mean)
+# and Table 4 (robosuite). Cells pool the seeds' episodes, with Wilson 95% intervals. The
+# NF-IQL minus IL difference is paired by seed (same goals, same sampling seed), with a
+# Student-t 95% interval over seeds: the seed is the unit of replication.
+
+# %%
+order = [METHOD[k] for k in ("bc", "filtered", "gauss", "il", "control", "flow")]
+summary = {"scale": SCALE, "seed": SEED, "rl_seeds": rl_seeds, "temperature": temperature,
+           "nfiql_config": rl_cfg.to_dict(), "benchmarks": {}, "operators": {name0: per_op},
+           "weight_checks": weight_checks}
+for benchmark in results:
+    methods = [m for m in order if m in results[benchmark]]
+    table = evaluate.markdown_table(results, benchmark, methods=methods)
+    header = (f"NF-IQL results, {benchmark}, scale {SCALE}, AR-NF temperature {temperature}, "
+              f"beta {rl_cfg.beta} on A/std(A), clip {rl_cfg.clip if benchmark == 'metaworld' else rl_cfg.robosuite_clip}\n\n")
+    write_text(paths.tables / f"03_nfiql_{benchmark}.md", header + table)
+    print(header + table)
+    tasks = sorted({t for m in results[benchmark].values() for c in m.values() for t in c})
+    groups = evaluate.default_groups(benchmark, tasks)
+    entry = {m: evaluate.method_summary(results[benchmark][m], groups) for m in methods}
+    if METHOD["il"] in results[benchmark] and METHOD["flow"] in results[benchmark]:
+        diff = evaluate.seed_difference(results[benchmark][METHOD["flow"]],
+                                        results[benchmark][METHOD["il"]], groups)
+        entry["nfiql_minus_il"] = diff
+        print(f"{benchmark}: NF-IQL - IL on the mean over groups, per seed "
+              f"{[round(d, 3) for d in diff['diffs']]}: mean {diff['mean']:+.3f}, "
+              f"95% t-interval [{diff['ci'][0]:+.3f}, {diff['ci'][1]:+.3f}] over {len(diff['diffs'])} seed(s)")
+    summary["benchmarks"][benchmark] = entry
+
+# %%
+fig, axes = plt.subplots(1, len(results), figsize=(7 * len(results), 4), squeeze=False)
+for ax, benchmark in zip(axes[0], results):
+    methods = [m for m in order if m in results[benchmark]]
+    tasks = sorted({t for m in results[benchmark].values() for c in m.values() for t in c})
+    groups = evaluate.default_groups(benchmark, tasks)
+    cols = list(groups) + ["Mean"]
+    width = 0.8 / len(methods)
+    for k, m in enumerate(methods):
+        s = evaluate.method_summary(results[benchmark][m], groups)
+        means = np.array([s[c]["mean"] for c in cols])
+        err = [means - [s[c]["ci"][0] for c in cols], np.array([s[c]["ci"][1] for c in cols]) - means]
+        ax.bar(np.arange(len(cols)) + k * width, means, width, yerr=err, capsize=2, label=m)
+    ax.set_xticks(np.arange(len(cols)) + 0.4 - width / 2, cols, rotation=20)
+    ax.set(title=f"{benchmark}: success on held-out goals", ylabel="success rate", ylim=(0, 1.05))
+    ax.legend(fontsize=7)
+fig.tight_layout()
+fig.savefig(paths.figures / "03_success.png", dpi=120)
+plt.show()
+
+# %% [markdown]
+# ## 10 · What we measured, and checks
+
+# %%
+summary["stage_wall_s"] = time.perf_counter() - stage_start
+summary["train"] = {f"{n}/s{s}": dict(seconds_this_session=r["seconds"], adv_std=r["adv_std"],
+                                      **{k: r["history"][k][-1] for k in ("q_loss", "v_mean", "flow/ess",
+                                                                           "flow/clipped", "flow/nll")})
+                    for (n, s), r in runs.items()}
+summary_path = paths.results / "nfiql_summary.json"
+if summary_path.exists():  # keep what a parallel run (other seeds) recorded
+    earlier = read_json(summary_path)
+    summary["train"] = {**earlier.get("train", {}), **summary["train"]}
+write_json(summary_path, summary)
+print(f"stage wall time {summary['stage_wall_s'] / 60:.1f} min")
+for benchmark, methods in results.items():
+    for m, per_seed in methods.items():
+        assert all(c["episodes"] > 0 for counts in per_seed.values() for c in counts.values()), m
+if SCALE != "smoke" and name0 == "metaworld":
+    assert all(weight_checks.values()), weight_checks
+
+# %% [markdown]
+# ## Summary
+#
+# - The critics give a value for every action prefix in one masked pass; the targets of eq. 7
+#   stop at a terminal inside the chunk, checked against a step-by-step walk.
+# - The expectile $V$ is an upper baseline, so most dataset chunks get $A<0$ and a weight
+#   below 1; the clean operator's chunks get more weight than the noisy operators'.
+# - How much the stage changes the policy is set by $\beta\cdot\mathrm{std}(A)$ and the clip:
+#   too soft and NF-IQL equals IL; too sharp and it becomes a filter on few chunks (low ESS).
+# - Compare with filtered BC: if cloning only the successes beats NF-IQL, the rewards are
+#   being used less well than a success label already allows.
+#
+# **Exercises**
+#
+# 1. Set `beta` to 0 in `NFIQLConfig`: the actor loss becomes plain NLL. How far does the
+#    success move from IL with the same extra steps, and what does that say about the gain?
+# 2. With the widget, find the $\beta$ where the ESS falls below 30% of the batch. Train at
+#    that $\beta$ and compare the z = 0 and T = 1 decoding of the flow.
+# 3. Replace the mean over prefixes in eq. 9 by the last prefix only ($Q^{(H-1)}$). Do the
+#    weights per operator change?
