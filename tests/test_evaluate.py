@@ -242,3 +242,23 @@ def test_add_result_accumulates_tasks_of_one_row():
     assert set(results["robosuite"]["il"]["0"]) == {"Lift", "PickPlaceCan"}
     ev.add_result(results, "robosuite", "il", 0, {"Lift": {"successes": 17, "episodes": 20}})
     assert results["robosuite"]["il"]["0"]["Lift"]["successes"] == 17
+
+
+def test_seed_difference_is_paired_by_seed_with_a_t_interval():
+    groups = {"A": ["t1"], "B": ["t2"]}
+
+    def row(*rates):  # per seed: (t1 successes, t2 successes) out of 10
+        return {str(s): {"t1": {"successes": a, "episodes": 10}, "t2": {"successes": b, "episodes": 10}}
+                for s, (a, b) in enumerate(rates)}
+    a = row((5, 7), (6, 6), (8, 4))   # group means per seed: 0.6, 0.6, 0.6
+    b = row((4, 4), (5, 5), (3, 5))   # 0.4, 0.5, 0.4
+    d = ev.seed_difference(a, b, groups)
+    assert d["diffs"] == pytest.approx([0.2, 0.1, 0.2])
+    assert d["mean"] == pytest.approx(0.5 / 3)
+    sd = np.std([0.2, 0.1, 0.2], ddof=1)
+    half = 4.302652729911275 * sd / math.sqrt(3)  # t_{0.975, 2}
+    assert d["ci"] == pytest.approx((0.5 / 3 - half, 0.5 / 3 + half))
+    one = ev.seed_difference({"0": a["0"]}, b, groups)
+    assert one["diffs"] == pytest.approx([0.2]) and math.isnan(one["ci"][0])
+    with pytest.raises(ValueError, match="share no seed"):
+        ev.seed_difference({"9": a["0"]}, b, groups)

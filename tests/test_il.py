@@ -58,3 +58,18 @@ def test_stage_config_per_benchmark():
     cfg = ILConfig.at("lite")
     assert il.stage_config(cfg, "metaworld").steps == cfg.steps
     assert il.stage_config(cfg, "robosuite").steps == cfg.robosuite_steps
+
+
+def test_restrict_keeps_the_split_and_filters_episodes():
+    ds = fake_metaworld_dataset(per_task=6)
+    for i, ep in enumerate(ds.episodes):
+        ep.attrs["operator"] = "clean" if i % 2 == 0 else "eps"
+    data = il.prepare(ds, "metaworld", chunk=5, val_fraction=0.34)
+    sub = il.restrict(data, lambda ep: ep.attrs["operator"] == "clean")
+    assert all(ep.attrs["operator"] == "clean" for ep in sub.train_episodes + sub.val_episodes)
+    assert {id(e) for e in sub.train_episodes} <= {id(e) for e in data.train_episodes}
+    assert {id(e) for e in sub.val_episodes} <= {id(e) for e in data.val_episodes}
+    assert len(sub.train) == sum(len(ep) for ep in sub.train_episodes)
+    assert sub.task_index == data.task_index
+    with pytest.raises(ValueError, match="pass the filter"):
+        il.restrict(data, lambda ep: False)
