@@ -209,6 +209,11 @@ assert np.allclose(by_hand, package, atol=1e-9)
 #   notes of a prototype found $\beta\cdot\mathrm{std}(A)$ near 0.4 best for low-temperature
 #   decoding, and sharper weights helping only sampled actions). Clip 5 (MetaWorld) and 20
 #   (robosuite) as in the paper.
+# - **critic speed.** Each round of bootstrapping moves value $H$ steps back from a success
+#   and has to wait about $1/\text{polyak}$ updates for the target critics. At the common
+#   polyak 0.005, $V$ on MT50 lite had reached only a fifth of its level after 2500 warm-up
+#   steps; at 0.05 it had settled by 2000, so lite uses 0.05 and a 2000-step warm-up (`full`
+#   keeps 0.005 with the paper's longer schedule). Both critic and value heads start at 0.
 # - **control** (seeds in `CONTROL_SEEDS`): a third actor from the IL flow with $\beta$ = 0, plain
 #   NLL for the same extra steps, so a gain can be told apart from "trained longer".
 

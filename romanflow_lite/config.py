@@ -167,11 +167,15 @@ class NFIQLConfig(_Preset):
     adv_norm: bool = True        # divide A by a running std before exp(beta A)
     adv_norm_decay: float = 0.99  # EMA decay of that std
     reward_scale: float = 1.0    # r <- reward_scale * r (sparse 0/1 success reward)
-    polyak: float = 0.005        # target critics: w_bar <- (1 - polyak) w_bar + polyak w
+    # target critics: w_bar <- (1 - polyak) w_bar + polyak w. Each Q -> V round moves value H
+    # steps back from a success and waits ~1/polyak steps for the targets, so 0.005 left V at
+    # a fifth of its level after 2500 warm-up steps on MT50 lite; 0.05 had settled by 2000
+    # (notebook 03, section 4)
+    polyak: float = 0.05
     critic_lr: float = 3e-4
     actor_lr: float = 5e-5
     actor_warmup: int = 100      # linear actor lr warm-up after the critic warm-up
-    warmup_steps: int = 1000     # critics and V only, actor frozen
+    warmup_steps: int = 2000     # critics and V only, actor frozen
     steps: int = 2000            # joint updates after the warm-up
     robosuite_warmup_steps: int = 500
     robosuite_steps: int = 500
@@ -185,7 +189,7 @@ class NFIQLConfig(_Preset):
                       warmup_steps=10, steps=10, robosuite_warmup_steps=5, robosuite_steps=5,
                       actor_warmup=2, batch_size=32, log_every=5, ckpt_every=5),
         "lite": dict(),
-        "full": dict(warmup_steps=5000, steps=30000, robosuite_warmup_steps=5000,
+        "full": dict(warmup_steps=5000, steps=30000, robosuite_warmup_steps=5000, polyak=0.005,
                      robosuite_steps=20000, critic_lr=1e-4, actor_lr=2e-5, actor_warmup=1000,
                      ckpt_every=2000, log_every=200),
     }

@@ -20,6 +20,14 @@ from .nets import Transformer, prefix_causal_mask
 from .policy import ContextEncoder
 
 
+def zero_init(layer: nn.Linear) -> nn.Linear:
+    """Start the output at 0 ("no reward known yet"): a random output offset of a few tenths
+    would otherwise take thousands of bootstrapped updates to wash out of Q and V."""
+    nn.init.zeros_(layer.weight)
+    nn.init.zeros_(layer.bias)
+    return layer
+
+
 class PrefixCritic(nn.Module):
     """Q^(j)(c, a_{0:j}) for j = 0..H-1 in one causally masked pass, (B, H)."""
 
@@ -31,7 +39,7 @@ class PrefixCritic(nn.Module):
         self.action_in = nn.Linear(action_dim, width)
         self.position = nn.Parameter(0.02 * torch.randn(chunk, width))
         self.body = Transformer(width, depth, heads)
-        self.head = nn.Linear(width, 1)
+        self.head = zero_init(nn.Linear(width, 1))
         self.register_buffer("mask", prefix_causal_mask(n_context, chunk), persistent=False)
 
     def forward(self, obs: Tensor, task: Tensor, actions: Tensor) -> Tensor:
@@ -69,7 +77,7 @@ class ValueNet(nn.Module):
         super().__init__()
         self.encoder = ContextEncoder(obs_dim, n_tasks, n_context, context_dim, hidden)
         self.head = nn.Sequential(nn.Linear(n_context * context_dim, hidden), nn.GELU(),
-                                  nn.Linear(hidden, outputs))
+                                  zero_init(nn.Linear(hidden, outputs)))
         self.outputs = outputs
 
     def forward(self, obs: Tensor, task: Tensor) -> Tensor:

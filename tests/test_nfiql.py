@@ -219,8 +219,15 @@ def test_ensemble_members_differ_and_stack():
     torch.manual_seed(0)
     ens = CriticEnsemble(2, obs_dim=OBS_DIM, n_tasks=2, chunk=H, action_dim=ACT_DIM, width=16,
                          depth=1, heads=2, hidden=16)
-    q = ens(torch.randn(5, OBS_DIM), torch.zeros(5, dtype=torch.long), torch.zeros(5, H, ACT_DIM))
-    assert q.shape == (2, 5, H) and not torch.allclose(q[0], q[1])
+    obs, task = torch.randn(5, OBS_DIM), torch.zeros(5, dtype=torch.long)
+    q = ens(obs, task, torch.zeros(5, H, ACT_DIM))
+    assert q.shape == (2, 5, H) and torch.equal(q, torch.zeros_like(q))  # zero-initialised heads
+    v = ValueNet(OBS_DIM, 2, 2, 8, 16)
+    assert torch.equal(v(obs, task), torch.zeros(5))
+    for m in ens.members:  # once the heads move, independent bodies give different values
+        torch.nn.init.normal_(m.head.weight)
+    q = ens(obs, task, torch.zeros(5, H, ACT_DIM))
+    assert not torch.allclose(q[0], q[1])
     with pytest.raises(ValueError, match="actions must be"):
         ens(torch.randn(5, OBS_DIM), torch.zeros(5, dtype=torch.long), torch.zeros(5, H + 1, ACT_DIM))
 
