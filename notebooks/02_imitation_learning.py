@@ -60,7 +60,7 @@ import numpy as np
 import torch
 
 import romanflow_lite  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)
-from romanflow_lite import collect, envs, evaluate, il
+from romanflow_lite import collect, envs, evaluate, il, plots
 from romanflow_lite.config import CollectConfig, EvalConfig, ILConfig, check_scale
 from romanflow_lite.data import load_dataset
 from romanflow_lite.flow import standard_normal_log_prob
@@ -304,20 +304,7 @@ for benchmark in results:
 # %%
 fig, axes = plt.subplots(1, len(results), figsize=(6 * len(results), 4), squeeze=False)
 for ax, benchmark in zip(axes[0], results):
-    methods = list(results[benchmark])
-    tasks = sorted({t for m in methods for c in results[benchmark][m].values() for t in c})
-    groups = evaluate.default_groups(benchmark, tasks)
-    cols = list(groups) + ["Mean"]
-    width = 0.8 / len(methods)
-    for k, m in enumerate(methods):
-        s = evaluate.method_summary(results[benchmark][m], groups)
-        means = np.array([s[c]["mean"] for c in cols])
-        lo = means - np.array([s[c]["ci"][0] for c in cols])
-        hi = np.array([s[c]["ci"][1] for c in cols]) - means
-        ax.bar(np.arange(len(cols)) + k * width, means, width, yerr=[lo, hi], capsize=3, label=m)
-    ax.set_xticks(np.arange(len(cols)) + 0.4 - width / 2, cols, rotation=20)
-    ax.set(title=f"{benchmark}: success on held-out goals", ylabel="success rate", ylim=(0, 1.05))
-    ax.legend(fontsize=8)
+    plots.success_bars(ax, results, benchmark)
 fig.tight_layout()
 fig.savefig(paths.figures / "02_success.png", dpi=120)
 plt.show()
@@ -337,8 +324,7 @@ for (name, kind), t in trained.items():
                                               final_train_nll=t["history"]["train_nll"][-1],
                                               seconds_this_session=t["seconds"])
 for benchmark in results:
-    tasks = sorted({t for m in results[benchmark].values() for c in m.values() for t in c})
-    groups = evaluate.default_groups(benchmark, tasks)
+    groups = evaluate.result_groups(results, benchmark)
     summary["groups"][benchmark] = {m: evaluate.method_summary(results[benchmark][m], groups)
                                     for m in results[benchmark]}
 summary_path = paths.results / "il_summary.json"

@@ -82,7 +82,7 @@ import torch
 from IPython.display import display
 
 import romanflow_lite  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)
-from romanflow_lite import collect, envs, evaluate, il, offline_rl, widgets
+from romanflow_lite import collect, envs, evaluate, il, offline_rl, plots, widgets
 from romanflow_lite.config import CollectConfig, EvalConfig, ILConfig, NFIQLConfig, check_scale
 from romanflow_lite.data import load_dataset
 from romanflow_lite.io import load_checkpoint, read_json, run_paths, write_json, write_text
@@ -502,8 +502,7 @@ for benchmark in results:
               f"beta {rl_cfg.beta} on A/std(A), clip {rl_cfg.clip if benchmark == 'metaworld' else rl_cfg.robosuite_clip}\n\n")
     write_text(paths.tables / f"03_nfiql_{benchmark}.md", header + table)
     print(header + table)
-    tasks = sorted({t for m in results[benchmark].values() for c in m.values() for t in c})
-    groups = evaluate.default_groups(benchmark, tasks)
+    groups = evaluate.result_groups(results, benchmark)
     entry = {m: evaluate.method_summary(results[benchmark][m], groups) for m in methods}
     if METHOD["il"] in results[benchmark] and METHOD["flow"] in results[benchmark]:
         diff = evaluate.seed_difference(results[benchmark][METHOD["flow"]],
@@ -517,19 +516,7 @@ for benchmark in results:
 # %%
 fig, axes = plt.subplots(1, len(results), figsize=(7 * len(results), 4), squeeze=False)
 for ax, benchmark in zip(axes[0], results):
-    methods = [m for m in order if m in results[benchmark]]
-    tasks = sorted({t for m in results[benchmark].values() for c in m.values() for t in c})
-    groups = evaluate.default_groups(benchmark, tasks)
-    cols = list(groups) + ["Mean"]
-    width = 0.8 / len(methods)
-    for k, m in enumerate(methods):
-        s = evaluate.method_summary(results[benchmark][m], groups)
-        means = np.array([s[c]["mean"] for c in cols])
-        err = [means - [s[c]["ci"][0] for c in cols], np.array([s[c]["ci"][1] for c in cols]) - means]
-        ax.bar(np.arange(len(cols)) + k * width, means, width, yerr=err, capsize=2, label=m)
-    ax.set_xticks(np.arange(len(cols)) + 0.4 - width / 2, cols, rotation=20)
-    ax.set(title=f"{benchmark}: success on held-out goals", ylabel="success rate", ylim=(0, 1.05))
-    ax.legend(fontsize=7)
+    plots.success_bars(ax, results, benchmark, [m for m in order if m in results[benchmark]])
 fig.tight_layout()
 fig.savefig(paths.figures / "03_success.png", dpi=120)
 plt.show()

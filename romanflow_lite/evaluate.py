@@ -361,6 +361,12 @@ def method_summary(per_seed: Mapping[str, Mapping], groups: Mapping[str, Sequenc
     return out
 
 
+def result_groups(results: Mapping, benchmark: str) -> dict[str, list[str]]:
+    """The default groups of every task that any method of `benchmark` has results for."""
+    tasks = sorted({t for m in results[benchmark].values() for c in m.values() for t in c})
+    return default_groups(benchmark, tasks)
+
+
 def seed_difference(per_seed_a: Mapping[str, Mapping], per_seed_b: Mapping[str, Mapping],
                     groups: Mapping[str, Sequence[str]], column: str = "Mean") -> dict:
     """Paired difference a - b of one column's group mean over the seeds both have.

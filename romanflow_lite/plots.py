@@ -1,0 +1,27 @@
+"""Figures that several notebooks draw the same way."""
+from __future__ import annotations
+
+from typing import Mapping, Sequence
+
+import numpy as np
+
+from . import evaluate
+
+
+def success_bars(ax, results: Mapping, benchmark: str, methods: Sequence[str] | None = None) -> None:
+    """Grouped bars of success per difficulty group (or task) and their mean, one bar per
+    method, with the Wilson / mean-of-means 95% intervals of `evaluate.method_summary`."""
+    methods = list(results[benchmark]) if methods is None else list(methods)
+    groups = evaluate.result_groups(results, benchmark)
+    cols = list(groups) + ["Mean"]
+    width = 0.8 / len(methods)
+    for k, m in enumerate(methods):
+        s = evaluate.method_summary(results[benchmark][m], groups)
+        means = np.array([s[c]["mean"] for c in cols])
+        err = [means - np.array([s[c]["ci"][0] for c in cols]),
+               np.array([s[c]["ci"][1] for c in cols]) - means]
+        ax.bar(np.arange(len(cols)) + k * width, means, width, yerr=err, capsize=2, label=m)
+    ax.set_xticks(np.arange(len(cols)) + 0.4 - width / 2, cols, rotation=20)
+    ax.set(title=f"{benchmark}: success on held-out goals", xlabel="difficulty group / task",
+           ylabel="success rate", ylim=(0, 1.05))
+    ax.legend(fontsize=7)
