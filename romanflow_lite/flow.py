@@ -136,10 +136,10 @@ class ARBlock(nn.Module):
             start = (self.start + self.action_pos[0]).expand(B, 1, -1)
             out = self.transformer.prefill(torch.cat([ctx, start], 1), kv, self.mask[:n, :n])
             # action_in's bias plus the position embeddings, summed once instead of every step
-            bias = self.action_in.bias + self.action_pos
+            bias = (self.action_in.bias + self.action_pos).unbind(0)
             for j, y_j in enumerate(y.unbind(1)):
                 mu, s = self._affine(out)
-                xs.append(y_j * torch.exp(s) + mu)
+                xs.append(torch.addcmul(mu, y_j, torch.exp(s)))  # y_j * exp(s) + mu
                 if j + 1 < H:
                     token = F.linear(xs[-1], self.action_in.weight, bias[j + 1])
                     out = self.transformer.step(token, kv)

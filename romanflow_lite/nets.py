@@ -1,12 +1,12 @@
 """Small transformer pieces shared by the flow, the critics and the student.
 
 A pre-LN layer is x + Attn(LN x) followed by x + MLP(LN x). The stack takes an optional
-boolean attention mask (True = may attend) and an optional key-value cache. With the cache,
-a sequence can be fed a few tokens at a time: each call only does the work of its new tokens
-and attends over everything cached so far. The AR-NF inverse uses this to stay at one token
-of work per step (DESIGN.md section 4, notebook 06): `Transformer.prefill` feeds the first
-tokens, then `Transformer.step` one token at a time, with as few tensor ops as possible (on a
-CPU at small sizes a decoding step costs about as much in per-op overhead as in arithmetic).
+boolean attention mask (True = may attend). For incremental decoding (the AR-NF inverse,
+DESIGN.md section 4, notebook 06) it keeps a key-value cache: `Transformer.prefill` feeds the
+first tokens, then `Transformer.step` one token at a time, each doing only its own token's
+work and attending over everything cached so far. A step is written for a CPU at batch ~64,
+width 128, where it costs about as much in per-op overhead and small matrix products as in
+arithmetic: few tensor ops, and its products in feature-major form (`_columns`).
 
 Nothing here knows about flows, critics, simulators or files.
 """
@@ -32,36 +32,49 @@ def prefix_causal_mask(n_prefix: int, n_tokens: int, device=None) -> Tensor:
     return mask
 
 
-class KVCache:
-    """Keys and values of every layer for the tokens seen so far.
+def _columns(linear: nn.Linear, x_t: Tensor) -> Tensor:
+    """`linear` applied to the columns of x_t (in, B): W @ x_t + b, (out, B).
 
-    One buffer per layer, (B, max_len, 2 * width): token t's keys then values, all heads, in
-    row t, the layout the qkv projection produces them in. Adding a token is then one copy
-    into its row, with no permute (a decoding step is dominated by small ops like these), and
-    the buffers are allocated once at `max_len`, so step t does not copy the t cached tokens
-    (torch.cat would make step t cost O(t) memory traffic).
+    The same product as linear(x_t.T).T, but with the weight as stored as the left operand
+    and the small activation transposed, MKL runs it 10-15% faster than F.linear's x @ W^T
+    at batch 64, width 128 (measured on the 2-core course machine; no copy of W is made)."""
+    return torch.addmm(linear.bias[:, None], linear.weight, x_t)
+
+
+class KVCache:
+    """Queries, keys and values of every layer for the tokens seen so far, feature-major.
+
+    One buffer per layer, (max_len, 3 * width, B): slot t is token t's qkv projection, all
+    heads, transposed, i.e. what `_columns(attn.qkv, x.T)` returns for that token. A decoding
+    step fills its slot with one product and the attention reduces over contiguous
+    batch-length vectors. The query is kept with the key and value because the newest
+    token's query is read back from its slot. The buffers are allocated once at `max_len`,
+    so step t does not copy the t cached tokens (torch.cat would cost O(t) per step).
     """
 
     def __init__(self, n_layers: int, max_len: int):
         self.max_len = max_len
-        self._kv: list[Tensor | None] = [None] * n_layers
+        self._qkv: list[Tensor | None] = [None] * n_layers
         self._len = [0] * n_layers
 
     def __len__(self) -> int:
         """Number of tokens cached (in the first layer; every layer advances together)."""
         return self._len[0]
 
-    def extend(self, layer: int, kv: Tensor) -> Tensor:
-        """Append the keys and values (B, t, 2 * width) of `layer`'s new tokens; return all
-        cached so far, (B, len, 2 * width)."""
-        start, stop = self._len[layer], self._len[layer] + kv.shape[1]
+    def reserve(self, layer: int, n: int, x: Tensor) -> Tensor:
+        """The next n slots of `layer`, (n, 3 * width, B), for the caller to fill with the
+        qkv of n new tokens; x (B, ..., width) gives the batch size, width, dtype, device."""
+        start, stop = self._len[layer], self._len[layer] + n
         if stop > self.max_len:
             raise ValueError(f"KVCache: {stop} tokens exceed max_len={self.max_len}")
-        if self._kv[layer] is None:
-            self._kv[layer] = kv.new_empty(kv.shape[0], self.max_len, kv.shape[2])
-        self._kv[layer][:, start:stop] = kv
+        if self._qkv[layer] is None:
+            self._qkv[layer] = x.new_empty(self.max_len, 3 * x.shape[-1], x.shape[0])
         self._len[layer] = stop
-        return self._kv[layer][:, :stop]
+        return self._qkv[layer][start:stop]
+
+    def filled(self, layer: int) -> Tensor:
+        """Every filled slot of `layer`, (len, 3 * width, B)."""
+        return self._qkv[layer][: self._len[layer]]
 
 
 class SelfAttention(nn.Module):
@@ -77,35 +90,36 @@ class SelfAttention(nn.Module):
 
     def forward(self, x: Tensor, mask: Tensor | None = None, cache: KVCache | None = None,
                 layer: int = 0) -> Tensor:
+        """x (B, T, width) attending to itself. With a cache (a prefill), the tokens' q, k, v
+        are also appended to it for the decoding steps that follow; the attention itself is
+        the cache-free one either way, so it sees only these T tokens."""
         B, T, W = x.shape
         qkv = self.qkv(x)
-        if cache is None:
-            q, k, v = qkv.view(B, T, 3, self.heads, W // self.heads).permute(2, 0, 3, 1, 4)
-        else:
-            # the new queries attend to every cached key plus their own (mask: T x total)
-            kv = cache.extend(layer, qkv[..., W:])
-            q = qkv[..., :W].view(B, T, self.heads, W // self.heads).transpose(1, 2)
-            k, v = kv.view(B, kv.shape[1], 2, self.heads, W // self.heads).permute(2, 0, 3, 1, 4)
+        if cache is not None:
+            cache.reserve(layer, T, x).copy_(qkv.permute(1, 2, 0))
+        q, k, v = qkv.view(B, T, 3, self.heads, W // self.heads).permute(2, 0, 3, 1, 4)
         y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
         return self.proj(y.transpose(1, 2).reshape(B, T, W))
 
-    def step(self, x: Tensor, cache: KVCache, layer: int) -> Tensor:
-        """One new token x (B, width): cache its keys and values, attend over all cached."""
-        B, W = x.shape
-        q, kv = F.linear(x, self.qkv.weight, self.qkv.bias).split([W, 2 * W], dim=1)
-        kv = cache.extend(layer, kv[:, None])
-        k, v = kv.view(B, kv.shape[1], 2, self.heads, W // self.heads).unbind(2)
-        # one query over a handful of keys: plain products beat SDPA's per-call overhead on a
-        # CPU (about 60 vs 100 us at batch 64, width 128); weights (B, keys, heads)
-        q = q.view(B, 1, self.heads, W // self.heads)
-        w = ((q * k).sum(-1) * q.shape[-1] ** -0.5).softmax(dim=1)
-        y = (w[..., None] * v).sum(dim=1)
-        return F.linear(y.view(B, W), self.proj.weight, self.proj.bias)
+    def append(self, x: Tensor, cache: KVCache, layer: int) -> None:
+        """Put the qkv projection of one new token x (B, width) in the next cache slot."""
+        slot = cache.reserve(layer, 1, x)[0]
+        if torch.is_grad_enabled():  # out= is not differentiable: compute, then copy
+            slot.copy_(_columns(self.qkv, x.t()))
+        else:  # the same product, written in place
+            torch.addmm(self.qkv.bias[:, None], self.qkv.weight, x.t(), out=slot)
 
-    def cache_keys_values(self, x: Tensor, cache: KVCache, layer: int) -> None:
-        """Only append x's keys and values to the cache (no queries, no output)."""
-        W = x.shape[-1]
-        cache.extend(layer, F.linear(x, self.qkv.weight[W:], self.qkv.bias[W:]))
+    def attend(self, cache: KVCache, layer: int) -> Tensor:
+        """The attention output (B, width) of the newest cached token over every cached one.
+
+        One query over a handful of keys: plain products beat SDPA's per-call overhead on a
+        CPU (about 60 vs 100 us at batch 64, width 128)."""
+        qkv = cache.filled(layer)
+        S, W3, B = qkv.shape
+        q, k, v = qkv.view(S, 3, self.heads, W3 // (3 * self.heads), B).unbind(1)
+        w = ((q[-1] * k).sum(2, keepdim=True) * q.shape[2] ** -0.5).softmax(dim=0)
+        y = (w * v).sum(dim=0)  # w: (keys, heads, 1, B), y: (heads, head_dim, B)
+        return _columns(self.proj, y.view(W3 // 3, B)).t()
 
 
 class Layer(nn.Module):
@@ -126,16 +140,22 @@ class Layer(nn.Module):
 
     def step(self, x: Tensor, cache: KVCache, layer: int) -> Tensor:
         """`forward` for one new token x (B, width) that attends over the cache."""
-        x = x + self.attn.step(self.ln1(x), cache, layer)
-        return x + self.mlp(self.ln2(x))
+        self.attn.append(self.ln1(x), cache, layer)
+        return self.finish(x, cache, layer)
+
+    def finish(self, x: Tensor, cache: KVCache, layer: int) -> Tensor:
+        """The layer's output for the newest cached token, whose input (B, width) is x."""
+        x = x + self.attn.attend(cache, layer)
+        up, _, down = self.mlp  # nn.GELU() is F.gelu; the hidden layer stays feature-major
+        return x + _columns(down, F.gelu(_columns(up, self.ln2(x).t()))).t()
 
 
 class Transformer(nn.Module):
     """A stack of pre-LN layers with a final LayerNorm, over (B, T, width) tokens.
 
-    `mask`: (T, T_total) bool, True = may attend (None: every token sees every token).
-    `cache`: a KVCache from `new_cache`; the call then appends its T tokens to the cache and
-    they attend over all cached tokens, so T_total = len(cache) after the call.
+    `mask`: (T, T) bool, True = may attend (None: every token sees every token).
+    Incremental decoding: `prefill` the first tokens into a cache from `new_cache`, then feed
+    one token at a time with `step`; each token attends over every token cached before it.
     """
 
     def __init__(self, width: int, depth: int, heads: int, mlp_ratio: int = 4):
@@ -145,10 +165,9 @@ class Transformer(nn.Module):
         self.layers = nn.ModuleList(Layer(width, heads, mlp_ratio) for _ in range(depth))
         self.ln_out = nn.LayerNorm(width)
 
-    def forward(self, x: Tensor, mask: Tensor | None = None,
-                cache: KVCache | None = None) -> Tensor:
-        for i, layer in enumerate(self.layers):
-            x = layer(x, mask, cache, i)
+    def forward(self, x: Tensor, mask: Tensor | None = None) -> Tensor:
+        for layer in self.layers:
+            x = layer(x, mask)
         return self.ln_out(x)
 
     def new_cache(self, max_len: int) -> KVCache:
@@ -156,19 +175,23 @@ class Transformer(nn.Module):
 
     def prefill(self, x: Tensor, cache: KVCache, mask: Tensor | None = None) -> Tensor:
         """Feed the first tokens x (B, T, width) into an empty cache; return the output of the
-        last one, (B, width). `mask` (T, T) must let the last token attend to every token.
+        last one, (B, width), which `mask` (T, T) must let attend to every token.
 
-        Only the last token's output is read, so the last layer computes keys and values for
-        the others but attention, MLP and final norm for the last token alone."""
+        Only the last token's output is read, so the last layer projects every token (their
+        keys and values go in the cache) but attends and runs the MLP for the last alone."""
+        if len(cache):
+            raise ValueError(f"Transformer.prefill: the cache must be empty, it holds "
+                             f"{len(cache)} tokens")
         *first, last = self.layers
         for i, layer in enumerate(first):
             x = layer(x, mask, cache, i)
-        last.attn.cache_keys_values(last.ln1(x[:, :-1]), cache, len(first))
-        return self.ln_out(last.step(x[:, -1], cache, len(first)))
+        qkv = last.attn.qkv(last.ln1(x))
+        cache.reserve(len(first), x.shape[1], x).copy_(qkv.permute(1, 2, 0))
+        return self.ln_out(last.finish(x[:, -1], cache, len(first)))
 
     def step(self, x: Tensor, cache: KVCache) -> Tensor:
         """The output (B, width) of one new token x (B, width) that attends over the cache
-        and joins it: `forward(x[:, None], cache=cache)[:, 0]` in fewer tensor ops."""
+        and joins it."""
         for i, layer in enumerate(self.layers):
             x = layer.step(x, cache, i)
         return self.ln_out(x)

@@ -68,22 +68,30 @@ def test_prefix_causal_mask_matches_its_definition():
             assert mask[q, k].item() == expected, (q, k)
 
 
-def test_kv_cache_matches_full_masked_pass():
+@pytest.mark.parametrize("depth", [1, 2])
+def test_kv_cache_matches_full_masked_pass(depth):
     torch.manual_seed(0)
-    net = Transformer(width=16, depth=2, heads=4).double()
+    net = Transformer(width=16, depth=depth, heads=4).double()
     x = torch.randn(3, 2 + 5, 16, dtype=D64)
-    full = net(x, prefix_causal_mask(2, 5))
-    cache = net.new_cache(7)
-    steps = [net(x[:, :2], cache=cache)] + [net(x[:, t:t + 1], cache=cache) for t in range(2, 7)]
-    assert len(cache) == 7
-    assert max_diff(torch.cat(steps, 1), full) < 1e-12
+    mask = prefix_causal_mask(2, 5)
+    full = net(x, mask)
+    # the context and the first token in one prefill (the flow inverse's start token: it sees
+    # the whole prefix, which never sees it), then one token per step
+    for grad in (True, False):  # a step writes its cache slot in place only without autograd
+        with torch.set_grad_enabled(grad):
+            cache = net.new_cache(7)
+            outs = [net.prefill(x[:, :3], cache, mask[:3, :3])]
+            outs += [net.step(x[:, t], cache) for t in range(3, 7)]
+        assert len(cache) == 7
+        assert max_diff(torch.stack(outs, 1), full[:, 2:]) < 1e-12
     with pytest.raises(ValueError, match="exceed max_len=7"):
-        net(x[:, :1], cache=cache)
-    # prefill only stores the prefix keys and values; the next tokens must not notice
+        net.step(x[:, 0], cache)
+    with pytest.raises(ValueError, match="cache must be empty"):
+        net.prefill(x[:, :3], cache, mask[:3, :3])
+    # the context alone in the prefill (its last token sees the whole context), then steps
     cache = net.new_cache(7)
-    net.prefill(x[:, :2], cache)
-    steps = [net(x[:, t:t + 1], cache=cache) for t in range(2, 7)]
-    assert max_diff(torch.cat(steps, 1), full[:, 2:]) < 1e-12
+    outs = [net.prefill(x[:, :2], cache)] + [net.step(x[:, t], cache) for t in range(2, 7)]
+    assert max_diff(torch.stack(outs, 1), full[:, 1:]) < 1e-12
 
 
 # -- identity at init --------------------------------------------------------------------------
