@@ -67,7 +67,8 @@ RL_SEEDS = None          # NF-IQL seeds (critic init, batches, evaluation); None
 ROBOSUITE_SEEDS = None   # None: the first of RL_SEEDS (robosuite evaluation is 500-step episodes)
 ROBOSUITE_TASKS = None   # None: every robosuite task with data (notebook 00)
 BASELINES = True         # evaluate BC and train/evaluate filtered BC (off in a parallel run)
-CONTROL_SEEDS = []       # seeds that also train a plain-NLL control (beta 0): same extra steps
+CONTROL_SEEDS = None     # seeds with a plain-NLL control (beta 0, same extra steps); None: all
+SKIP_EVALUATED = False   # keep rows already in nfiql_results.json (resume an interrupted run)
 TEMPERATURE = None       # AR-NF sampling temperature; None: ILConfig default (same as notebook 02)
 TORCH_THREADS = 2
 
@@ -95,6 +96,7 @@ paths = run_paths(RUN_DIR)
 il_cfg, rl_cfg, eval_cfg = ILConfig.at(SCALE), NFIQLConfig.at(SCALE), EvalConfig.at(SCALE)
 temperature = il_cfg.temperature if TEMPERATURE is None else TEMPERATURE
 rl_seeds = list(RL_SEEDS if RL_SEEDS is not None else {"smoke": [0], "lite": [0, 1, 2], "full": [0, 1, 2]}[SCALE])
+control_seeds = list(rl_seeds if CONTROL_SEEDS is None else CONTROL_SEEDS)
 robosuite_seeds = list(ROBOSUITE_SEEDS if ROBOSUITE_SEEDS is not None else rl_seeds[:1])
 stage_start = time.perf_counter()
 print(f"scale {SCALE}: warm-up {rl_cfg.warmup_steps} + joint {rl_cfg.steps} steps (MetaWorld), "
@@ -214,8 +216,10 @@ assert np.allclose(by_hand, package, atol=1e-9)
 #   polyak 0.005, $V$ on MT50 lite had reached only a fifth of its level after 2500 warm-up
 #   steps; at 0.05 it had settled by 2000, so lite uses 0.05 and a 2000-step warm-up (`full`
 #   keeps 0.005 with the paper's longer schedule). Both critic and value heads start at 0.
-# - **control** (seeds in `CONTROL_SEEDS`): a third actor from the IL flow with $\beta$ = 0, plain
-#   NLL for the same extra steps, so a gain can be told apart from "trained longer".
+# - **control** (MetaWorld, seeds in `CONTROL_SEEDS`): the IL flow trained on with $\beta$ = 0,
+#   plain NLL for the same extra steps at the same learning rate, so a gain can be told apart
+#   from "trained longer". Its run skips the critics (they cannot change it) but draws the same
+#   batches and noise as the NF-IQL flow of its seed: the two differ only in the weights.
 
 # %%
 def actors_for(name, data, seed):
@@ -225,12 +229,8 @@ def actors_for(name, data, seed):
     clip = rl_cfg.clip if benchmark == "metaworld" else rl_cfg.robosuite_clip
     flow = il.load_policy("flow", data, flow_cfg, cfg, il_checkpoint("flow", name))
     gauss = il.load_policy("bc", data, flow_cfg, cfg, il_checkpoint("bc", name))
-    actors = {"flow": offline_rl.Actor(flow, rl_cfg.beta, clip),
-              "gauss": offline_rl.Actor(gauss, rl_cfg.beta, clip)}
-    if benchmark == "metaworld" and seed in CONTROL_SEEDS:
-        control = il.load_policy("flow", data, flow_cfg, cfg, il_checkpoint("flow", name))
-        actors["control"] = offline_rl.Actor(control, 0.0, clip)
-    return actors
+    return {"flow": offline_rl.Actor(flow, rl_cfg.beta, clip),
+            "gauss": offline_rl.Actor(gauss, rl_cfg.beta, clip)}
 
 
 def stage_cfg(benchmark):
@@ -261,6 +261,17 @@ for name, data in stage.items():
               f"ESS/n {h['flow/ess'][-1]:.2f}, clipped {h['flow/clipped'][-1]:.3f} "
               f"({runs[(name, seed)]['seconds']:.0f} s this session)")
         assert all(np.isfinite(h[k][-1]) for k in ("q_loss", "v_loss", "flow/loss", "gauss/loss"))
+        if benchmark == "metaworld" and seed in control_seeds:
+            control = {"control": offline_rl.Actor(
+                il.load_policy("flow", data, il.flow_config(benchmark, SCALE), il_cfg,
+                               il_checkpoint("flow", name)), 0.0, rl_cfg.clip)}
+            c_ckpt = paths.checkpoints / f"03_control_{name.replace('/', '_')}_s{seed}.pt"
+            c_hist = offline_rl.fit_nfiql(critics, value, control, data.train, stage_cfg(benchmark),
+                                          c_ckpt, gamma_of(benchmark), seed=seed,
+                                          desc=f"control {name} s{seed}")
+            runs[(name, seed)]["actors"]["control"] = control["control"]
+            runs[(name, seed)]["control_history"] = c_hist
+            print(f"  control (beta 0): plain NLL {c_hist['control/nll'][-1]:.3f} nats/dim")
 
 # %% [markdown]
 # ## 4 · Losses and weights during training
@@ -437,8 +448,18 @@ METHOD = {"bc": il.METHODS["bc"], "filtered": "filtered BC (Gaussian MLP)",
 results, eval_log = {}, []
 
 
+done = evaluate.load_results(paths.results / "nfiql_results.json") if (
+    SKIP_EVALUATED and (paths.results / "nfiql_results.json").exists()) else {}
+
+
 def run_eval(name, method, model, temp, seed):
     benchmark = name.split("/")[0]
+    earlier = done.get(benchmark, {}).get(METHOD[method], {}).get(str(seed), {})
+    if set(datasets[name].tasks) <= set(earlier):
+        print(f"{name} {METHOD[method]} seed {seed}: kept from an earlier run (SKIP_EVALUATED)")
+        evaluate.add_result(results, benchmark, METHOD[method], seed,
+                            {t: earlier[t] for t in datasets[name].tasks})
+        return
     tasks = datasets[name].tasks
     n_eps = eval_cfg.episodes_per_task if benchmark == "metaworld" else eval_cfg.robosuite_episodes_per_task
     if name not in pools:

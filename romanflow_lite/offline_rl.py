@@ -15,6 +15,12 @@ their own Adam and gradient clipping. The critics learn from dataset actions onl
 not depend on the actor: several actors (the AR-NF, a Gaussian IQL baseline, a plain-NLL
 control with beta = 0) can share one critic run and see the same batches and weights.
 Nothing is sampled from the policy: the stage never runs the flow's sequential inverse.
+
+A run whose actors all have beta = 0 (the plain-NLL control) skips the critics and V: they
+cannot change its actors. It still draws the same batches and training noise as an NF-IQL run
+of the same seed (batches come from one generator, and the flow actor is the only one that
+draws noise; a Gaussian's log-prob draws none), so the control and NF-IQL's flow see the same
+data in the same order and differ only in the weights.
 """
 from __future__ import annotations
 
@@ -136,15 +142,7 @@ def fit_nfiql(critics: CriticEnsemble, value: ValueNet, actors: dict[str, Actor]
     def log(key, value_):
         running.setdefault(key, []).append(float(torch.as_tensor(value_).detach()))
 
-    critics.train(), value.train()
-    for a in actors.values():
-        a.model.train()
-    end = total if stop_after is None else min(total, step + stop_after)
-    bar = tqdm(range(step, end), desc=desc, initial=step, total=total, disable=not progress)
-    for _ in bar:
-        batch = data.sample(cfg.batch_size, rng)
-        B, H, d = batch["actions"].shape
-
+    def critic_value_step(batch, step):
         # critics (eq. 7-8) and V (eq. 9-10)
         with torch.no_grad():
             y = prefix_targets(cfg.reward_scale * batch["rewards"], batch["dones"],
@@ -165,13 +163,16 @@ def fit_nfiql(critics: CriticEnsemble, value: ValueNet, actors: dict[str, Actor]
 
         # advantages of the dataset chunks (eq. 11), held fixed for the actors
         adv = q_bar - v.detach()
-        batch_var = float(adv.var()) if B > 1 else 0.0
+        nonlocal adv_var
+        batch_var = float(adv.var()) if len(adv) > 1 else 0.0
         adv_var = batch_var if adv_var is None else (
             cfg.adv_norm_decay * adv_var + (1 - cfg.adv_norm_decay) * batch_var)
-        scaled = adv / math.sqrt(adv_var + 1e-12) if cfg.adv_norm else adv
         log("q_loss", q_loss), log("v_loss", v_loss), log("v_mean", v.mean()), log("adv_std", adv.std())
+        return adv / math.sqrt(adv_var + 1e-12) if cfg.adv_norm else adv
 
+    def actor_step(batch, scaled, step):
         # actors (eq. 12), after the warm-up
+        B, H, d = batch["actions"].shape
         lr_scale = _actor_lr_factor(step, cfg)
         if lr_scale > 0:
             for n, a in actors.items():
@@ -192,6 +193,21 @@ def fit_nfiql(critics: CriticEnsemble, value: ValueNet, actors: dict[str, Actor]
                 log(f"{n}/w_mean", w.mean())
                 log(f"{n}/clipped", (w >= a.clip * (1 - 1e-6)).float().mean())
                 log(f"{n}/ess", effective_sample_size(w) / B)
+
+    critics.train(), value.train()
+    for a in actors.values():
+        a.model.train()
+    end = total if stop_after is None else min(total, step + stop_after)
+    bar = tqdm(range(step, end), desc=desc, initial=step, total=total, disable=not progress)
+    needs_critics = not actors or any(a.beta > 0 for a in actors.values())
+    for _ in bar:
+        batch = data.sample(cfg.batch_size, rng)
+        B, H, d = batch["actions"].shape
+        if not needs_critics:
+            scaled = torch.zeros(B)  # beta = 0: every weight is exp(0) = 1
+        else:
+            scaled = critic_value_step(batch, step)
+        actor_step(batch, scaled, step)
         step += 1
         if step % cfg.log_every == 0 or step == total or step == cfg.warmup_steps:
             history.setdefault("step", []).append(step)
@@ -201,7 +217,8 @@ def fit_nfiql(critics: CriticEnsemble, value: ValueNet, actors: dict[str, Actor]
                 values = running.get(key, [])
                 history[key].append(float(np.mean(values)) if values else math.nan)
             running.clear()
-            bar.set_postfix(q=f"{history['q_loss'][-1]:.2e}", v=f"{history['v_mean'][-1]:.3f}")
+            if needs_critics:
+                bar.set_postfix(q=f"{history['q_loss'][-1]:.2e}", v=f"{history['v_mean'][-1]:.3f}")
         if step % cfg.ckpt_every == 0 or step == end:
             save()
     for net in (critics, value, *(a.model for a in actors.values())):

@@ -331,3 +331,21 @@ def test_non_finite_values_stop_with_the_term_named(tmp_path):
 def test_value_net_shape():
     v = ValueNet(OBS_DIM, 2, 2, 8, 16)
     assert v(torch.randn(3, OBS_DIM), torch.tensor([0, 1, 1])).shape == (3,)
+
+
+def test_a_plain_nll_control_run_sees_the_batches_and_noise_of_the_nfiql_flow(tmp_path):
+    """beta 0 alone skips the critics, yet trains exactly like a beta-0 flow inside a full run:
+    same batches, same training noise (the Gaussian actor draws none)."""
+    data, critics, value, actors = build()
+    actors = {"flow": offline_rl.Actor(actors["flow"].model, 0.0, 5.0), "gauss": actors["gauss"]}
+    offline_rl.fit_nfiql(critics, value, actors, data, CFG, tmp_path / "full.pt", 0.9, progress=False)
+    in_run = state_of(actors["flow"].model)
+
+    data, critics, value, actors = build()
+    critic0 = state_of(critics)
+    alone = {"control": offline_rl.Actor(actors["flow"].model, 0.0, 5.0)}
+    hist = offline_rl.fit_nfiql(critics, value, alone, data, CFG, tmp_path / "alone.pt", 0.9,
+                                progress=False)
+    assert all(torch.equal(a, b) for a, b in zip(in_run, state_of(alone["control"].model)))
+    assert all(torch.equal(a, b) for a, b in zip(critic0, state_of(critics)))  # untouched
+    assert "q_loss" not in hist and np.isfinite(hist["control/nll"][-1])
