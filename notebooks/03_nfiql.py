@@ -69,6 +69,7 @@ ROBOSUITE_TASKS = None   # None: every robosuite task with data (notebook 00)
 BASELINES = True         # evaluate BC and train/evaluate filtered BC (off in a parallel run)
 CONTROL_SEEDS = None     # seeds with a plain-NLL control (beta 0, same extra steps); None: all
 SKIP_EVALUATED = False   # keep rows already in nfiql_results.json (resume an interrupted run)
+BETA = None              # an ablation: another beta (own checkpoints and table rows); None: config
 TEMPERATURE = None       # AR-NF sampling temperature; None: ILConfig default (same as notebook 02)
 TORCH_THREADS = 2
 
@@ -97,11 +98,13 @@ il_cfg, rl_cfg, eval_cfg = ILConfig.at(SCALE), NFIQLConfig.at(SCALE), EvalConfig
 temperature = il_cfg.temperature if TEMPERATURE is None else TEMPERATURE
 rl_seeds = list(RL_SEEDS if RL_SEEDS is not None else {"smoke": [0], "lite": [0, 1, 2], "full": [0, 1, 2]}[SCALE])
 control_seeds = list(rl_seeds if CONTROL_SEEDS is None else CONTROL_SEEDS)
+beta = rl_cfg.beta if BETA is None else float(BETA)
+tag = "" if BETA is None else f"_b{beta:g}"  # checkpoint and row suffix of an ablation
 robosuite_seeds = list(ROBOSUITE_SEEDS if ROBOSUITE_SEEDS is not None else rl_seeds[:1])
 stage_start = time.perf_counter()
 print(f"scale {SCALE}: warm-up {rl_cfg.warmup_steps} + joint {rl_cfg.steps} steps (MetaWorld), "
       f"{rl_cfg.robosuite_warmup_steps} + {rl_cfg.robosuite_steps} (robosuite), batch {rl_cfg.batch_size}; "
-      f"beta {rl_cfg.beta} ({'on A / std(A)' if rl_cfg.adv_norm else 'on raw A'}), clip {rl_cfg.clip}, "
+      f"beta {beta} ({'on A / std(A)' if rl_cfg.adv_norm else 'on raw A'}), clip {rl_cfg.clip}, "
       f"tau {rl_cfg.tau}; seeds {rl_seeds}; AR-NF temperature {temperature}; threads {torch.get_num_threads()}")
 
 # %% [markdown]
@@ -229,8 +232,8 @@ def actors_for(name, data, seed):
     clip = rl_cfg.clip if benchmark == "metaworld" else rl_cfg.robosuite_clip
     flow = il.load_policy("flow", data, flow_cfg, cfg, il_checkpoint("flow", name))
     gauss = il.load_policy("bc", data, flow_cfg, cfg, il_checkpoint("bc", name))
-    return {"flow": offline_rl.Actor(flow, rl_cfg.beta, clip),
-            "gauss": offline_rl.Actor(gauss, rl_cfg.beta, clip)}
+    return {"flow": offline_rl.Actor(flow, beta, clip),
+            "gauss": offline_rl.Actor(gauss, beta, clip)}
 
 
 def stage_cfg(benchmark):
@@ -248,7 +251,7 @@ for name, data in stage.items():
         critics, value = offline_rl.build_critics(data.obs_dim, data.n_tasks, chunk, action_dim,
                                                   stage_cfg(benchmark), data.stats, seed=seed)
         actors = actors_for(name, data, seed)
-        ckpt = paths.checkpoints / f"03_nfiql_{name.replace('/', '_')}_s{seed}.pt"
+        ckpt = paths.checkpoints / f"03_nfiql_{name.replace('/', '_')}_s{seed}{tag}.pt"
         history = offline_rl.fit_nfiql(critics, value, actors, data.train, stage_cfg(benchmark), ckpt,
                                        gamma_of(benchmark), seed=seed, desc=f"NF-IQL {name} s{seed}")
         target = offline_rl.load_nfiql(ckpt, critics, value, {k: a.model for k, a in actors.items()})
@@ -335,7 +338,7 @@ task_names = {v: k for k, v in data0.task_index.items()}
 task = np.array([task_names[int(t)] for t in data0.train.task[data0.train.starts[idx]]])
 a_norm = adv["adv"] / run0["adv_std"]  # the scale the weights were computed on in training
 clip0 = run0["actors"]["flow"].clip
-w = advantage_weights(torch.as_tensor(a_norm), rl_cfg.beta, clip0).numpy()
+w = advantage_weights(torch.as_tensor(a_norm), beta, clip0).numpy()
 ops = sorted(set(operator))
 per_op = {op: dict(share=float(np.mean(operator == op)), mean_adv=float(a_norm[operator == op].mean()),
                    mean_w=float(w[operator == op].mean()), mass=float(w[operator == op].sum() / w.sum()))
@@ -350,7 +353,7 @@ print(f"  successful episodes: mean w {w[succeeded].mean():.3f}; failed: {w[~suc
 fig, axes = plt.subplots(1, 2, figsize=(12, 4))
 for op in ops:
     axes[0].hist(a_norm[operator == op], bins=60, histtype="step", density=True, label=op)
-axes[0].axvline(saturation_point(rl_cfg.beta, clip0), color="k", ls="--", lw=0.8,
+axes[0].axvline(saturation_point(beta, clip0), color="k", ls="--", lw=0.8,
                 label="saturation ln(clip)/beta")
 axes[0].set(title=f"{name0}: advantage of dataset chunks per operator", xlabel="A / std(A)",
             ylabel="density")
@@ -359,7 +362,7 @@ x = np.arange(len(ops))
 axes[1].bar(x - 0.2, [per_op[o]["share"] for o in ops], 0.4, label="share of chunks")
 axes[1].bar(x + 0.2, [per_op[o]["mass"] for o in ops], 0.4, label="share of weight mass")
 axes[1].set_xticks(x, ops)
-axes[1].set(title=f"{name0}: weight mass per operator (beta {rl_cfg.beta}, clip {clip0})",
+axes[1].set(title=f"{name0}: weight mass per operator (beta {beta}, clip {clip0})",
             xlabel="operator", ylabel="fraction")
 axes[1].legend(fontsize=8)
 fig.tight_layout()
@@ -402,12 +405,12 @@ print(f"V_tau fit: mean V per tau {[round(float(v.mean()), 4) for v in v_tau.val
       f"correlation of V_{rl_cfg.tau} with the trained V: {corr:.3f}")
 assert all(np.mean(v_tau[a]) <= np.mean(v_tau[b]) + 1e-3 for a, b in zip(taus, taus[1:]))
 
-settings = [(rl_cfg.beta, rl_cfg.tau, clip0), (0.3, rl_cfg.tau, clip0), (3.0, rl_cfg.tau, clip0),
-            (rl_cfg.beta, 0.9, clip0)]
+settings = [(beta, rl_cfg.tau, clip0), (0.2, rl_cfg.tau, clip0), (3.0, rl_cfg.tau, clip0),
+            (beta, 0.9, clip0)]
 fig = widgets.static_figure(adv_by_tau, task, operator, settings, adv_label="A / std(A)")
 fig.savefig(paths.figures / "03_weights_static.png", dpi=110)
 plt.show()
-explorer = widgets.AdvantageExplorer(adv_by_tau, task, operator, beta=rl_cfg.beta, tau=rl_cfg.tau,
+explorer = widgets.AdvantageExplorer(adv_by_tau, task, operator, beta=beta, tau=rl_cfg.tau,
                                      clip=clip0, adv_label="A / std(A)")
 display(explorer.widget)
 
@@ -443,7 +446,8 @@ if BASELINES:
 
 # %%
 METHOD = {"bc": il.METHODS["bc"], "filtered": "filtered BC (Gaussian MLP)",
-          "gauss": "IQL (Gaussian MLP)", "il": il.METHODS["flow"], "flow": "RoMAN-Flow NF-IQL",
+          "gauss": "IQL (Gaussian MLP)" + tag.replace("_b", ", beta "),
+          "il": il.METHODS["flow"], "flow": "RoMAN-Flow NF-IQL" + tag.replace("_b", ", beta "),
           "control": "AR-NF plain NLL, same extra steps (control)"}
 results, eval_log = {}, []
 
@@ -512,7 +516,10 @@ results = merged
 # Student-t 95% interval over seeds: the seed is the unit of replication.
 
 # %%
-order = [METHOD[k] for k in ("bc", "filtered", "gauss", "il", "control", "flow")]
+order = [m for m in ("BC (Gaussian MLP)", "filtered BC (Gaussian MLP)", "IQL (Gaussian MLP)",
+                     il.METHODS["flow"], METHOD["control"], "RoMAN-Flow NF-IQL")]
+order += sorted({m for b in results.values() for m in b} - set(order))  # ablations (BETA)
+main_flow = "RoMAN-Flow NF-IQL"
 summary = {"scale": SCALE, "seed": SEED, "rl_seeds": rl_seeds, "temperature": temperature,
            "nfiql_config": rl_cfg.to_dict(), "benchmarks": {}, "operators": {name0: per_op},
            "weight_checks": weight_checks}
@@ -520,13 +527,13 @@ for benchmark in results:
     methods = [m for m in order if m in results[benchmark]]
     table = evaluate.markdown_table(results, benchmark, methods=methods)
     header = (f"NF-IQL results, {benchmark}, scale {SCALE}, AR-NF temperature {temperature}, "
-              f"beta {rl_cfg.beta} on A/std(A), clip {rl_cfg.clip if benchmark == 'metaworld' else rl_cfg.robosuite_clip}\n\n")
+              f"beta {rl_cfg.beta} on A/std(A) (rows marked 'beta X': that beta), clip {rl_cfg.clip if benchmark == 'metaworld' else rl_cfg.robosuite_clip}\n\n")
     write_text(paths.tables / f"03_nfiql_{benchmark}.md", header + table)
     print(header + table)
     groups = evaluate.result_groups(results, benchmark)
     entry = {m: evaluate.method_summary(results[benchmark][m], groups) for m in methods}
-    if METHOD["il"] in results[benchmark] and METHOD["flow"] in results[benchmark]:
-        diff = evaluate.seed_difference(results[benchmark][METHOD["flow"]],
+    if METHOD["il"] in results[benchmark] and main_flow in results[benchmark]:
+        diff = evaluate.seed_difference(results[benchmark][main_flow],
                                         results[benchmark][METHOD["il"]], groups)
         entry["nfiql_minus_il"] = diff
         print(f"{benchmark}: NF-IQL - IL on the mean over groups, per seed "
