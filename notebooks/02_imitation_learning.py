@@ -60,7 +60,7 @@ import numpy as np
 import torch
 
 import romanflow_lite  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)
-from romanflow_lite import collect, envs, evaluate, il, plots
+from romanflow_lite import collect, evaluate, il, plots
 from romanflow_lite.config import CollectConfig, EvalConfig, ILConfig, check_scale
 from romanflow_lite.data import load_dataset
 from romanflow_lite.flow import standard_normal_log_prob
@@ -92,14 +92,7 @@ collect_cfg = CollectConfig.at(SCALE, seed=SEED)  # the settings notebook 00 use
 
 def dataset_for(benchmark, task=None):
     """Load notebook 00's dataset, generating it first (same command, same settings) if absent."""
-    path = collect.dataset_path(DATA_DIR, SCALE, benchmark, task)
-    if not path.exists():
-        if benchmark == "metaworld":
-            tasks, n = list(collect_cfg.tasks) or envs.MT50_TASKS, collect_cfg.episodes_per_task
-        else:
-            tasks, n = [task], collect_cfg.robosuite_episodes
-        collect.collect(benchmark, tasks, n, collect_cfg, path, SCALE, quiet=True)
-    return load_dataset(path, progress=False)
+    return load_dataset(collect.ensure_dataset(DATA_DIR, SCALE, benchmark, task, collect_cfg), progress=False)
 
 
 datasets = {}

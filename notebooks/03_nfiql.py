@@ -84,7 +84,7 @@ import torch
 from IPython.display import display
 
 import romanflow_lite  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)
-from romanflow_lite import collect, envs, evaluate, il, offline_rl, plots, widgets
+from romanflow_lite import collect, evaluate, il, offline_rl, plots, widgets
 from romanflow_lite.config import CollectConfig, EvalConfig, ILConfig, NFIQLConfig, check_scale
 from romanflow_lite.data import load_dataset
 from romanflow_lite.io import load_checkpoint, read_json, run_paths, write_json, write_text
@@ -122,12 +122,7 @@ robosuite_short = list(ROBOSUITE_TASKS or collect_cfg.robosuite_tasks)
 
 def dataset_for(benchmark, task=None):
     """Notebook 00's dataset, generated with the same command if it is missing."""
-    path = collect.dataset_path(DATA_DIR, SCALE, benchmark, task)
-    if not path.exists():
-        tasks = (list(collect_cfg.tasks) or envs.MT50_TASKS) if benchmark == "metaworld" else [task]
-        n = collect_cfg.episodes_per_task if benchmark == "metaworld" else collect_cfg.robosuite_episodes
-        collect.collect(benchmark, tasks, n, collect_cfg, path, SCALE, quiet=True)
-    return load_dataset(path, progress=False)
+    return load_dataset(collect.ensure_dataset(DATA_DIR, SCALE, benchmark, task, collect_cfg), progress=False)
 
 
 def gamma_of(benchmark):
@@ -428,9 +423,13 @@ if BASELINES:
         benchmark = name.split("/")[0]
         flow_cfg = il.flow_config(benchmark, SCALE)
         cfg = il.stage_config(il_cfg, benchmark)
-        # IL's split, successful episodes only (all windows kept, as for BC)
-        base = il.prepare(ds, benchmark, il.SHAPES[benchmark]["chunk"], il_cfg.val_fraction, SEED)
-        sub = il.restrict(base, lambda ep: ep.succeeded)
+        # IL's split, successful episodes only. They all end on a terminal, so dropping
+        # time-limit windows (stage data) drops none of theirs: the windows are BC's.
+        try:
+            sub = il.restrict(stage[name], lambda ep: ep.succeeded)
+        except ValueError as e:  # tiny (smoke) data: too few successes to split; no row then
+            print(f"{name}: filtered BC skipped: {e}")
+            continue
         model, hist = il.train_policy("bc", sub, flow_cfg, cfg,
                                       paths.checkpoints / f"03_filtered_bc_{name.replace('/', '_')}.pt", SEED)
         filtered[name] = model
@@ -492,7 +491,8 @@ for name, data in stage.items():
             run_eval(name, "control", runs[(name, seed)]["actors"]["control"].model, temperature, seed)
     if BASELINES:  # deterministic policies trained once: one evaluation seed
         run_eval(name, "bc", il_flow["gauss"].model, 0.0, seeds[0])
-        run_eval(name, "filtered", filtered[name], 0.0, seeds[0])
+        if name in filtered:
+            run_eval(name, "filtered", filtered[name], 0.0, seeds[0])
     del pools[name]
 
 # A parallel run (other RL_SEEDS, BASELINES off) writes into the same file: merge at write time.

@@ -563,6 +563,19 @@ def dataset_path(data_dir, scale: str, benchmark: str, task: str | None = None) 
     return Path(data_dir) / scale / name
 
 
+def ensure_dataset(data_dir, scale: str, benchmark: str, task: str | None, cfg: CollectConfig) -> Path:
+    """The path of notebook 00's dataset, generating it first (same settings) if it is missing."""
+    path = dataset_path(data_dir, scale, benchmark, task)
+    if not path.exists():
+        if benchmark == "metaworld":
+            from .envs import MT50_TASKS
+            tasks, n = list(cfg.tasks) or MT50_TASKS, cfg.episodes_per_task
+        else:
+            tasks, n = [task], cfg.robosuite_episodes
+        collect(benchmark, tasks, n, cfg, path, scale, quiet=True)
+    return path
+
+
 def collect(benchmark: str, tasks: Sequence[str], episodes_per_task: int, cfg: CollectConfig, out,
             scale: str, force: bool = False, recalibrate: bool = False, quiet: bool = False) -> dict:
     """Calibrate (or load the cache), generate, write `out` atomically; returns a report dict.

@@ -73,13 +73,6 @@ def next_values(value: ValueNet, batch: dict) -> torch.Tensor:
     return value(batch["next_obs"].reshape(B * H, D), batch["task"].repeat_interleave(H)).view(B, H)
 
 
-@torch.no_grad()
-def advantages(critics_target: CriticEnsemble, value: ValueNet, batch: dict) -> torch.Tensor:
-    """A = Q-bar(c, a) - V(c) for the windows of a batch, (B,)."""
-    q_bar = chunk_q(critics_target(batch["obs"], batch["task"], batch["actions"]))
-    return q_bar - value(batch["obs"], batch["task"])
-
-
 def _actor_lr_factor(step: int, cfg: NFIQLConfig) -> float:
     """0 during the critic warm-up, then a linear ramp over actor_warmup steps, then 1."""
     joint = step - cfg.warmup_steps
