@@ -4,13 +4,20 @@ A pre-LN layer is x + Attn(LN x) followed by x + MLP(LN x). The stack takes an o
 boolean attention mask (True = may attend). For incremental decoding (the AR-NF inverse,
 DESIGN.md section 4, notebook 06) it keeps a key-value cache: `Transformer.prefill` feeds the
 first tokens, then `Transformer.step` one token at a time, each doing only its own token's
-work and attending over everything cached so far. A step is written for a CPU at batch ~64,
-width 128, where it costs about as much in per-op overhead and small matrix products as in
-arithmetic: few tensor ops, and its products in feature-major form (`_columns`).
+work and attending over everything cached so far.
+
+A decoding step is written for a CPU at batch ~64, width 128, where a third of its time is
+per-op overhead (a step at batch 1 costs a third of one at batch 64): few tensor ops, products
+in feature-major form (`_columns`), and every weight, bias column and cache view looked up
+once per cache (`KVCache`), not once per step. Gradients do not flow through a decode (the
+cache is written in place): differentiate the full masked pass instead.
 
 Nothing here knows about flows, critics, simulators or files.
 """
 from __future__ import annotations
+
+import math
+from typing import NamedTuple
 
 import torch
 import torch.nn.functional as F
@@ -32,53 +39,17 @@ def prefix_causal_mask(n_prefix: int, n_tokens: int, device=None) -> Tensor:
     return mask
 
 
-def _columns(linear: nn.Linear, x_t: Tensor) -> Tensor:
-    """`linear` applied to the columns of x_t (in, B): W @ x_t + b, (out, B).
+def _columns(weight: Tensor, bias_column: Tensor, x_t: Tensor) -> Tensor:
+    """A linear layer applied to the columns of x_t (in, B): W @ x_t + b, (out, B).
 
-    The same product as linear(x_t.T).T, but with the weight as stored as the left operand
-    and the small activation transposed, MKL runs it 10-15% faster than F.linear's x @ W^T
-    at batch 64, width 128 (measured on the 2-core course machine; no copy of W is made)."""
-    return torch.addmm(linear.bias[:, None], linear.weight, x_t)
-
-
-class KVCache:
-    """Queries, keys and values of every layer for the tokens seen so far, feature-major.
-
-    One buffer per layer, (max_len, 3 * width, B): slot t is token t's qkv projection, all
-    heads, transposed, i.e. what `_columns(attn.qkv, x.T)` returns for that token. A decoding
-    step fills its slot with one product and the attention reduces over contiguous
-    batch-length vectors. The query is kept with the key and value because the newest
-    token's query is read back from its slot. The buffers are allocated once at `max_len`,
-    so step t does not copy the t cached tokens (torch.cat would cost O(t) per step).
-    """
-
-    def __init__(self, n_layers: int, max_len: int):
-        self.max_len = max_len
-        self._qkv: list[Tensor | None] = [None] * n_layers
-        self._len = [0] * n_layers
-
-    def __len__(self) -> int:
-        """Number of tokens cached (in the first layer; every layer advances together)."""
-        return self._len[0]
-
-    def reserve(self, layer: int, n: int, x: Tensor) -> Tensor:
-        """The next n slots of `layer`, (n, 3 * width, B), for the caller to fill with the
-        qkv of n new tokens; x (B, ..., width) gives the batch size, width, dtype, device."""
-        start, stop = self._len[layer], self._len[layer] + n
-        if stop > self.max_len:
-            raise ValueError(f"KVCache: {stop} tokens exceed max_len={self.max_len}")
-        if self._qkv[layer] is None:
-            self._qkv[layer] = x.new_empty(self.max_len, 3 * x.shape[-1], x.shape[0])
-        self._len[layer] = stop
-        return self._qkv[layer][start:stop]
-
-    def filled(self, layer: int) -> Tensor:
-        """Every filled slot of `layer`, (len, 3 * width, B)."""
-        return self._qkv[layer][: self._len[layer]]
+    The same product as F.linear(x_t.T, W, b).T, but with the weight as stored as the left
+    operand and the small activation transposed, MKL runs it 10-15% faster at batch 64, width
+    128 (measured on the 2-core course machine; no copy of W is made)."""
+    return torch.addmm(bias_column, weight, x_t)
 
 
 class SelfAttention(nn.Module):
-    """Multi-head self-attention with an optional boolean mask and key-value cache."""
+    """Multi-head self-attention with an optional boolean mask."""
 
     def __init__(self, width: int, heads: int):
         super().__init__()
@@ -88,38 +59,16 @@ class SelfAttention(nn.Module):
         self.qkv = nn.Linear(width, 3 * width)
         self.proj = nn.Linear(width, width)
 
-    def forward(self, x: Tensor, mask: Tensor | None = None, cache: KVCache | None = None,
-                layer: int = 0) -> Tensor:
-        """x (B, T, width) attending to itself. With a cache (a prefill), the tokens' q, k, v
-        are also appended to it for the decoding steps that follow; the attention itself is
-        the cache-free one either way, so it sees only these T tokens."""
-        B, T, W = x.shape
-        qkv = self.qkv(x)
-        if cache is not None:
-            cache.reserve(layer, T, x).copy_(qkv.permute(1, 2, 0))
-        q, k, v = qkv.view(B, T, 3, self.heads, W // self.heads).permute(2, 0, 3, 1, 4)
+    def forward(self, x: Tensor, mask: Tensor | None = None) -> Tensor:
+        """x (B, T, width) attending to itself."""
+        return self.mix(self.qkv(x), mask)
+
+    def mix(self, qkv: Tensor, mask: Tensor | None = None) -> Tensor:
+        """The attention output (B, T, width) from the tokens' qkv projections (B, T, 3 width)."""
+        B, T, W3 = qkv.shape
+        q, k, v = qkv.view(B, T, 3, self.heads, W3 // (3 * self.heads)).permute(2, 0, 3, 1, 4)
         y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
-        return self.proj(y.transpose(1, 2).reshape(B, T, W))
-
-    def append(self, x: Tensor, cache: KVCache, layer: int) -> None:
-        """Put the qkv projection of one new token x (B, width) in the next cache slot."""
-        slot = cache.reserve(layer, 1, x)[0]
-        if torch.is_grad_enabled():  # out= is not differentiable: compute, then copy
-            slot.copy_(_columns(self.qkv, x.t()))
-        else:  # the same product, written in place
-            torch.addmm(self.qkv.bias[:, None], self.qkv.weight, x.t(), out=slot)
-
-    def attend(self, cache: KVCache, layer: int) -> Tensor:
-        """The attention output (B, width) of the newest cached token over every cached one.
-
-        One query over a handful of keys: plain products beat SDPA's per-call overhead on a
-        CPU (about 60 vs 100 us at batch 64, width 128)."""
-        qkv = cache.filled(layer)
-        S, W3, B = qkv.shape
-        q, k, v = qkv.view(S, 3, self.heads, W3 // (3 * self.heads), B).unbind(1)
-        w = ((q[-1] * k).sum(2, keepdim=True) * q.shape[2] ** -0.5).softmax(dim=0)
-        y = (w * v).sum(dim=0)  # w: (keys, heads, 1, B), y: (heads, head_dim, B)
-        return _columns(self.proj, y.view(W3 // 3, B)).t()
+        return self.proj(y.transpose(1, 2).reshape(B, T, W3 // 3))
 
 
 class Layer(nn.Module):
@@ -133,21 +82,89 @@ class Layer(nn.Module):
         self.mlp = nn.Sequential(nn.Linear(width, mlp_ratio * width), nn.GELU(),
                                  nn.Linear(mlp_ratio * width, width))
 
-    def forward(self, x: Tensor, mask: Tensor | None = None, cache: KVCache | None = None,
-                layer: int = 0) -> Tensor:
-        x = x + self.attn(self.ln1(x), mask, cache, layer)
+    def forward(self, x: Tensor, mask: Tensor | None = None) -> Tensor:
+        x = x + self.attn(self.ln1(x), mask)
         return x + self.mlp(self.ln2(x))
 
-    def step(self, x: Tensor, cache: KVCache, layer: int) -> Tensor:
-        """`forward` for one new token x (B, width) that attends over the cache."""
-        self.attn.append(self.ln1(x), cache, layer)
-        return self.finish(x, cache, layer)
 
-    def finish(self, x: Tensor, cache: KVCache, layer: int) -> Tensor:
-        """The layer's output for the newest cached token, whose input (B, width) is x."""
-        x = x + self.attn.attend(cache, layer)
-        up, _, down = self.mlp  # nn.GELU() is F.gelu; the hidden layer stays feature-major
-        return x + _columns(down, F.gelu(_columns(up, self.ln2(x).t()))).t()
+class _Bound(NamedTuple):
+    """One layer's parameters as plain tensors, biases as columns, for feature-major steps."""
+
+    ln1: tuple   # (normalized_shape, weight, bias, eps), the arguments of F.layer_norm
+    qkv_w: Tensor
+    qkv_b: Tensor
+    proj_w: Tensor
+    proj_b: Tensor
+    ln2: tuple
+    up_w: Tensor
+    up_b: Tensor
+    down_w: Tensor
+    down_b: Tensor
+    scale: float  # 1 / sqrt(head_dim)
+
+    @classmethod
+    def of(cls, layer: Layer) -> _Bound:
+        def norm(ln):
+            return ln.normalized_shape, ln.weight, ln.bias, ln.eps
+        (up, _, down), attn = layer.mlp, layer.attn  # nn.GELU() is F.gelu
+        return cls(norm(layer.ln1), attn.qkv.weight, attn.qkv.bias[:, None], attn.proj.weight,
+                   attn.proj.bias[:, None], norm(layer.ln2), up.weight, up.bias[:, None],
+                   down.weight, down.bias[:, None],
+                   (attn.qkv.out_features // (3 * attn.heads)) ** -0.5)
+
+
+class KVCache:
+    """Queries, keys and values of every layer for the tokens seen so far, feature-major.
+
+    One buffer per layer, (max_len, 3 * width, B): slot t is token t's qkv projection, all
+    heads, transposed, i.e. what `_columns` returns for that token. A decoding step fills its
+    slot with one product and the attention reduces over contiguous batch-length vectors,
+    through per-head views q, k, v (max_len, heads, head_dim, B) made once. The query is
+    kept with the key and value because the newest token's query is read back from its slot.
+    The buffers are allocated once at `max_len`, so step t does not copy the t cached tokens
+    (torch.cat would cost O(t) per step). The cache also holds the network's layers bound as
+    plain tensors (`_Bound`), which is what the steps read.
+    """
+
+    def __init__(self, net: Transformer, max_len: int):
+        self.max_len = max_len
+        self.length = 0
+        self.bound = [_Bound.of(layer) for layer in net.layers]
+        ln = net.ln_out
+        self.ln_out = (ln.normalized_shape, ln.weight, ln.bias, ln.eps)
+        self.heads = net.layers[0].attn.heads
+        self.slots: list[Tensor] = []                         # per layer (max_len, 3W, B)
+        self.qkv: list[tuple[Tensor, Tensor, Tensor]] = []    # per layer q, k, v views
+
+    def __len__(self) -> int:
+        return self.length
+
+    def grow(self, n: int, x: Tensor) -> int:
+        """Make room for n new tokens and return the first new slot's index; x (B, ..., W)
+        gives the batch size, width, dtype and device of the buffers (made on first use)."""
+        start = self.length
+        if start + n > self.max_len:
+            raise ValueError(f"KVCache: {start + n} tokens exceed max_len={self.max_len}")
+        if not self.slots:
+            B, W = x.shape[0], x.shape[-1]
+            for _ in self.bound:
+                buf = x.new_empty(self.max_len, 3 * W, B)
+                split = buf.view(self.max_len, 3, self.heads, W // self.heads, B)
+                self.slots.append(buf)
+                self.qkv.append((split[:, 0], split[:, 1], split[:, 2]))
+        self.length = start + n
+        return start
+
+
+def _attend_newest(x: Tensor, w: _Bound, qkv: tuple[Tensor, Tensor, Tensor], n: int) -> Tensor:
+    """x + Attn for the newest of n cached tokens (slot n - 1), whose layer input is x (B, W),
+    then x + MLP: the layer's output for that token, (B, W)."""
+    q, k, v = qkv
+    a = (q[n - 1] * k[:n]).sum(2, keepdim=True).mul_(w.scale).softmax(dim=0)  # (n, heads, 1, B)
+    # one query over a handful of keys: plain products beat SDPA's per-call overhead here
+    x = x + _columns(w.proj_w, w.proj_b, (a * v[:n]).sum(dim=0).view(-1, x.shape[0])).t()
+    h = F.layer_norm(x, *w.ln2)
+    return x + _columns(w.down_w, w.down_b, F.gelu(_columns(w.up_w, w.up_b, h.t()))).t()
 
 
 class Transformer(nn.Module):
@@ -171,7 +188,7 @@ class Transformer(nn.Module):
         return self.ln_out(x)
 
     def new_cache(self, max_len: int) -> KVCache:
-        return KVCache(len(self.layers), max_len)
+        return KVCache(self, max_len)
 
     def prefill(self, x: Tensor, cache: KVCache, mask: Tensor | None = None) -> Tensor:
         """Feed the first tokens x (B, T, width) into an empty cache; return the output of the
@@ -182,16 +199,23 @@ class Transformer(nn.Module):
         if len(cache):
             raise ValueError(f"Transformer.prefill: the cache must be empty, it holds "
                              f"{len(cache)} tokens")
+        T = x.shape[1]
+        cache.grow(T, x)
         *first, last = self.layers
-        for i, layer in enumerate(first):
-            x = layer(x, mask, cache, i)
-        qkv = last.attn.qkv(last.ln1(x))
-        cache.reserve(len(first), x.shape[1], x).copy_(qkv.permute(1, 2, 0))
-        return self.ln_out(last.finish(x[:, -1], cache, len(first)))
+        for layer, slots in zip(first, cache.slots):
+            qkv = layer.attn.qkv(layer.ln1(x))
+            slots[:T] = qkv.permute(1, 2, 0)
+            x = x + layer.attn.mix(qkv, mask)
+            x = x + layer.mlp(layer.ln2(x))
+        cache.slots[-1][:T] = last.attn.qkv(last.ln1(x)).permute(1, 2, 0)
+        out = _attend_newest(x[:, -1], cache.bound[-1], cache.qkv[-1], T)
+        return F.layer_norm(out, *cache.ln_out)
 
     def step(self, x: Tensor, cache: KVCache) -> Tensor:
         """The output (B, width) of one new token x (B, width) that attends over the cache
         and joins it."""
-        for i, layer in enumerate(self.layers):
-            x = layer.step(x, cache, i)
-        return self.ln_out(x)
+        t = cache.grow(1, x)
+        for w, slots, qkv in zip(cache.bound, cache.slots, cache.qkv):
+            slots[t] = _columns(w.qkv_w, w.qkv_b, F.layer_norm(x, *w.ln1).t())
+            x = _attend_newest(x, w, qkv, t + 1)
+        return F.layer_norm(x, *cache.ln_out)
