@@ -1,8 +1,11 @@
 """Micro-benchmarks: `python -m romanflow_lite.bench flow [--scale lite] [--repeats N]`.
 
 A small dispatcher: BENCHES maps a sub-command name to a function(args) -> dict of figures.
-Every timing is the median over `repeats` calls after warm-up calls, on this machine's CPU
-threads (the count is printed with the figures, DESIGN.md section 8).
+Every timing is the median over `repeats` calls after warm-up calls, with the torch thread
+count stated (DESIGN.md section 8). By default each bench runs twice, at 1 thread and at
+torch's default count (this machine's cores), one column each: on a small CPU the cached
+inverse's ratio to the naive one depends on it, because the naive path's larger products
+use a second core better than the cached path's one-token steps do.
 """
 from __future__ import annotations
 
@@ -111,7 +114,20 @@ def bench_flow(args) -> dict:
 BENCHES: dict[str, Callable] = {"flow": bench_flow}
 
 
-def main(argv=None) -> dict:
+def thread_counts(text: str | None) -> list[int]:
+    """--threads "1,2" -> [1, 2]; None -> 1 and torch's default count (once if that is 1)."""
+    if text is None:
+        return sorted({1, torch.get_num_threads()})
+    try:
+        counts = [int(part) for part in text.split(",")]
+    except ValueError:
+        counts = []
+    if not counts or min(counts) < 1:
+        raise ValueError(f"--threads: expected thread counts >= 1 separated by commas, got {text!r}")
+    return counts
+
+
+def main(argv=None) -> list[dict]:
     parser = argparse.ArgumentParser(prog="python -m romanflow_lite.bench",
                                      description=__doc__.splitlines()[0])
     parser.add_argument("bench", choices=sorted(BENCHES), help="what to benchmark")
@@ -120,21 +136,35 @@ def main(argv=None) -> dict:
     parser.add_argument("--chunk", type=int, default=None, help="override FlowConfig.chunk H")
     parser.add_argument("--action-dim", type=int, default=None,
                         help="override FlowConfig.action_dim d")
-    parser.add_argument("--threads", type=int, default=None, help="torch.set_num_threads")
+    parser.add_argument("--threads", default=None,
+                        help="torch thread counts to run at, e.g. 1,2 (default: 1 and torch's "
+                             "default count)")
     parser.add_argument("--json", default=None, help="also write the figures to this file")
     args = parser.parse_args(argv)
     if args.repeats < 1:
         parser.error(f"--repeats must be >= 1, got {args.repeats}")
-    if args.threads is not None:
-        torch.set_num_threads(args.threads)
-    result = BENCHES[args.bench](args)
-    width = max(map(len, result))
-    for key, value in result.items():
-        shown = f"{value:.3g}" if isinstance(value, float) else str(value)
-        print(f"{key:<{width}}  {shown}")
+    try:
+        counts = thread_counts(args.threads)
+    except ValueError as err:
+        parser.error(str(err))
+    default = torch.get_num_threads()
+    results = []
+    try:
+        for n in counts:
+            torch.set_num_threads(n)
+            results.append(BENCHES[args.bench](args))
+    finally:
+        torch.set_num_threads(default)
+    keys = list(dict.fromkeys(k for r in results for k in r))
+    width = max(map(len, keys))
+
+    def shown(value):
+        return f"{value:.3g}" if isinstance(value, float) else str(value)
+    for key in keys:
+        print(f"{key:<{width}}  " + "  ".join(f"{shown(r.get(key, '-')):>10}" for r in results))
     if args.json:
-        write_json(args.json, result)
-    return result
+        write_json(args.json, results)
+    return results
 
 
 if __name__ == "__main__":

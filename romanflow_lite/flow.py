@@ -30,7 +30,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from .config import FlowConfig
-from .nets import Transformer, prefix_causal_mask
+from .nets import KVCache, Transformer, prefix_causal_mask
 
 
 @dataclass
@@ -99,7 +99,9 @@ class ARBlock(nn.Module):
         return torch.cat([start, self.action_in(x[:, : n - 1])], dim=1) + self.action_pos[:n]
 
     def _affine(self, out: Tensor) -> tuple[Tensor, Tensor]:
-        mu, s = self.head(out).chunk(2, dim=-1)
+        # F.linear, not self.head(out): the inverse calls this once per position, where the
+        # nn.Module call overhead is a visible share of a one-token step
+        mu, s = F.linear(out, self.head.weight, self.head.bias).chunk(2, dim=-1)
         return mu, soft_clip(s, self.bound)
 
     # -- forward: all positions in parallel ---------------------------------------------
@@ -117,11 +119,13 @@ class ARBlock(nn.Module):
         return (h_in - mu) * torch.exp(-s), s
 
     # -- inverse: position by position ----------------------------------------------------
-    def inverse(self, h_out: Tensor, context: Tensor, cache: bool = True) -> Tensor:
+    def inverse(self, h_out: Tensor, context: Tensor, cache: bool = True,
+                share: KVCache | None = None) -> Tensor:
         """h_in from h_out, recovering one position at a time in this block's order.
 
         cache=True: the context and the start token go through the transformer once, into a
-        key-value cache, then each step feeds one new token (one token's work per step).
+        key-value cache, then each step feeds one new token (one token's work per step);
+        `share`: a cache whose buffers this one reuses (see nets.KVCache).
         cache=False: each step recomputes the whole prefix [context ; tokens 0..j].
         """
         y = self._order(h_out)
@@ -130,7 +134,7 @@ class ARBlock(nn.Module):
         xs: list[Tensor] = []
         if cache:
             n = self.n_context + 1
-            kv = self.transformer.new_cache(self.n_context + H)
+            kv = self.transformer.new_cache(self.n_context + H, share)
             # token 0 (the start token) depends on nothing recovered, so it goes in with the
             # context (which never sees it: the mask keeps this exact): one step less
             start = (self.start + self.action_pos[0]).expand(B, 1, -1)
@@ -237,8 +241,10 @@ class ARFlow(nn.Module):
         z = self._check_chunk("z", z)
         context = self._check_context(context, z.shape[0])
         h, states = z, []
+        # the blocks run one after another, so their key-value caches share one set of buffers
+        share = self.blocks[0].transformer.new_cache(self.cfg.n_context + self.cfg.chunk)
         for block in reversed(self.blocks):
-            h = block.inverse(h, context, cache=cache)
+            h = block.inverse(h, context, cache=cache, share=share)
             states.append(h)
         states.reverse()
         return h, states

@@ -126,15 +126,25 @@ class KVCache:
     plain tensors (`_Bound`), which is what the steps read.
     """
 
-    def __init__(self, net: Transformer, max_len: int):
+    def __init__(self, net: Transformer, max_len: int, share: KVCache | None = None):
+        """share: another cache, of a network of the same depth and max_len, whose buffers this
+        one reuses (decodes that run one after another, like the blocks of a flow inverse).
+        Fresh 0.7 MB buffers per block cost ~10% of a lite inverse at batch 64 in allocator
+        work (glibc hands them back to the OS between blocks and page-faults them in again)."""
         self.max_len = max_len
         self.length = 0
         self.bound = [_Bound.of(layer) for layer in net.layers]
         ln = net.ln_out
         self.ln_out = (ln.normalized_shape, ln.weight, ln.bias, ln.eps)
         self.heads = net.layers[0].attn.heads
-        self.slots: list[Tensor] = []                         # per layer (max_len, 3W, B)
-        self.qkv: list[tuple[Tensor, Tensor, Tensor]] = []    # per layer q, k, v views
+        if share is None:
+            self.slots: list[Tensor] = []                       # per layer (max_len, 3W, B)
+            self.qkv: list[tuple[Tensor, Tensor, Tensor]] = []  # per layer q, k, v views
+        elif share.max_len != max_len or len(share.bound) != len(self.bound):
+            raise ValueError(f"KVCache: cannot share buffers of max_len={share.max_len}, depth "
+                             f"{len(share.bound)} with max_len={max_len}, depth {len(self.bound)}")
+        else:  # the same lists: whichever cache allocates first fills them for both
+            self.slots, self.qkv = share.slots, share.qkv
 
     def __len__(self) -> int:
         return self.length
@@ -145,10 +155,14 @@ class KVCache:
         start = self.length
         if start + n > self.max_len:
             raise ValueError(f"KVCache: {start + n} tokens exceed max_len={self.max_len}")
-        if not self.slots:
-            B, W = x.shape[0], x.shape[-1]
+        B, W = x.shape[0], x.shape[-1]
+        shape = (self.max_len, 3 * W, B)
+        if not self.slots or self.slots[0].shape != shape or self.slots[0].dtype != x.dtype \
+                or self.slots[0].device != x.device:
+            self.slots.clear()
+            self.qkv.clear()
             for _ in self.bound:
-                buf = x.new_empty(self.max_len, 3 * W, B)
+                buf = x.new_empty(shape)
                 split = buf.view(self.max_len, 3, self.heads, W // self.heads, B)
                 self.slots.append(buf)
                 self.qkv.append((split[:, 0], split[:, 1], split[:, 2]))
@@ -187,8 +201,8 @@ class Transformer(nn.Module):
             x = layer(x, mask)
         return self.ln_out(x)
 
-    def new_cache(self, max_len: int) -> KVCache:
-        return KVCache(self, max_len)
+    def new_cache(self, max_len: int, share: KVCache | None = None) -> KVCache:
+        return KVCache(self, max_len, share)
 
     def prefill(self, x: Tensor, cache: KVCache, mask: Tensor | None = None) -> Tensor:
         """Feed the first tokens x (B, T, width) into an empty cache; return the output of the
@@ -207,7 +221,11 @@ class Transformer(nn.Module):
             slots[:T] = qkv.permute(1, 2, 0)
             x = x + layer.attn.mix(qkv, mask)
             x = x + layer.mlp(layer.ln2(x))
-        cache.slots[-1][:T] = last.attn.qkv(last.ln1(x)).permute(1, 2, 0)
+        # the last layer's projections are only read from the cache: make them there, one
+        # product per token (a batched product, weight on the left: no transposing copy)
+        w = cache.bound[-1]
+        cache.slots[-1][:T] = torch.baddbmm(w.qkv_b, w.qkv_w.expand(T, -1, -1),
+                                            last.ln1(x).permute(1, 2, 0))
         out = _attend_newest(x[:, -1], cache.bound[-1], cache.qkv[-1], T)
         return F.layer_norm(out, *cache.ln_out)
 

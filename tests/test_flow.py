@@ -349,13 +349,25 @@ def test_bench_flow_cli_runs_at_smoke_scale(tmp_path, capsys):
     from romanflow_lite import bench
     from romanflow_lite.io import read_json
 
-    result = bench.main(["flow", "--scale", "smoke", "--repeats", "1", "--json",
-                         str(tmp_path / "bench.json")])
-    assert result["params"] == sum(p.numel() for p in ARFlow(FlowConfig.at("smoke")).parameters())
-    for B in (1, 64):
-        assert result[f"max_abs_diff_cached_naive_b{B}"] < 1e-4
-        assert result[f"inverse_cached_ms_b{B}"] > 0 and result[f"inverse_naive_ms_b{B}"] > 0
-    assert read_json(tmp_path / "bench.json") == pytest.approx(result)
-    assert "speedup_cached_over_naive_b64" in capsys.readouterr().out
+    default = torch.get_num_threads()
+    results = bench.main(["flow", "--scale", "smoke", "--repeats", "1", "--threads", "1,2",
+                          "--json", str(tmp_path / "bench.json")])
+    assert [r["threads"] for r in results] == [1, 2]
+    assert torch.get_num_threads() == default  # the thread count is put back
+    for result in results:
+        assert result["params"] == sum(p.numel() for p in ARFlow(FlowConfig.at("smoke")).parameters())
+        for B in (1, 64):
+            assert result[f"max_abs_diff_cached_naive_b{B}"] < 1e-4
+            assert result[f"inverse_cached_ms_b{B}"] > 0 and result[f"inverse_naive_ms_b{B}"] > 0
+    written = read_json(tmp_path / "bench.json")
+    assert [w == pytest.approx(r) for w, r in zip(written, results)] == [True, True]
+    out = capsys.readouterr().out
+    assert "speedup_cached_over_naive_b64" in out
+    rows = {line.split()[0]: line.split()[1:] for line in out.splitlines() if line.strip()}
+    assert rows["threads"] == ["1", "2"]  # one column per thread count
+    assert bench.thread_counts(None) == sorted({1, default})
+    for bad in ("0", "1,x", ""):
+        with pytest.raises(ValueError, match="--threads"):
+            bench.thread_counts(bad)
     with pytest.raises(SystemExit):
         bench.main(["no-such-bench"])
