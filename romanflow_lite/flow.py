@@ -236,7 +236,8 @@ class ARFlow(nn.Module):
 
         The states are the ones the forward pass would produce for the returned actions
         (h^0 = actions), which is what the one-step distillation trains on.
-        Gradient tracking is left to the caller (wrap in torch.no_grad() for sampling).
+        Gradient tracking is left to the caller (wrap in torch.no_grad() for sampling); to
+        differentiate through the inverse use cache=False (the cache is written in place).
         """
         z = self._check_chunk("z", z)
         context = self._check_context(context, z.shape[0])

@@ -16,7 +16,6 @@ Nothing here knows about flows, critics, simulators or files.
 """
 from __future__ import annotations
 
-import math
 from typing import NamedTuple
 
 import torch

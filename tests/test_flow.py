@@ -94,6 +94,28 @@ def test_kv_cache_matches_full_masked_pass(depth):
     assert max_diff(torch.stack(outs, 1), full[:, 1:]) < 1e-12
 
 
+def test_kv_caches_sharing_buffers_decode_one_after_another():
+    # the flow inverse's blocks share one set of cache buffers: each decode must still match its
+    # own network's full masked pass, and a cache of another shape must be refused
+    torch.manual_seed(1)
+    nets = [Transformer(width=16, depth=2, heads=4).double() for _ in range(2)]
+    x = torch.randn(3, 6, 16, dtype=D64)
+    mask = prefix_causal_mask(2, 4)
+    donor = nets[0].new_cache(6)
+    for net in nets + nets[::-1]:
+        cache = net.new_cache(6, share=donor)
+        outs = [net.prefill(x[:, :3], cache, mask[:3, :3])]
+        outs += [net.step(x[:, t], cache) for t in range(3, 6)]
+        assert cache.slots is donor.slots and len(donor.slots) == 2
+        assert max_diff(torch.stack(outs, 1), net(x, mask)[:, 2:]) < 1e-12
+    # another batch size on the shared buffers: they are made again at the new size
+    cache = nets[1].new_cache(6, share=donor)
+    assert max_diff(nets[1].prefill(x[:2, :3], cache, mask[:3, :3]), nets[1](x[:2], mask)[:, 2]) < 1e-12
+    assert donor.slots[0].shape == (6, 48, 2)
+    with pytest.raises(ValueError, match="cannot share buffers of max_len=6"):
+        nets[0].new_cache(7, share=donor)
+
+
 # -- identity at init --------------------------------------------------------------------------
 def test_identity_at_init_and_standard_normal_log_prob():
     cfg = tiny_cfg()
