@@ -99,9 +99,7 @@ class ARBlock(nn.Module):
         return torch.cat([start, self.action_in(x[:, : n - 1])], dim=1) + self.action_pos[:n]
 
     def _affine(self, out: Tensor) -> tuple[Tensor, Tensor]:
-        # F.linear, not self.head(out): the inverse calls this once per position, where the
-        # nn.Module call overhead is a visible share of a one-token step
-        mu, s = F.linear(out, self.head.weight, self.head.bias).chunk(2, dim=-1)
+        mu, s = self.head(out).chunk(2, dim=-1)
         return mu, soft_clip(s, self.bound)
 
     # -- forward: all positions in parallel ---------------------------------------------
@@ -243,7 +241,8 @@ class ARFlow(nn.Module):
         context = self._check_context(context, z.shape[0])
         h, states = z, []
         # the blocks run one after another, so their key-value caches share one set of buffers
-        share = self.blocks[0].transformer.new_cache(self.cfg.n_context + self.cfg.chunk)
+        share = (self.blocks[0].transformer.new_cache(self.cfg.n_context + self.cfg.chunk)
+                 if cache else None)
         for block in reversed(self.blocks):
             h = block.inverse(h, context, cache=cache, share=share)
             states.append(h)

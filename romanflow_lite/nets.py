@@ -86,6 +86,11 @@ class Layer(nn.Module):
         return x + self.mlp(self.ln2(x))
 
 
+def _ln_args(ln: nn.LayerNorm) -> tuple:
+    """The arguments after the input of F.layer_norm that make it `ln` (no module call)."""
+    return ln.normalized_shape, ln.weight, ln.bias, ln.eps
+
+
 class _Bound(NamedTuple):
     """One layer's parameters as plain tensors, biases as columns, for feature-major steps."""
 
@@ -103,11 +108,10 @@ class _Bound(NamedTuple):
 
     @classmethod
     def of(cls, layer: Layer) -> _Bound:
-        def norm(ln):
-            return ln.normalized_shape, ln.weight, ln.bias, ln.eps
         (up, _, down), attn = layer.mlp, layer.attn  # nn.GELU() is F.gelu
-        return cls(norm(layer.ln1), attn.qkv.weight, attn.qkv.bias[:, None], attn.proj.weight,
-                   attn.proj.bias[:, None], norm(layer.ln2), up.weight, up.bias[:, None],
+        return cls(_ln_args(layer.ln1), attn.qkv.weight, attn.qkv.bias[:, None],
+                   attn.proj.weight, attn.proj.bias[:, None], _ln_args(layer.ln2),
+                   up.weight, up.bias[:, None],
                    down.weight, down.bias[:, None],
                    (attn.qkv.out_features // (3 * attn.heads)) ** -0.5)
 
@@ -133,8 +137,7 @@ class KVCache:
         self.max_len = max_len
         self.length = 0
         self.bound = [_Bound.of(layer) for layer in net.layers]
-        ln = net.ln_out
-        self.ln_out = (ln.normalized_shape, ln.weight, ln.bias, ln.eps)
+        self.ln_out = _ln_args(net.ln_out)
         self.heads = net.layers[0].attn.heads
         if share is None:
             self.slots: list[Tensor] = []                       # per layer (max_len, 3W, B)
@@ -214,17 +217,12 @@ class Transformer(nn.Module):
                              f"{len(cache)} tokens")
         T = x.shape[1]
         cache.grow(T, x)
-        *first, last = self.layers
-        for layer, slots in zip(first, cache.slots):
+        for i, (layer, slots) in enumerate(zip(self.layers, cache.slots)):
             qkv = layer.attn.qkv(layer.ln1(x))
             slots[:T] = qkv.permute(1, 2, 0)
-            x = x + layer.attn.mix(qkv, mask)
-            x = x + layer.mlp(layer.ln2(x))
-        # the last layer's projections are only read from the cache: make them there, one
-        # product per token (a batched product, weight on the left: no transposing copy)
-        w = cache.bound[-1]
-        cache.slots[-1][:T] = torch.baddbmm(w.qkv_b, w.qkv_w.expand(T, -1, -1),
-                                            last.ln1(x).permute(1, 2, 0))
+            if i + 1 < len(self.layers):
+                x = x + layer.attn.mix(qkv, mask)
+                x = x + layer.mlp(layer.ln2(x))
         out = _attend_newest(x[:, -1], cache.bound[-1], cache.qkv[-1], T)
         return F.layer_norm(out, *cache.ln_out)
 
