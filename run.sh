@@ -51,7 +51,7 @@ case "$cmd" in
     setup) setup ;;
     pipeline)
         setup
-        exec "$VENV/bin/python" -m romanflow_lite.pipeline "$@"
+        exec "$VENV/bin/python" -m romanflow_lite.tools.pipeline "$@"
         ;;
     test)
         setup

@@ -22,7 +22,7 @@
 # on what is in that dataset. The paper uses public datasets (LeRobot's MetaWorld-MT50 and
 # RoboMimic's multi-human data); this project cannot download them, so it makes its own, on the
 # CPU, from the scripted experts that ship with MetaWorld and the waypoint experts in
-# `romanflow_lite.robosuite_tasks`.
+# `romanflow_lite.sim.robosuite_tasks`.
 #
 # **What you will learn**
 #
@@ -54,11 +54,11 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 import romanflow_lite  # noqa: F401  (sets MUJOCO_GL=egl before mujoco is imported)
-from romanflow_lite import collect, envs
+from romanflow_lite.sim import collect, mt50 as envs
 from romanflow_lite.config import CollectConfig, check_scale
 from romanflow_lite.data import load_dataset, mc_returns
-from romanflow_lite.evaluate import wilson_interval
-from romanflow_lite.io import run_paths, write_csv
+from romanflow_lite.sim.rollout import wilson_interval
+from romanflow_lite.tools.files import run_paths, write_csv
 
 check_scale(SCALE)
 cfg = CollectConfig.at(SCALE, seed=SEED)
@@ -128,7 +128,7 @@ plt.show()
 # env's dense reward is stored too, for analysis only; section 4 shows why.
 #
 # The generation below is skipped when the dataset file already exists (delete it, or run
-# `python -m romanflow_lite.collect metaworld --scale SCALE --force`, to regenerate).
+# `python -m romanflow_lite.sim.collect metaworld --scale SCALE --force`, to regenerate).
 
 # %%
 mw_path = collect.dataset_path(DATA_DIR, SCALE, "metaworld")

@@ -68,10 +68,10 @@ from tqdm.auto import tqdm
 
 import romanflow_lite  # noqa: F401  (sets MUJOCO_GL before anything else could import mujoco)
 from romanflow_lite import toy
-from romanflow_lite.bench import median_seconds_interleaved
+from romanflow_lite.tools.bench import median_seconds_interleaved
 from romanflow_lite.config import FlowConfig, check_scale
 from romanflow_lite.flow import ARFlow
-from romanflow_lite.io import atomic_path, load_checkpoint, run_paths, save_checkpoint, write_csv
+from romanflow_lite.tools.files import atomic_path, load_checkpoint, run_paths, save_checkpoint, write_csv
 
 check_scale(SCALE)
 torch.manual_seed(SEED)

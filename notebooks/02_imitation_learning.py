@@ -60,12 +60,14 @@ import numpy as np
 import torch
 
 import romanflow_lite  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)
-from romanflow_lite import collect, evaluate, il, plots
+from romanflow_lite import il
+from romanflow_lite.sim import collect, rollout as evaluate
+from romanflow_lite.tools import plots
 from romanflow_lite.config import CollectConfig, EvalConfig, ILConfig, check_scale
 from romanflow_lite.data import load_dataset
 from romanflow_lite.flow import standard_normal_log_prob
-from romanflow_lite.io import run_paths, write_json, write_text
-from romanflow_lite.train import nll_per_dim
+from romanflow_lite.tools.files import run_paths, write_json, write_text
+from romanflow_lite.trainer import nll_per_dim
 
 check_scale(SCALE)
 torch.set_num_threads(TORCH_THREADS)

@@ -84,10 +84,12 @@ import torch
 from IPython.display import display
 
 import romanflow_lite  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)
-from romanflow_lite import collect, evaluate, il, offline_rl, plots, widgets
+from romanflow_lite import il, offline_rl
+from romanflow_lite.sim import collect, rollout as evaluate
+from romanflow_lite.tools import plots, widgets
 from romanflow_lite.config import CollectConfig, EvalConfig, ILConfig, NFIQLConfig, check_scale
 from romanflow_lite.data import load_dataset
-from romanflow_lite.io import load_checkpoint, read_json, run_paths, write_json, write_text
+from romanflow_lite.tools.files import load_checkpoint, read_json, run_paths, write_json, write_text
 from romanflow_lite.nfiql import (advantage_weights, chunk_q, expectile_loss, prefix_targets,
                                   saturation_point)
 

@@ -36,8 +36,8 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from romanflow_lite import __version__
-from romanflow_lite.io import atomic_path, read_json, write_json
+from . import __version__
+from .tools.files import atomic_path, read_json, write_json
 
 FORMAT_VERSION = 1
 ACTION_TOL = 1e-4  # actions may exceed [-1, 1] by float rounding only; they are clipped after

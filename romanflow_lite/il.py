@@ -18,13 +18,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from . import envs as mw
-from . import evaluate
+from .sim import mt50 as mw
+from .sim import rollout as evaluate
 from .config import FlowConfig, ILConfig
 from .data import ChunkDataset, Dataset, obs_stats, split_episodes
-from .io import load_checkpoint
+from .tools.files import load_checkpoint
 from .policy import FlowPolicy, GaussianBC
-from .train import fit
+from .trainer import fit
 
 SHAPES = {"metaworld": dict(chunk=5, action_dim=4), "robosuite": dict(chunk=10, action_dim=7)}
 METHODS = {"flow": "RoMAN-Flow IL", "bc": "BC (Gaussian MLP)"}
@@ -51,7 +51,7 @@ def task_index(benchmark: str) -> dict[str, int]:
     if benchmark == "metaworld":
         tasks = mw.MT50_TASKS
     else:
-        from .robosuite_tasks import ROBOSUITE_TASKS as tasks
+        from .sim.robosuite_tasks import ROBOSUITE_TASKS as tasks
     return {t: evaluate.task_index(t) for t in tasks}
 
 

@@ -35,10 +35,10 @@ from torch import nn
 
 from .config import NFIQLConfig
 from .critics import CriticEnsemble, ValueNet
-from .io import load_checkpoint, save_checkpoint
+from .tools.files import load_checkpoint, save_checkpoint
 from .nfiql import (advantage_weights, chunk_q, critic_loss, effective_sample_size,
                     expectile_loss, polyak_update, prefix_targets, weighted_nll)
-from .train import check_finite, check_resumable
+from .trainer import check_finite, check_resumable
 
 # Settings that shape the trajectory of a run; resuming under others is refused.
 RESUME_FIELDS = ("warmup_steps", "steps", "batch_size", "critic_lr", "actor_lr", "actor_warmup",

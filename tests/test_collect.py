@@ -13,8 +13,8 @@ import math
 import numpy as np
 import pytest
 
-from romanflow_lite import collect
-from romanflow_lite.collect import (OPERATOR_MIX, SEGMENT_STEPS, Operator, assign_operators,
+from romanflow_lite.sim import collect
+from romanflow_lite.sim.collect import (OPERATOR_MIX, SEGMENT_STEPS, Operator, assign_operators,
                                     bisect_strength, operator_param, perturbed_target, sparse_reward)
 from romanflow_lite.config import CollectConfig
 
@@ -243,7 +243,7 @@ def test_perturbed_target():
 def test_plan_episodes_train_goals_and_seeds():
     sim = collect.simulator("metaworld")
     specs = collect.plan_episodes(sim, "reach", 45, seed=0)
-    from romanflow_lite.envs import eval_goal_ids
+    from romanflow_lite.sim.mt50 import eval_goal_ids
     assert [s.goal_id for s in specs] == [i % 40 for i in range(45)]
     assert not {s.goal_id for s in specs} & set(eval_goal_ids())
     assert len({s.seed for s in specs}) == 45
@@ -258,7 +258,7 @@ def test_plan_episodes_train_goals_and_seeds():
 @pytest.mark.sim
 def test_tiny_generation_writes_reloads_and_replays(tmp_path, monkeypatch):
     from romanflow_lite.data import load_dataset
-    from romanflow_lite.envs import make_metaworld_env
+    from romanflow_lite.sim.mt50 import make_metaworld_env
     cfg = CollectConfig.at("smoke", workers=1, cal_episodes=2, cal_iters=1)
     out = tmp_path / "smoke" / "metaworld_mt50.hdf5"
     report = collect.collect("metaworld", ["reach", "drawer-open"], 4, cfg, out, "smoke", quiet=True)
@@ -332,7 +332,7 @@ def test_cli_smoke_and_summary(tmp_path, capsys):
 
 @pytest.mark.sim
 def test_robosuite_operator_path():
-    from romanflow_lite.robosuite_tasks import make_robosuite_env
+    from romanflow_lite.sim.robosuite_tasks import make_robosuite_env
     sim = collect.simulator("robosuite")
     env, expert = make_robosuite_env("lift"), sim.make_expert("Lift")
     spec = collect.EpisodeSpec("Lift", 0, "clean", collect.robosuite_train_goal_ids(1)[0], seed=0)

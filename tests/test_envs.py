@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 import romanflow_lite  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)
-from romanflow_lite import envs
+from romanflow_lite.sim import mt50 as envs
 
 
 def test_task_list_and_groups_partition_mt50():

@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 
 import romanflow_lite  # noqa: F401
-from romanflow_lite import envs as mw
-from romanflow_lite import evaluate as ev
+from romanflow_lite.sim import mt50 as mw
+from romanflow_lite.sim import rollout as ev
 
 
 # ----------------------------------------------------------------------------- statistics
@@ -186,7 +186,7 @@ def test_robosuite_env_runs_through_the_harness_with_its_own_horizon():
 
 
 def test_default_goal_ids_are_held_out():
-    from romanflow_lite import collect
+    from romanflow_lite.sim import collect
     assert ev.default_goal_ids("metaworld", 12) == list(range(40, 52))  # distinct, no cycling
     rs = ev.default_goal_ids("robosuite", 50)
     assert rs == list(range(40, 90))                     # distinct placements, no cycling
@@ -197,7 +197,7 @@ def test_default_goal_ids_are_held_out():
 # ----------------------------------------------------------------------------- video
 
 def test_video_round_trip_is_atomic_and_keeps_the_picture(tmp_path):
-    from romanflow_lite import video
+    from romanflow_lite.tools import video
     frames = np.zeros((12, 32, 48, 3), np.uint8)
     for t in range(12):                       # a white square moving right, 2 px a frame
         frames[t, 8:16, 2 * t:2 * t + 8] = 255
@@ -216,7 +216,7 @@ def test_video_round_trip_is_atomic_and_keeps_the_picture(tmp_path):
 
 
 def test_tile_pads_short_clips_with_their_last_frame():
-    from romanflow_lite import video
+    from romanflow_lite.tools import video
     a = np.full((3, 2, 2, 3), 10, np.uint8)
     b = np.stack([np.full((2, 2, 3), v, np.uint8) for v in (20, 30)])
     g = video.tile([a, b, a], cols=2)
@@ -225,7 +225,7 @@ def test_tile_pads_short_clips_with_their_last_frame():
 
 
 def test_rendered_expert_rollout_becomes_a_video(tmp_path):
-    from romanflow_lite import video
+    from romanflow_lite.tools import video
     run = ev.evaluate(ev.expert_policy(["reach"]), ["reach"], 1, chunk=1, render=True, size=64,
                       progress=False)
     frames = run.frames[("reach", 0)]

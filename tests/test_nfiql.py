@@ -14,7 +14,7 @@ from romanflow_lite.nfiql import (advantage_weights, chunk_q, critic_loss, effec
                                   expectile_loss, polyak_update, prefix_targets,
                                   saturation_point, weighted_nll)
 from romanflow_lite.policy import FlowPolicy, GaussianBC
-from romanflow_lite.train import NonFiniteError
+from romanflow_lite.trainer import NonFiniteError
 
 OBS_DIM, ACT_DIM, H = 5, 2, 4
 

@@ -7,7 +7,7 @@ from pathlib import Path
 import jupytext
 import pytest
 
-from romanflow_lite import pipeline
+from romanflow_lite.tools import pipeline
 
 NOTEBOOKS = sorted(pipeline.NOTEBOOKS_DIR.glob("[0-9][0-9]_*.ipynb"))
 IDS = [p.stem for p in NOTEBOOKS]

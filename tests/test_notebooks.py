@@ -10,7 +10,7 @@ import shutil
 
 import pytest
 
-from romanflow_lite import pipeline
+from romanflow_lite.tools import pipeline
 
 NOTEBOOKS = [nb.name for nb in pipeline.discover()]
 SMOKE_BUDGET_S = 180  # the series' convention: each notebook runs in at most 3 minutes at smoke

@@ -7,7 +7,7 @@ import sys
 import jupytext
 import pytest
 
-from romanflow_lite import pipeline
+from romanflow_lite.tools import pipeline
 
 GOOD = '''# %% tags=["parameters"]
 SCALE = "lite"
@@ -184,11 +184,11 @@ def test_read_only_run_dir(series, tmp_path):
 
 
 def test_cli_reports_errors_without_traceback():
-    proc = subprocess.run([sys.executable, "-m", "romanflow_lite.pipeline", "--scale", "medium"],
+    proc = subprocess.run([sys.executable, "-m", "romanflow_lite.tools.pipeline", "--scale", "medium"],
                           capture_output=True, text=True)
     assert proc.returncode == 1
     assert "pipeline: error: unknown scale 'medium'" in proc.stderr
     assert "Traceback" not in proc.stderr
-    proc = subprocess.run([sys.executable, "-m", "romanflow_lite.pipeline", "--scale", "smoke",
+    proc = subprocess.run([sys.executable, "-m", "romanflow_lite.tools.pipeline", "--scale", "smoke",
                            "--only", "99"], capture_output=True, text=True)
     assert proc.returncode == 1 and "'99' names no notebook" in proc.stderr

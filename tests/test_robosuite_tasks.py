@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from romanflow_lite import robosuite_tasks as rt
+from romanflow_lite.sim import robosuite_tasks as rt
 
 TASKS = rt.ROBOSUITE_TASKS
 

@@ -8,7 +8,7 @@ import torch
 from romanflow_lite.config import FlowConfig, ILConfig
 from romanflow_lite.data import ChunkDataset, Episode
 from romanflow_lite.policy import ContextEncoder, FlowPolicy, GaussianBC
-from romanflow_lite.train import NonFiniteError, fit, lr_factor
+from romanflow_lite.trainer import NonFiniteError, fit, lr_factor
 
 OBS_DIM, ACT_DIM, H = 5, 2, 3
 

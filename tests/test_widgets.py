@@ -9,7 +9,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
-from romanflow_lite import widgets  # noqa: E402
+from romanflow_lite.tools import widgets  # noqa: E402
 
 TAUS = (0.5, 0.7, 0.9)
 # clean data has the highest advantages, eps the lowest; the pick task holds clean data only,

@@ -19,7 +19,7 @@ import torch
 from torch import nn
 
 from .config import ILConfig
-from .io import load_checkpoint, save_checkpoint
+from .tools.files import load_checkpoint, save_checkpoint
 
 
 class NonFiniteError(RuntimeError):

@@ -1,4 +1,4 @@
-"""Micro-benchmarks: `python -m romanflow_lite.bench flow [--scale lite] [--repeats N]`.
+"""Micro-benchmarks: `python -m romanflow_lite.tools.bench flow [--scale lite] [--repeats N]`.
 
 A small dispatcher: BENCHES maps a sub-command name to a function(args) -> dict of figures.
 Every timing is the median over `repeats` calls after warm-up calls, with the torch thread
@@ -17,8 +17,8 @@ from typing import Callable
 import torch
 from tqdm.auto import tqdm
 
-from .config import SCALES, FlowConfig
-from .io import write_json
+from ..config import SCALES, FlowConfig
+from .files import write_json
 
 
 def median_seconds(fn: Callable[[], object], repeats: int, warmup: int = 3) -> float:
@@ -54,7 +54,7 @@ def median_seconds_interleaved(fns: dict[str, Callable[[], object]], repeats: in
 
 def bench_flow(args) -> dict:
     """Size, training step, log-prob throughput and inverse latency (cached vs naive)."""
-    from .flow import ARFlow  # the model is only imported by the sub-command that needs it
+    from ..flow import ARFlow  # the model is only imported by the sub-command that needs it
 
     torch.manual_seed(0)
     overrides = {k: v for k, v in (("chunk", args.chunk), ("action_dim", args.action_dim))
@@ -128,7 +128,7 @@ def thread_counts(text: str | None) -> list[int]:
 
 
 def main(argv=None) -> list[dict]:
-    parser = argparse.ArgumentParser(prog="python -m romanflow_lite.bench",
+    parser = argparse.ArgumentParser(prog="python -m romanflow_lite.tools.bench",
                                      description=__doc__.splitlines()[0])
     parser.add_argument("bench", choices=sorted(BENCHES), help="what to benchmark")
     parser.add_argument("--scale", default="lite", choices=SCALES)

@@ -1,6 +1,6 @@
-"""Run the notebook series headless with papermill: `python -m romanflow_lite.pipeline`.
+"""Run the notebook series headless with papermill: `python -m romanflow_lite.tools.pipeline`.
 
-    python -m romanflow_lite.pipeline --scale smoke|lite|full [--only 00,01] [--run-dir DIR]
+    python -m romanflow_lite.tools.pipeline --scale smoke|lite|full [--only 00,01] [--run-dir DIR]
                                       [--data-dir DIR] [--seed N] [--force]
 
 Notebooks run in order (00, 01, ...), each with the parameters SCALE, SEED, RUN_DIR and
@@ -31,10 +31,10 @@ from dataclasses import dataclass
 from importlib import metadata
 from pathlib import Path
 
-from .config import SCALES, check_scale
-from .io import read_json, run_paths, write_json
+from ..config import SCALES, check_scale
+from .files import read_json, run_paths, write_json
 
-REPO_ROOT = Path(__file__).resolve().parent.parent
+REPO_ROOT = Path(__file__).resolve().parents[2]
 NOTEBOOKS_DIR = REPO_ROOT / "notebooks"
 
 # Declared outputs per notebook number, as templates over {run_dir}, {data_dir} and {scale}.
@@ -177,7 +177,7 @@ def run_one(nb_path: Path, out_path: Path, parameters: dict, cwd: Path) -> dict:
     spec = json.dumps({"input": str(nb_path), "output": str(out_path),
                        "parameters": parameters, "cwd": str(cwd)})
     start = time.perf_counter()
-    proc = subprocess.run([sys.executable, "-m", "romanflow_lite.pipeline", "--_worker", spec],
+    proc = subprocess.run([sys.executable, "-m", "romanflow_lite.tools.pipeline", "--_worker", spec],
                           stdout=subprocess.PIPE, text=True)  # stderr: papermill's cell bar
     wall = time.perf_counter() - start
     result = None
@@ -293,7 +293,7 @@ def main(argv: list[str] | None = None) -> int:
     if argv[:1] == ["--_worker"]:
         _worker(argv[1])
         return 0
-    parser = argparse.ArgumentParser(prog="python -m romanflow_lite.pipeline",
+    parser = argparse.ArgumentParser(prog="python -m romanflow_lite.tools.pipeline",
                                      description="Run the notebook series with papermill.")
     parser.add_argument("--scale", default="lite",
                         help=f"one of {', '.join(SCALES)} (default lite)")

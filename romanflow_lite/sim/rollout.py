@@ -39,8 +39,8 @@ from typing import Callable, Mapping, Sequence
 
 import numpy as np
 
-from . import envs as mw
-from .io import read_json, write_json
+from . import mt50 as mw
+from ..tools.files import read_json, write_json
 
 Policy = Callable[[np.ndarray, np.ndarray], np.ndarray]
 Z95 = 1.959963984540054  # standard normal quantile for a two-sided 95% interval
@@ -483,7 +483,7 @@ def bench(n_tasks: int = 50, repeats: int = 3, chunk: int = 5) -> dict:
 
 
 def main(argv=None) -> None:
-    ap = argparse.ArgumentParser(prog="python -m romanflow_lite.evaluate")
+    ap = argparse.ArgumentParser(prog="python -m romanflow_lite.sim.rollout")
     sub = ap.add_subparsers(dest="cmd", required=True)
     b = sub.add_parser("bench", help="harness overhead vs raw env step rate (zero policy)")
     b.add_argument("--envs", type=int, default=50, help="number of MT50 tasks, one env each")

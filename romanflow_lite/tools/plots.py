@@ -5,7 +5,7 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
-from . import evaluate
+from . import results as evaluate
 
 
 def success_bars(ax, results: Mapping, benchmark: str, methods: Sequence[str] | None = None) -> None:

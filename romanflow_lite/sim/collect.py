@@ -1,8 +1,8 @@
 """Mixed-quality offline datasets: scripted experts played by perturbed "operators".
 
-    python -m romanflow_lite.collect metaworld --scale smoke|lite|full [--out FILE] [--force]
-    python -m romanflow_lite.collect robosuite --task lift|can|square|all --scale ... [--force]
-    python -m romanflow_lite.collect bench [--episodes 2] [--tasks a,b,...]
+    python -m romanflow_lite.sim.collect metaworld --scale smoke|lite|full [--out FILE] [--force]
+    python -m romanflow_lite.sim.collect robosuite --task lift|can|square|all --scale ... [--force]
+    python -m romanflow_lite.sim.collect bench [--episodes 2] [--tasks a,b,...]
 
 Why mixed quality. Offline RL can only beat cloning the data when the data holds good and bad
 actions in similar states and the reward says which is which. So, like RoboMimic's multi-human
@@ -62,8 +62,8 @@ from typing import Callable, Iterable, Sequence
 import numpy as np
 from tqdm.auto import tqdm
 
-from . import io as rio
-from .config import CollectConfig, check_scale
+from ..tools.files import read_json, write_json
+from ..config import CollectConfig, check_scale
 
 GENERATOR_VERSION = "romanflow-collect-1"
 
@@ -237,7 +237,7 @@ def robosuite_miscal_view(task: str) -> Callable[[np.ndarray, np.ndarray], np.nd
 def simulator(name: str) -> Simulator:
     """The Simulator for "metaworld" or "robosuite" (robosuite is imported only when asked)."""
     if name == "metaworld":
-        from . import envs
+        from . import mt50 as envs
         return Simulator("metaworld", 0, tuple(envs.MT50_TASKS), envs.make_metaworld_env,
                          envs.scripted_expert, lambda task: shift_positions(METAWORLD_SEEN_POSITIONS),
                          envs.train_goal_ids, envs.check_task)
@@ -278,7 +278,7 @@ def plan_episodes(sim: Simulator, task: str, n: int, seed: int, stream: int = 0,
 
 def rollout(env, operator: Operator, goal_id: int):
     """Play one episode until the first success or the env's horizon; returns (Episode, perturbed mask)."""
-    from .data import Episode
+    from ..data import Episode
     obs = env.reset(goal_id)
     operator.reset()
     rows = {"obs": [], "next_obs": [], "actions": [], "dense": [], "success": [], "perturbed": []}
@@ -438,7 +438,7 @@ def calibrate(sim: Simulator, tasks: Sequence[str], cfg: CollectConfig, cache_pa
     settings = calibration_settings(cfg, sim.name)
     cache = {}
     if cache_path.exists() and not recalibrate:
-        cached = rio.read_json(cache_path)
+        cached = read_json(cache_path)
         if cached.get("settings") == json.loads(json.dumps(settings)):
             cache = cached.get("tasks", {})
     missing = [t for t in tasks if t not in cache]
@@ -451,7 +451,7 @@ def calibrate(sim: Simulator, tasks: Sequence[str], cfg: CollectConfig, cache_pa
                                lambda j: j[2]["episodes"] * j[2]["iters"])
         for r in results:
             cache[r.pop("task")] = r
-        rio.write_json(cache_path, {"settings": settings, "tasks": cache})
+        write_json(cache_path, {"settings": settings, "tasks": cache})
     return {t: cache[t] for t in tasks}
 
 
@@ -568,7 +568,7 @@ def ensure_dataset(data_dir, scale: str, benchmark: str, task: str | None, cfg: 
     path = dataset_path(data_dir, scale, benchmark, task)
     if not path.exists():
         if benchmark == "metaworld":
-            from .envs import MT50_TASKS
+            from .mt50 import MT50_TASKS
             tasks, n = list(cfg.tasks) or MT50_TASKS, cfg.episodes_per_task
         else:
             tasks, n = [task], cfg.robosuite_episodes
@@ -584,7 +584,7 @@ def collect(benchmark: str, tasks: Sequence[str], episodes_per_task: int, cfg: C
     """
     out = Path(out)
     if out.exists() and not force:
-        from .data import load_dataset
+        from ..data import load_dataset
         check_existing(out, benchmark, tasks, episodes_per_task, cfg.seed)
         ds = load_dataset(out)
         report = dict(out=str(out), skipped=True, table=success_table(ds.episodes))
@@ -605,7 +605,7 @@ def collect(benchmark: str, tasks: Sequence[str], episodes_per_task: int, cfg: C
                  operator_base_param=json.dumps(BASE_PARAM), operator_param_cap=json.dumps(PARAM_CAP),
                  strengths=json.dumps(strengths), target_success=cfg.target_success,
                  reward="sparse: 1 and done at the first success, episode ends there; time limit: done 0")
-    from .data import write_dataset
+    from ..data import write_dataset
     manifest = write_dataset(out, episodes, attrs)
     table = success_table(episodes)
     report = dict(out=str(out), skipped=False, table=table, strengths=strengths,
@@ -645,11 +645,11 @@ def collect_robosuite(tasks: Sequence[str], episodes_per_task: int, cfg: Collect
 def check_existing(out: Path, benchmark: str, tasks: Sequence[str], episodes_per_task: int,
                    seed: int) -> None:
     """Refuse to reuse a dataset made with other settings (its manifest says which)."""
-    from .data import DataError, manifest_path
+    from ..data import DataError, manifest_path
     mpath = manifest_path(out)
     if not mpath.exists():
         return  # a file without a manifest (e.g. a real robomimic file) is the user's choice
-    manifest = rio.read_json(mpath)
+    manifest = read_json(mpath)
     attrs = manifest.get("attrs", {})
     sim = simulator(benchmark)
     want = sorted(sim.check_task(t) for t in tasks)
@@ -686,7 +686,7 @@ def bench(tasks: Sequence[str], episodes: int, strength: float = 1.0, workers: S
 # ----------------------------------------------------------------------------- CLI
 
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m romanflow_lite.collect", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog="python -m romanflow_lite.sim.collect", description=__doc__.split("\n\n")[0])
     sub = p.add_subparsers(dest="cmd", required=True)
     for name in ("metaworld", "robosuite"):
         q = sub.add_parser(name, help=f"generate the {name} dataset(s)")
@@ -713,7 +713,7 @@ def _parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     if args.cmd == "bench":
-        from .envs import MT50_TASKS
+        from .mt50 import MT50_TASKS
         tasks = args.tasks.split(",") if args.tasks else MT50_TASKS
         rows = bench(tasks, args.episodes, args.strength, [int(w) for w in args.workers.split(",")])
         for r in rows:
@@ -721,7 +721,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                   f"{r['steps_per_second']:.0f} steps/s ({r['steps_per_second_per_process']:.0f} per process, "
                   f"{r['steps_per_cpu_second']:.0f} per CPU-second)")
         if args.out:
-            rio.write_json(args.out, rows)
+            write_json(args.out, rows)
         return 0
     scale = check_scale(args.scale)
     over = {"workers": args.workers} if args.workers else {}

@@ -595,7 +595,7 @@ def scripted_expert(task: str, params: ExpertParams | str | None = None, seed: i
 
 
 # ---------------------------------------------------------------------------------------------
-# Measuring an operator: `python -m romanflow_lite.robosuite_tasks --episodes 10 --noise 0.1`
+# Measuring an operator: `python -m romanflow_lite.sim.robosuite_tasks --episodes 10 --noise 0.1`
 
 
 def rollout(env: RobosuiteTaskEnv, expert: ScriptedExpert, goal_id: int, seed: int = 0) -> dict:

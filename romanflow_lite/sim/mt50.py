@@ -41,7 +41,7 @@ from typing import Protocol, Sequence, runtime_checkable
 
 import numpy as np
 
-from . import io as _io  # noqa: F401  (imported first so MUJOCO_GL is set before mujoco)
+from ..tools.files import atomic_path
 
 GOAL_SEED = 0            # seed of metaworld.MT1 that draws the 50 goal variations per task
 N_GOALS = 50             # goal variations per task
@@ -115,7 +115,7 @@ def _split_ids(ids: list[int], n, what: str) -> list[int]:
     if n is None:
         return list(ids)
     if isinstance(n, str):
-        from .config import check_scale
+        from ..config import check_scale
         check_scale(n)
         return list(ids)
     if int(n) != n or n < 0:
@@ -140,7 +140,7 @@ def eval_goal_ids(n: int | str | None = None) -> list[int]:
     module docstring); a scale name gives `EvalConfig.at(scale).episodes_per_task` ids.
     """
     if isinstance(n, str):
-        from .config import EvalConfig
+        from ..config import EvalConfig
         n = EvalConfig.at(n).episodes_per_task
     if n is None:
         return list(range(N_TRAIN_GOALS, N_GOALS))
@@ -172,7 +172,7 @@ def goal_rand_vecs(task: str, seed: int = GOAL_SEED) -> np.ndarray:
     import metaworld
     tasks = metaworld.MT1(f"{name}-v3", seed=seed).train_tasks
     vecs = np.stack([pickle.loads(t.data)["rand_vec"] for t in tasks]).astype(np.float64)
-    with _io.atomic_path(path) as tmp:
+    with atomic_path(path) as tmp:
         with open(tmp, "wb") as f:
             np.save(f, vecs, allow_pickle=False)
     return vecs
