@@ -296,7 +296,7 @@ fig, axes = plt.subplots(2, 5, figsize=(12, 5.4))
 for row, ep in enumerate([good, bad]):
     name = ep.attrs["task"]
     if name not in render_envs:
-        render_envs[name] = envs.make_metaworld_env(name, render=True, size=160)
+        render_envs[name] = envs.make_env(name, render=True, size=160)
     env_ep = render_envs[name]
     steps = np.linspace(0, len(ep), 5).astype(int)
     next_obs, success, frames = collect.replay(env_ep, ep.attrs["goal_id"], ep.actions, frames_at=steps)

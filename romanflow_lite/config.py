@@ -3,6 +3,11 @@
 `smoke` only proves that every code path runs (CI, minutes); `lite` is the default
 reproduction on a 2-core CPU (hours); `full` is as close to the paper as a CPU allows.
 Get a preset with `FlowConfig.at("lite")`, changing a few fields with `FlowConfig.at("lite", n_blocks=2)`.
+
+What differs between benchmarks (chunk length, action size, steps, discount, clip, episode
+counts) is not here: each benchmark record in `sim/benchmarks.py` holds its overrides, and
+`benchmark.config(ILConfig, "lite")` applies them. The presets here are the values every
+benchmark shares, and the dataclass defaults are MetaWorld MT50's at `lite`.
 """
 from __future__ import annotations
 
@@ -41,7 +46,7 @@ class _Preset:
 
 @dataclass(frozen=True)
 class FlowConfig(_Preset):
-    """Sizes of the conditional AR-NF (paper eq. 2-5, DESIGN.md section 4)."""
+    """Sizes of the conditional AR-NF (paper eq. 2-5; `flow.py`). Checked when built."""
 
     action_dim: int = 4          # d: MetaWorld 4, robosuite 7
     chunk: int = 5               # H: MetaWorld 5, robosuite 10
@@ -60,65 +65,68 @@ class FlowConfig(_Preset):
         "full": dict(n_blocks=6, width=256, depth=2, heads=8),
     }
 
+    def __post_init__(self):
+        for name in ("action_dim", "chunk", "context_dim", "n_context", "n_blocks", "width",
+                     "depth", "heads"):
+            value = getattr(self, name)
+            if not (isinstance(value, int) and value >= 1):
+                raise ValueError(f"FlowConfig.{name} must be an integer >= 1, got {value!r}")
+        if self.width % self.heads:
+            raise ValueError(f"FlowConfig.width {self.width} is not divisible by "
+                             f"FlowConfig.heads {self.heads}")
+        if not self.log_scale_bound > 0:
+            raise ValueError(f"FlowConfig.log_scale_bound must be > 0, got {self.log_scale_bound}")
+        if not self.train_noise >= 0:
+            raise ValueError(f"FlowConfig.train_noise must be >= 0, got {self.train_noise}")
+
 
 @dataclass(frozen=True)
 class EvalConfig(_Preset):
-    """Evaluation protocol (evaluate.py): held-out goal variations, success at any step.
+    """Evaluation protocol (`sim/rollout.py`): held-out layouts, success at any step.
 
-    Every episode of a task gets its own held-out layout (MetaWorld ids 40, 41, ...: see
-    envs.eval_goal_ids; robosuite placements 40 + k), so episode counts are distinct episodes.
+    Every episode of a task gets its own held-out layout (the benchmark record's `eval_ids`),
+    so episode counts are distinct episodes. `seeds` are the stage seeds: each seeds a stage's
+    training run (NF-IQL critics, batches) and its evaluation (policy sampling noise), so IL and
+    NF-IQL evaluated under one seed form a pair. Notebook 02 evaluates IL on the first
+    `il_seeds` of them.
     """
 
-    episodes_per_task: int = 20             # MetaWorld episodes per task
-    robosuite_episodes_per_task: int = 20   # robosuite episodes per task (500 steps each)
-    seeds: tuple = (0, 1, 2)                # evaluation seeds (policy sampling noise)
+    episodes_per_task: int = 20             # evaluation episodes per task
+    seeds: tuple = (0, 1, 2)                # stage seeds (see above)
+    il_seeds: int = 1                       # notebook 02: IL evaluated on seeds[:il_seeds]
     max_envs: int = 50                      # envs stepped together in one batched loop
     video_episodes: int = 1                 # episodes per task recorded as mp4 (notebook 07)
 
     PRESETS: ClassVar[dict[str, dict]] = {
-        "smoke": dict(episodes_per_task=2, robosuite_episodes_per_task=1, seeds=(0,)),
-        "lite": dict(episodes_per_task=20, robosuite_episodes_per_task=20, seeds=(0, 1, 2)),
-        "full": dict(episodes_per_task=50, robosuite_episodes_per_task=50, seeds=(0, 1, 2)),
+        "smoke": dict(seeds=(0,)),
+        "lite": dict(seeds=(0, 1, 2)),
+        "full": dict(seeds=(0, 1, 2), il_seeds=3),
     }
 
 
 @dataclass(frozen=True)
 class CollectConfig(_Preset):
-    """Offline data generation (collect.py, notebook 00): episodes, calibration, workers.
+    """Offline data generation (`sim/collect.py`, notebook 00): episodes, calibration, workers.
 
     The operator mix and the perturbation strengths at multiplier 1 live in collect.py; the
     calibration finds one multiplier per task by `cal_iters` bisection probes of `cal_episodes`
     episodes each (0 probes: multiplier 1, uncalibrated).
     """
 
-    tasks: tuple = ()                        # MetaWorld tasks; () means all 50 of MT50
-    episodes_per_task: int = 50              # MetaWorld episodes per task
-    robosuite_tasks: tuple = ("lift", "can", "square")
-    robosuite_episodes: int = 60             # robosuite episodes per task (500 steps at most)
+    tasks: tuple = ()                        # the benchmark's tasks to generate; (): all of them
+    episodes_per_task: int = 50
     target_success: float = 0.5              # per-task success the calibration aims at
-    cal_episodes: int = 10                   # MetaWorld episodes per bisection probe
-    cal_iters: int = 4                       # MetaWorld bisection probes
-    robosuite_cal_episodes: int = 6
-    robosuite_cal_iters: int = 3
+    cal_episodes: int = 10                   # episodes per bisection probe
+    cal_iters: int = 4                       # bisection probes
     workers: int = 2                         # generation processes
     seed: int = 0
-
-    PRESETS: ClassVar[dict[str, dict]] = {
-        "smoke": dict(tasks=("reach", "drawer-open", "pick-place"), episodes_per_task=3,
-                      robosuite_tasks=("lift",), robosuite_episodes=2, cal_episodes=4, cal_iters=2,
-                      robosuite_cal_iters=0),
-        "lite": dict(),
-        "full": dict(episodes_per_task=100, robosuite_episodes=200, cal_episodes=20, cal_iters=5,
-                     robosuite_cal_episodes=10, robosuite_cal_iters=4),
-    }
 
 
 @dataclass(frozen=True)
 class ILConfig(_Preset):
-    """Stage I, likelihood training of a chunk policy (paper eq. 6; train.py, il.py)."""
+    """Stage I, likelihood training of a chunk policy (paper eq. 6; trainer.py, il.py)."""
 
-    steps: int = 8000            # MetaWorld MT50: one multitask network
-    robosuite_steps: int = 1000  # robosuite: one network per task, ~30x less data
+    steps: int = 8000            # gradient steps (per network: robosuite trains one per task)
     batch_size: int = 256
     lr: float = 3e-4
     warmup: int = 500            # linear warm-up steps, then cosine decay to lr_floor * lr
@@ -132,10 +140,10 @@ class ILConfig(_Preset):
     temperature: float = 0.5     # sampling temperature of the AR-NF at evaluation (z = T * eps)
 
     PRESETS: ClassVar[dict[str, dict]] = {
-        "smoke": dict(steps=30, robosuite_steps=20, batch_size=64, warmup=5, val_every=10,
-                      val_batches=2, ckpt_every=10, encoder_hidden=64),
-        "lite": dict(steps=8000, robosuite_steps=1000, val_every=500, ckpt_every=1000),
-        "full": dict(steps=50000, robosuite_steps=20000, warmup=2000, ckpt_every=5000),
+        "smoke": dict(batch_size=64, warmup=5, val_every=10, val_batches=2, ckpt_every=10,
+                      encoder_hidden=64),
+        "lite": dict(val_every=500, ckpt_every=1000),
+        "full": dict(warmup=2000, ckpt_every=5000),
     }
 
 
@@ -158,12 +166,11 @@ class NFIQLConfig(_Preset):
     critic_depth: int = 2
     critic_heads: int = 4
     value_hidden: int = 256
-    gamma: float = 0.995
-    robosuite_gamma: float = 0.997
+    value_width: int = 64        # width of each context token of V's encoder
+    gamma: float = 0.995         # the paper's appendix table: MT50 0.995, RoboMimic 0.997
     tau: float = 0.75            # expectile of V
     beta: float = 0.5            # advantage temperature (on the normalised scale if adv_norm)
-    clip: float = 5.0            # weights clipped from above at this value
-    robosuite_clip: float = 20.0
+    clip: float = 5.0            # weights clipped from above (paper: MT50 5, RoboMimic 20)
     adv_norm: bool = True        # divide A by a running std before exp(beta A)
     adv_norm_decay: float = 0.99  # EMA decay of that std
     reward_scale: float = 1.0    # r <- reward_scale * r (sparse 0/1 success reward)
@@ -177,8 +184,6 @@ class NFIQLConfig(_Preset):
     actor_warmup: int = 100      # linear actor lr warm-up after the critic warm-up
     warmup_steps: int = 2000     # critics and V only, actor frozen
     steps: int = 2000            # joint updates after the warm-up
-    robosuite_warmup_steps: int = 500
-    robosuite_steps: int = 500
     batch_size: int = 128        # the paper's MT50 batch
     grad_clip: float = 1.0
     log_every: int = 100
@@ -186,10 +191,8 @@ class NFIQLConfig(_Preset):
 
     PRESETS: ClassVar[dict[str, dict]] = {
         "smoke": dict(critic_width=32, critic_depth=1, critic_heads=2, value_hidden=64,
-                      warmup_steps=10, steps=10, robosuite_warmup_steps=5, robosuite_steps=5,
                       actor_warmup=2, batch_size=32, log_every=5, ckpt_every=5),
         "lite": dict(),
-        "full": dict(warmup_steps=5000, steps=30000, robosuite_warmup_steps=5000, polyak=0.005,
-                     robosuite_steps=20000, critic_lr=1e-4, actor_lr=2e-5, actor_warmup=1000,
+        "full": dict(polyak=0.005, critic_lr=1e-4, actor_lr=2e-5, actor_warmup=1000,
                      ckpt_every=2000, log_every=200),
     }

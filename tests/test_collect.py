@@ -258,7 +258,7 @@ def test_plan_episodes_train_goals_and_seeds():
 @pytest.mark.sim
 def test_tiny_generation_writes_reloads_and_replays(tmp_path, monkeypatch):
     from romanflow_lite.data import load_dataset
-    from romanflow_lite.sim.mt50 import make_metaworld_env
+    from romanflow_lite.sim.mt50 import make_env
     cfg = CollectConfig.at("smoke", workers=1, cal_episodes=2, cal_iters=1)
     out = tmp_path / "smoke" / "metaworld_mt50.hdf5"
     report = collect.collect("metaworld", ["reach", "drawer-open"], 4, cfg, out, "smoke", quiet=True)
@@ -278,11 +278,11 @@ def test_tiny_generation_writes_reloads_and_replays(tmp_path, monkeypatch):
         assert len(ep) == 200 or s[-1]
     # MetaWorld is deterministic given the goal: replaying the stored actions gives the stored data
     ep = ds.episodes[0]
-    env = make_metaworld_env(ep.attrs["task"])
+    env = make_env(ep.attrs["task"])
     next_obs, success, _ = collect.replay(env, ep.attrs["goal_id"], ep.actions)
     np.testing.assert_allclose(next_obs, ep.next_obs["state"], atol=1e-5)
     assert np.array_equal(success, ep.success)
-    render_env = make_metaworld_env(ep.attrs["task"], render=True, size=32)
+    render_env = make_env(ep.attrs["task"], render=True, size=32)
     _, _, frames = collect.replay(render_env, ep.attrs["goal_id"], ep.actions[:3], frames_at=[0, 2])
     assert len(frames) == 2 and frames[0].shape == (32, 32, 3) and frames[0].dtype == np.uint8
     # an existing file is kept; the calibration cache is reused (no calibration job runs)
@@ -332,9 +332,9 @@ def test_cli_smoke_and_summary(tmp_path, capsys):
 
 @pytest.mark.sim
 def test_robosuite_operator_path():
-    from romanflow_lite.sim.robosuite_tasks import make_robosuite_env
+    from romanflow_lite.sim.robosuite_tasks import make_env
     sim = collect.simulator("robosuite")
-    env, expert = make_robosuite_env("lift"), sim.make_expert("Lift")
+    env, expert = make_env("lift"), sim.make_expert("Lift")
     spec = collect.EpisodeSpec("Lift", 0, "clean", collect.robosuite_train_goal_ids(1)[0], seed=0)
     ep = collect.play(sim, env, expert, spec, strength=1.0)
     assert ep.success[-1] == 1 and ep.success.sum() == 1 and ep.dones[-1] == 1 and len(ep) < 200

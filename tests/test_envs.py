@@ -56,7 +56,7 @@ def test_goal_variations_match_metaworld_mt1(tmp_path, monkeypatch):
 
 @pytest.fixture(scope="module")
 def reach():
-    env = envs.make_metaworld_env("reach")
+    env = envs.make_env("reach")
     yield env
     env.close()
 
@@ -106,14 +106,14 @@ def test_scripted_expert_succeeds_on_held_out_reach(reach):
 
 def test_render_is_the_upright_corner_view_and_envs_do_not_corrupt_each_other():
     from metaworld.env_dict import ALL_V3_ENVIRONMENTS
-    a = envs.make_metaworld_env("reach", render=True, size=64)
-    b = envs.make_metaworld_env("door-open", render=True, size=64)
+    a = envs.make_env("reach", render=True, size=64)
+    b = envs.make_env("door-open", render=True, size=64)
     a.reset(41), b.reset(42)
     for _ in range(3):                 # interleave two envs' renders in one process
         a.step(np.array([0.5, 0, 0, 0])), b.step(np.array([0, 0.5, 0, 0]))
         fa, fb = a.render(), b.render()
     assert fa.shape == (64, 64, 3) and fa.dtype == np.uint8
-    alone = envs.make_metaworld_env("reach", render=True, size=64)
+    alone = envs.make_env("reach", render=True, size=64)
     alone.reset(41)
     for _ in range(3):
         alone.step(np.array([0.5, 0, 0, 0]))
@@ -134,7 +134,7 @@ def test_render_is_the_upright_corner_view_and_envs_do_not_corrupt_each_other():
     for e in (a, b, alone):
         e.close()
     with pytest.raises(RuntimeError, match="render=False"):
-        envs.make_metaworld_env("reach").render()
+        envs.make_env("reach").render()
 
 
 def _task_of(env):

@@ -12,7 +12,7 @@ TASKS = rt.ROBOSUITE_TASKS
 
 @pytest.fixture(scope="module")
 def envs():
-    made = {task: rt.make_robosuite_env(task) for task in TASKS}
+    made = {task: rt.make_env(task) for task in TASKS}
     yield made
     for env in made.values():
         env.close()
@@ -60,7 +60,7 @@ def test_expert_params_are_validated_and_presets_resolve():
         rt.scripted_expert("lift", "expert")
     ex = rt.scripted_expert("can", "okay", noise=0.2)
     assert isinstance(ex, rt.CanExpert) and ex.params.noise == 0.2
-    assert ex.params.speed == rt.OPERATORS["okay"].speed
+    assert ex.params.speed == rt.EXPERT_PRESETS["okay"].speed
 
 
 # -- the simulator --------------------------------------------------------------------------------
@@ -185,6 +185,6 @@ def test_same_goal_id_gives_same_start_in_a_fresh_env(envs):
     for _ in range(5):
         used.step(np.ones(7))
     expected = used.reset(11)
-    fresh = rt.make_robosuite_env("square")
+    fresh = rt.make_env("square")
     np.testing.assert_array_equal(fresh.reset(11), expected)
     fresh.close()

@@ -1,7 +1,7 @@
 """Mixed-quality offline datasets: scripted experts played by perturbed "operators".
 
-    python -m romanflow_lite.sim.collect metaworld --scale smoke|lite|full [--out FILE] [--force]
-    python -m romanflow_lite.sim.collect robosuite --task lift|can|square|all --scale ... [--force]
+    python -m romanflow_lite.sim.collect metaworld --scale smoke|lite|full [--tasks a,b] [--out FILE] [--force]
+    python -m romanflow_lite.sim.collect robosuite [--tasks lift,can|all] --scale ... [--force]
     python -m romanflow_lite.sim.collect bench [--episodes 2] [--tasks a,b,...]
 
 Why mixed quality. Offline RL can only beat cloning the data when the data holds good and bad
@@ -19,13 +19,13 @@ actions in similar states and the reward says which is which. So, like RoboMimic
 |          |       | ~ N(0, s^2) per axis drawn per episode, s = 0.03 k m (cap 0.25 m)        |
 
 The clean share is small on purpose (a prototype with 25 % clean episodes was beaten by
-"clone the successful episodes", notes/proto_feasibility.md), and most perturbation happens
+"clone the successful episodes", 0.64 against 0.38 success for plain cloning on 8 tasks), and most perturbation happens
 *inside* episodes (eps, sloppy): good and bad segments share an episode, so only per-chunk
 rewards, not episode labels, can tell them apart. Counts per task follow the shares exactly
 (largest remainder) in a shuffled order.
 
 Calibration. No fixed perturbation gives mixed success on every task (reach survives sigma 1,
-assembly collapses at sigma 0.5; notes/env_measurements.md section 2). So each task gets one
+assembly collapses at sigma 0.5; `environment.md`, "MetaWorld facts"). So each task gets one
 strength multiplier k, found by a short bisection on log k over [1/8, 8]: each probe plays
 `cal_episodes` perturbed episodes (the clean operator excluded) on training goal ids with the
 same seeds at every probe (common random numbers, so success moves with k, not with luck) and
@@ -37,13 +37,13 @@ Rewards. The RL reward is sparse: r = 1 and done = 1 at the first success step, 
 episode ends; an episode that reaches the time limit (200 MetaWorld / 500 robosuite steps) ends
 with done = 0. The env's dense reward and the per-step success flag are stored for analysis
 only: paired with done-at-success, dense reward makes a failure that hovers near the goal worth
-more than a quick success (notes/env_measurements.md), so it is never the RL reward here.
+more than a quick success, so it is never the RL reward here.
 
 Episodes come from training goal ids only (MetaWorld 0..39, cycled); each records its operator,
 goal id, seed, strength and the fraction of its steps that departed from the expert. Workers:
 each task (robosuite: each slice of episodes) is one job of a multiprocessing pool.
 
-This module knows the simulators (through envs / robosuite_tasks) and the dataset format
+This module knows the simulators (through the benchmark records) and the dataset format
 (through data), and nothing of the models.
 """
 from __future__ import annotations
@@ -64,6 +64,7 @@ from tqdm.auto import tqdm
 
 from ..tools.files import read_json, write_json
 from ..config import CollectConfig, check_scale
+from .benchmarks import BENCHMARKS, METAWORLD, Benchmark, benchmark, of_dataset
 
 GENERATOR_VERSION = "romanflow-collect-1"
 
@@ -75,10 +76,6 @@ SEGMENT_STEPS = (10, 40)          # sloppy random segments last U{10..40} steps
 STRENGTH_RANGE = (1 / 8, 8.0)     # bracket of the strength bisection
 CAL_TOLERANCE = 0.05              # a probe this close to the target ends the bisection
 
-# MetaWorld's 39-dim observation: [hand 0:3, gripper 3, obj1 pos 4:7, obj1 quat 7:11,
-# obj2 pos 11:14, obj2 quat 14:18, previous frame 18:36, goal 36:39]. The scripted policies read
-# object positions from 4:7 and 11:14 and the goal from 36:39 (the last three).
-METAWORLD_SEEN_POSITIONS = (slice(4, 7), slice(11, 14), slice(36, 39))
 
 
 # ----------------------------------------------------------------------------- operators
@@ -196,58 +193,7 @@ def sparse_reward(success) -> tuple[np.ndarray, np.ndarray]:
     return rewards, dones
 
 
-# ----------------------------------------------------------------------------- simulators
-
-@dataclass(frozen=True)
-class Simulator:
-    """What collect needs from a benchmark: its tasks, envs, experts and operator view."""
-
-    name: str                                         # "metaworld" or "robosuite"
-    code: int                                         # enters the seeds, keeps streams apart
-    tasks: tuple[str, ...]
-    make_env: Callable                                # task -> TaskEnv
-    make_expert: Callable                             # task -> expert with reset(), act(obs)
-    miscal_view: Callable                             # task -> see(obs, offset) for miscal
-    train_goal_ids: Callable[[int], list[int]]        # n -> n training goal ids
-    check_task: Callable[[str], str]                  # canonical task name, or a ValueError
-
-
-# robosuite placements are continuous (goal_id seeds them), so every training episode gets its
-# own id, counted from here; evaluation uses ids below it (envs.eval_goal_ids: 40..49).
-ROBOSUITE_TRAIN_GOAL_BASE = 10_000
-
-
-def robosuite_train_goal_ids(n: int) -> list[int]:
-    return [ROBOSUITE_TRAIN_GOAL_BASE + i for i in range(int(n))]
-
-
-def robosuite_miscal_view(task: str) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
-    """Shift the object's position inside the flat robosuite obs (the targets, peg and bin, are
-    scene constants of the expert, not observations, so only the object is seen off)."""
-    from . import robosuite_tasks as rt
-    task = rt.resolve_task(task)
-    start = sum(rt.obs_shapes(task)[k] for k in rt.OBS_KEYS[:-1])   # "object" comes last
-    for name, width in rt.OBJECT_LAYOUT[task]:
-        if name == f"{rt.OBJECT_NAME[task]}_pos":
-            return shift_positions([slice(start, start + 3)])
-        start += width
-    raise AssertionError(f"{task}: no object position in OBJECT_LAYOUT")
-
-
-def simulator(name: str) -> Simulator:
-    """The Simulator for "metaworld" or "robosuite" (robosuite is imported only when asked)."""
-    if name == "metaworld":
-        from . import mt50 as envs
-        return Simulator("metaworld", 0, tuple(envs.MT50_TASKS), envs.make_metaworld_env,
-                         envs.scripted_expert, lambda task: shift_positions(METAWORLD_SEEN_POSITIONS),
-                         envs.train_goal_ids, envs.check_task)
-    if name == "robosuite":
-        from . import robosuite_tasks as rt
-        return Simulator("robosuite", 1, tuple(rt.ROBOSUITE_TASKS), rt.make_robosuite_env,
-                         rt.scripted_expert, robosuite_miscal_view, robosuite_train_goal_ids,
-                         rt.resolve_task)
-    raise ValueError(f"unknown benchmark {name!r}: choose metaworld or robosuite")
-
+# ----------------------------------------------------------------------------- episodes
 
 @dataclass(frozen=True)
 class EpisodeSpec:
@@ -265,13 +211,13 @@ def episode_seed(seed: int, sim_code: int, task_index: int, stream: int, index: 
     return int(np.random.SeedSequence([seed, sim_code, task_index, stream, index]).generate_state(1)[0])
 
 
-def plan_episodes(sim: Simulator, task: str, n: int, seed: int, stream: int = 0,
+def plan_episodes(sim: Benchmark, task: str, n: int, seed: int, stream: int = 0,
                   mix: dict[str, float] = OPERATOR_MIX) -> list[EpisodeSpec]:
     """n episode specs for `task`: operators per `mix`, training goal ids cycled, own seeds."""
     task_index = sim.tasks.index(task)
     rng = np.random.default_rng([seed, sim.code, task_index, stream])  # the shuffle's own stream
     operators = assign_operators(n, rng, mix)
-    goals = sim.train_goal_ids(n)
+    goals = sim.train_ids(n)
     return [EpisodeSpec(task, i, op, int(g), episode_seed(seed, sim.code, task_index, stream, i))
             for i, (op, g) in enumerate(zip(operators, goals))]
 
@@ -303,11 +249,11 @@ def rollout(env, operator: Operator, goal_id: int):
     return episode, np.asarray(rows["perturbed"], bool)
 
 
-def play(sim: Simulator, env, expert, spec: EpisodeSpec, strength: float):
+def play(sim: Benchmark, env, expert, spec: EpisodeSpec, strength: float):
     """Play `spec` with its operator at `strength`; the Episode carries its attrs."""
     param = operator_param(spec.operator, strength)
     op = Operator(spec.operator, param, expert, env.action_dim, np.random.default_rng(spec.seed),
-                  sim.miscal_view(spec.task))
+                  shift_positions(sim.miscal_slices(spec.task)))
     episode, perturbed = rollout(env, op, spec.goal_id)
     episode.attrs.update(env=sim.name, task=spec.task, operator=spec.operator, goal_id=spec.goal_id,
                          seed=spec.seed, index=spec.index, strength=float(strength), operator_param=float(param),
@@ -353,12 +299,10 @@ def perturbed_target(target: float, mix: dict[str, float] = OPERATOR_MIX) -> flo
     return max(0.0, (target - clean) / (1 - clean))
 
 
-def calibration_settings(cfg: CollectConfig, sim_name: str) -> dict:
+def calibration_settings(cfg: CollectConfig) -> dict:
     """What a cached strength depends on; a cache entry is reused only when all of it matches."""
-    robo = sim_name == "robosuite"
     return dict(generator_version=GENERATOR_VERSION, target=cfg.target_success, seed=cfg.seed,
-                episodes=cfg.robosuite_cal_episodes if robo else cfg.cal_episodes,
-                iters=cfg.robosuite_cal_iters if robo else cfg.cal_iters,
+                episodes=cfg.cal_episodes, iters=cfg.cal_iters,
                 mix=OPERATOR_MIX, base=BASE_PARAM, cap=PARAM_CAP, bracket=list(STRENGTH_RANGE))
 
 
@@ -367,7 +311,7 @@ def calibration_settings(cfg: CollectConfig, sim_name: str) -> dict:
 _WORKER_CACHE: dict = {}   # per process: the last (benchmark, task) env and expert, reused
 
 
-def _env_and_expert(sim: Simulator, task: str):
+def _env_and_expert(sim: Benchmark, task: str):
     key = (sim.name, task)
     if key not in _WORKER_CACHE:
         for env, _ in _WORKER_CACHE.values():
@@ -379,7 +323,7 @@ def _env_and_expert(sim: Simulator, task: str):
 
 def _calibrate_job(job: tuple) -> dict:
     sim_name, task, settings = job
-    sim = simulator(sim_name)
+    sim = benchmark(sim_name)
     env, expert = _env_and_expert(sim, task)
     perturbed_mix = {k: v for k, v in OPERATOR_MIX.items() if k != "clean"}
     specs = plan_episodes(sim, task, settings["episodes"], settings["seed"], stream=1, mix=perturbed_mix)
@@ -398,7 +342,7 @@ def _calibrate_job(job: tuple) -> dict:
 
 def _generate_job(job: tuple) -> dict:
     sim_name, specs, strength = job
-    sim = simulator(sim_name)
+    sim = benchmark(sim_name)
     env, expert = _env_and_expert(sim, specs[0].task)
     t0, c0 = time.perf_counter(), time.process_time()
     episodes = [play(sim, env, expert, s, strength) for s in specs]
@@ -432,10 +376,10 @@ def _indexed(fn: Callable, item: tuple):
 
 # ----------------------------------------------------------------------------- calibrate + generate
 
-def calibrate(sim: Simulator, tasks: Sequence[str], cfg: CollectConfig, cache_path: Path,
+def calibrate(sim: Benchmark, tasks: Sequence[str], cfg: CollectConfig, cache_path: Path,
               recalibrate: bool = False) -> dict[str, dict]:
     """Per-task strength entries {task: {"strength", "probes", ...}}, from the cache when valid."""
-    settings = calibration_settings(cfg, sim.name)
+    settings = calibration_settings(cfg)
     cache = {}
     if cache_path.exists() and not recalibrate:
         cached = read_json(cache_path)
@@ -455,7 +399,7 @@ def calibrate(sim: Simulator, tasks: Sequence[str], cfg: CollectConfig, cache_pa
     return {t: cache[t] for t in tasks}
 
 
-def generate(sim: Simulator, tasks: Sequence[str], episodes_per_task: int, strengths: dict[str, float],
+def generate(sim: Benchmark, tasks: Sequence[str], episodes_per_task: int, strengths: dict[str, float],
              seed: int, workers: int, episodes_per_job: int | None = None) -> tuple[list, dict]:
     """Play every task's planned episodes; returns (episodes in task order, timing stats)."""
     jobs = []
@@ -556,51 +500,58 @@ def replay(env, goal_id: int, actions: np.ndarray, frames_at: Iterable[int] = ()
 
 # ----------------------------------------------------------------------------- one benchmark
 
-def dataset_path(data_dir, scale: str, benchmark: str, task: str | None = None) -> Path:
-    """data/<scale>/metaworld_mt50.hdf5 or data/<scale>/robosuite_<task>.hdf5."""
+def dataset_path(data_dir, scale: str, name: str) -> Path:
+    """Where dataset `name` ("metaworld", "robosuite/lift") lives: data/<scale>/<record's file>."""
     check_scale(scale)
-    name = "metaworld_mt50.hdf5" if benchmark == "metaworld" else f"robosuite_{task}.hdf5"
-    return Path(data_dir) / scale / name
+    record, task = of_dataset(name)
+    return Path(data_dir) / scale / record.dataset_file(task)
 
 
-def ensure_dataset(data_dir, scale: str, benchmark: str, task: str | None, cfg: CollectConfig) -> Path:
-    """The path of notebook 00's dataset, generating it first (same settings) if it is missing."""
-    path = dataset_path(data_dir, scale, benchmark, task)
+def dataset_tasks(name: str, cfg: CollectConfig) -> list[str]:
+    """The tasks in dataset `name`: its one task, or the config's (all of the benchmark's if ())."""
+    record, task = of_dataset(name)
+    return [task] if task else [record.canonical(t) for t in cfg.tasks] or list(record.tasks)
+
+
+def ensure_dataset(data_dir, scale: str, name: str, seed: int = 0) -> Path:
+    """The path of notebook 00's dataset `name`, generating it first (same settings) if missing."""
+    path = dataset_path(data_dir, scale, name)
     if not path.exists():
-        if benchmark == "metaworld":
-            from .mt50 import MT50_TASKS
-            tasks, n = list(cfg.tasks) or MT50_TASKS, cfg.episodes_per_task
-        else:
-            tasks, n = [task], cfg.robosuite_episodes
-        collect(benchmark, tasks, n, cfg, path, scale, quiet=True)
+        record, _ = of_dataset(name)
+        cfg = record.config(CollectConfig, scale, seed=seed)
+        collect(record.name, dataset_tasks(name, cfg), cfg.episodes_per_task, cfg, path, scale,
+                quiet=True)
     return path
 
 
-def collect(benchmark: str, tasks: Sequence[str], episodes_per_task: int, cfg: CollectConfig, out,
+def collect(name: str, tasks: Sequence[str], episodes_per_task: int, cfg: CollectConfig, out,
             scale: str, force: bool = False, recalibrate: bool = False, quiet: bool = False) -> dict:
     """Calibrate (or load the cache), generate, write `out` atomically; returns a report dict.
 
+    `name` is the benchmark; `cfg` its CollectConfig (`benchmark(name).config(CollectConfig, scale)`).
     An existing `out` is left alone unless `force`: the report then comes from its manifest.
     """
     out = Path(out)
+    sim = benchmark(name)
     if out.exists() and not force:
         from ..data import load_dataset
-        check_existing(out, benchmark, tasks, episodes_per_task, cfg.seed)
+        check_existing(out, sim, tasks, episodes_per_task, cfg.seed)
         ds = load_dataset(out)
         report = dict(out=str(out), skipped=True, table=success_table(ds.episodes))
         if not quiet:
             print(f"{out} exists (use --force to regenerate)")
             print(format_success_table(report["table"]))
         return report
-    sim = simulator(benchmark)
-    tasks = [sim.check_task(t) for t in tasks]
+    tasks = [sim.canonical(t) for t in tasks]
     t0 = time.perf_counter()
-    cal = calibrate(sim, tasks, cfg, out.parent / f"{benchmark}_calibration.json", recalibrate)
+    cal = calibrate(sim, tasks, cfg, out.parent / f"{sim.name}_calibration.json", recalibrate)
     cal_seconds = time.perf_counter() - t0
     strengths = {t: cal[t]["strength"] for t in tasks}
-    per_job = None if benchmark == "metaworld" else 5   # robosuite: few tasks, slow episodes
+    # one dataset per task (robosuite): few, slow episodes, so jobs of 5 keep both workers busy
+    per_job = 5 if sim.per_task else None
     episodes, stats = generate(sim, tasks, episodes_per_task, strengths, cfg.seed, cfg.workers, per_job)
-    attrs = dict(env=benchmark, generator_version=GENERATOR_VERSION, scale=scale, seed=cfg.seed,
+    attrs = dict(env=sim.name, env_args=json.dumps(sim.env_args(tasks)),
+                 generator_version=GENERATOR_VERSION, scale=scale, seed=cfg.seed,
                  tasks=json.dumps(list(tasks)), operator_mix=json.dumps(OPERATOR_MIX),
                  operator_base_param=json.dumps(BASE_PARAM), operator_param_cap=json.dumps(PARAM_CAP),
                  strengths=json.dumps(strengths), target_success=cfg.target_success,
@@ -622,27 +573,32 @@ def collect(benchmark: str, tasks: Sequence[str], episodes_per_task: int, cfg: C
     return report
 
 
-def collect_robosuite(tasks: Sequence[str], episodes_per_task: int, cfg: CollectConfig, data_dir, scale: str,
+def collect_benchmark(name: str, cfg: CollectConfig, data_dir, scale: str, tasks: Sequence[str] | None = None,
                       force: bool = False, recalibrate: bool = False, out=None, quiet: bool = False) -> dict:
-    """One file per robosuite task (data/<scale>/robosuite_<short>.hdf5); {short name: report}.
+    """Every dataset of benchmark `name` at `scale` (`tasks`: default the config's); {dataset: report}.
 
-    The tasks still to generate are calibrated side by side first (one pool job each), since
-    each task's file is then generated on its own.
+    A per-task benchmark (robosuite) gets one file per task; the tasks still to generate are then
+    calibrated side by side first (one pool job each), since each file is generated on its own.
     """
-    from .robosuite_tasks import SHORT_NAMES, resolve_task
-    short = {cls: name for name, cls in SHORT_NAMES.items()}
-    names = [short[resolve_task(t)] for t in tasks]
-    outs = {t: Path(out) if out else dataset_path(data_dir, scale, "robosuite", t) for t in names}
-    todo = [t for t in names if force or not outs[t].exists()]
+    sim = benchmark(name)
+    tasks = [sim.canonical(t) for t in (tasks or cfg.tasks)] or list(sim.tasks)
+    if not sim.per_task:
+        path = Path(out) if out else dataset_path(data_dir, scale, sim.name)
+        return {sim.name: collect(sim.name, tasks, cfg.episodes_per_task, cfg, path, scale, force,
+                                  recalibrate, quiet)}
+    names = sim.dataset_names(tasks)
+    if out and len(names) > 1:
+        raise ValueError(f"out={out} names one file: give a single task of {sim.name}")
+    outs = {n: Path(out) if out else dataset_path(data_dir, scale, n) for n in names}
+    todo = [t for t, n in zip(tasks, names) if force or not outs[n].exists()]
     if len(todo) > 1:
-        cache = outs[todo[0]].parent / "robosuite_calibration.json"
-        calibrate(simulator("robosuite"), [resolve_task(t) for t in todo], cfg, cache, recalibrate)
+        calibrate(sim, todo, cfg, outs[names[0]].parent / f"{sim.name}_calibration.json", recalibrate)
         recalibrate = False
-    return {t: collect("robosuite", [t], episodes_per_task, cfg, outs[t], scale, force, recalibrate, quiet)
-            for t in names}
+    return {n: collect(sim.name, [t], cfg.episodes_per_task, cfg, outs[n], scale, force, recalibrate, quiet)
+            for t, n in zip(tasks, names)}
 
 
-def check_existing(out: Path, benchmark: str, tasks: Sequence[str], episodes_per_task: int,
+def check_existing(out: Path, sim: Benchmark, tasks: Sequence[str], episodes_per_task: int,
                    seed: int) -> None:
     """Refuse to reuse a dataset made with other settings (its manifest says which)."""
     from ..data import DataError, manifest_path
@@ -651,13 +607,12 @@ def check_existing(out: Path, benchmark: str, tasks: Sequence[str], episodes_per
         return  # a file without a manifest (e.g. a real robomimic file) is the user's choice
     manifest = read_json(mpath)
     attrs = manifest.get("attrs", {})
-    sim = simulator(benchmark)
-    want = sorted(sim.check_task(t) for t in tasks)
+    want = sorted(sim.canonical(t) for t in tasks)
     have = sorted(manifest.get("per_task", {}))
     counts = sorted({v["episodes"] for v in manifest.get("per_task", {}).values()})
     diff = []
-    if attrs.get("env") != benchmark:
-        diff.append(f"env {attrs.get('env')!r} != {benchmark!r}")
+    if attrs.get("env") != sim.name:
+        diff.append(f"env {attrs.get('env')!r} != {sim.name!r}")
     if attrs.get("seed") != seed:
         diff.append(f"seed {attrs.get('seed')!r} != {seed!r}")
     if attrs.get("generator_version") != GENERATOR_VERSION:
@@ -674,11 +629,10 @@ def check_existing(out: Path, benchmark: str, tasks: Sequence[str], episodes_per
 def bench(tasks: Sequence[str], episodes: int, strength: float = 1.0, workers: Sequence[int] = (1, 2),
           seed: int = 0) -> list[dict]:
     """Generation throughput (env steps/s incl. the operator) at a fixed strength, per worker count."""
-    sim = simulator("metaworld")
-    tasks = [sim.check_task(t) for t in tasks]
+    tasks = [METAWORLD.canonical(t) for t in tasks]
     rows = []
     for w in workers:
-        _, stats = generate(sim, tasks, episodes, {t: strength for t in tasks}, seed, w)
+        _, stats = generate(METAWORLD, tasks, episodes, {t: strength for t in tasks}, seed, w)
         rows.append(dict(tasks=len(tasks), episodes_per_task=episodes, **stats))
     return rows
 
@@ -688,8 +642,8 @@ def bench(tasks: Sequence[str], episodes: int, strength: float = 1.0, workers: S
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m romanflow_lite.sim.collect", description=__doc__.split("\n\n")[0])
     sub = p.add_subparsers(dest="cmd", required=True)
-    for name in ("metaworld", "robosuite"):
-        q = sub.add_parser(name, help=f"generate the {name} dataset(s)")
+    for name, record in BENCHMARKS.items():
+        q = sub.add_parser(name, help=f"generate the {record.title} dataset(s)")
         q.add_argument("--scale", default="lite")
         q.add_argument("--out", default=None, help="dataset file (default data/<scale>/...)")
         q.add_argument("--data-dir", default="data")
@@ -697,10 +651,8 @@ def _parser() -> argparse.ArgumentParser:
         q.add_argument("--workers", type=int, default=None)
         q.add_argument("--force", action="store_true", help="overwrite an existing dataset")
         q.add_argument("--recalibrate", action="store_true", help="ignore the cached strengths")
-        if name == "metaworld":
-            q.add_argument("--tasks", default=None, help="comma-separated MT50 tasks (default: scale preset)")
-        else:
-            q.add_argument("--task", default="all", help="lift, can, square or all")
+        q.add_argument("--tasks", "--task", default=None,
+                       help="comma-separated tasks (default: the scale preset; 'all': every task)")
     b = sub.add_parser("bench", help="generation throughput in env steps/s (MetaWorld)")
     b.add_argument("--tasks", default=None, help="comma-separated tasks (default: all 50)")
     b.add_argument("--episodes", type=int, default=2)
@@ -713,8 +665,7 @@ def _parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     if args.cmd == "bench":
-        from .mt50 import MT50_TASKS
-        tasks = args.tasks.split(",") if args.tasks else MT50_TASKS
+        tasks = args.tasks.split(",") if args.tasks else list(METAWORLD.tasks)
         rows = bench(tasks, args.episodes, args.strength, [int(w) for w in args.workers.split(",")])
         for r in rows:
             print(f"workers {r['workers']}: {r['env_steps']} env steps in {r['wall_seconds']:.1f} s = "
@@ -724,20 +675,16 @@ def main(argv: Sequence[str] | None = None) -> int:
             write_json(args.out, rows)
         return 0
     scale = check_scale(args.scale)
-    over = {"workers": args.workers} if args.workers else {}
-    cfg = CollectConfig.at(scale, **over)
-    if args.cmd == "metaworld":
-        sim = simulator("metaworld")
-        tasks = args.tasks.split(",") if args.tasks else (list(cfg.tasks) or list(sim.tasks))
-        out = args.out or dataset_path(args.data_dir, scale, "metaworld")
-        collect("metaworld", tasks, args.episodes or cfg.episodes_per_task, cfg, out, scale,
-                args.force, args.recalibrate)
-        return 0
-    tasks = list(cfg.robosuite_tasks) if args.task == "all" else [args.task]
-    if args.out and len(tasks) > 1:
-        raise SystemExit("--out names one file: use it with a single --task")
-    collect_robosuite(tasks, args.episodes or cfg.robosuite_episodes, cfg, args.data_dir, scale,
-                      args.force, args.recalibrate, out=args.out)
+    sim = benchmark(args.cmd)
+    over = {k: v for k, v in (("workers", args.workers), ("episodes_per_task", args.episodes)) if v}
+    if args.tasks:
+        over["tasks"] = tuple(sim.tasks) if args.tasks == "all" else tuple(args.tasks.split(","))
+    cfg = sim.config(CollectConfig, scale, **over)
+    try:
+        collect_benchmark(sim.name, cfg, args.data_dir, scale, force=args.force,
+                          recalibrate=args.recalibrate, out=args.out)
+    except ValueError as e:
+        raise SystemExit(f"collect: error: {e}") from None
     return 0
 
 

@@ -1,7 +1,8 @@
 """MetaWorld MT50 tasks behind one small env protocol (`TaskEnv`) shared by data collection
 and evaluation.
 
-What this module fixes for the whole project (DESIGN.md section 2, notes/env_measurements.md):
+What this module fixes for the MetaWorld benchmark record (`sim/benchmarks.py`); the measured
+facts behind it are in `environment.md` ("MetaWorld facts"):
 
 * Task list and ids. `MT50_TASKS` holds the 50 v3 task names without the "-v3" suffix, in
   metaworld's own MT50 order; a task's integer id (the one a multitask policy is conditioned
@@ -37,7 +38,7 @@ import warnings
 import weakref
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Protocol, Sequence, runtime_checkable
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 
@@ -48,6 +49,12 @@ N_GOALS = 50             # goal variations per task
 N_TRAIN_GOALS = 40       # ids 0..39 train, 40..49 evaluation
 HORIZON = 200            # MetaWorld protocol episode length (success at any step <= 200)
 CAMERA = "corner"
+
+# MetaWorld's 39-dim observation: [hand 0:3, gripper 3, obj1 pos 4:7, obj1 quat 7:11,
+# obj2 pos 11:14, obj2 quat 14:18, previous frame 18:36, goal 36:39]. The scripted policies read
+# object positions from 4:7 and 11:14 and the goal from 36:39: what a mis-calibrated operator
+# (sim/collect.py) sees shifted.
+SEEN_POSITIONS = (slice(4, 7), slice(11, 14), slice(36, 39))
 
 # metaworld's policies warn on every call whose raw action exceeds [-1, 1]; they are clipped.
 warnings.filterwarnings("ignore", message=r"Constant\(s\) may be too high", category=UserWarning)
@@ -110,43 +117,33 @@ def task_id(task: str) -> int:
 
 # ----------------------------------------------------------------------------- goal split
 
-def _split_ids(ids: list[int], n, what: str) -> list[int]:
-    """All ids of the split (n=None), or n ids cycling through them (n > len cycles)."""
-    if n is None:
-        return list(ids)
-    if isinstance(n, str):
-        from ..config import check_scale
-        check_scale(n)
-        return list(ids)
-    if int(n) != n or n < 0:
-        raise ValueError(f"{what}: n must be a non-negative integer or a scale name, got {n!r}")
-    return [ids[i % len(ids)] for i in range(int(n))]
+def _check_count(n, what: str) -> int:
+    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 0:
+        raise ValueError(f"{what}: n must be a non-negative integer, got {n!r}")
+    return int(n)
 
 
-def train_goal_ids(n: int | str | None = None) -> list[int]:
+def train_goal_ids(n: int | None = None) -> list[int]:
     """Goal-variation ids reserved for training data: 0..39.
 
-    `n=None` or a scale name gives all 40; an integer n gives n ids cycling 0..39 (one per
-    episode: episode i gets id i % 40), for when a task needs more episodes than layouts.
+    `n=None` gives all 40; an integer n gives n ids cycling 0..39 (one per episode: episode i
+    gets id i % 40), for when a task needs more episodes than layouts.
     """
-    return _split_ids(list(range(N_TRAIN_GOALS)), n, "train_goal_ids")
+    if n is None:
+        return list(range(N_TRAIN_GOALS))
+    return [i % N_TRAIN_GOALS for i in range(_check_count(n, "train_goal_ids"))]
 
 
-def eval_goal_ids(n: int | str | None = None) -> list[int]:
+def eval_goal_ids(n: int | None = None) -> list[int]:
     """Goal-variation ids reserved for evaluation, never used for training data.
 
     `n=None` gives the 10 held-out variations 40..49; an integer n gives 40, 41, ... up to
     40 + n - 1, all distinct: ids from 50 on are extra layouts from further MT1 seeds (see the
-    module docstring); a scale name gives `EvalConfig.at(scale).episodes_per_task` ids.
+    module docstring).
     """
-    if isinstance(n, str):
-        from ..config import EvalConfig
-        n = EvalConfig.at(n).episodes_per_task
     if n is None:
         return list(range(N_TRAIN_GOALS, N_GOALS))
-    if int(n) != n or n < 0:
-        raise ValueError(f"eval_goal_ids: n must be a non-negative integer or a scale name, got {n!r}")
-    return list(range(N_TRAIN_GOALS, N_TRAIN_GOALS + int(n)))
+    return list(range(N_TRAIN_GOALS, N_TRAIN_GOALS + _check_count(n, "eval_goal_ids")))
 
 
 def cache_dir() -> Path:
@@ -275,7 +272,7 @@ class MetaWorldEnv:
     def render(self) -> np.ndarray:
         """(size, size, 3) uint8 frame of the corner camera, upright."""
         if not self.render_enabled:
-            raise RuntimeError(f"{self.task}: built with render=False; use make_metaworld_env(..., render=True)")
+            raise RuntimeError(f"{self.task}: built with render=False; use make_env(..., render=True)")
         if self._renderer is None:
             import mujoco
             self.env.model.vis.quality.offsamples = 0  # no MSAA buffer: much faster on Mesa
@@ -300,11 +297,20 @@ class MetaWorldEnv:
         self.env.close()
 
 
-def make_metaworld_env(task: str, render: bool = False, size: int = 224) -> MetaWorldEnv:
+def make_env(task: str, render: bool = False, size: int = 224) -> MetaWorldEnv:
     """A MetaWorld MT50 task as a `TaskEnv` (200-step horizon, goal ids 0..49)."""
     if int(size) != size or size < 16:
         raise ValueError(f"size must be an integer >= 16 pixels, got {size!r}")
     return MetaWorldEnv(task, render_enabled=render, size=int(size))
+
+
+def env_args(tasks) -> dict:
+    """robomimic-style `env_args` of a dataset: MetaWorld is no robomimic env type, so env_type
+    is "metaworld" and env_kwargs say how `make_env` builds each task."""
+    return {"env_name": "MT50" if len(tasks) == len(MT50_TASKS) else "metaworld",
+            "env_type": "metaworld",
+            "env_kwargs": {"tasks": [check_task(t) for t in tasks], "version": "v3",
+                           "horizon": HORIZON, "goal_seed": GOAL_SEED, "partially_observable": False}}
 
 
 # ----------------------------------------------------------------------------- expert
@@ -334,9 +340,18 @@ class ScriptedExpert:
         return np.clip(action, -1.0, 1.0).astype(np.float32)
 
 
-def scripted_expert(task: str) -> ScriptedExpert:
-    return ScriptedExpert(task)
+def expert_policy(tasks=None):
+    """The scripted experts as a rollout policy, (obs (N, 39), task ids (N,)) -> (N, 1, 4):
+    chunk 1, so it re-plans every step. They are memoryless functions of the observation, so
+    one instance per task serves every env of that task."""
+    tasks = MT50_TASKS if tasks is None else [check_task(t) for t in tasks]
+    experts = {task_id(t): ScriptedExpert(t) for t in tasks}
 
-
-def make_metaworld_envs(tasks: Sequence[str], render: bool = False, size: int = 224) -> list[MetaWorldEnv]:
-    return [make_metaworld_env(t, render=render, size=size) for t in tasks]
+    def policy(obs, task_ids):
+        out = np.empty((len(obs), 1, 4), np.float32)
+        for n, (o, tid) in enumerate(zip(obs, task_ids)):
+            if int(tid) not in experts:
+                raise ValueError(f"expert_policy: no expert for task id {int(tid)}; built for {tasks}")
+            out[n, 0] = experts[int(tid)].act(o)
+        return out
+    return policy

@@ -1,9 +1,10 @@
 """robosuite Lift / Can / Square as TaskEnvs, and closed-loop scripted waypoint experts.
 
-The stand-in for RoboMimic's low-dim tasks (DESIGN.md section 2): a Panda with robosuite's
+The stand-in for RoboMimic's low-dim tasks (the paper's Table 4): a Panda with robosuite's
 default BASIC composite controller (OSC_POSE arm + gripper), control at 20 Hz, 500-step
 episodes, no cameras in the observation. robosuite 1.5.2 ships no scripted policies, so the
-experts below are written from the measurement notes (notes/robosuite_scripted.md).
+experts below are closed-loop waypoint machines written here; their measured success is in
+`environment.md` ("robosuite facts").
 
 Observation. A flat float32 vector, the robomimic low-dim keys concatenated in `OBS_KEYS` order:
 robot0_eef_pos (3), robot0_eef_quat (4, xyzw), robot0_gripper_qpos (2), object (Lift 10, Can 14,
@@ -19,7 +20,11 @@ lift, carry, lower, release, retreat) that reads only the observation plus two c
 learned policy also never needs to see but that are fixed by the scene: the square peg's xy
 (`PEG_XY`) and a reachable drop point in the Can's bin quadrant (`CAN_BIN_XY`). `RobosuiteTaskEnv`
 reads both from the simulator and the tests check they agree. Proficiency knobs are in
-`ExpertParams`; `OPERATORS` holds three measured presets in RoboMimic's MH naming.
+`ExpertParams`; `EXPERT_PRESETS` holds three measured presets in RoboMimic's MH naming.
+
+Placements. They are continuous (`reset(goal_id)` seeds them), so every episode gets its own
+id: training data from 10000 up (`train_placement_ids`), evaluation from 40 up
+(`eval_placement_ids`), so the two never meet.
 """
 from __future__ import annotations
 
@@ -55,6 +60,41 @@ PEG_XY = np.array([0.23, 0.10])       # square peg (peg1) centre
 CAN_BIN_XY = np.array([0.15, 0.36])   # inside the can's bin quadrant x (0.10, 0.295), y (0.28, 0.525);
                                       # the quadrant centre (0.1975, 0.4025) is out of reach with the
                                       # gripper pointing down, the arm stalls short of it
+
+
+# robosuite.make arguments of every env here (ignore_done: this wrapper owns the time limit)
+CONTROLLER = "BASIC"
+MAKE_KWARGS = dict(robots="Panda", has_renderer=False, use_camera_obs=False, use_object_obs=True,
+                   reward_shaping=True, control_freq=CONTROL_FREQ, horizon=HORIZON, hard_reset=False,
+                   ignore_done=True)
+
+
+def env_args(tasks) -> dict:
+    """robomimic's `env_args` of a one-task dataset: env_name, env_type (1 = robosuite), env_kwargs."""
+    (task,) = [resolve_task(t) for t in tasks]
+    return {"env_name": task, "env_type": 1,
+            "env_kwargs": {**MAKE_KWARGS, "has_offscreen_renderer": False,
+                           "controller_configs": {"type": CONTROLLER}}}
+
+
+TRAIN_PLACEMENT_BASE = 10_000
+EVAL_PLACEMENT_BASE = 40
+
+
+def train_placement_ids(n: int) -> list[int]:
+    """Placement ids of n training episodes: 10000, 10001, ..."""
+    return [TRAIN_PLACEMENT_BASE + i for i in range(int(n))]
+
+
+def eval_placement_ids(n: int) -> list[int]:
+    """Placement ids of n held-out evaluation episodes: 40, 41, ... (below the training ids)."""
+    return [EVAL_PLACEMENT_BASE + i for i in range(int(n))]
+
+
+def short_name(task: str) -> str:
+    """The class name -> 'lift' / 'can' / 'square' (file and dataset names)."""
+    task = resolve_task(task)
+    return next(short for short, cls in SHORT_NAMES.items() if cls == task)
 
 
 def resolve_task(task: str) -> str:
@@ -101,6 +141,18 @@ def join_obs(task: str, parts: dict[str, np.ndarray]) -> np.ndarray:
     return np.concatenate([np.asarray(parts[k], dtype=np.float32) for k in shapes], axis=-1)
 
 
+def seen_positions(task: str) -> list[slice]:
+    """Where the object's position sits in the flat obs: what a mis-calibrated operator sees
+    shifted (the targets, peg and bin, are scene constants of the expert, not observations)."""
+    task = resolve_task(task)
+    start = sum(obs_shapes(task)[k] for k in OBS_KEYS[:-1])   # "object" comes last
+    for name, width in OBJECT_LAYOUT[task]:
+        if name == f"{OBJECT_NAME[task]}_pos":
+            return [slice(start, start + 3)]
+        start += width
+    raise AssertionError(f"{task}: no object position in OBJECT_LAYOUT")
+
+
 # ---------------------------------------------------------------------------------------------
 # The environment
 
@@ -142,12 +194,9 @@ class RobosuiteTaskEnv:
             raise ValueError(f"render size must be positive, got {size}")
         with _quiet_robosuite():
             self._env = robosuite.make(
-                self.task, robots="Panda",
-                controller_configs=load_composite_controller_config(controller="BASIC", robot="Panda"),
-                has_renderer=False, has_offscreen_renderer=self.render_enabled,
-                use_camera_obs=False, use_object_obs=True, reward_shaping=True,
-                control_freq=CONTROL_FREQ, horizon=HORIZON, hard_reset=False,
-                ignore_done=True)  # this wrapper owns the time limit
+                self.task, **MAKE_KWARGS, has_offscreen_renderer=self.render_enabled,
+                controller_configs=load_composite_controller_config(controller=CONTROLLER,
+                                                                    robot=MAKE_KWARGS["robots"]))
         if self.render_enabled:
             self._fast_render_settings()
         self.place_target = self._place_target()
@@ -188,7 +237,7 @@ class RobosuiteTaskEnv:
 
     def render(self) -> np.ndarray:
         if not self.render_enabled:
-            raise RuntimeError(f"{self.task}: built with render=False; use make_robosuite_env(..., render=True)")
+            raise RuntimeError(f"{self.task}: built with render=False; use make_env(..., render=True)")
         frame = self._env.sim.render(width=self.size, height=self.size, camera_name=self.camera)
         return np.ascontiguousarray(frame[::-1])  # OpenGL rows run bottom-up; agentview is upright after a flip
 
@@ -246,7 +295,7 @@ def _contains(vector: np.ndarray, piece: np.ndarray) -> bool:
     return any(np.array_equal(vector[i:i + n], piece) for i in range(len(vector) - n + 1))
 
 
-def make_robosuite_env(task: str, render: bool = False, size: int = 224) -> RobosuiteTaskEnv:
+def make_env(task: str, render: bool = False, size: int = 224) -> RobosuiteTaskEnv:
     """A TaskEnv for 'lift' / 'can' / 'square' (or Lift / PickPlaceCan / NutAssemblySquare)."""
     return RobosuiteTaskEnv(task, render=render, size=size)
 
@@ -339,7 +388,7 @@ class ExpertParams:
 
 
 # Three operators of different proficiency, named like RoboMimic's multi-human groups.
-OPERATORS = {
+EXPERT_PRESETS = {
     "better": ExpertParams(),
     "okay": ExpertParams(speed=0.7, pause_prob=0.2, noise=0.1, jitter=0.01),
     "worse": ExpertParams(speed=0.5, gate=1.0, gate_floor=0.5, pause_prob=0.4, noise=0.25, jitter=0.015),
@@ -583,13 +632,13 @@ EXPERTS = {"Lift": LiftExpert, "PickPlaceCan": CanExpert, "NutAssemblySquare": S
 
 
 def scripted_expert(task: str, params: ExpertParams | str | None = None, seed: int = 0, **overrides) -> ScriptedExpert:
-    """The scripted expert of `task`; `params` is an ExpertParams or an OPERATORS name, and
+    """The scripted expert of `task`; `params` is an ExpertParams or an EXPERT_PRESETS name, and
     keyword overrides change single knobs, e.g. scripted_expert("can", "okay", noise=0.2)."""
     task = resolve_task(task)
     if isinstance(params, str):
-        if params not in OPERATORS:
-            raise ValueError(f"unknown operator {params!r}: choose one of {sorted(OPERATORS)}")
-        params = OPERATORS[params]
+        if params not in EXPERT_PRESETS:
+            raise ValueError(f"unknown operator {params!r}: choose one of {sorted(EXPERT_PRESETS)}")
+        params = EXPERT_PRESETS[params]
     params = replace(params or ExpertParams(), **overrides)
     return EXPERTS[task](params, seed=seed)
 
@@ -614,7 +663,7 @@ def measure(task: str, episodes: int, operator: str = "better", first_goal: int 
     import time
     from tqdm import tqdm
 
-    env = make_robosuite_env(task)
+    env = make_env(task)
     expert = scripted_expert(task, operator, **overrides)
     start, runs = time.perf_counter(), []
     label = " ".join([env.task, operator] + [f"{k}={v}" for k, v in overrides.items()])
@@ -636,7 +685,7 @@ def main(argv=None):
     parser = argparse.ArgumentParser(description="Success and speed of the scripted robosuite operators.")
     parser.add_argument("--tasks", nargs="+", default=list(SHORT_NAMES))
     parser.add_argument("--episodes", type=int, default=10)
-    parser.add_argument("--operator", default="better", choices=sorted(OPERATORS))
+    parser.add_argument("--operator", default="better", choices=sorted(EXPERT_PRESETS))
     parser.add_argument("--noise", type=float, default=None, help="override the operator's action noise std")
     parser.add_argument("--first-goal", type=int, default=0, help="goal_id of the first episode")
     args = parser.parse_args(argv)

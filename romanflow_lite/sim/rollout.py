@@ -1,6 +1,6 @@
-"""Batched evaluation rollouts and the success tables every stage reports.
+"""Batched evaluation rollouts: any policy, many envs at once, on held-out layouts.
 
-Protocol (DESIGN.md sections 2 and 8). A policy is any callable
+Protocol (the paper's evaluation, state-based). A policy is any callable
 
     policy(obs: (N, obs_dim) float32, task_ids: (N,) int) -> actions (N, H, action_dim)
 
@@ -8,24 +8,17 @@ called once per chunk for all envs that need a new chunk; the whole chunk of H a
 executed before the policy is asked again (no replanning inside a chunk). An episode ends at
 its first success (counted as success: "success at any step") or at the env's horizon
 (MetaWorld 200 steps, robosuite 500), which is a failure. Task ids are the task's index in
-its benchmark's list (`envs.MT50_TASKS` or `robosuite_tasks.ROBOSUITE_TASKS`).
+its benchmark record's `tasks` (`sim/benchmarks.py`).
 
-Goal variations (`default_goal_ids`). MetaWorld: the held-out ids 40, 41, ... (`envs.eval_goal_ids`:
-40-49, then extra layouts from further MT1 seeds), never the training ids 0-39, one distinct id
-per episode. MetaWorld resets are fixed by the goal id alone, so a repeated id would replay the
-same episode under a deterministic policy: that is why ids do not cycle. robosuite: placements are continuous
-(the goal id seeds them), so episode k gets its own id 40 + k; training data uses ids from
-10000 up (collect.ROBOSUITE_TRAIN_GOAL_BASE), so the two never meet. `seed` seeds Python's, numpy's and (if imported)
-torch's global generators once at the start of the call, so a sampling policy that uses them
-gives the same numbers for the same seed, task list and batch layout.
+Layouts. Every episode gets its own held-out layout from the record's `eval_ids` (MetaWorld:
+goal variations 40, 41, ..., never the training ids 0-39; robosuite: placements 40 + k, below
+the training placements from 10000), one distinct id per episode: MetaWorld resets are fixed by
+the goal id alone, so a repeated id would replay the same episode under a deterministic policy.
+`seed` seeds Python's, numpy's and (if imported) torch's global generators once at the start of
+the call, so a sampling policy that uses them gives the same numbers for the same seed, task
+list and batch layout.
 
-Results schema (JSON, written by every stage with `save_results`):
-
-    {benchmark: {method: {str(seed): {task: {"successes": int, "episodes": int}}}}}
-
-e.g. {"metaworld": {"nf-iql": {"0": {"reach": {"successes": 19, "episodes": 20}, ...}}}}.
-Rates, group means, the unweighted group mean (Table 1 style) and Wilson 95% intervals are all
-derived from these counts by the functions below; nothing else needs to be stored.
+The per-task counts an evaluation returns go into the results schema of `tools/results.py`.
 """
 from __future__ import annotations
 
@@ -39,60 +32,11 @@ from typing import Callable, Mapping, Sequence
 
 import numpy as np
 
-from . import mt50 as mw
-from ..tools.files import read_json, write_json
+from . import mt50
+from .benchmarks import METAWORLD, of_task
+from ..tools.files import write_json
 
 Policy = Callable[[np.ndarray, np.ndarray], np.ndarray]
-Z95 = 1.959963984540054  # standard normal quantile for a two-sided 95% interval
-
-
-# ----------------------------------------------------------------------------- benchmarks
-
-def benchmark_of(task: str) -> str:
-    """'metaworld' for an MT50 task name, 'robosuite' for Lift/Can/Square (any spelling)."""
-    if task.removesuffix("-v3") in mw.GROUP_OF:
-        return "metaworld"
-    from . import robosuite_tasks as rs
-    rs.resolve_task(task)  # raises with the valid names
-    return "robosuite"
-
-
-def canonical_task(task: str) -> str:
-    if benchmark_of(task) == "metaworld":
-        return mw.check_task(task)
-    from . import robosuite_tasks as rs
-    return rs.resolve_task(task)
-
-
-def task_index(task: str) -> int:
-    """The id a multitask policy sees: the task's index in its benchmark's task list."""
-    if benchmark_of(task) == "metaworld":
-        return mw.task_id(task)
-    from . import robosuite_tasks as rs
-    return rs.ROBOSUITE_TASKS.index(rs.resolve_task(task))
-
-
-def make_env(task: str, render: bool = False, size: int = 224):
-    """A TaskEnv for a MetaWorld or robosuite task."""
-    if benchmark_of(task) == "metaworld":
-        return mw.make_metaworld_env(task, render=render, size=size)
-    from . import robosuite_tasks as rs
-    return rs.make_robosuite_env(task, render=render, size=size)
-
-
-def default_groups(benchmark: str, tasks: Sequence[str]) -> dict[str, list[str]]:
-    """MetaWorld: the four difficulty groups (restricted to `tasks`); else one group per task."""
-    if benchmark == "metaworld":
-        groups = {g: [t for t in ts if t in tasks] for g, ts in mw.GROUPS.items()}
-        return {g: ts for g, ts in groups.items() if ts}
-    return {t: [t] for t in tasks}
-
-
-def default_goal_ids(benchmark: str, episodes: int) -> list[int]:
-    """Held-out goal ids for `episodes` evaluation episodes of one task (see module docstring)."""
-    if benchmark == "metaworld":
-        return mw.eval_goal_ids(episodes)
-    return list(range(mw.N_TRAIN_GOALS, mw.N_TRAIN_GOALS + episodes))
 
 
 # ----------------------------------------------------------------------------- rollouts
@@ -107,7 +51,7 @@ class EvalRun:
     env_steps and wall_s: total env steps and seconds (throughput = env_steps / wall_s).
     """
 
-    benchmark: str
+    benchmark: str            # the record's name
     seed: int
     chunk: int
     counts: dict = field(default_factory=dict)
@@ -123,8 +67,8 @@ def make_env_pool(tasks: Sequence[str], episodes_per_task: int, max_envs: int = 
     """{task: [TaskEnv, ...]}: max(1, min(episodes, max_envs // n_tasks)) envs per task, which
     play that task's episodes in turn. Build it once to reuse across methods and seeds."""
     per_task = max(1, min(episodes_per_task, max_envs // len(tasks)))
-    return {canonical_task(t): [make_env(t, render=render, size=size) for _ in range(per_task)]
-            for t in tasks}
+    return {of_task(t).canonical(t): [of_task(t).make_env(t, render=render, size=size)
+                                      for _ in range(per_task)] for t in tasks}
 
 
 def seed_everything(seed: int) -> None:
@@ -150,7 +94,7 @@ def evaluate(policy: Policy, tasks: Sequence[str], episodes_per_task: int, goal_
              progress: bool = True) -> EvalRun:
     """Roll `policy` out on every task for `episodes_per_task` episodes, many envs at once.
 
-    goal_ids: None -> `default_goal_ids(benchmark, episodes_per_task)`; or a list used for
+    goal_ids: None -> the benchmark record's `eval_ids(episodes_per_task)`; or a list used for
         every task (cycled if shorter than episodes_per_task).
     max_envs: at most this many envs are stepped together; each task gets
         max(1, min(episodes, max_envs // n_tasks)) env instances that play its episodes in turn.
@@ -166,14 +110,14 @@ def evaluate(policy: Policy, tasks: Sequence[str], episodes_per_task: int, goal_
     if episodes_per_task < 1 or chunk < 1 or max_envs < 1:
         raise ValueError(f"evaluate: episodes_per_task={episodes_per_task}, chunk={chunk} and "
                          f"max_envs={max_envs} must all be >= 1")
-    tasks = [canonical_task(t) for t in tasks]
-    if len(set(tasks)) != len(tasks):
-        raise ValueError(f"evaluate: tasks contains duplicates: {tasks}")
-    benchmarks = {benchmark_of(t) for t in tasks}
+    benchmarks = {of_task(t).name: of_task(t) for t in tasks}
     if len(benchmarks) != 1:
         raise ValueError(f"evaluate: tasks mix benchmarks {sorted(benchmarks)}; evaluate one at a time")
-    benchmark = benchmarks.pop()
-    goal_ids = default_goal_ids(benchmark, episodes_per_task) if goal_ids is None else list(goal_ids)
+    (benchmark,) = benchmarks.values()
+    tasks = [benchmark.canonical(t) for t in tasks]
+    if len(set(tasks)) != len(tasks):
+        raise ValueError(f"evaluate: tasks contains duplicates: {tasks}")
+    goal_ids = benchmark.eval_ids(episodes_per_task) if goal_ids is None else list(goal_ids)
     if not goal_ids:
         raise ValueError("evaluate: goal_ids is empty")
     if len(goal_ids) < episodes_per_task:
@@ -189,10 +133,10 @@ def evaluate(policy: Policy, tasks: Sequence[str], episodes_per_task: int, goal_
     pool = [(t, e) for t in tasks for e in envs[t]]
     action_dim = pool[0][1].action_dim
     queue = {t: list(range(episodes_per_task)) for t in tasks}  # episode indices still to play
-    ids = {t: task_index(t) for t in tasks}
+    ids = {t: benchmark.task_id(t) for t in tasks}
 
     seed_everything(seed)
-    run = EvalRun(benchmark=benchmark, seed=seed, chunk=chunk,
+    run = EvalRun(benchmark=benchmark.name, seed=seed, chunk=chunk,
                   counts={t: {"successes": 0, "episodes": 0} for t in tasks})
     state: list[dict | None] = [None] * len(pool)  # per env: the running episode, or None
     bar = tqdm(total=len(tasks) * episodes_per_task, desc="evaluate", disable=not progress, leave=False)
@@ -259,191 +203,6 @@ def zero_policy(action_dim: int, chunk: int) -> Policy:
     return policy
 
 
-def expert_policy(tasks: Sequence[str] | None = None) -> Policy:
-    """metaworld's scripted experts as a policy callable (chunk 1: re-plans every step).
-
-    They are memoryless functions of the observation, so one instance per task serves every
-    env of that task.
-    """
-    tasks = mw.MT50_TASKS if tasks is None else [mw.check_task(t) for t in tasks]
-    experts = {mw.task_id(t): mw.scripted_expert(t) for t in tasks}
-
-    def policy(obs, task_ids):
-        out = np.empty((len(obs), 1, 4), np.float32)
-        for n, (o, tid) in enumerate(zip(obs, task_ids)):
-            if int(tid) not in experts:
-                raise ValueError(f"expert_policy: no expert for task id {int(tid)}; built for {tasks}")
-            out[n, 0] = experts[int(tid)].act(o)
-        return out
-    return policy
-
-
-# ----------------------------------------------------------------------------- statistics
-
-def wilson_interval(successes: int, episodes: int, z: float = Z95) -> tuple[float, float]:
-    """Wilson score interval for a binomial rate (95% by default); (0, 1) when episodes == 0."""
-    if episodes < 0 or not 0 <= successes <= episodes:
-        raise ValueError(f"wilson_interval: need 0 <= successes <= episodes, got {successes}/{episodes}")
-    if episodes == 0:
-        return 0.0, 1.0
-    p, n = successes / episodes, episodes
-    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
-    half = z / (1 + z * z / n) * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n))
-    return max(0.0, centre - half), min(1.0, centre + half)
-
-
-def agresti_coull_var(successes: int, episodes: int) -> float:
-    """Variance of a success-rate estimate with two pseudo-successes and two pseudo-failures."""
-    p = (successes + 2) / (episodes + 4)
-    return p * (1 - p) / (episodes + 4)
-
-
-def _check_counts(counts: Mapping, where: str) -> None:
-    for task, c in counts.items():
-        if not isinstance(c, Mapping) or set(c) != {"successes", "episodes"}:
-            raise ValueError(f"{where}: task {task!r} must map to {{'successes', 'episodes'}}, got {c!r}")
-        s, n = c["successes"], c["episodes"]
-        ints = all(isinstance(x, int) and not isinstance(x, bool) for x in (s, n))
-        if not (ints and 0 <= s <= n and n > 0):
-            raise ValueError(f"{where}: task {task!r} has invalid counts {s}/{n}")
-
-
-def group_summary(counts: Mapping[str, Mapping], groups: Mapping[str, Sequence[str]]) -> dict:
-    """Per group: mean of its tasks' success rates, pooled counts and their Wilson interval;
-    "Mean": the unweighted mean over groups (Table 1), with a normal-approximation 95% interval
-    from per-task binomial variances (a mean of means has no Wilson form). Each task's variance
-    uses the Agresti-Coull rate (s + 2) / (n + 4) over n + 4 trials, so tasks at 0/n or n/n
-    still count as uncertain (the plug-in p(1 - p)/n would give them zero width).
-
-    Every task of every group must be in `counts`.
-    """
-    _check_counts(counts, "group_summary")
-    out, var_of_mean = {}, 0.0
-    for g, ts in groups.items():
-        missing = [t for t in ts if t not in counts]
-        if missing:
-            raise KeyError(f"group_summary: group {g!r} has tasks without results: {missing}")
-        rates = [counts[t]["successes"] / counts[t]["episodes"] for t in ts]
-        s = sum(counts[t]["successes"] for t in ts)
-        n = sum(counts[t]["episodes"] for t in ts)
-        out[g] = dict(mean=float(np.mean(rates)), successes=s, episodes=n, tasks=len(ts),
-                      ci=wilson_interval(s, n))
-        var_of_mean += sum(agresti_coull_var(counts[t]["successes"], counts[t]["episodes"])
-                           for t in ts) / len(ts) ** 2
-    G = len(groups)
-    mean = float(np.mean([v["mean"] for v in out.values()]))
-    half = Z95 * math.sqrt(var_of_mean) / G
-    out["Mean"] = dict(mean=mean, successes=sum(v["successes"] for v in out.values()),
-                       episodes=sum(v["episodes"] for v in out.values()), tasks=sum(v["tasks"] for v in out.values()),
-                       ci=(max(0.0, mean - half), min(1.0, mean + half)))
-    return out
-
-
-def pool_seeds(per_seed: Mapping[str, Mapping]) -> dict:
-    """Sum each task's counts over seeds: {seed: {task: counts}} -> {task: counts}."""
-    pooled: dict = {}
-    for seed, counts in per_seed.items():
-        _check_counts(counts, f"seed {seed}")
-        for t, c in counts.items():
-            p = pooled.setdefault(t, {"successes": 0, "episodes": 0})
-            p["successes"] += c["successes"]
-            p["episodes"] += c["episodes"]
-    return pooled
-
-
-def method_summary(per_seed: Mapping[str, Mapping], groups: Mapping[str, Sequence[str]]) -> dict:
-    """Group summary of the seed-pooled counts, plus the seed-to-seed spread of each group mean."""
-    out = group_summary(pool_seeds(per_seed), groups)
-    per = [group_summary(c, groups) for c in per_seed.values()]
-    for g in out:
-        out[g]["seed_std"] = float(np.std([p[g]["mean"] for p in per], ddof=1)) if len(per) > 1 else 0.0
-        out[g]["seeds"] = len(per)
-    return out
-
-
-def result_groups(results: Mapping, benchmark: str) -> dict[str, list[str]]:
-    """The default groups of every task that any method of `benchmark` has results for."""
-    tasks = sorted({t for m in results[benchmark].values() for c in m.values() for t in c})
-    return default_groups(benchmark, tasks)
-
-
-def seed_difference(per_seed_a: Mapping[str, Mapping], per_seed_b: Mapping[str, Mapping],
-                    groups: Mapping[str, Sequence[str]], column: str = "Mean") -> dict:
-    """Paired difference a - b of one column's group mean over the seeds both have.
-
-    Returns the per-seed differences, their mean, sample std and a Student-t 95% interval over
-    seeds (n - 1 degrees of freedom; none for a single seed). The seed is the unit of
-    replication: with 3 seeds the interval is wide, as it should be.
-    """
-    from scipy import stats
-
-    seeds = sorted(set(per_seed_a) & set(per_seed_b), key=str)
-    diffs = [group_summary(per_seed_a[s], groups)[column]["mean"]
-             - group_summary(per_seed_b[s], groups)[column]["mean"] for s in seeds]
-    if not diffs:
-        raise ValueError("seed_difference: the two methods share no seed")
-    mean = float(np.mean(diffs))
-    if len(diffs) < 2:
-        return dict(seeds=seeds, diffs=diffs, mean=mean, std=math.nan, ci=(math.nan, math.nan))
-    std = float(np.std(diffs, ddof=1))
-    half = float(stats.t.ppf(0.975, len(diffs) - 1)) * std / math.sqrt(len(diffs))
-    return dict(seeds=seeds, diffs=diffs, mean=mean, std=std, ci=(mean - half, mean + half))
-
-
-def markdown_table(results: Mapping, benchmark: str, groups: Mapping[str, Sequence[str]] | None = None,
-                   methods: Sequence[str] | None = None) -> str:
-    """One row per method, one column per group and the unweighted mean:
-    "rate [Wilson 95% lo, hi]" over seed-pooled counts, then the episode count."""
-    table = results[benchmark]
-    methods = list(table) if methods is None else list(methods)
-    if groups is None:
-        tasks = sorted({t for m in methods for c in table[m].values() for t in c})
-        groups = default_groups(benchmark, tasks)
-    cols = list(groups) + ["Mean"]
-    lines = ["| method | " + " | ".join(cols) + " | episodes | seeds |",
-             "|---" * (len(cols) + 3) + "|"]
-    for m in methods:
-        s = method_summary(table[m], groups)
-        cells = [f"{s[c]['mean']:.3f} [{s[c]['ci'][0]:.2f}, {s[c]['ci'][1]:.2f}]" for c in cols]
-        lines.append(f"| {m} | " + " | ".join(cells) + f" | {s['Mean']['episodes']} | {s['Mean']['seeds']} |")
-    return "\n".join(lines) + "\n"
-
-
-# ----------------------------------------------------------------------------- results files
-
-def add_result(results: dict, benchmark: str, method: str, seed: int, counts: Mapping) -> dict:
-    """Insert one evaluation's per-task counts into the nested results dict (in place).
-
-    Tasks already there for the same benchmark, method and seed are kept, so per-task runs
-    (robosuite: one network and one evaluation per task) add up to one row; a task evaluated
-    again replaces its earlier counts.
-    """
-    _check_counts(counts, f"{benchmark}/{method}/seed {seed}")
-    row = results.setdefault(benchmark, {}).setdefault(method, {}).setdefault(str(seed), {})
-    row.update({t: dict(c) for t, c in counts.items()})
-    return results
-
-
-def save_results(path, results: Mapping) -> None:
-    validate_results(results, str(path))
-    write_json(path, results)
-
-
-def load_results(path) -> dict:
-    results = read_json(path)
-    validate_results(results, str(path))
-    return results
-
-
-def validate_results(results, where: str = "results") -> None:
-    if not isinstance(results, Mapping):
-        raise ValueError(f"{where}: expected {{benchmark: {{method: {{seed: {{task: counts}}}}}}}}")
-    for b, methods in results.items():
-        for m, seeds in methods.items():
-            for s, counts in seeds.items():
-                _check_counts(counts, f"{where}: {b}/{m}/seed {s}")
-
-
 # ----------------------------------------------------------------------------- benchmark CLI
 
 def _raw_loop(task_envs: Sequence, steps: int, goal_id: int) -> float:
@@ -453,7 +212,7 @@ def _raw_loop(task_envs: Sequence, steps: int, goal_id: int) -> float:
     for e in task_envs:
         e._set_goal(goal_id)
         raw.append(e.env)
-    a = np.zeros(4, np.float32)
+    a = np.zeros(METAWORLD.action_dim, np.float32)
     t0 = time.perf_counter()
     for e in raw:
         e.reset()
@@ -466,15 +225,15 @@ def _raw_loop(task_envs: Sequence, steps: int, goal_id: int) -> float:
 
 def bench(n_tasks: int = 50, repeats: int = 3, chunk: int = 5) -> dict:
     """Raw env step rate vs harness throughput at one env per task, zero policy, 200 steps."""
-    tasks = mw.MT50_TASKS[:n_tasks]
+    tasks = list(METAWORLD.tasks[:n_tasks])
     for t in tasks:
-        mw.goal_rand_vecs(t)  # build the goal cache outside the timings
-    pool = {t: [mw.make_metaworld_env(t)] for t in tasks}
-    policy = zero_policy(4, chunk)
+        mt50.goal_rand_vecs(t)  # build the goal cache outside the timings
+    pool = {t: [METAWORLD.make_env(t)] for t in tasks}
+    policy = zero_policy(METAWORLD.action_dim, chunk)
     raw, harness = [], []
     for _ in range(repeats):  # interleaved, so drifts in machine load hit both alike
-        raw.append(_raw_loop([pool[t][0] for t in tasks], mw.HORIZON, mw.eval_goal_ids()[0]))
-        run = evaluate(policy, tasks, 1, goal_ids=[mw.eval_goal_ids()[0]], chunk=chunk,
+        raw.append(_raw_loop([pool[t][0] for t in tasks], METAWORLD.horizon, METAWORLD.eval_ids(1)[0]))
+        run = evaluate(policy, tasks, 1, goal_ids=METAWORLD.eval_ids(1), chunk=chunk,
                        max_envs=len(tasks), envs=pool, progress=False)
         harness.append(run.env_steps / run.wall_s)
     r, h = float(np.median(raw)), float(np.median(harness))
@@ -504,12 +263,14 @@ def main(argv=None) -> None:
         if args.out:
             write_json(args.out, res)
     else:
-        tasks = args.tasks or mw.MT50_TASKS
+        from ..tools.results import add_result, markdown_table, save_results
+        tasks = args.tasks or list(METAWORLD.tasks)
         results: dict = {}
-        for name, pol, H in (("scripted expert", expert_policy(tasks), 1), ("random", random_policy(4, 5), 5)):
+        rand = random_policy(METAWORLD.action_dim, METAWORLD.chunk)
+        for name, pol, H in (("scripted expert", mt50.expert_policy(tasks), 1), ("random", rand, METAWORLD.chunk)):
             run = evaluate(pol, tasks, args.episodes, chunk=H)
-            add_result(results, "metaworld", name, 0, run.counts)
-        print(markdown_table(results, "metaworld"))
+            add_result(results, METAWORLD.name, name, 0, run.counts)
+        print(markdown_table(results, METAWORLD.name))
         if args.out:
             save_results(args.out, results)
 

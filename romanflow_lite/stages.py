@@ -1,0 +1,294 @@
+"""The stage layer: what every training notebook does around the method, in a few calls.
+
+    stage = Stage(SCALE, SEED, RUN_DIR, DATA_DIR, BENCHMARKS)
+    for name in stage.names:                            # "metaworld", "robosuite/lift", ...
+        data = stage.data(name)                         # train/val windows D_H, split by episode
+        flow_cfg, il_cfg = stage.flow_config(name), stage.config(ILConfig, name)
+        ckpt = stage.checkpoint("02_il_flow", name)     # runs/<scale>/checkpoints/02_il_flow_metaworld.pt
+        ...train or load...
+        for seed in stage.seeds(name):
+            stage.evaluate(name, "RoMAN-Flow IL", policy, seed)   # held-out layouts -> results
+    stage.save_results("il_results.json")               # merged into what the file holds
+
+A dataset name is a benchmark ("metaworld": one multitask dataset) or a benchmark and task
+("robosuite/lift": one dataset and one network per task), as the benchmark record says. Every
+per-benchmark number (chunk length, steps, discount, clip, evaluation episodes) comes from the
+record (`sim/benchmarks.py`) through `stage.config`.
+
+Operations knobs, the ones a student does not need (evaluate only some seeds, skip baselines,
+keep rows already evaluated when resuming), are `RunOptions`; the pipeline sets them with
+`--option name=value` (they reach the kernel as the ROMANFLOW_OPTIONS environment variable), so
+the notebooks' parameters cells keep only what a student would change.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Sequence
+
+import numpy as np
+
+from .config import CollectConfig, EvalConfig, FlowConfig, check_scale
+from .data import ChunkDataset, Dataset, load_dataset, obs_stats, split_episodes
+from .sim import collect, rollout
+from .sim.benchmarks import BENCHMARKS, Benchmark, benchmark, of_dataset
+from .tools import results as res
+from .tools.files import read_json, run_paths, write_json, write_text
+
+OPTIONS_ENV = "ROMANFLOW_OPTIONS"
+
+
+# ----------------------------------------------------------------------------- data of a stage
+
+@dataclass
+class StageData:
+    """Train/validation windows of one dataset, and what a policy needs to know about it."""
+
+    train: ChunkDataset
+    val: ChunkDataset
+    obs_keys: list[str]
+    task_index: dict[str, int]
+    stats: dict[str, np.ndarray]
+    tasks: list[str]
+    train_episodes: list = field(default_factory=list)  # ChunkDataset.episode indexes these
+    val_episodes: list = field(default_factory=list)
+    window_options: dict = field(default_factory=dict)
+
+    @property
+    def obs_dim(self) -> int:
+        return self.train.obs_dim
+
+    @property
+    def n_tasks(self) -> int:
+        return max(self.task_index.values()) + 1
+
+
+def prepare(dataset: Dataset, record: Benchmark, val_fraction: float, seed: int = 0,
+            **window_options) -> StageData:
+    """Split by episode (per task), window both parts with the record's chunk length, and take
+    state statistics from the training part.
+
+    window_options go to ChunkDataset (gamma, drop_truncated): the split depends only on the
+    episodes and the seed, so every stage trained with one seed sees the same episodes."""
+    train_eps, val_eps = split_episodes(dataset.episodes, val_fraction, seed)
+    if not val_eps:
+        raise ValueError(f"{dataset.path}: too few episodes per task for a validation split "
+                         f"(val_fraction {val_fraction})")
+    return _stage_data(train_eps, val_eps, record.chunk, dataset.obs_keys, record.task_index(),
+                       window_options)
+
+
+def _stage_data(train_eps, val_eps, chunk, keys, index, window_options) -> StageData:
+    return StageData(train=ChunkDataset(train_eps, chunk, keys, index, **window_options),
+                     val=ChunkDataset(val_eps, chunk, keys, index, **window_options), obs_keys=keys,
+                     task_index=index, stats=obs_stats(train_eps, keys),
+                     tasks=sorted({str(ep.attrs["task"]) for ep in train_eps + val_eps}),
+                     train_episodes=train_eps, val_episodes=val_eps, window_options=window_options)
+
+
+def restrict(data: StageData, keep: Callable) -> StageData:
+    """The same split with only the episodes where keep(episode) is true (filtered BC: the
+    successful ones), so a baseline on a subset never trains on another stage's validation."""
+    train_eps = [ep for ep in data.train_episodes if keep(ep)]
+    val_eps = [ep for ep in data.val_episodes if keep(ep)]
+    if not train_eps or not val_eps:
+        raise ValueError(f"restrict: {len(train_eps)} training and {len(val_eps)} validation episodes "
+                         "pass the filter; both parts need at least one")
+    return _stage_data(train_eps, val_eps, data.train.H, data.obs_keys, data.task_index,
+                       data.window_options)
+
+
+# ----------------------------------------------------------------------------- run options
+
+@dataclass(frozen=True)
+class RunOptions:
+    """How a run is operated, not what it teaches (set with `pipeline --option name=value`)."""
+
+    seeds: tuple | None = None          # stage seeds to run; None: EvalConfig's (per benchmark)
+    control_seeds: tuple | None = None  # notebook 03: seeds with a plain-NLL control; None: all
+    baselines: bool = True              # train and evaluate the baselines (off in a parallel run)
+    skip_evaluated: bool = False        # keep rows already in the results file (resume a run)
+    tasks: tuple | None = None          # per-task benchmarks: these tasks only; None: all with data
+
+    @classmethod
+    def from_env(cls) -> "RunOptions":
+        text = os.environ.get(OPTIONS_ENV, "")
+        try:
+            values = json.loads(text) if text else {}
+        except json.JSONDecodeError as e:
+            raise ValueError(f"${OPTIONS_ENV} is not JSON ({e}): {text!r}") from None
+        return cls.make(**values)
+
+    @classmethod
+    def make(cls, **values) -> "RunOptions":
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(values) - names)
+        if unknown:
+            raise ValueError(f"unknown run option(s) {unknown}; options are {sorted(names)}")
+        tuples = {k: tuple(v) for k, v in values.items() if isinstance(v, list)}
+        return cls(**{**values, **tuples})
+
+
+# ----------------------------------------------------------------------------- the stage
+
+class Stage:
+    """One notebook's run: its scale, seed, folders, datasets, evaluations and results."""
+
+    def __init__(self, scale: str, seed: int, run_dir, data_dir, benchmarks: Sequence[str] | None = None,
+                 options: RunOptions | None = None):
+        self.scale, self.seed = check_scale(scale), int(seed)
+        self.paths = run_paths(run_dir)
+        self.data_dir = Path(data_dir)
+        self.options = RunOptions.from_env() if options is None else options
+        self.benchmarks = [benchmark(b) for b in (benchmarks or list(BENCHMARKS))]
+        if not self.benchmarks:
+            raise ValueError("Stage: no benchmark selected")
+        self.names = [n for b in self.benchmarks for n in self._dataset_names(b)]
+        self.results: dict = {}
+        self.eval_log: list[dict] = []
+        self.started = time.perf_counter()
+        self._datasets: dict[str, Dataset] = {}
+        self._data: dict = {}
+        self._pools: dict[str, dict] = {}
+
+    def _dataset_names(self, record: Benchmark) -> list[str]:
+        """The datasets notebook 00 makes for `record` at this scale (less any not in options.tasks)."""
+        cfg = record.config(CollectConfig, self.scale)
+        tasks = [record.canonical(t) for t in cfg.tasks] or list(record.tasks)
+        if record.per_task and self.options.tasks is not None:
+            keep = {record.canonical(t) for t in self.options.tasks}
+            tasks = [t for t in tasks if t in keep]
+        return record.dataset_names(tasks)
+
+    # -- configs -------------------------------------------------------------------------------
+    def record(self, name: str) -> Benchmark:
+        return of_dataset(name)[0]
+
+    def config(self, cls: type, name: str, **changes):
+        """`cls` at this scale with the record's overrides for dataset `name` applied."""
+        return self.record(name).config(cls, self.scale, **changes)
+
+    def flow_config(self, name: str, **changes) -> FlowConfig:
+        """The scale's AR-NF with the benchmark's chunk length H and action size d."""
+        record = self.record(name)
+        return FlowConfig.at(self.scale, **{"chunk": record.chunk, "action_dim": record.action_dim,
+                                            **changes})
+
+    def seeds(self, name: str) -> list[int]:
+        """The stage seeds of dataset `name`: options.seeds, else EvalConfig's for its benchmark."""
+        if self.options.seeds is not None:
+            return [int(s) for s in self.options.seeds]
+        return list(self.config(EvalConfig, name).seeds)
+
+    # -- data ----------------------------------------------------------------------------------
+    def dataset(self, name: str) -> Dataset:
+        """Notebook 00's dataset `name`, generated first with the same settings if it is missing."""
+        if name not in self._datasets:
+            path = collect.ensure_dataset(self.data_dir, self.scale, name, self.seed)
+            self._datasets[name] = load_dataset(path, progress=False)
+        return self._datasets[name]
+
+    def data(self, name: str, val_fraction: float, **window_options) -> StageData:
+        """Train/validation windows of dataset `name`, split by episode with the stage seed."""
+        key = (name, val_fraction, tuple(sorted(window_options.items())))
+        if key not in self._data:
+            self._data[key] = prepare(self.dataset(name), self.record(name), val_fraction,
+                                      self.seed, **window_options)
+        return self._data[key]
+
+    # -- files ---------------------------------------------------------------------------------
+    def checkpoint(self, stem: str, name: str, seed: int | None = None, tag: str = "") -> Path:
+        """checkpoints/<stem>_<name with / as _>[_s<seed>]<tag>.pt"""
+        suffix = "" if seed is None else f"_s{seed}"
+        return self.paths.checkpoints / f"{stem}_{name.replace('/', '_')}{suffix}{tag}.pt"
+
+    def upstream(self, path: Path, notebook: str) -> Path:
+        """`path` if it exists, else a FileNotFoundError saying which notebook makes it."""
+        if not Path(path).exists():
+            raise FileNotFoundError(f"{Path(path).resolve()}: not found; run notebook {notebook} first "
+                                    f"(same RUN_DIR, SCALE and BENCHMARKS)")
+        return Path(path)
+
+    # -- evaluation ----------------------------------------------------------------------------
+    def evaluate(self, name: str, method: str, policy: rollout.Policy, seed: int,
+                 chunk: int | None = None, **log) -> dict:
+        """Roll `policy` out on dataset `name`'s tasks, on held-out layouts; add the counts to
+        `self.results` under (benchmark, method, seed) and return them. With
+        options.skip_evaluated, counts already in `self.earlier` are kept instead."""
+        record = self.record(name)
+        tasks = self.dataset(name).tasks
+        earlier = getattr(self, "earlier", {}).get(record.name, {}).get(method, {}).get(str(seed), {})
+        if self.options.skip_evaluated and set(tasks) <= set(earlier):
+            counts = {t: earlier[t] for t in tasks}
+            print(f"{name} {method} seed {seed}: kept from an earlier run (skip_evaluated)")
+        else:
+            cfg = self.config(EvalConfig, name)
+            if name not in self._pools:
+                self._pools[name] = rollout.make_env_pool(tasks, cfg.episodes_per_task, cfg.max_envs)
+            run = rollout.evaluate(policy, tasks, cfg.episodes_per_task, seed=seed,
+                                   chunk=record.chunk if chunk is None else chunk,
+                                   max_envs=cfg.max_envs, envs=self._pools[name])
+            counts = run.counts
+            s, n = (sum(c[k] for c in counts.values()) for k in ("successes", "episodes"))
+            self.eval_log.append(dict(dataset=name, method=method, seed=seed, successes=s, episodes=n,
+                                      env_steps=run.env_steps, wall_s=run.wall_s, **log))
+            print(f"{name} {method} seed {seed}: {s}/{n} in {run.wall_s:.0f} s")
+        res.add_result(self.results, record.name, method, seed, counts)
+        return counts
+
+    def release(self, name: str) -> None:
+        """Close dataset `name`'s evaluation envs (robosuite envs hold a simulator each)."""
+        for envs in self._pools.pop(name, {}).values():
+            for env in envs:
+                getattr(env, "close", lambda: None)()
+
+    def load_earlier(self, filename: str) -> dict:
+        """The results file as it is (empty if absent); kept as `self.earlier` for skip_evaluated."""
+        path = self.paths.results / filename
+        self.earlier = res.load_results(path) if path.exists() else {}
+        return self.earlier
+
+    def save_results(self, filename: str) -> dict:
+        """Merge `self.results` into results/<filename> (a row evaluated again replaces its
+        counts; rows of other runs, e.g. other seeds, stay), append the evaluation log beside
+        it, and return the merged results."""
+        path = self.paths.results / filename
+        merged = res.load_results(path) if path.exists() else {}
+        for b, methods in self.results.items():
+            for m, per_seed in methods.items():
+                for s, counts in per_seed.items():
+                    res.add_result(merged, b, m, int(s), counts)
+        res.save_results(path, merged)
+        log_path = path.with_name(path.stem.replace("_results", "") + "_eval_log.json")
+        write_json(log_path, (read_json(log_path) if log_path.exists() else []) + self.eval_log)
+        self.eval_log = []
+        return merged
+
+    def write_tables(self, results: dict, prefix: str, header: Callable[[Benchmark], str],
+                     order: Sequence[str]) -> dict[str, str]:
+        """One markdown table per benchmark in `results` (rows in `order`, then any others),
+        written to tables/<prefix>_<benchmark>.md and printed; {benchmark: table}."""
+        tables = {}
+        for name, methods in results.items():
+            rows = [m for m in order if m in methods] + sorted(set(methods) - set(order))
+            text = header(benchmark(name)) + "\n\n" + res.markdown_table(results, name, methods=rows)
+            write_text(self.paths.tables / f"{prefix}_{name}.md", text)
+            print(text)
+            tables[name] = text
+        return tables
+
+    def summaries(self, results: dict) -> dict:
+        """{benchmark: {method: group summary over seeds}} of `results`."""
+        out = {}
+        for name, methods in results.items():
+            groups = res.result_groups(results, name)
+            out[name] = {m: res.method_summary(per_seed, groups) for m, per_seed in methods.items()}
+        return out
+
+    @property
+    def wall_s(self) -> float:
+        return time.perf_counter() - self.started
