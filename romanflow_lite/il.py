@@ -1,8 +1,8 @@
 """Stage I of Algorithm 1: imitation learning of the AR-NF policy and of a Gaussian-BC baseline.
 
 Joins the pieces: a dataset file (data.py) -> chunk windows D_H split by episode -> a policy
-(policy.py) trained by `train.fit` (eq. 6) -> rollouts on held-out goal variations
-(evaluate.py) -> per-task success counts in the shared results schema.
+(policy.py) trained by `NLLLearner` in `trainer.fit` (eq. 6) -> rollouts on held-out goal
+variations (evaluate.py) -> per-task success counts in the shared results schema.
 
 Benchmark shapes follow the paper: MetaWorld MT50 chunks of H = 5 four-dim actions, one
 multitask network for the 50 tasks (the task id is a context token); robosuite chunks of
@@ -24,7 +24,7 @@ from .config import FlowConfig, ILConfig
 from .data import ChunkDataset, Dataset, obs_stats, split_episodes
 from .tools.files import load_checkpoint
 from .policy import FlowPolicy, GaussianBC
-from .trainer import fit
+from .trainer import Learner, fit, gradient_step, lr_factor, nll_per_dim
 
 SHAPES = {"metaworld": dict(chunk=5, action_dim=4), "robosuite": dict(chunk=10, action_dim=7)}
 METHODS = {"flow": "RoMAN-Flow IL", "bc": "BC (Gaussian MLP)"}
@@ -127,12 +127,72 @@ def build_policy(kind: str, data: StageData, flow_cfg: FlowConfig, il_cfg: ILCon
     return model
 
 
+class NLLLearner(Learner):
+    """Stage I for `trainer.fit`: Adam on L_IL = -E_{(c, a) ~ D_H}[log pi(a | c)] (eq. 6).
+
+    Any model with `log_prob(obs, task, actions, noise=, generator=)` (FlowPolicy, GaussianBC);
+    gradient clipping, linear warm-up then cosine decay, and at each log point the NLL of fixed
+    validation batches of `val` (picked by `val_seed`; train_policy passes the run's seed).
+    NLL in nats per action dimension; history: step, train_nll (mean since the last row),
+    val_step, val_nll.
+    """
+
+    # the settings that shape the optimisation trajectory (checked on resume)
+    RESUME_FIELDS = ("steps", "batch_size", "lr", "warmup", "lr_floor", "grad_clip")
+    postfix = {"train": "train_nll", "val": "val_nll"}
+
+    def __init__(self, model: torch.nn.Module, cfg: ILConfig, val: ChunkDataset, val_seed: int = 0):
+        self.model, self.cfg, self.val, self.val_seed = model, cfg, val, val_seed
+        self.steps, self.batch_size = cfg.steps, cfg.batch_size
+        self.log_every, self.ckpt_every = cfg.val_every, cfg.ckpt_every
+        self.optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+        self.schedule = torch.optim.lr_scheduler.LambdaLR(
+            self.optimizer, lambda s: lr_factor(s, cfg.warmup, cfg.steps, cfg.lr_floor))
+
+    def settings(self) -> dict:
+        return {**{k: getattr(self.cfg, k) for k in self.RESUME_FIELDS}, "val_seed": self.val_seed}
+
+    def update(self, batch: dict, step: int, noise_gen: torch.Generator) -> dict:
+        """Eq. 6 on one batch (with the training noise on the actions), then the lr schedule."""
+        loss = nll_per_dim(self.model, batch, True, noise_gen)
+        gradient_step(loss, self.optimizer, self.cfg.grad_clip, step, "the NLL loss")
+        self.schedule.step()
+        return {"train_nll": loss}
+
+    def log_extras(self, step: int) -> dict:
+        return {"val_step": step, "val_nll": self.validation_nll()}
+
+    @torch.no_grad()
+    def validation_nll(self) -> float:
+        """NLL per dim on fixed validation batches with fixed noise (comparable over time)."""
+        was_training = self.model.training
+        self.model.eval()
+        rng = np.random.default_rng(10_000 + self.val_seed)
+        gen = torch.Generator().manual_seed(10_000 + self.val_seed)
+        batches = (self.val.sample(self.cfg.batch_size, rng) for _ in range(self.cfg.val_batches))
+        values = [float(nll_per_dim(self.model, batch, True, gen)) for batch in batches]
+        self.model.train(was_training)
+        return float(np.mean(values))
+
+    def state_dict(self) -> dict:
+        return {"model": self.model.state_dict(), "optimizer": self.optimizer.state_dict(),
+                "schedule": self.schedule.state_dict()}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.model.load_state_dict(state["model"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.schedule.load_state_dict(state["schedule"])
+
+    def train(self, mode: bool = True) -> None:
+        self.model.train(mode)
+
+
 def train_policy(kind: str, data: StageData, flow_cfg: FlowConfig, il_cfg: ILConfig,
                  ckpt_path: str | Path, seed: int = 0, progress: bool = True):
     """Train to il_cfg.steps (resuming, or returning at once if the checkpoint is finished)."""
     model = build_policy(kind, data, flow_cfg, il_cfg, seed)
-    history = fit(model, data.train, data.val, il_cfg, ckpt_path, seed=seed,
-                  desc=f"IL {kind}", progress=progress)
+    learner = NLLLearner(model, il_cfg, data.val, val_seed=seed)
+    history = fit(learner, data.train, ckpt_path, seed=seed, desc=f"IL {kind}", progress=progress)
     return model, history
 
 
@@ -140,7 +200,14 @@ def load_policy(kind: str, data: StageData, flow_cfg: FlowConfig, il_cfg: ILConf
                 ckpt_path: str | Path) -> torch.nn.Module:
     """Rebuild a trained policy from its checkpoint (weights_only load)."""
     model = build_policy(kind, data, flow_cfg, il_cfg)
-    model.load_state_dict(load_checkpoint(ckpt_path)["model"])
+    state = load_checkpoint(ckpt_path)
+    if "model" not in state:
+        raise KeyError(f"{ckpt_path}: no 'model' weights; it holds {sorted(state)}")
+    try:
+        model.load_state_dict(state["model"])
+    except RuntimeError as e:
+        raise ValueError(f"{ckpt_path}: the weights do not fit a {kind!r} policy of these "
+                         f"settings: {str(e).splitlines()[0]}") from None
     return model.eval()
 
 

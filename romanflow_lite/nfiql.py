@@ -13,6 +13,9 @@ The paper writes eq. 7 without the done factor; a terminal inside the chunk (a s
 the episode) must cut the bootstrap, and the product of (1 - d) does that. Rewards after a
 terminal are dropped by the same product, so padded positions of D_H keep the terminal's
 target (an absorbing state).
+
+Diagnostics of the weights: `effective_sample_size`, and `at_clip` / `clipped_fraction` (the one
+"at the clip" test, shared by the training log and the weight widget).
 """
 from __future__ import annotations
 
@@ -67,6 +70,21 @@ def advantage_weights(advantages: Tensor, beta: float, clip: float) -> Tensor:
         raise ValueError(f"advantage_weights: need beta >= 0 and clip > 0, got beta={beta}, clip={clip}")
     advantages = torch.as_tensor(advantages)
     return torch.exp((beta * advantages.detach()).clamp(max=math.log(clip)))
+
+
+# exp(ln clip) can miss clip by a rounding step of the weights' dtype (float32: about 1e-7).
+AT_CLIP_RTOL = 1e-6
+
+
+def at_clip(weights, clip: float):
+    """Which eq. 11 weights sit at the clip (within AT_CLIP_RTOL, as exp(ln clip) rounds)."""
+    return weights >= clip * (1 - AT_CLIP_RTOL)
+
+
+def clipped_fraction(weights: Tensor, clip: float) -> float:
+    """The share of the weights at the clip, computed in the weights' dtype."""
+    weights = torch.as_tensor(weights)
+    return float(at_clip(weights, clip).to(weights.dtype).mean())
 
 
 def saturation_point(beta: float, clip: float) -> float:

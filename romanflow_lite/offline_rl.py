@@ -1,26 +1,27 @@
-"""Stage II of Algorithm 1: NF-IQL post-training, resumable to the same result.
+"""Stage II of Algorithm 1: NF-IQL post-training as a learner for `trainer.fit`.
 
-    warm-up (actor frozen), `warmup_steps` times:
-        y_j   = prefix_targets(r, d, sg V(c_{t+j+1}))                       eq. 7
-        L_Q   = critic_loss(Q_m^(j)(c, a_{0:j}), y_j)                       eq. 8
-        Q-bar = chunk_q(target critics)                                     eq. 9
-        L_V   = expectile_loss(sg Q-bar - V(c), tau)                        eq. 10
-        Polyak-update the target critics
-    then `steps` joint updates: the same, plus for every actor
-        w     = min(exp(beta A / s), clip),  A = Q-bar - V(c)               eq. 11
-        L_pi  = weighted_nll(log pi(a | c), sg w)                           eq. 12
+    NFIQL.update(batch), in this order:
+        critic_step   y_j = prefix_targets(r, d, sg V(c_{t+j+1}))                       eq. 7
+                      L_Q = critic_loss(Q_m^(j)(c, a_{0:j}), y_j)                       eq. 8
+        value_step    Q-bar = chunk_q(target critics)                                   eq. 9
+                      L_V = expectile_loss(sg Q-bar - V(c), tau)                        eq. 10
+        polyak_update of the target critics
+        advantages    A = Q-bar - V(c), divided by a running std s of A if adv_norm
+        actor_step    w = min(exp(beta A / s), clip)                                    eq. 11
+                      L_pi = weighted_nll(log pi(a | c), sg w), for every actor         eq. 12
 
-s is a running std of A when `adv_norm` is on (1 otherwise). Critics, V and each actor have
-their own Adam and gradient clipping. The critics learn from dataset actions only, so they do
-not depend on the actor: several actors (the AR-NF, a Gaussian IQL baseline, a plain-NLL
+The first `warmup_steps` updates train the critics and V only (the actors' learning rate is 0,
+then ramps up over `actor_warmup` steps); `steps` joint updates follow. Critics, V and each actor
+have their own Adam and gradient clipping. The critics learn from dataset actions only, so they
+do not depend on the actor: several actors (the AR-NF, a Gaussian IQL baseline, a plain-NLL
 control with beta = 0) can share one critic run and see the same batches and weights.
 Nothing is sampled from the policy: the stage never runs the flow's sequential inverse.
 
 A run whose actors all have beta = 0 (the plain-NLL control) skips the critics and V: they
 cannot change its actors. It still draws the same batches and training noise as an NF-IQL run
-of the same seed (batches come from one generator, and the flow actor is the only one that
-draws noise; a Gaussian's log-prob draws none), so the control and NF-IQL's flow see the same
-data in the same order and differ only in the weights.
+of the same seed (`trainer.fit` samples every batch from one generator, and the flow actor is
+the only one that draws noise; a Gaussian's log-prob draws none), so the control and NF-IQL's
+flow see the same data in the same order and differ only in the weights.
 """
 from __future__ import annotations
 
@@ -35,14 +36,11 @@ from torch import nn
 
 from .config import NFIQLConfig
 from .critics import CriticEnsemble, ValueNet
-from .tools.files import load_checkpoint, save_checkpoint
-from .nfiql import (advantage_weights, chunk_q, critic_loss, effective_sample_size,
-                    expectile_loss, polyak_update, prefix_targets, weighted_nll)
-from .trainer import check_finite, check_resumable
-
-# Settings that shape the trajectory of a run; resuming under others is refused.
-RESUME_FIELDS = ("warmup_steps", "steps", "batch_size", "critic_lr", "actor_lr", "actor_warmup",
-                 "tau", "polyak", "adv_norm", "adv_norm_decay", "reward_scale", "grad_clip")
+from .tools.files import load_checkpoint
+from .nfiql import (advantage_weights, chunk_q, clipped_fraction, critic_loss,
+                    effective_sample_size, expectile_loss, polyak_update, prefix_targets,
+                    weighted_nll)
+from .trainer import Learner, gradient_step
 
 
 @dataclass
@@ -61,7 +59,8 @@ def build_critics(obs_dim: int, n_tasks: int, chunk: int, action_dim: int, cfg: 
     critics = CriticEnsemble(cfg.n_critics, obs_dim=obs_dim, n_tasks=n_tasks, chunk=chunk,
                              action_dim=action_dim, n_context=n_context, width=cfg.critic_width,
                              depth=cfg.critic_depth, heads=cfg.critic_heads, hidden=cfg.value_hidden)
-    value = ValueNet(obs_dim, n_tasks, n_context, context_dim=64, hidden=cfg.value_hidden)
+    value = ValueNet(obs_dim, n_tasks, n_context, context_dim=cfg.value_width,
+                     hidden=cfg.value_hidden)
     critics.set_normalization(stats["mean"], stats["std"])
     value.set_normalization(stats["mean"], stats["std"])
     return critics, value
@@ -73,150 +72,137 @@ def next_values(value: ValueNet, batch: dict) -> torch.Tensor:
     return value(batch["next_obs"].reshape(B * H, D), batch["task"].repeat_interleave(H)).view(B, H)
 
 
-def _actor_lr_factor(step: int, cfg: NFIQLConfig) -> float:
-    """0 during the critic warm-up, then a linear ramp over actor_warmup steps, then 1."""
-    joint = step - cfg.warmup_steps
-    return 0.0 if joint < 0 else min(1.0, (joint + 1) / max(1, cfg.actor_warmup))
+class NFIQL(Learner):
+    """NF-IQL post-training of `actors` (name -> Actor) with prefix critics and V (trainer.fit).
 
+        agent = NFIQL(critics, value, actors, cfg)
+        history = trainer.fit(agent, data.train, ckpt_path, seed=seed)
+        target = load_nfiql(ckpt_path, critics, value, {n: a.model for n, a in actors.items()})
 
-def fit_nfiql(critics: CriticEnsemble, value: ValueNet, actors: dict[str, Actor], data,
-              cfg: NFIQLConfig, ckpt_path: str | Path, gamma: float, seed: int = 0,
-              desc: str = "NF-IQL", stop_after: int | None = None, progress: bool = True) -> dict:
-    """Run the warm-up and the joint phase to cfg.warmup_steps + cfg.steps, resuming from
-    `ckpt_path` if it exists; return the history (means over each log interval).
-
-    data: a ChunkDataset (windows cut by a time limit dropped: their bootstrap is unknown).
-    History keys: step, phase, q_loss, v_loss, v_mean, adv_std, and per actor name
+    Everything but each actor's beta and clip comes from cfg, the discount gamma included.
+    History: step, phase ("warm-up" / "joint"), q_loss, v_loss, v_mean, adv_std, and per actor
     `<name>/loss` (weighted NLL per dim), `<name>/nll` (unweighted), `<name>/w_mean`,
-    `<name>/clipped` (fraction at the clip), `<name>/ess` (ESS / batch size).
+    `<name>/clipped` (fraction at the clip), `<name>/ess` (ESS / batch size); means over each
+    log interval, NaN for the actors' terms during the warm-up.
     """
-    from tqdm.auto import tqdm
 
-    ckpt_path = Path(ckpt_path)
-    total = cfg.warmup_steps + cfg.steps
-    target = copy.deepcopy(critics).requires_grad_(False)
-    q_opt = torch.optim.Adam(critics.parameters(), lr=cfg.critic_lr)
-    v_opt = torch.optim.Adam(value.parameters(), lr=cfg.critic_lr)
-    a_opt = {n: torch.optim.Adam(a.model.parameters(), lr=cfg.actor_lr) for n, a in actors.items()}
-    rng = np.random.default_rng(seed)
-    noise_gen = torch.Generator().manual_seed(seed)
-    history: dict[str, list] = {}
-    step, running, adv_var = 0, {}, None
-    if ckpt_path.exists():
-        state = load_checkpoint(ckpt_path)
-        check_resumable(state, cfg, seed, ckpt_path, RESUME_FIELDS)
-        settings = {n: [a.beta, a.clip] for n, a in actors.items()}
-        if state["actor_settings"] != settings:
-            raise ValueError(f"{ckpt_path}: the checkpoint trained actors (name: [beta, clip]) "
-                             f"{state['actor_settings']}, now {settings}; delete it to train afresh")
-        critics.load_state_dict(state["critics"])
-        target.load_state_dict(state["target"])
-        value.load_state_dict(state["value"])
-        q_opt.load_state_dict(state["q_opt"])
-        v_opt.load_state_dict(state["v_opt"])
-        for n, a in actors.items():
-            a.model.load_state_dict(state["actors"][n])
-            a_opt[n].load_state_dict(state["a_opt"][n])
-        rng.bit_generator.state = state["rng"]
-        noise_gen.set_state(state["noise_rng"])
-        history, step, running, adv_var = state["history"], state["step"], state["running"], state["adv_var"]
+    # the settings that shape the trajectory of a run (checked on resume, with each actor's)
+    RESUME_FIELDS = ("warmup_steps", "steps", "batch_size", "critic_lr", "actor_lr", "actor_warmup",
+                     "gamma", "tau", "polyak", "adv_norm", "adv_norm_decay", "reward_scale",
+                     "grad_clip")
+    postfix = {"q": "q_loss", "v": "v_mean"}
 
-    def save():
-        save_checkpoint({"critics": critics.state_dict(), "target": target.state_dict(),
-                         "value": value.state_dict(), "q_opt": q_opt.state_dict(),
-                         "v_opt": v_opt.state_dict(),
-                         "actors": {n: a.model.state_dict() for n, a in actors.items()},
-                         "a_opt": {n: o.state_dict() for n, o in a_opt.items()},
-                         "rng": rng.bit_generator.state, "noise_rng": noise_gen.get_state(),
-                         "history": history, "step": step, "running": running, "adv_var": adv_var,
-                         "actor_settings": {n: [a.beta, a.clip] for n, a in actors.items()},
-                         "config": cfg.to_dict(), "gamma": gamma, "seed": seed}, ckpt_path)
+    def __init__(self, critics: CriticEnsemble, value: ValueNet, actors: dict[str, Actor],
+                 cfg: NFIQLConfig):
+        self.critics, self.value, self.actors, self.cfg = critics, value, actors, cfg
+        self.target = copy.deepcopy(critics).requires_grad_(False)
+        self.q_opt = torch.optim.Adam(critics.parameters(), lr=cfg.critic_lr)
+        self.v_opt = torch.optim.Adam(value.parameters(), lr=cfg.critic_lr)
+        self.a_opt = {n: torch.optim.Adam(a.model.parameters(), lr=cfg.actor_lr)
+                      for n, a in actors.items()}
+        self.adv_var = None  # running variance of A (eq. 11's s^2); None before the first batch
+        self.steps, self.batch_size = cfg.warmup_steps + cfg.steps, cfg.batch_size
+        self.log_every, self.ckpt_every = cfg.log_every, cfg.ckpt_every
+        self.log_at = (cfg.warmup_steps,)  # no history row mixes the warm-up and the joint phase
+        # with beta = 0 every weight is exp(0) = 1 whatever the critics say
+        self.needs_critics = not actors or any(a.beta > 0 for a in actors.values())
 
-    def log(key, value_):
-        running.setdefault(key, []).append(float(torch.as_tensor(value_).detach()))
+    def settings(self) -> dict:
+        actors = {f"actor {n} [beta, clip]": [a.beta, a.clip] for n, a in self.actors.items()}
+        return {**{k: getattr(self.cfg, k) for k in self.RESUME_FIELDS}, **actors}
 
-    def critic_value_step(batch, step):
-        # critics (eq. 7-8) and V (eq. 9-10)
-        with torch.no_grad():
-            y = prefix_targets(cfg.reward_scale * batch["rewards"], batch["dones"],
-                               next_values(value, batch), gamma)
-            q_bar = chunk_q(target(batch["obs"], batch["task"], batch["actions"]))
-        q_loss = critic_loss(critics(batch["obs"], batch["task"], batch["actions"]), y)
-        v = value(batch["obs"], batch["task"])
-        v_loss = expectile_loss(q_bar - v, cfg.tau)
-        for name, loss, opt, net in (("critic loss", q_loss, q_opt, critics),
-                                     ("value loss", v_loss, v_opt, value)):
-            check_finite(loss, step, f"the {name}")
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            check_finite(nn.utils.clip_grad_norm_(net.parameters(), cfg.grad_clip), step,
-                         f"the {name}'s gradient norm")
-            opt.step()
-        polyak_update(target, critics, cfg.polyak)
-
-        # advantages of the dataset chunks (eq. 11), held fixed for the actors
-        adv = q_bar - v.detach()
-        nonlocal adv_var
-        batch_var = float(adv.var()) if len(adv) > 1 else 0.0
-        adv_var = batch_var if adv_var is None else (
-            cfg.adv_norm_decay * adv_var + (1 - cfg.adv_norm_decay) * batch_var)
-        log("q_loss", q_loss), log("v_loss", v_loss), log("v_mean", v.mean()), log("adv_std", adv.std())
-        return adv / math.sqrt(adv_var + 1e-12) if cfg.adv_norm else adv
-
-    def actor_step(batch, scaled, step):
-        # actors (eq. 12), after the warm-up
-        B, H, d = batch["actions"].shape
-        lr_scale = _actor_lr_factor(step, cfg)
-        if lr_scale > 0:
-            for n, a in actors.items():
-                w = advantage_weights(scaled, a.beta, a.clip)
-                log_prob = a.model.log_prob(batch["obs"], batch["task"], batch["actions"],
-                                            noise=True, generator=noise_gen)
-                loss = weighted_nll(log_prob, w, H * d)
-                check_finite(loss, step, f"actor {n}'s weighted NLL")
-                for g in a_opt[n].param_groups:
-                    g["lr"] = cfg.actor_lr * lr_scale
-                a_opt[n].zero_grad(set_to_none=True)
-                loss.backward()
-                check_finite(nn.utils.clip_grad_norm_(a.model.parameters(), cfg.grad_clip), step,
-                             f"actor {n}'s gradient norm")
-                a_opt[n].step()
-                log(f"{n}/loss", loss)
-                log(f"{n}/nll", -log_prob.detach().mean() / (H * d))
-                log(f"{n}/w_mean", w.mean())
-                log(f"{n}/clipped", (w >= a.clip * (1 - 1e-6)).float().mean())
-                log(f"{n}/ess", effective_sample_size(w) / B)
-
-    critics.train(), value.train()
-    for a in actors.values():
-        a.model.train()
-    end = total if stop_after is None else min(total, step + stop_after)
-    bar = tqdm(range(step, end), desc=desc, initial=step, total=total, disable=not progress)
-    needs_critics = not actors or any(a.beta > 0 for a in actors.values())
-    for _ in bar:
-        batch = data.sample(cfg.batch_size, rng)
-        B, H, d = batch["actions"].shape
-        if not needs_critics:
-            scaled = torch.zeros(B)  # beta = 0: every weight is exp(0) = 1
+    def update(self, batch: dict, step: int, noise_gen: torch.Generator) -> dict:
+        """One step of Algorithm 1's stage II: critics, V, the target critics, then the actors."""
+        logged = {}
+        if self.needs_critics:
+            logged["q_loss"] = self.critic_step(batch, step)
+            q_bar, v, logged["v_loss"] = self.value_step(batch, step)
+            polyak_update(self.target, self.critics, self.cfg.polyak)
+            scaled, logged["v_mean"], logged["adv_std"] = self.advantages(q_bar, v)
         else:
-            scaled = critic_value_step(batch, step)
-        actor_step(batch, scaled, step)
-        step += 1
-        if step % cfg.log_every == 0 or step == total or step == cfg.warmup_steps:
-            history.setdefault("step", []).append(step)
-            history.setdefault("phase", []).append("warm-up" if step <= cfg.warmup_steps else "joint")
-            for key in {*history, *running} - {"step", "phase"}:
-                history.setdefault(key, [math.nan] * (len(history["step"]) - 1))
-                values = running.get(key, [])
-                history[key].append(float(np.mean(values)) if values else math.nan)
-            running.clear()
-            if needs_critics:
-                bar.set_postfix(q=f"{history['q_loss'][-1]:.2e}", v=f"{history['v_mean'][-1]:.3f}")
-        if step % cfg.ckpt_every == 0 or step == end:
-            save()
-    for net in (critics, value, *(a.model for a in actors.values())):
-        net.eval()
-    return history
+            scaled = torch.zeros(len(batch["actions"]))
+        lr_scale = self.actor_lr_factor(step)
+        if lr_scale > 0:
+            for name in self.actors:
+                logged.update(self.actor_step(name, batch, scaled, lr_scale, step, noise_gen))
+        return logged
+
+    def critic_step(self, batch: dict, step: int) -> torch.Tensor:
+        """Eq. 7-8: every prefix critic Q_m^(j) regressed on y_j, bootstrapped from V before
+        V's own step of this update."""
+        with torch.no_grad():
+            y = prefix_targets(self.cfg.reward_scale * batch["rewards"], batch["dones"],
+                               next_values(self.value, batch), self.cfg.gamma)
+        q_loss = critic_loss(self.critics(batch["obs"], batch["task"], batch["actions"]), y)
+        gradient_step(q_loss, self.q_opt, self.cfg.grad_clip, step, "the critic loss")
+        return q_loss
+
+    def value_step(self, batch: dict, step: int):
+        """Eq. 9-10: V(c) to the tau-expectile of Q-bar from the target critics; (Q-bar, V, L_V)."""
+        with torch.no_grad():
+            q_bar = chunk_q(self.target(batch["obs"], batch["task"], batch["actions"]))
+        v = self.value(batch["obs"], batch["task"])
+        v_loss = expectile_loss(q_bar - v, self.cfg.tau)
+        gradient_step(v_loss, self.v_opt, self.cfg.grad_clip, step, "the value loss")
+        return q_bar, v.detach(), v_loss
+
+    def advantages(self, q_bar: torch.Tensor, v: torch.Tensor):
+        """A = Q-bar - V of the dataset chunks, held fixed for the actors, divided by the running
+        std of A if adv_norm (so beta reads on that scale); returns (A / s, mean V, std A)."""
+        adv = q_bar - v
+        batch_var = float(adv.var()) if len(adv) > 1 else 0.0
+        decay = self.cfg.adv_norm_decay
+        self.adv_var = (batch_var if self.adv_var is None
+                        else decay * self.adv_var + (1 - decay) * batch_var)
+        scaled = adv / math.sqrt(self.adv_var + 1e-12) if self.cfg.adv_norm else adv
+        return scaled, v.mean(), adv.std()
+
+    def actor_lr_factor(self, step: int) -> float:
+        """0 during the critic warm-up, then a linear ramp over actor_warmup steps, then 1."""
+        joint = step - self.cfg.warmup_steps
+        return 0.0 if joint < 0 else min(1.0, (joint + 1) / max(1, self.cfg.actor_warmup))
+
+    def actor_step(self, name: str, batch: dict, scaled: torch.Tensor, lr_scale: float, step: int,
+                   noise_gen: torch.Generator) -> dict:
+        """Eq. 11-12: the NLL of the dataset chunks weighted by w = min(exp(beta A), clip)."""
+        actor, opt = self.actors[name], self.a_opt[name]
+        B, H, d = batch["actions"].shape
+        w = advantage_weights(scaled, actor.beta, actor.clip)
+        log_prob = actor.model.log_prob(batch["obs"], batch["task"], batch["actions"],
+                                        noise=True, generator=noise_gen)
+        loss = weighted_nll(log_prob, w, H * d)
+        for group in opt.param_groups:
+            group["lr"] = self.cfg.actor_lr * lr_scale
+        gradient_step(loss, opt, self.cfg.grad_clip, step, f"actor {name}'s weighted NLL")
+        return {f"{name}/loss": loss, f"{name}/nll": -log_prob.detach().mean() / (H * d),
+                f"{name}/w_mean": w.mean(), f"{name}/clipped": clipped_fraction(w, actor.clip),
+                f"{name}/ess": effective_sample_size(w) / B}
+
+    def log_extras(self, step: int) -> dict:
+        return {"phase": "warm-up" if step <= self.cfg.warmup_steps else "joint"}
+
+    def state_dict(self) -> dict:
+        return {"critics": self.critics.state_dict(), "target": self.target.state_dict(),
+                "value": self.value.state_dict(), "q_opt": self.q_opt.state_dict(),
+                "v_opt": self.v_opt.state_dict(),
+                "actors": {n: a.model.state_dict() for n, a in self.actors.items()},
+                "a_opt": {n: o.state_dict() for n, o in self.a_opt.items()},
+                "adv_var": self.adv_var}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.critics.load_state_dict(state["critics"])
+        self.target.load_state_dict(state["target"])
+        self.value.load_state_dict(state["value"])
+        self.q_opt.load_state_dict(state["q_opt"])
+        self.v_opt.load_state_dict(state["v_opt"])
+        for n, a in self.actors.items():
+            a.model.load_state_dict(state["actors"][n])
+            self.a_opt[n].load_state_dict(state["a_opt"][n])
+        self.adv_var = state["adv_var"]
+
+    def train(self, mode: bool = True) -> None:
+        for net in (self.critics, self.value, *(a.model for a in self.actors.values())):
+            net.train(mode)
 
 
 def load_nfiql(ckpt_path: str | Path, critics: CriticEnsemble, value: ValueNet,

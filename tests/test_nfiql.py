@@ -6,13 +6,13 @@ import numpy as np
 import pytest
 import torch
 
-from romanflow_lite import offline_rl
+from romanflow_lite import offline_rl, trainer
 from romanflow_lite.config import FlowConfig, NFIQLConfig
 from romanflow_lite.critics import CriticEnsemble, PrefixCritic, ValueNet
 from romanflow_lite.data import ChunkDataset, Episode
-from romanflow_lite.nfiql import (advantage_weights, chunk_q, critic_loss, effective_sample_size,
-                                  expectile_loss, polyak_update, prefix_targets,
-                                  saturation_point, weighted_nll)
+from romanflow_lite.nfiql import (advantage_weights, at_clip, chunk_q, clipped_fraction,
+                                  critic_loss, effective_sample_size, expectile_loss,
+                                  polyak_update, prefix_targets, saturation_point, weighted_nll)
 from romanflow_lite.policy import FlowPolicy, GaussianBC
 from romanflow_lite.trainer import NonFiniteError
 
@@ -163,6 +163,15 @@ def test_advantage_weights_clip_saturation_and_no_gradient():
         advantage_weights(adv, 1.0, 0.0)
 
 
+def test_at_clip_counts_float32_weights_that_round_below_the_clip():
+    for clip in (5.0, 20.0, 7.3):
+        w = advantage_weights(torch.tensor([100.0, 0.0, -1.0]), 1.0, clip)  # float32
+        assert at_clip(w, clip).tolist() == [True, False, False]
+        assert clipped_fraction(w, clip) == pytest.approx(1 / 3)
+        assert clipped_fraction(w.double(), clip) == pytest.approx(1 / 3)
+    assert clipped_fraction(torch.tensor([5.0 * (1 - 1e-5)]), 5.0) == 0.0  # not at it
+
+
 def test_effective_sample_size_by_hand():
     assert effective_sample_size(torch.ones(7)) == pytest.approx(7)
     assert effective_sample_size(torch.tensor([1.0, 0.0, 0.0])) == pytest.approx(1)
@@ -250,7 +259,11 @@ def toy_chunks():
 FLOW = FlowConfig(action_dim=ACT_DIM, chunk=H, context_dim=8, n_context=2, n_blocks=2, width=16,
                   depth=1, heads=2)
 CFG = NFIQLConfig.at("smoke", warmup_steps=4, steps=6, batch_size=8, log_every=2, ckpt_every=3,
-                     critic_width=16, critic_heads=2, value_hidden=16, actor_warmup=2)
+                     critic_width=16, critic_heads=2, value_hidden=16, actor_warmup=2, gamma=0.9)
+
+
+def fit(critics, value, actors, data, cfg, ckpt_path, **kw):
+    return trainer.fit(offline_rl.NFIQL(critics, value, actors, cfg), data, ckpt_path, **kw)
 
 
 def build(seed=0):
@@ -271,8 +284,7 @@ def test_warm_up_keeps_the_actor_frozen_and_trains_the_critics(tmp_path):
     data, critics, value, actors = build()
     actor0, critic0 = state_of(actors["flow"].model), state_of(critics)
     cfg = NFIQLConfig.at("smoke", **{**CFG.to_dict(), "steps": 0})
-    hist = offline_rl.fit_nfiql(critics, value, actors, data, cfg, tmp_path / "w.pt", 0.9,
-                                progress=False)
+    hist = fit(critics, value, actors, data, cfg, tmp_path / "w.pt", progress=False)
     assert all(torch.equal(a, b) for a, b in zip(actor0, state_of(actors["flow"].model)))
     assert not all(torch.equal(a, b) for a, b in zip(critic0, state_of(critics)))
     assert set(hist["phase"]) == {"warm-up"} and np.isfinite(hist["q_loss"]).all()
@@ -280,52 +292,51 @@ def test_warm_up_keeps_the_actor_frozen_and_trains_the_critics(tmp_path):
 
 def test_resume_gives_the_uninterrupted_run(tmp_path):
     data, critics, value, actors = build()
-    full = offline_rl.fit_nfiql(critics, value, actors, data, CFG, tmp_path / "a.pt", 0.9,
-                                progress=False)
+    full = fit(critics, value, actors, data, CFG, tmp_path / "a.pt", progress=False)
     reference = state_of(critics, value, actors["flow"].model, actors["gauss"].model)
 
     data, critics, value, actors = build()
-    offline_rl.fit_nfiql(critics, value, actors, data, CFG, tmp_path / "b.pt", 0.9,
-                         progress=False, stop_after=5)  # stops after the first joint step
+    # stops after the first joint step
+    fit(critics, value, actors, data, CFG, tmp_path / "b.pt", progress=False, stop_after=5)
     data, critics, value, actors = build()
-    offline_rl.fit_nfiql(critics, value, actors, data, CFG, tmp_path / "b.pt", 0.9,
-                         progress=False, stop_after=1)
+    fit(critics, value, actors, data, CFG, tmp_path / "b.pt", progress=False, stop_after=1)
     data, critics, value, actors = build()
-    resumed = offline_rl.fit_nfiql(critics, value, actors, data, CFG, tmp_path / "b.pt", 0.9,
-                                   progress=False)
+    resumed = fit(critics, value, actors, data, CFG, tmp_path / "b.pt", progress=False)
     again = state_of(critics, value, actors["flow"].model, actors["gauss"].model)
     assert all(torch.equal(a, b) for a, b in zip(reference, again))
-    assert resumed == full or json_equal(resumed, full)
+    assert exactly_equal(resumed, full)
     assert {"flow/w_mean", "gauss/ess", "adv_std"} <= set(full)
     joint = [i for i, p in enumerate(full["phase"]) if p == "joint"]
     assert joint and all(np.isfinite(full["flow/loss"][i]) for i in joint)
 
 
-def json_equal(a, b):
-    return all(np.allclose(np.asarray(a[k], float), np.asarray(b[k], float), equal_nan=True)
-               for k in a if k != "phase") and a["phase"] == b["phase"]
+def exactly_equal(a, b):
+    """Histories equal value for value, NaN (an actor's term in the warm-up) equal to NaN."""
+    return a.keys() == b.keys() and a["phase"] == b["phase"] and all(
+        np.array_equal(np.asarray(a[k], float), np.asarray(b[k], float), equal_nan=True)
+        for k in a if k != "phase")
 
 
 def test_resume_refuses_changed_settings(tmp_path):
     data, critics, value, actors = build()
-    offline_rl.fit_nfiql(critics, value, actors, data, CFG, tmp_path / "c.pt", 0.9,
-                         progress=False, stop_after=2)
+    fit(critics, value, actors, data, CFG, tmp_path / "c.pt", progress=False, stop_after=2)
     other = NFIQLConfig.at("smoke", **{**CFG.to_dict(), "tau": 0.9})
     with pytest.raises(ValueError, match="tau"):
-        offline_rl.fit_nfiql(critics, value, actors, data, other, tmp_path / "c.pt", 0.9,
-                             progress=False)
+        fit(critics, value, actors, data, other, tmp_path / "c.pt", progress=False)
+    other = NFIQLConfig.at("smoke", **{**CFG.to_dict(), "gamma": 0.99})
+    with pytest.raises(ValueError, match=r"c.pt: cannot resume.*gamma: checkpoint 0.9, now 0.99"):
+        fit(critics, value, actors, data, other, tmp_path / "c.pt", progress=False)
     actors["flow"].beta = 3.0
-    with pytest.raises(ValueError, match=r"\[beta, clip\]"):
-        offline_rl.fit_nfiql(critics, value, actors, data, CFG, tmp_path / "c.pt", 0.9,
-                             progress=False)
+    with pytest.raises(ValueError,
+                       match=r"actor flow \[beta, clip\]: checkpoint \[1.0, 5.0\], now \[3.0, 5.0\]"):
+        fit(critics, value, actors, data, CFG, tmp_path / "c.pt", progress=False)
 
 
 def test_non_finite_values_stop_with_the_term_named(tmp_path):
     data, critics, value, actors = build()
     data.rewards[:] = np.nan
     with pytest.raises(NonFiniteError, match="step 0: the critic loss"):
-        offline_rl.fit_nfiql(critics, value, actors, data, CFG, tmp_path / "d.pt", 0.9,
-                             progress=False)
+        fit(critics, value, actors, data, CFG, tmp_path / "d.pt", progress=False)
 
 
 def test_value_net_shape():
@@ -338,14 +349,13 @@ def test_a_plain_nll_control_run_sees_the_batches_and_noise_of_the_nfiql_flow(tm
     same batches, same training noise (the Gaussian actor draws none)."""
     data, critics, value, actors = build()
     actors = {"flow": offline_rl.Actor(actors["flow"].model, 0.0, 5.0), "gauss": actors["gauss"]}
-    offline_rl.fit_nfiql(critics, value, actors, data, CFG, tmp_path / "full.pt", 0.9, progress=False)
+    fit(critics, value, actors, data, CFG, tmp_path / "full.pt", progress=False)
     in_run = state_of(actors["flow"].model)
 
     data, critics, value, actors = build()
     critic0 = state_of(critics)
     alone = {"control": offline_rl.Actor(actors["flow"].model, 0.0, 5.0)}
-    hist = offline_rl.fit_nfiql(critics, value, alone, data, CFG, tmp_path / "alone.pt", 0.9,
-                                progress=False)
+    hist = fit(critics, value, alone, data, CFG, tmp_path / "alone.pt", progress=False)
     assert all(torch.equal(a, b) for a, b in zip(in_run, state_of(alone["control"].model)))
     assert all(torch.equal(a, b) for a, b in zip(critic0, state_of(critics)))  # untouched
     assert "q_loss" not in hist and np.isfinite(hist["control/nll"][-1])

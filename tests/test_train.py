@@ -5,10 +5,13 @@ import numpy as np
 import pytest
 import torch
 
+from romanflow_lite import trainer
 from romanflow_lite.config import FlowConfig, ILConfig
 from romanflow_lite.data import ChunkDataset, Episode
+from romanflow_lite.il import NLLLearner
 from romanflow_lite.policy import ContextEncoder, FlowPolicy, GaussianBC
-from romanflow_lite.trainer import NonFiniteError, fit, lr_factor
+from romanflow_lite.trainer import NonFiniteError, lr_factor
+from romanflow_lite.tools.files import load_checkpoint, save_checkpoint
 
 OBS_DIM, ACT_DIM, H = 5, 2, 3
 
@@ -37,6 +40,10 @@ FLOW = FlowConfig(action_dim=ACT_DIM, chunk=H, context_dim=8, n_context=2, n_blo
                   depth=1, heads=2)
 CFG = ILConfig.at("smoke", steps=12, batch_size=16, warmup=3, val_every=4, ckpt_every=4,
                   val_batches=1)
+
+
+def fit(model, train, val, cfg, ckpt_path, seed=0, **kw):
+    return trainer.fit(NLLLearner(model, cfg, val), train, ckpt_path, seed=seed, **kw)
 
 
 def make_policy(kind="flow"):
@@ -148,3 +155,25 @@ def test_resume_refuses_changed_settings(tmp_path):
         fit(make_policy(), train, val, CFG, tmp_path / "d.pt", seed=1, progress=False)
     with pytest.raises(ValueError, match="weights do not fit this model"):
         fit(make_policy("bc"), train, val, CFG, tmp_path / "d.pt", progress=False)
+
+
+def test_checkpoint_is_flat_and_an_old_one_is_refused_by_name(tmp_path):
+    train, val = toy_data()
+    policy = make_policy()
+    fit(policy, train, val, CFG, tmp_path / "e.pt", progress=False)
+    state = load_checkpoint(tmp_path / "e.pt")
+    assert {"model", "optimizer", "schedule", *trainer.LOOP_KEYS} <= set(state)
+    assert state["settings"]["val_seed"] == 0 and state["settings"]["seed"] == 0
+    del state["settings"]
+    save_checkpoint(state, tmp_path / "e.pt")
+    with pytest.raises(ValueError, match=r"e.pt: no 'settings' key"):
+        fit(make_policy(), train, val, CFG, tmp_path / "e.pt", progress=False)
+
+
+def test_a_non_finite_gradient_norm_is_named(tmp_path):
+    train, val = toy_data()
+    policy = make_policy("bc")
+    for p in policy.parameters():  # the loss stays finite, its gradient does not
+        p.register_hook(lambda g: g * float("inf"))
+    with pytest.raises(NonFiniteError, match=r"step 0: the gradient norm of the NLL loss"):
+        fit(policy, train, val, CFG, tmp_path / "f.pt", progress=False)

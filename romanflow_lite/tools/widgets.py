@@ -25,7 +25,8 @@ import matplotlib.figure
 import numpy as np
 import torch
 
-from romanflow_lite.nfiql import advantage_weights, effective_sample_size, saturation_point
+from romanflow_lite.nfiql import (advantage_weights, clipped_fraction, effective_sample_size,
+                                  saturation_point)
 
 ALL = "all"
 HIST_BINS = 40
@@ -33,8 +34,6 @@ HIST_BINS = 40
 # beta A, possibly 0.0) would stretch it over hundreds of decades, so they are counted in the
 # first bin, FLOOR_DECADES below the clip.
 FLOOR_DECADES = 8
-# exp(ln clip) can miss clip by a rounding step, so "at the clip" allows that much.
-_AT_CLIP_RTOL = 1e-9
 
 
 def weight_summary(advantages, beta: float, clip: float, operator) -> dict:
@@ -82,7 +81,7 @@ def weight_summary(advantages, beta: float, clip: float, operator) -> dict:
         "clip": float(clip),
         "weights": weights,
         "n": int(n),
-        "fraction_clipped": float(np.mean(weights >= clip * (1 - _AT_CLIP_RTOL))),
+        "fraction_clipped": clipped_fraction(weights_t, clip),
         "saturation_point": saturation_point(beta, clip),
         "ess": ess if total > 0 else 0.0,
         "ess_fraction": (ess if total > 0 else 0.0) / n,
