@@ -38,7 +38,8 @@
 # **Why mixed quality.** If every demonstration were perfect, plain imitation (notebook 02)
 # would be the right answer and a critic would have nothing to add. If every *episode* were
 # either all good or all bad, "clone the successful episodes" would do as well as any critic
-# (a prototype found exactly that, with 25 % clean episodes: `notes/proto_feasibility.md`).
+# (a prototype on 8 MetaWorld tasks with 25 % clean episodes found exactly that: cloning the
+# successful episodes reached 0.64 success, plain cloning 0.38, every advantage-weighted variant less).
 # Offline RL earns its keep when good and bad action chunks share an episode and only the
 # reward, propagated back by a critic, tells them apart. The recipe below is built for that.
 
@@ -54,16 +55,22 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 import romanflow_lite  # noqa: F401  (sets MUJOCO_GL=egl before mujoco is imported)
-from romanflow_lite.sim import collect, mt50 as envs
+from matplotlib.patches import Patch
+
 from romanflow_lite.config import CollectConfig, check_scale
 from romanflow_lite.data import load_dataset, mc_returns
-from romanflow_lite.sim.rollout import wilson_interval
+from romanflow_lite.sim import collect
+from romanflow_lite.sim.benchmarks import METAWORLD, ROBOSUITE, benchmark
 from romanflow_lite.tools.files import run_paths, write_csv
+from romanflow_lite.tools.plots import save_figure
+from romanflow_lite.tools.results import wilson_interval
 
 check_scale(SCALE)
-cfg = CollectConfig.at(SCALE, seed=SEED)
+# each benchmark record holds its own episode counts and calibration budget at every scale
+cfg = {b.name: b.config(CollectConfig, SCALE, seed=SEED) for b in (METAWORLD, ROBOSUITE)}
 paths = run_paths(RUN_DIR)
-print(cfg)
+for name, c in cfg.items():
+    print(f"{name}: {c}")
 
 # %% [markdown]
 # ## 1. Operators
@@ -92,25 +99,26 @@ class StandInExpert:
         pass
 
     def act(self, obs):
-        return np.zeros(4, np.float32)
+        return np.zeros(METAWORLD.action_dim, np.float32)
 
 
-see = collect.shift_positions(collect.METAWORLD_SEEN_POSITIONS)
+see = collect.shift_positions(METAWORLD.miscal_slices("reach"))
+obs0 = np.zeros(METAWORLD.make_env("reach").obs_dim)
 fig, ax = plt.subplots(figsize=(9, 2.8))
 for row, kind in enumerate(collect.OPERATORS):
-    op = collect.Operator(kind, collect.operator_param(kind, 1.0), StandInExpert(), 4,
+    op = collect.Operator(kind, collect.operator_param(kind, 1.0), StandInExpert(), METAWORLD.action_dim,
                           np.random.default_rng(SEED + row), see)
     op.reset()
-    mask = np.array([op.act(np.zeros(39))[1] for _ in range(envs.HORIZON)])
+    mask = np.array([op.act(obs0)[1] for _ in range(METAWORLD.horizon)])
     ax.imshow(mask[None], aspect="auto", cmap="Reds", vmin=0, vmax=1,
-              extent=(0, envs.HORIZON, row + 0.4, row - 0.4))
-    ax.text(envs.HORIZON + 2, row, f"{mask.mean():.0%}", va="center", fontsize=8)
+              extent=(0, METAWORLD.horizon, row + 0.4, row - 0.4))
+    ax.text(METAWORLD.horizon + 2, row, f"{mask.mean():.0%}", va="center", fontsize=8)
 ax.set_yticks(range(len(collect.OPERATORS)), collect.OPERATORS)
 ax.set_ylim(len(collect.OPERATORS) - 0.5, -0.5)
 ax.set_xlabel("time in the episode (env steps)")
 ax.set_title("Steps where the operator departs from the expert (red), strength k = 1")
 fig.tight_layout()
-fig.savefig(paths.figures / "00_operator_timelines.png", dpi=120)
+save_figure(fig, paths.figures / "00_operator_timelines.png")
 plt.show()
 
 # %% [markdown]
@@ -131,13 +139,14 @@ plt.show()
 # `python -m romanflow_lite.sim.collect metaworld --scale SCALE --force`, to regenerate).
 
 # %%
-mw_path = collect.dataset_path(DATA_DIR, SCALE, "metaworld")
-mw_tasks = list(cfg.tasks) or list(envs.MT50_TASKS)
-report = collect.collect("metaworld", mw_tasks, cfg.episodes_per_task, cfg, mw_path, SCALE)
+collect.collect_benchmark(METAWORLD.name, cfg[METAWORLD.name], DATA_DIR, SCALE)
+mw_path = collect.dataset_path(DATA_DIR, SCALE, METAWORLD.name)
+mw_tasks = collect.dataset_tasks(METAWORLD.name, cfg[METAWORLD.name])
 mw = load_dataset(mw_path)
-assert mw.attrs["env"] == "metaworld" and mw.tasks == sorted(mw_tasks)
-assert len(mw.episodes) == len(mw_tasks) * cfg.episodes_per_task
-assert all(ep.attrs["goal_id"] in envs.train_goal_ids() for ep in mw.episodes), "training goals only"
+assert mw.attrs["env"] == METAWORLD.name and mw.tasks == sorted(mw_tasks)
+assert mw.attrs["env_args"]["env_kwargs"]["tasks"] == mw_tasks  # robomimic's env_args (parsed)
+assert len(mw.episodes) == len(mw_tasks) * cfg[METAWORLD.name].episodes_per_task
+assert all(ep.attrs["goal_id"] in METAWORLD.train_ids(None) for ep in mw.episodes), "training goals only"
 print(f"{mw_path}: {len(mw.episodes)} episodes, {mw.num_steps} steps, obs keys {mw.obs_keys}")
 
 # %% [markdown]
@@ -146,13 +155,14 @@ print(f"{mw_path}: {len(mw.episodes)} episodes, {mw.num_steps} steps, obs keys {
 # only two Lift episodes.
 
 # %%
-collect.collect_robosuite(cfg.robosuite_tasks, cfg.robosuite_episodes, cfg, DATA_DIR, SCALE)
+robo_cfg = cfg[ROBOSUITE.name]
+collect.collect_benchmark(ROBOSUITE.name, robo_cfg, DATA_DIR, SCALE)
 robo = {}
-for task in cfg.robosuite_tasks:
-    path = collect.dataset_path(DATA_DIR, SCALE, "robosuite", task)
-    robo[task] = load_dataset(path)
-    assert len(robo[task].episodes) == cfg.robosuite_episodes
-    print(f"{path}: {len(robo[task].episodes)} episodes, {robo[task].num_steps} steps")
+for name in ROBOSUITE.dataset_names(robo_cfg.tasks):  # "robosuite/lift", ...: one file per task
+    path = collect.dataset_path(DATA_DIR, SCALE, name)
+    robo[name] = load_dataset(path)
+    assert len(robo[name].episodes) == robo_cfg.episodes_per_task
+    print(f"{path}: {len(robo[name].episodes)} episodes, {robo[name].num_steps} steps")
 robo_episodes = [ep for ds in robo.values() for ep in ds.episodes]
 
 # %% [markdown]
@@ -161,7 +171,7 @@ robo_episodes = [ep for ds in robo.values() for ep in ds.episodes]
 
 # %%
 for ep in mw.episodes + robo_episodes:
-    horizon = envs.HORIZON if ep.attrs["env"] == "metaworld" else 500
+    horizon = benchmark(ep.attrs["env"]).horizon
     s = ep.success.astype(bool)
     assert s.sum() <= 1 and (s[-1] or len(ep) == horizon)
     assert np.array_equal(ep.rewards, s.astype(np.float32)) and np.array_equal(ep.dones, s.astype(np.uint8))
@@ -174,8 +184,9 @@ print("reward / done contract holds for", len(mw.episodes) + len(robo_episodes),
 # output of this notebook: `RUN_DIR/tables/00_dataset_summary.csv`.
 
 # %%
-rows = collect.summary_rows(mw.episodes, "metaworld", envs.GROUP_OF)
-rows += collect.summary_rows(robo_episodes, "robosuite")
+group_of = {t: METAWORLD.group_of(t) for t in mw.tasks}
+rows = collect.summary_rows(mw.episodes, METAWORLD.name, group_of)
+rows += collect.summary_rows(robo_episodes, ROBOSUITE.name)
 write_csv(paths.tables / "00_dataset_summary.csv", rows)
 print(collect.format_success_table(collect.success_table(mw.episodes)))
 if robo_episodes:
@@ -193,14 +204,16 @@ def rate(episodes):
 
 
 fig, axes = plt.subplots(1, 2, figsize=(11, 3.8), gridspec_kw={"width_ratios": [3, 2]})
-groups = list(envs.GROUPS)
+mw_groups = METAWORLD.groups_of(mw.tasks)  # the difficulty groups, restricted to the data's tasks
+groups = list(mw_groups)
 width = 0.8 / len(collect.OPERATORS)
 for j, op in enumerate(collect.OPERATORS):
-    stats = [rate([e for e in mw.episodes if e.attrs["operator"] == op and envs.GROUP_OF[e.attrs["task"]] == g])
+    stats = [rate([e for e in mw.episodes if e.attrs["operator"] == op and group_of[e.attrs["task"]] == g])
              for g in groups]
     x = np.arange(len(groups)) + (j - (len(collect.OPERATORS) - 1) / 2) * width
     axes[0].bar(x, [s[0] for s in stats], width, yerr=np.array([s[1] for s in stats]).T, capsize=2, label=op)
-axes[0].set_xticks(range(len(groups)), [f"{g}\n({len(envs.GROUPS[g])} tasks)" for g in groups])
+axes[0].set_xticks(range(len(groups)), [f"{g}\n({len(mw_groups[g])} of {len(METAWORLD.groups[g])} tasks)"
+                                        for g in groups])
 axes[0].set_ylabel("episode success rate")
 axes[0].set_ylim(0, 1.05)
 axes[0].set_title("MetaWorld: success per operator and group (95% Wilson)")
@@ -213,7 +226,7 @@ axes[1].set_ylabel("number of tasks")
 axes[1].set_title(f"MetaWorld: {len(mw.tasks)} tasks")
 axes[1].legend(fontsize=8)
 fig.tight_layout()
-fig.savefig(paths.figures / "00_success_by_operator_group.png", dpi=120)
+save_figure(fig, paths.figures / "00_success_by_operator_group.png")
 plt.show()
 
 # %% [markdown]
@@ -223,18 +236,16 @@ plt.show()
 # %%
 strengths = {ep.attrs["task"]: ep.attrs["strength"] for ep in mw.episodes}
 order = sorted(strengths, key=strengths.get)
-colors = {g: c for g, c in zip(groups, ["tab:green", "tab:blue", "tab:orange", "tab:red"])}
+colors = {g: c for g, c in zip(METAWORLD.groups, ["tab:green", "tab:blue", "tab:orange", "tab:red"]) if g in mw_groups}
 fig, ax = plt.subplots(figsize=(11, 3.4))
-ax.bar(range(len(order)), [strengths[t] for t in order], color=[colors[envs.GROUP_OF[t]] for t in order])
+ax.bar(range(len(order)), [strengths[t] for t in order], color=[colors[group_of[t]] for t in order])
 ax.set_yscale("log")
 ax.set_xticks(range(len(order)), order, rotation=90, fontsize=7)
 ax.set_ylabel("strength multiplier k (log)")
 ax.set_title("Calibrated perturbation strength per MetaWorld task")
-for g, c in colors.items():
-    ax.bar([], [], color=c, label=g)
-ax.legend(fontsize=8)
+ax.legend(handles=[Patch(color=c, label=g) for g, c in colors.items()], fontsize=8)
 fig.tight_layout()
-fig.savefig(paths.figures / "00_calibrated_strength.png", dpi=120)
+save_figure(fig, paths.figures / "00_calibrated_strength.png")
 plt.show()
 
 # %% [markdown]
@@ -267,7 +278,7 @@ axes[2].set(xlabel="dense return (sum of env reward)", ylabel="episodes",
 for ax in axes:
     ax.legend(fontsize=8)
 fig.tight_layout()
-fig.savefig(paths.figures / "00_returns_lengths.png", dpi=120)
+save_figure(fig, paths.figures / "00_returns_lengths.png")
 plt.show()
 if ok and bad:
     print(f"mean dense return: successes {np.mean(ok):.0f}, failures {np.mean(bad):.0f}")
@@ -296,7 +307,7 @@ fig, axes = plt.subplots(2, 5, figsize=(12, 5.4))
 for row, ep in enumerate([good, bad]):
     name = ep.attrs["task"]
     if name not in render_envs:
-        render_envs[name] = envs.make_env(name, render=True, size=160)
+        render_envs[name] = METAWORLD.make_env(name, render=True, size=160)
     env_ep = render_envs[name]
     steps = np.linspace(0, len(ep), 5).astype(int)
     next_obs, success, frames = collect.replay(env_ep, ep.attrs["goal_id"], ep.actions, frames_at=steps)
@@ -313,7 +324,7 @@ for row, ep in enumerate([good, bad]):
 label = lambda e: f"{e.attrs['task']}, {e.attrs['operator']} {'success' if e.succeeded else 'failure'}"  # noqa: E731
 fig.suptitle(f"Replayed from the dataset: {label(good)} (top) vs {label(bad)} (bottom)")
 fig.tight_layout()
-fig.savefig(paths.figures / "00_good_bad_frames.png", dpi=110)
+save_figure(fig, paths.figures / "00_good_bad_frames.png")
 plt.show()
 
 # %% [markdown]

@@ -47,13 +47,11 @@ SEED = 0
 RUN_DIR = "runs/lite"
 DATA_DIR = "data"
 BENCHMARKS = ["metaworld", "robosuite"]   # which benchmarks this run trains and evaluates
-EVAL_SEEDS = {"smoke": 1, "lite": 1, "full": 3}  # evaluation seeds per method (sampling noise)
 TEMPERATURE = None                        # AR-NF sampling temperature; None: ILConfig default
 TORCH_THREADS = 2
 
 # %%
 import json
-import time
 
 import matplotlib.pyplot as plt
 import numpy as np
@@ -61,25 +59,25 @@ import torch
 
 import romanflow_lite  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)
 from romanflow_lite import il
-from romanflow_lite.sim import collect, rollout as evaluate
-from romanflow_lite.tools import plots
-from romanflow_lite.config import CollectConfig, EvalConfig, ILConfig, check_scale
-from romanflow_lite.data import load_dataset
+from romanflow_lite.config import EvalConfig, ILConfig
 from romanflow_lite.flow import standard_normal_log_prob
-from romanflow_lite.tools.files import run_paths, write_json, write_text
+from romanflow_lite.stages import Stage
+from romanflow_lite.tools import plots
+from romanflow_lite.tools.plots import save_figure
+from romanflow_lite.tools.files import write_json
 from romanflow_lite.trainer import nll_per_dim
 
-check_scale(SCALE)
 torch.set_num_threads(TORCH_THREADS)
-paths = run_paths(RUN_DIR)
-il_cfg = ILConfig.at(SCALE)
-eval_cfg = EvalConfig.at(SCALE)
-temperature = il_cfg.temperature if TEMPERATURE is None else TEMPERATURE
-seeds = list(eval_cfg.seeds[: EVAL_SEEDS[SCALE]])
-stage_start = time.perf_counter()
-print(f"scale {SCALE}: {il_cfg.steps} MetaWorld / {il_cfg.robosuite_steps} robosuite steps at "
-      f"batch {il_cfg.batch_size}, "
-      f"evaluation temperature {temperature}, seeds {seeds}, torch threads {torch.get_num_threads()}")
+stage = Stage(SCALE, SEED, RUN_DIR, DATA_DIR, BENCHMARKS)
+paths = stage.paths
+il_cfg = {name: stage.config(ILConfig, name) for name in stage.names}  # steps differ per benchmark
+temperature = ILConfig.at(SCALE).temperature if TEMPERATURE is None else TEMPERATURE
+eval_cfg = {name: stage.config(EvalConfig, name) for name in stage.names}
+seeds = {name: stage.seeds(name)[: eval_cfg[name].il_seeds] for name in stage.names}
+for name in stage.names:
+    print(f"{name}: {il_cfg[name].steps} steps at batch {il_cfg[name].batch_size}, evaluation seeds "
+          f"{seeds[name]}, {eval_cfg[name].episodes_per_task} episodes per task")
+print(f"scale {SCALE}: evaluation temperature {temperature}, torch threads {torch.get_num_threads()}")
 
 # %% [markdown]
 # ## 1 · The data
@@ -89,25 +87,11 @@ print(f"scale {SCALE}: {il_cfg.steps} MetaWorld / {il_cfg.robosuite_steps} robos
 # $H$ steps never cross episodes; validation NLL uses whole episodes held out per task.
 
 # %%
-collect_cfg = CollectConfig.at(SCALE, seed=SEED)  # the settings notebook 00 uses
-
-
-def dataset_for(benchmark, task=None):
-    """Load notebook 00's dataset, generating it first (same command, same settings) if absent."""
-    return load_dataset(collect.ensure_dataset(DATA_DIR, SCALE, benchmark, task, collect_cfg), progress=False)
-
-
-datasets = {}
-if "metaworld" in BENCHMARKS:
-    datasets["metaworld"] = dataset_for("metaworld")
-if "robosuite" in BENCHMARKS:
-    for short in collect_cfg.robosuite_tasks:
-        datasets[f"robosuite/{short}"] = dataset_for("robosuite", short)
-for name, ds in datasets.items():
+for name in stage.names:
+    ds = stage.dataset(name)
     ok = sum(ep.succeeded for ep in ds.episodes)
     print(f"{name}: {len(ds.episodes)} episodes, {ds.num_steps} steps, {len(ds.tasks)} task(s), "
           f"success {ok / len(ds.episodes):.2f}")
-assert datasets, "BENCHMARKS selects no dataset"
 
 # %% [markdown]
 # ## 2 · Eq. 6 by hand, equal to the package
@@ -117,16 +101,10 @@ assert datasets, "BENCHMARKS selects no dataset"
 # Rebuild it from the flow's latent and log-scales and compare.
 
 # %%
-def stage_data(name):
-    benchmark = name.split("/")[0]
-    shape = il.SHAPES[benchmark]
-    return il.prepare(datasets[name], benchmark, shape["chunk"], il_cfg.val_fraction, SEED)
-
-
-first = next(iter(datasets))
-check_data = stage_data(first)
-check_cfg = il.flow_config(first.split("/")[0], SCALE)
-policy = il.build_policy("flow", check_data, check_cfg, il_cfg, SEED).double()
+first = stage.names[0]
+check_data = stage.data(first, il_cfg[first].val_fraction)
+check_cfg = stage.flow_config(first)
+policy = il.build_policy("flow", check_data, check_cfg, il_cfg[first], SEED).double()
 for p in policy.flow.parameters():  # leave the identity init, so the check is not trivial
     p.data.add_(0.05 * torch.randn_like(p))
 batch = {k: (v.double() if v.is_floating_point() else v)
@@ -150,25 +128,18 @@ del policy
 
 # %%
 trained = {}
-for name in datasets:
-    benchmark = name.split("/")[0]
-    data = stage_data(name)
-    flow_cfg = il.flow_config(benchmark, SCALE)
-    tag = name.replace("/", "_")
-    cfg = il.stage_config(il_cfg, benchmark)
+for name in stage.names:
+    data = stage.data(name, il_cfg[name].val_fraction)
     for kind in il.METHODS:
-        t0 = time.perf_counter()
-        model, history = il.train_policy(kind, data, flow_cfg, cfg,
-                                         paths.checkpoints / f"02_il_{kind}_{tag}.pt", SEED)
-        trained[(name, kind)] = dict(model=model, history=history, data=data,
-                                     seconds=time.perf_counter() - t0)
-        print(f"{name} {kind}: final val NLL {history['val_nll'][-1]:.3f} nats/dim "
-              f"({trained[(name, kind)]['seconds']:.0f} s this session)")
+        model, history = il.train_policy(kind, data, stage.flow_config(name), il_cfg[name],
+                                         stage.checkpoint(f"02_il_{kind}", name), SEED)
+        trained[(name, kind)] = dict(model=model, history=history, data=data)
+        print(f"{name} {kind}: final val NLL {history['val_nll'][-1]:.3f} nats/dim")
         assert np.isfinite(history["val_nll"]).all()
 
 # %%
-fig, axes = plt.subplots(1, len(datasets), figsize=(5.5 * len(datasets), 4), squeeze=False)
-for ax, name in zip(axes[0], datasets):
+fig, axes = plt.subplots(1, len(stage.names), figsize=(5.5 * len(stage.names), 4), squeeze=False)
+for ax, name in zip(axes[0], stage.names):
     for kind, colour in (("flow", "C0"), ("bc", "C1")):
         h = trained[(name, kind)]["history"]
         ax.plot(h["step"], h["train_nll"], color=colour, alpha=0.5, label=f"{il.METHODS[kind]} train")
@@ -177,7 +148,7 @@ for ax, name in zip(axes[0], datasets):
            ylabel="NLL (nats per action dimension)")
     ax.legend(fontsize=8)
 fig.tight_layout()
-fig.savefig(paths.figures / "02_nll_curves.png", dpi=120)
+save_figure(fig, paths.figures / "02_nll_curves.png")
 plt.show()
 
 # %% [markdown]
@@ -193,10 +164,9 @@ plt.show()
 # ellipse in the middle.
 
 # %%
-mw_name = "metaworld" if "metaworld" in datasets else first
+mw_name = next((n for n in stage.names if not stage.record(n).per_task), first)  # multitask, if run
 data = trained[(mw_name, "flow")]["data"]
-ds = datasets[mw_name]
-episodes = ds.episodes
+episodes = data.train_episodes  # ChunkDataset.episode indexes the training episodes
 operators = np.array([episodes[e].attrs.get("operator", "?") for e in data.train.episode])
 clean_steps = np.flatnonzero(operators == "clean")
 anchor_pool = clean_steps if len(clean_steps) else np.arange(len(data.train.obs))
@@ -232,7 +202,7 @@ for ax, i in zip(axes[0], anchors):
            ylabel="action dim 1 (dy, scaled)", xlim=(-1.1, 1.1), ylim=(-1.1, 1.1))
     ax.legend(fontsize=7)
 fig.tight_layout()
-fig.savefig(paths.figures / "02_samples_vs_data.png", dpi=120)
+save_figure(fig, paths.figures / "02_samples_vs_data.png")
 plt.show()
 
 # %% [markdown]
@@ -247,36 +217,17 @@ plt.show()
 # The scripted expert is a sanity row: it is what the clean operator of the data does.
 
 # %%
-results = {}
-eval_log = []
-for name in datasets:
-    benchmark = name.split("/")[0]
-    tasks = datasets[name].tasks
-    n_eps = eval_cfg.episodes_per_task if benchmark == "metaworld" else eval_cfg.robosuite_episodes_per_task
-    chunk = il.SHAPES[benchmark]["chunk"]
-    pool = evaluate.make_env_pool(tasks, n_eps, eval_cfg.max_envs)
-    rows = [("flow", temperature), ("bc", 0.0)]
-    for seed in seeds:
-        for kind, temp in rows:
-            model = trained[(name, kind)]["model"]
-            run = evaluate.evaluate(il.policy_fn(model, temp, seed), tasks, n_eps, seed=seed,
-                                    chunk=chunk, max_envs=eval_cfg.max_envs, envs=pool)
-            evaluate.add_result(results, benchmark, il.METHODS[kind], seed, run.counts)
-            eval_log.append(dict(dataset=name, method=il.METHODS[kind], seed=seed, temperature=temp,
-                                 env_steps=run.env_steps, wall_s=run.wall_s))
-            print(f"{name} {kind} seed {seed}: {sum(c['successes'] for c in run.counts.values())}/"
-                  f"{sum(c['episodes'] for c in run.counts.values())} in {run.wall_s:.0f} s")
-    if benchmark == "metaworld":
-        run = evaluate.evaluate(evaluate.expert_policy(tasks), tasks, n_eps, seed=seeds[0], chunk=1,
-                                max_envs=eval_cfg.max_envs, envs=pool)
-        evaluate.add_result(results, benchmark, "scripted expert", seeds[0], run.counts)
-
-# Runs restricted to some BENCHMARKS keep the other benchmarks' rows of an earlier run.
-results_path = paths.results / "il_results.json"
-earlier = evaluate.load_results(results_path) if results_path.exists() else {}
-results = {**{b: v for b, v in earlier.items() if b not in results}, **results}
-evaluate.save_results(results_path, results)
-write_json(paths.results / "il_eval_log.json", eval_log)
+for name in stage.names:
+    for seed in seeds[name]:
+        for kind, temp in (("flow", temperature), ("bc", 0.0)):
+            stage.evaluate(name, il.METHODS[kind], il.policy_fn(trained[(name, kind)]["model"], temp, seed),
+                           seed, temperature=temp)
+    record = stage.record(name)
+    if record.expert_policy is not None:  # memoryless experts (MetaWorld) run as a policy
+        stage.evaluate(name, "scripted expert", record.expert_policy(stage.dataset(name).tasks),
+                       seeds[name][0], chunk=1)
+    stage.release(name)
+results = stage.save_results("il_results.json")
 
 # %% [markdown]
 # ## 6 · The tables
@@ -287,21 +238,16 @@ write_json(paths.results / "il_eval_log.json", eval_log)
 # group means); `episodes` is the total behind the row.
 
 # %%
-tables = {}
-for benchmark in results:
-    order = [m for m in ("scripted expert", il.METHODS["bc"], il.METHODS["flow"]) if m in results[benchmark]]
-    tables[benchmark] = evaluate.markdown_table(results, benchmark, methods=order)
-    header = (f"IL results, {benchmark}, scale {SCALE}, AR-NF temperature {temperature}, "
-              f"seeds {seeds}\n\n")
-    write_text(paths.tables / f"02_il_{benchmark}.md", header + tables[benchmark])
-    print(header + tables[benchmark])
+order = ["scripted expert", il.METHODS["bc"], il.METHODS["flow"]]
+tables = stage.write_tables(results, "02_il", lambda b: f"IL results, {b.title}, scale {SCALE}, "
+                            f"AR-NF temperature {temperature}", order)
 
 # %%
 fig, axes = plt.subplots(1, len(results), figsize=(6 * len(results), 4), squeeze=False)
 for ax, benchmark in zip(axes[0], results):
     plots.success_bars(ax, results, benchmark)
 fig.tight_layout()
-fig.savefig(paths.figures / "02_success.png", dpi=120)
+save_figure(fig, paths.figures / "02_success.png")
 plt.show()
 
 # %% [markdown]
@@ -311,23 +257,14 @@ plt.show()
 # success per group) for the report of notebook 07.
 
 # %%
-summary = {"scale": SCALE, "seed": SEED, "temperature": temperature,
-           "stage_wall_s": time.perf_counter() - stage_start, "torch_threads": torch.get_num_threads(),
-           "il_config": il_cfg.to_dict(), "train": {}, "groups": {}}
-for (name, kind), t in trained.items():
-    summary["train"][f"{name}/{kind}"] = dict(final_val_nll=t["history"]["val_nll"][-1],
-                                              final_train_nll=t["history"]["train_nll"][-1],
-                                              seconds_this_session=t["seconds"])
-for benchmark in results:
-    groups = evaluate.result_groups(results, benchmark)
-    summary["groups"][benchmark] = {m: evaluate.method_summary(results[benchmark][m], groups)
-                                    for m in results[benchmark]}
-summary_path = paths.results / "il_summary.json"
-if summary_path.exists():  # keep the rows of benchmarks this run did not train
-    earlier = json.loads(summary_path.read_text())
-    summary["train"] = {**{k: v for k, v in earlier.get("train", {}).items()
-                           if k.split("/")[0] not in BENCHMARKS}, **summary["train"]}
-write_json(summary_path, summary)
+summary = {"scale": SCALE, "seed": SEED, "temperature": temperature, "stage_wall_s": stage.wall_s,
+           "torch_threads": torch.get_num_threads(),
+           "il_config": {name: cfg.to_dict() for name, cfg in il_cfg.items()},
+           "train": {f"{name}/{kind}": dict(final_val_nll=t["history"]["val_nll"][-1],
+                                            final_train_nll=t["history"]["train_nll"][-1])
+                     for (name, kind), t in trained.items()},
+           "groups": stage.summaries(results)}
+write_json(paths.results / "il_summary.json", summary)
 print(json.dumps(summary["train"], indent=1))
 print(f"stage wall time {summary['stage_wall_s'] / 60:.1f} min")
 

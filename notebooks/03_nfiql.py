@@ -49,7 +49,8 @@
 # The paper writes eq. 7 without the done factor; a success ends our episodes, so the product
 # of $(1-d)$ cuts the bootstrap at a terminal inside the chunk.
 #
-# **Pseudocode** (`romanflow_lite/offline_rl.py`):
+# **Pseudocode** (`romanflow_lite/offline_rl.py`: `NFIQL.update` is one pass of the loop body,
+# `trainer.fit` the loop itself, shared with notebook 02's IL):
 #
 # ```
 # load pi_theta from the IL checkpoint; init critics Q_1..Q_M, targets, V
@@ -63,20 +64,12 @@ SEED = 0
 RUN_DIR = "runs/lite"
 DATA_DIR = "data"
 BENCHMARKS = ["metaworld", "robosuite"]  # which benchmarks this run post-trains and evaluates
-RL_SEEDS = None          # NF-IQL seeds (critic init, batches, evaluation); None: the scale's
-ROBOSUITE_SEEDS = None   # None: the first of RL_SEEDS (robosuite evaluation is 500-step episodes)
-ROBOSUITE_TASKS = None   # None: every robosuite task with data (notebook 00)
-BASELINES = True         # evaluate BC and train/evaluate filtered BC (off in a parallel run)
-CONTROL_SEEDS = None     # seeds with a plain-NLL control (beta 0, same extra steps); None: all
-SKIP_EVALUATED = False   # keep rows already in nfiql_results.json (resume an interrupted run)
 BETA = None              # an ablation: another beta (own checkpoints and table rows); None: config
 TEMPERATURE = None       # AR-NF sampling temperature; None: ILConfig default (same as notebook 02)
 TORCH_THREADS = 2
 
 # %%
-import json
 import math
-import time
 
 import matplotlib.pyplot as plt
 import numpy as np
@@ -84,30 +77,29 @@ import torch
 from IPython.display import display
 
 import romanflow_lite  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)
-from romanflow_lite import il, offline_rl
-from romanflow_lite.sim import collect, rollout as evaluate
-from romanflow_lite.tools import plots, widgets
-from romanflow_lite.config import CollectConfig, EvalConfig, ILConfig, NFIQLConfig, check_scale
-from romanflow_lite.data import load_dataset
-from romanflow_lite.tools.files import load_checkpoint, read_json, run_paths, write_json, write_text
-from romanflow_lite.nfiql import (advantage_weights, chunk_q, expectile_loss, prefix_targets,
-                                  saturation_point)
+from romanflow_lite import il, offline_rl, trainer
+from romanflow_lite.config import ILConfig, NFIQLConfig
+from romanflow_lite.nfiql import prefix_targets, saturation_point
+from romanflow_lite.stages import Stage, restrict
+from romanflow_lite.tools import plots, results as res, widgets
+from romanflow_lite.tools.files import read_json, write_json
+from romanflow_lite.tools.plots import save_figure
 
-check_scale(SCALE)
 torch.set_num_threads(TORCH_THREADS)
-paths = run_paths(RUN_DIR)
-il_cfg, rl_cfg, eval_cfg = ILConfig.at(SCALE), NFIQLConfig.at(SCALE), EvalConfig.at(SCALE)
-temperature = il_cfg.temperature if TEMPERATURE is None else TEMPERATURE
-rl_seeds = list(RL_SEEDS if RL_SEEDS is not None else {"smoke": [0], "lite": [0, 1, 2], "full": [0, 1, 2]}[SCALE])
-control_seeds = list(rl_seeds if CONTROL_SEEDS is None else CONTROL_SEEDS)
-beta = rl_cfg.beta if BETA is None else float(BETA)
+# Operations knobs (which seeds, baselines on or off, keep rows already evaluated) are run
+# options of the stage layer, set with `pipeline --option`; see romanflow_lite/stages.py.
+stage = Stage(SCALE, SEED, RUN_DIR, DATA_DIR, BENCHMARKS)
+paths = stage.paths
+rl_cfg = {name: stage.config(NFIQLConfig, name) for name in stage.names}  # gamma, clip, steps per benchmark
+il_cfg = {name: stage.config(ILConfig, name) for name in stage.names}
+temperature = ILConfig.at(SCALE).temperature if TEMPERATURE is None else TEMPERATURE
+beta = NFIQLConfig.at(SCALE).beta if BETA is None else float(BETA)
 tag = "" if BETA is None else f"_b{beta:g}"  # checkpoint and row suffix of an ablation
-robosuite_seeds = list(ROBOSUITE_SEEDS if ROBOSUITE_SEEDS is not None else rl_seeds[:1])
-stage_start = time.perf_counter()
-print(f"scale {SCALE}: warm-up {rl_cfg.warmup_steps} + joint {rl_cfg.steps} steps (MetaWorld), "
-      f"{rl_cfg.robosuite_warmup_steps} + {rl_cfg.robosuite_steps} (robosuite), batch {rl_cfg.batch_size}; "
-      f"beta {beta} ({'on A / std(A)' if rl_cfg.adv_norm else 'on raw A'}), clip {rl_cfg.clip}, "
-      f"tau {rl_cfg.tau}; seeds {rl_seeds}; AR-NF temperature {temperature}; threads {torch.get_num_threads()}")
+for name, cfg in rl_cfg.items():
+    print(f"{name}: warm-up {cfg.warmup_steps} + joint {cfg.steps} steps, batch {cfg.batch_size}, "
+          f"gamma {cfg.gamma}, clip {cfg.clip}, tau {cfg.tau}; seeds {stage.seeds(name)}")
+print(f"scale {SCALE}: beta {beta} ({'on A / std(A)' if NFIQLConfig.at(SCALE).adv_norm else 'on raw A'}), "
+      f"AR-NF temperature {temperature}; threads {torch.get_num_threads()}")
 
 # %% [markdown]
 # ## 1 · Data and the IL checkpoints
@@ -118,48 +110,19 @@ print(f"scale {SCALE}: warm-up {rl_cfg.warmup_steps} + joint {rl_cfg.steps} step
 # by a success stay (the terminal's value is known: the episode is over).
 
 # %%
-collect_cfg = CollectConfig.at(SCALE, seed=SEED)
-robosuite_short = list(ROBOSUITE_TASKS or collect_cfg.robosuite_tasks)
-
-
-def dataset_for(benchmark, task=None):
-    """Notebook 00's dataset, generated with the same command if it is missing."""
-    return load_dataset(collect.ensure_dataset(DATA_DIR, SCALE, benchmark, task, collect_cfg), progress=False)
-
-
-def gamma_of(benchmark):
-    return rl_cfg.gamma if benchmark == "metaworld" else rl_cfg.robosuite_gamma
-
-
-def stage_data(name, ds):
-    benchmark = name.split("/")[0]
-    return il.prepare(ds, benchmark, il.SHAPES[benchmark]["chunk"], il_cfg.val_fraction, SEED,
-                      gamma=gamma_of(benchmark), drop_truncated=True)
-
-
-datasets = {}
-if "metaworld" in BENCHMARKS:
-    datasets["metaworld"] = dataset_for("metaworld")
-if "robosuite" in BENCHMARKS:
-    for short in robosuite_short:
-        datasets[f"robosuite/{short}"] = dataset_for("robosuite", short)
-assert datasets, "BENCHMARKS selects no dataset"
-stage = {name: stage_data(name, ds) for name, ds in datasets.items()}
+data_of = {name: stage.data(name, il_cfg[name].val_fraction, gamma=rl_cfg[name].gamma,
+                            drop_truncated=True) for name in stage.names}
 
 
 def il_checkpoint(kind, name):
-    path = paths.checkpoints / f"02_il_{kind}_{name.replace('/', '_')}.pt"
-    if not path.exists():
-        raise FileNotFoundError(f"{path}: no IL checkpoint; run notebook 02 first (same RUN_DIR, "
-                                f"SCALE and BENCHMARKS)")
-    return path
+    return stage.upstream(stage.checkpoint(f"02_il_{kind}", name), "02")
 
 
-for name, data in stage.items():
-    ok = sum(ep.succeeded for ep in datasets[name].episodes)
-    print(f"{name}: {len(data.train)} training windows, {len(datasets[name].episodes)} episodes, "
-          f"{ok} successful; IL checkpoints {il_checkpoint('flow', name).name}, "
-          f"{il_checkpoint('bc', name).name}")
+for name, data in data_of.items():
+    ds = stage.dataset(name)
+    ok = sum(ep.succeeded for ep in ds.episodes)
+    print(f"{name}: {len(data.train)} training windows, {len(ds.episodes)} episodes, {ok} successful; "
+          f"IL checkpoints {il_checkpoint('flow', name).name}, {il_checkpoint('bc', name).name}")
 
 # %% [markdown]
 # ## 2 · Eq. 7 on a real window, by hand
@@ -169,14 +132,14 @@ for name, data in stage.items():
 # The package's vectorised `prefix_targets` must give the same numbers.
 
 # %%
-first = next(iter(stage))
-d0 = stage[first].train
+first = stage.names[0]
+d0 = data_of[first].train
 term = np.flatnonzero(d0.dones[d0.starts] == 0)  # windows that start before a terminal...
 cut = [w for w in term[:5000] if d0.window(w)["dones"][:-1].any()]  # ...and contain one
 w = cut[0] if cut else 0
 win = d0.window(w)
 fake_v = np.linspace(0.2, 0.8, d0.H)  # any V values will do for the arithmetic check
-gamma = gamma_of(first.split("/")[0])
+gamma = rl_cfg[first].gamma
 by_hand = []
 for j in range(d0.H):
     total, alive = 0.0, True
@@ -206,71 +169,56 @@ assert np.allclose(by_hand, package, atol=1e-9)
 #   (robosuite) as in the paper's table.
 # - **weight sharpness.** With this reward the advantages are a few hundredths, so the paper's
 #   $\beta$ = 45 lands somewhere that depends on how converged the critic is. We divide $A$ by a
-#   running std of $A$ and set $\beta$ on that scale (`adv_norm`): $\beta$ = 1 gives a chunk one
-#   std above $V$ a weight $e^{0.5} \approx 1.65$ and one std below $0.61$ at $\beta$ = 0.5 (the
-#   notes of a prototype found $\beta\cdot\mathrm{std}(A)$ near 0.4 best for low-temperature
-#   decoding, and sharper weights helping only sampled actions). Clip 5 (MetaWorld) and 20
+#   running std of $A$ and set $\beta$ on that scale (`adv_norm`): at $\beta$ = 0.5 a chunk one
+#   std above $V$ gets the weight $e^{0.5} \approx 1.65$ and one std below $e^{-0.5} \approx 0.61$
+#   (a prototype, an MLP autoregressive flow on 8 MetaWorld tasks, found
+#   $\beta\cdot\mathrm{std}(A)$ near 0.4 best for low-temperature decoding, and sharper weights
+#   helping only sampled actions). Clip 5 (MetaWorld) and 20
 #   (robosuite) as in the paper.
 # - **critic speed.** Each round of bootstrapping moves value $H$ steps back from a success
 #   and has to wait about $1/\text{polyak}$ updates for the target critics. At the common
 #   polyak 0.005, $V$ on MT50 lite had reached only a fifth of its level after 2500 warm-up
 #   steps; at 0.05 it had settled by 2000, so lite uses 0.05 and a 2000-step warm-up (`full`
 #   keeps 0.005 with the paper's longer schedule). Both critic and value heads start at 0.
-# - **control** (MetaWorld, seeds in `CONTROL_SEEDS`): the IL flow trained on with $\beta$ = 0,
+# - **control** (MetaWorld; run options `control_benchmarks`, `control_seeds`): the IL flow trained on with $\beta$ = 0,
 #   plain NLL for the same extra steps at the same learning rate, so a gain can be told apart
 #   from "trained longer". Its run skips the critics (they cannot change it) but draws the same
 #   batches and noise as the NF-IQL flow of its seed: the two differ only in the weights.
 
 # %%
-def actors_for(name, data, seed):
-    benchmark = name.split("/")[0]
-    flow_cfg = il.flow_config(benchmark, SCALE)
-    cfg = il.stage_config(il_cfg, benchmark)
-    clip = rl_cfg.clip if benchmark == "metaworld" else rl_cfg.robosuite_clip
-    flow = il.load_policy("flow", data, flow_cfg, cfg, il_checkpoint("flow", name))
-    gauss = il.load_policy("bc", data, flow_cfg, cfg, il_checkpoint("bc", name))
-    return {"flow": offline_rl.Actor(flow, beta, clip),
-            "gauss": offline_rl.Actor(gauss, beta, clip)}
-
-
-def stage_cfg(benchmark):
-    if benchmark == "metaworld":
-        return rl_cfg
-    return NFIQLConfig.at(SCALE, warmup_steps=rl_cfg.robosuite_warmup_steps, steps=rl_cfg.robosuite_steps)
+def actors_for(name, data):
+    """Fresh copies of notebook 02's IL policies, as the actors of one NF-IQL run."""
+    flow_cfg, clip = stage.flow_config(name), rl_cfg[name].clip
+    flow = il.load_policy("flow", data, flow_cfg, il_cfg[name], il_checkpoint("flow", name))
+    gauss = il.load_policy("bc", data, flow_cfg, il_cfg[name], il_checkpoint("bc", name))
+    return {"flow": offline_rl.Actor(flow, beta, clip), "gauss": offline_rl.Actor(gauss, beta, clip)}
 
 
 runs = {}
-for name, data in stage.items():
-    benchmark = name.split("/")[0]
-    chunk, action_dim = il.SHAPES[benchmark]["chunk"], il.SHAPES[benchmark]["action_dim"]
-    for seed in (rl_seeds if benchmark == "metaworld" else robosuite_seeds):
-        t0 = time.perf_counter()
-        critics, value = offline_rl.build_critics(data.obs_dim, data.n_tasks, chunk, action_dim,
-                                                  stage_cfg(benchmark), data.stats, seed=seed)
-        actors = actors_for(name, data, seed)
-        ckpt = paths.checkpoints / f"03_nfiql_{name.replace('/', '_')}_s{seed}{tag}.pt"
-        history = offline_rl.fit_nfiql(critics, value, actors, data.train, stage_cfg(benchmark), ckpt,
-                                       gamma_of(benchmark), seed=seed, desc=f"NF-IQL {name} s{seed}")
+for name, data in data_of.items():
+    record, cfg = stage.record(name), rl_cfg[name]
+    for seed in stage.seeds(name):
+        critics, value = offline_rl.build_critics(data.obs_dim, data.n_tasks, record.chunk, record.action_dim,
+                                                  cfg, data.stats, seed=seed)
+        actors = actors_for(name, data)
+        agent = offline_rl.NFIQL(critics, value, actors, cfg)
+        ckpt = stage.checkpoint("03_nfiql", name, seed, tag)
+        h = trainer.fit(agent, data.train, ckpt, seed=seed, desc=f"NF-IQL {name} s{seed}")
         target = offline_rl.load_nfiql(ckpt, critics, value, {k: a.model for k, a in actors.items()})
-        runs[(name, seed)] = dict(critics=critics, target=target, value=value, actors=actors,
-                                  history=history, ckpt=ckpt, seconds=time.perf_counter() - t0,
-                                  adv_std=math.sqrt(load_checkpoint(ckpt)["adv_var"]))
-        h = history
+        runs[(name, seed)] = dict(target=target, value=value, actors=actors, history=h,
+                                  adv_std=math.sqrt(agent.adv_var))
         print(f"{name} seed {seed}: critic loss {h['q_loss'][-1]:.2e}, V mean {h['v_mean'][-1]:.3f}, "
               f"std(A) {h['adv_std'][-1]:.4f}, flow weighted NLL {h['flow/loss'][-1]:.3f}, "
-              f"ESS/n {h['flow/ess'][-1]:.2f}, clipped {h['flow/clipped'][-1]:.3f} "
-              f"({runs[(name, seed)]['seconds']:.0f} s this session)")
+              f"ESS/n {h['flow/ess'][-1]:.2f}, clipped {h['flow/clipped'][-1]:.3f}")
         assert all(np.isfinite(h[k][-1]) for k in ("q_loss", "v_loss", "flow/loss", "gauss/loss"))
-        if benchmark == "metaworld" and seed in control_seeds:
-            control = {"control": offline_rl.Actor(
-                il.load_policy("flow", data, il.flow_config(benchmark, SCALE), il_cfg,
-                               il_checkpoint("flow", name)), 0.0, rl_cfg.clip)}
-            c_ckpt = paths.checkpoints / f"03_control_{name.replace('/', '_')}_s{seed}.pt"
-            c_hist = offline_rl.fit_nfiql(critics, value, control, data.train, stage_cfg(benchmark),
-                                          c_ckpt, gamma_of(benchmark), seed=seed,
-                                          desc=f"control {name} s{seed}")
+        if record.name in stage.options.control_benchmarks and (
+                stage.options.control_seeds is None or seed in stage.options.control_seeds):
+            # beta 0 skips the critics but draws the same batches and noise as the run above
+            control = {"control": offline_rl.Actor(actors_for(name, data)["flow"].model, 0.0, cfg.clip)}
+            c_hist = trainer.fit(offline_rl.NFIQL(critics, value, control, cfg), data.train,
+                                 stage.checkpoint("03_control", name, seed), seed=seed,
+                                 desc=f"control {name} s{seed}")
             runs[(name, seed)]["actors"]["control"] = control["control"]
-            runs[(name, seed)]["control_history"] = c_hist
             print(f"  control (beta 0): plain NLL {c_hist['control/nll'][-1]:.3f} nats/dim")
 
 # %% [markdown]
@@ -283,8 +231,8 @@ for name, data in stage.items():
 # $(\sum w)^2/\sum w^2$ as a fraction of the batch.
 
 # %%
-fig, axes = plt.subplots(len(stage), 4, figsize=(19, 3.6 * len(stage)), squeeze=False)
-for row, name in zip(axes, stage):
+fig, axes = plt.subplots(len(stage.names), 4, figsize=(19, 3.6 * len(stage.names)), squeeze=False)
+for row, name in zip(axes, stage.names):
     for (n, seed), r in runs.items():
         if n != name:
             continue
@@ -297,7 +245,7 @@ for row, name in zip(axes, stage):
         row[2].plot(h["step"], h["flow/nll"], ls="--", label=f"AR-NF plain NLL, seed {seed}")
         row[3].plot(h["step"], h["flow/ess"], label=f"ESS / n, seed {seed}")
         row[3].plot(h["step"], h["flow/clipped"], ls="--", label=f"clipped, seed {seed}")
-    warm = stage_cfg(name.split("/")[0]).warmup_steps
+    warm = rl_cfg[name].warmup_steps
     titles = [("critic and V losses (eq. 8, 10)", "squared error (reward units²)"),
               ("value scale", "V, std(A) (reward units)"),
               ("actor loss (eq. 12)", "nats per action dimension"),
@@ -307,22 +255,23 @@ for row, name in zip(axes, stage):
         ax.set(title=f"{name}: {title}", xlabel="gradient step", ylabel=ylabel)
         ax.legend(fontsize=7)
 fig.tight_layout()
-fig.savefig(paths.figures / "03_training.png", dpi=120)
+save_figure(fig, paths.figures / "03_training.png")
 plt.show()
 
 # %% [markdown]
 # ## 5 · Who gets the weight? Advantages per operator
 #
 # The data was played by five operators (notebook 00): a clean expert, Gaussian noise,
-# random actions with probability $\epsilon$, sloppy segments, and a miscalibrated gain. If
+# random actions with probability $\epsilon$, sloppy segments, and a mis-calibrated view
+# (the expert sees object and goal positions shifted by one offset per episode). If
 # the critics learned something, chunks of the clean operator should carry higher advantages
 # than those of the noisy ones, and chunks of episodes that succeeded more than those that
 # failed. We compute $A$ with the trained critics on a sample of training windows.
 
 # %%
-name0 = "metaworld" if "metaworld" in stage else first
-data0 = stage[name0]
-run0 = runs[(name0, rl_seeds[0] if name0 == "metaworld" else robosuite_seeds[0])]
+name0 = next((n for n in stage.names if not stage.record(n).per_task), first)  # multitask, if run
+data0 = data_of[name0]
+run0 = runs[(name0, stage.seeds(name0)[0])]
 rng = np.random.default_rng(SEED)
 n_sample = min(len(data0.train), {"smoke": 2000, "lite": 30000, "full": 60000}[SCALE])
 idx = rng.choice(len(data0.train), size=n_sample, replace=False)
@@ -335,14 +284,16 @@ task_names = {v: k for k, v in data0.task_index.items()}
 task = np.array([task_names[int(t)] for t in data0.train.task[data0.train.starts[idx]]])
 a_norm = adv["adv"] / run0["adv_std"]  # the scale the weights were computed on in training
 clip0 = run0["actors"]["flow"].clip
-w = advantage_weights(torch.as_tensor(a_norm), beta, clip0).numpy()
-ops = sorted(set(operator))
-per_op = {op: dict(share=float(np.mean(operator == op)), mean_adv=float(a_norm[operator == op].mean()),
-                   mean_w=float(w[operator == op].mean()), mass=float(w[operator == op].sum() / w.sum()))
-          for op in ops}
+summary0 = widgets.weight_summary(a_norm, beta, clip0, operator)  # eq. 11 and where its mass goes
+w = summary0["weights"]
+ops = sorted(summary0["operators"])
+per_op = {op: dict(share=s["sample_share"], mean_adv=float(a_norm[operator == op].mean()),
+                   mean_w=s["mean_weight"], mass=s["mass_share"]) for op, s in summary0["operators"].items()}
 print(f"{name0}: {n_sample} windows, std(A) {adv['adv'].std():.4f} (running std in training "
-      f"{run0['adv_std']:.4f}); mean weight {w.mean():.3f}")
-for op, s in per_op.items():
+      f"{run0['adv_std']:.4f}); mean weight {w.mean():.3f}, ESS/n {summary0['ess_fraction']:.2f}, "
+      f"clipped {summary0['fraction_clipped']:.3f}")
+for op in ops:
+    s = per_op[op]
     print(f"  {op:7s} share {s['share']:.3f}  mean A/std {s['mean_adv']:+.3f}  mean w {s['mean_w']:.3f}  "
           f"weight mass {s['mass']:.3f}")
 print(f"  successful episodes: mean w {w[succeeded].mean():.3f}; failed: {w[~succeeded].mean():.3f}")
@@ -350,7 +301,7 @@ print(f"  successful episodes: mean w {w[succeeded].mean():.3f}; failed: {w[~suc
 fig, axes = plt.subplots(1, 2, figsize=(12, 4))
 for op in ops:
     axes[0].hist(a_norm[operator == op], bins=60, histtype="step", density=True, label=op)
-axes[0].axvline(saturation_point(beta, clip0), color="k", ls="--", lw=0.8,
+axes[0].axvline(summary0["saturation_point"], color="k", ls="--", lw=0.8,
                 label="saturation ln(clip)/beta")
 axes[0].set(title=f"{name0}: advantage of dataset chunks per operator", xlabel="A / std(A)",
             ylabel="density")
@@ -363,7 +314,7 @@ axes[1].set(title=f"{name0}: weight mass per operator (beta {beta}, clip {clip0}
             xlabel="operator", ylabel="fraction")
 axes[1].legend(fontsize=8)
 fig.tight_layout()
-fig.savefig(paths.figures / "03_advantage_per_operator.png", dpi=120)
+save_figure(fig, paths.figures / "03_advantage_per_operator.png")
 plt.show()
 # The critics should rank the clean expert's chunks above the noisy operators' and successful
 # episodes above failed ones, or the weights are noise. Asserted in section 10 (at lite), after
@@ -397,17 +348,17 @@ task_s = data0.train.task[data0.train.starts[idx]]
 v_tau = offline_rl.fit_expectiles(obs_s, task_s, adv["q_bar"], taus, data0.stats, data0.n_tasks,
                                   steps={"smoke": 50, "lite": 800, "full": 1500}[SCALE], seed=SEED)
 adv_by_tau = {tau: (adv["q_bar"] - v) / run0["adv_std"] for tau, v in v_tau.items()}
-corr = np.corrcoef(v_tau[rl_cfg.tau], adv["v"])[0, 1] if n_sample > 2 else float("nan")
+corr = np.corrcoef(v_tau[rl_cfg[name0].tau], adv["v"])[0, 1] if n_sample > 2 else float("nan")
 print(f"V_tau fit: mean V per tau {[round(float(v.mean()), 4) for v in v_tau.values()]}; "
-      f"correlation of V_{rl_cfg.tau} with the trained V: {corr:.3f}")
+      f"correlation of V_{rl_cfg[name0].tau} with the trained V: {corr:.3f}")
 assert all(np.mean(v_tau[a]) <= np.mean(v_tau[b]) + 1e-3 for a, b in zip(taus, taus[1:]))
 
-settings = [(beta, rl_cfg.tau, clip0), (0.2, rl_cfg.tau, clip0), (3.0, rl_cfg.tau, clip0),
+settings = [(beta, rl_cfg[name0].tau, clip0), (0.2, rl_cfg[name0].tau, clip0), (3.0, rl_cfg[name0].tau, clip0),
             (beta, 0.9, clip0)]
 fig = widgets.static_figure(adv_by_tau, task, operator, settings, adv_label="A / std(A)")
-fig.savefig(paths.figures / "03_weights_static.png", dpi=110)
+save_figure(fig, paths.figures / "03_weights_static.png")
 plt.show()
-explorer = widgets.AdvantageExplorer(adv_by_tau, task, operator, beta=beta, tau=rl_cfg.tau,
+explorer = widgets.AdvantageExplorer(adv_by_tau, task, operator, beta=beta, tau=rl_cfg[name0].tau,
                                      clip=clip0, adv_label="A / std(A)")
 display(explorer.widget)
 
@@ -420,20 +371,17 @@ display(explorer.widget)
 
 # %%
 filtered = {}
-if BASELINES:
-    for name, ds in datasets.items():
-        benchmark = name.split("/")[0]
-        flow_cfg = il.flow_config(benchmark, SCALE)
-        cfg = il.stage_config(il_cfg, benchmark)
+if stage.options.baselines:
+    for name, data in data_of.items():
         # IL's split, successful episodes only. They all end on a terminal, so dropping
         # time-limit windows (stage data) drops none of theirs: the windows are BC's.
         try:
-            sub = il.restrict(stage[name], lambda ep: ep.succeeded)
+            sub = restrict(data, lambda ep: ep.succeeded)
         except ValueError as e:  # tiny (smoke) data: too few successes to split; no row then
             print(f"{name}: filtered BC skipped: {e}")
             continue
-        model, hist = il.train_policy("bc", sub, flow_cfg, cfg,
-                                      paths.checkpoints / f"03_filtered_bc_{name.replace('/', '_')}.pt", SEED)
+        model, hist = il.train_policy("bc", sub, stage.flow_config(name), il_cfg[name],
+                                      stage.checkpoint("03_filtered_bc", name), SEED)
         filtered[name] = model
         print(f"{name}: filtered BC on {len(sub.train_episodes)} successful training episodes, final val NLL "
               f"{hist['val_nll'][-1]:.3f} nats/dim")
@@ -450,64 +398,28 @@ METHOD = {"bc": il.METHODS["bc"], "filtered": "filtered BC (Gaussian MLP)",
           "gauss": "IQL (Gaussian MLP)" + tag.replace("_b", ", beta "),
           "il": il.METHODS["flow"], "flow": "RoMAN-Flow NF-IQL" + tag.replace("_b", ", beta "),
           "control": "AR-NF plain NLL, same extra steps (control)"}
-results, eval_log = {}, []
-
-
-done = evaluate.load_results(paths.results / "nfiql_results.json") if (
-    SKIP_EVALUATED and (paths.results / "nfiql_results.json").exists()) else {}
+stage.load_earlier("nfiql_results.json")  # rows kept under the skip_evaluated run option
 
 
 def run_eval(name, method, model, temp, seed):
-    benchmark = name.split("/")[0]
-    earlier = done.get(benchmark, {}).get(METHOD[method], {}).get(str(seed), {})
-    if set(datasets[name].tasks) <= set(earlier):
-        print(f"{name} {METHOD[method]} seed {seed}: kept from an earlier run (SKIP_EVALUATED)")
-        evaluate.add_result(results, benchmark, METHOD[method], seed,
-                            {t: earlier[t] for t in datasets[name].tasks})
-        return
-    tasks = datasets[name].tasks
-    n_eps = eval_cfg.episodes_per_task if benchmark == "metaworld" else eval_cfg.robosuite_episodes_per_task
-    if name not in pools:
-        pools[name] = evaluate.make_env_pool(tasks, n_eps, eval_cfg.max_envs)
-    run = evaluate.evaluate(il.policy_fn(model, temp, seed), tasks, n_eps, seed=seed,
-                            chunk=il.SHAPES[benchmark]["chunk"], max_envs=eval_cfg.max_envs,
-                            envs=pools[name])
-    evaluate.add_result(results, benchmark, METHOD[method], seed, run.counts)
-    s = sum(c["successes"] for c in run.counts.values())
-    n = sum(c["episodes"] for c in run.counts.values())
-    eval_log.append(dict(dataset=name, method=METHOD[method], seed=seed, temperature=temp,
-                         successes=s, episodes=n, env_steps=run.env_steps, wall_s=run.wall_s))
-    print(f"{name} {METHOD[method]} seed {seed}: {s}/{n} in {run.wall_s:.0f} s")
+    stage.evaluate(name, METHOD[method], il.policy_fn(model, temp, seed), seed, temperature=temp)
 
 
-pools = {}
-for name, data in stage.items():
-    benchmark = name.split("/")[0]
-    seeds = rl_seeds if benchmark == "metaworld" else robosuite_seeds
-    il_flow = actors_for(name, data, -1)  # fresh copies of the IL policies (the runs moved theirs)
+for name, data in data_of.items():
+    seeds = stage.seeds(name)
+    il_policies = actors_for(name, data)  # fresh copies of the IL policies (the runs moved theirs)
     for seed in seeds:
-        run_eval(name, "il", il_flow["flow"].model, temperature, seed)
+        run_eval(name, "il", il_policies["flow"].model, temperature, seed)
         run_eval(name, "flow", runs[(name, seed)]["actors"]["flow"].model, temperature, seed)
         run_eval(name, "gauss", runs[(name, seed)]["actors"]["gauss"].model, 0.0, seed)
         if "control" in runs[(name, seed)]["actors"]:
             run_eval(name, "control", runs[(name, seed)]["actors"]["control"].model, temperature, seed)
-    if BASELINES:  # deterministic policies trained once: one evaluation seed
-        run_eval(name, "bc", il_flow["gauss"].model, 0.0, seeds[0])
+    if stage.options.baselines:  # deterministic policies trained once: one evaluation seed
+        run_eval(name, "bc", il_policies["gauss"].model, 0.0, seeds[0])
         if name in filtered:
             run_eval(name, "filtered", filtered[name], 0.0, seeds[0])
-    del pools[name]
-
-# A parallel run (other RL_SEEDS, BASELINES off) writes into the same file: merge at write time.
-results_path = paths.results / "nfiql_results.json"
-merged = evaluate.load_results(results_path) if results_path.exists() else {}
-for b, methods in results.items():
-    for m, per_seed in methods.items():
-        for s, counts in per_seed.items():
-            evaluate.add_result(merged, b, m, int(s), counts)
-evaluate.save_results(results_path, merged)
-log_path = paths.results / "nfiql_eval_log.json"
-write_json(log_path, (read_json(log_path) if log_path.exists() else []) + eval_log)
-results = merged
+    stage.release(name)
+results = stage.save_results("nfiql_results.json")  # merged with other runs' rows (other seeds)
 
 # %% [markdown]
 # ## 9 · Tables and the paired difference
@@ -518,58 +430,50 @@ results = merged
 # Student-t 95% interval over seeds: the seed is the unit of replication.
 
 # %%
-order = [m for m in ("BC (Gaussian MLP)", "filtered BC (Gaussian MLP)", "IQL (Gaussian MLP)",
-                     il.METHODS["flow"], METHOD["control"], "RoMAN-Flow NF-IQL")]
-order += sorted({m for b in results.values() for m in b} - set(order))  # ablations (BETA)
+order = [METHOD[m] for m in ("bc", "filtered", "gauss", "il", "control", "flow")]
 main_flow = "RoMAN-Flow NF-IQL"
-summary = {"scale": SCALE, "seed": SEED, "rl_seeds": rl_seeds, "temperature": temperature,
-           "nfiql_config": rl_cfg.to_dict(), "benchmarks": {}, "operators": {name0: per_op},
+stage.write_tables(results, "03_nfiql", lambda b: (
+    f"NF-IQL results, {b.title}, scale {SCALE}, AR-NF temperature {temperature}, beta "
+    f"{NFIQLConfig.at(SCALE).beta} on A/std(A) (rows marked 'beta X': that beta), clip "
+    f"{b.config(NFIQLConfig, SCALE).clip}"), order)
+summary = {"scale": SCALE, "seed": SEED, "seeds": {name: stage.seeds(name) for name in stage.names},
+           "temperature": temperature, "nfiql_config": {name: cfg.to_dict() for name, cfg in rl_cfg.items()},
+           "benchmarks": stage.summaries(results), "operators": {name0: per_op},
            "weight_checks": weight_checks}
-for benchmark in results:
-    methods = [m for m in order if m in results[benchmark]]
-    table = evaluate.markdown_table(results, benchmark, methods=methods)
-    header = (f"NF-IQL results, {benchmark}, scale {SCALE}, AR-NF temperature {temperature}, "
-              f"beta {rl_cfg.beta} on A/std(A) (rows marked 'beta X': that beta), clip {rl_cfg.clip if benchmark == 'metaworld' else rl_cfg.robosuite_clip}\n\n")
-    write_text(paths.tables / f"03_nfiql_{benchmark}.md", header + table)
-    print(header + table)
-    groups = evaluate.result_groups(results, benchmark)
-    entry = {m: evaluate.method_summary(results[benchmark][m], groups) for m in methods}
+for benchmark, entry in summary["benchmarks"].items():
     if METHOD["il"] in results[benchmark] and main_flow in results[benchmark]:
-        diff = evaluate.seed_difference(results[benchmark][main_flow],
-                                        results[benchmark][METHOD["il"]], groups)
+        diff = res.seed_difference(results[benchmark][main_flow], results[benchmark][METHOD["il"]],
+                                   res.result_groups(results, benchmark))
         entry["nfiql_minus_il"] = diff
         print(f"{benchmark}: NF-IQL - IL on the mean over groups, per seed "
               f"{[round(d, 3) for d in diff['diffs']]}: mean {diff['mean']:+.3f}, "
               f"95% t-interval [{diff['ci'][0]:+.3f}, {diff['ci'][1]:+.3f}] over {len(diff['diffs'])} seed(s)")
-    summary["benchmarks"][benchmark] = entry
 
 # %%
 fig, axes = plt.subplots(1, len(results), figsize=(7 * len(results), 4), squeeze=False)
 for ax, benchmark in zip(axes[0], results):
     plots.success_bars(ax, results, benchmark, [m for m in order if m in results[benchmark]])
 fig.tight_layout()
-fig.savefig(paths.figures / "03_success.png", dpi=120)
+save_figure(fig, paths.figures / "03_success.png")
 plt.show()
 
 # %% [markdown]
 # ## 10 · What we measured, and checks
 
 # %%
-summary["stage_wall_s"] = time.perf_counter() - stage_start
-summary["train"] = {f"{n}/s{s}": dict(seconds_this_session=r["seconds"], adv_std=r["adv_std"],
-                                      **{k: r["history"][k][-1] for k in ("q_loss", "v_mean", "flow/ess",
-                                                                           "flow/clipped", "flow/nll")})
+summary["stage_wall_s"] = stage.wall_s
+summary["train"] = {f"{n}/s{s}": dict(adv_std=r["adv_std"], **{k: r["history"][k][-1] for k in (
+                        "q_loss", "v_mean", "flow/ess", "flow/clipped", "flow/nll")})
                     for (n, s), r in runs.items()}
 summary_path = paths.results / "nfiql_summary.json"
 if summary_path.exists():  # keep what a parallel run (other seeds) recorded
-    earlier = read_json(summary_path)
-    summary["train"] = {**earlier.get("train", {}), **summary["train"]}
+    summary["train"] = {**read_json(summary_path).get("train", {}), **summary["train"]}
 write_json(summary_path, summary)
 print(f"stage wall time {summary['stage_wall_s'] / 60:.1f} min")
 for benchmark, methods in results.items():
     for m, per_seed in methods.items():
         assert all(c["episodes"] > 0 for counts in per_seed.values() for c in counts.values()), m
-if SCALE != "smoke" and name0 == "metaworld":
+if SCALE != "smoke" and not stage.record(name0).per_task:
     assert all(weight_checks.values()), weight_checks
 
 # %% [markdown]
@@ -578,7 +482,8 @@ if SCALE != "smoke" and name0 == "metaworld":
 # - The critics give a value for every action prefix in one masked pass; the targets of eq. 7
 #   stop at a terminal inside the chunk, checked against a step-by-step walk.
 # - The expectile $V$ is an upper baseline, so most dataset chunks get $A<0$ and a weight
-#   below 1; the clean operator's chunks get more weight than the noisy operators'.
+#   below 1. Where the critics rank well, the clean operator's chunks get more weight than the
+#   noisy operators' (section 5 prints whether they do on this run; at lite it is asserted).
 # - How much the stage changes the policy is set by $\beta\cdot\mathrm{std}(A)$ and the clip:
 #   too soft and NF-IQL equals IL; too sharp and it becomes a filter on few chunks (low ESS).
 # - Compare with filtered BC: if cloning only the successes beats NF-IQL, the rewards are
@@ -586,8 +491,9 @@ if SCALE != "smoke" and name0 == "metaworld":
 #
 # **Exercises**
 #
-# 1. Set `beta` to 0 in `NFIQLConfig`: the actor loss becomes plain NLL. How far does the
-#    success move from IL with the same extra steps, and what does that say about the gain?
+# 1. The control row is NF-IQL at $\beta$ = 0. Rerun with `BETA = 2` (its own checkpoints and
+#    rows): the ESS falls and more weights reach the clip. Does the flow move away from the
+#    control row, and does the Gaussian IQL row move the same way?
 # 2. With the widget, find the $\beta$ where the ESS falls below 30% of the batch. Train at
 #    that $\beta$ and compare the z = 0 and T = 1 decoding of the flow.
 # 3. Replace the mean over prefixes in eq. 9 by the last prefix only ($Q^{(H-1)}$). Do the

@@ -1,114 +1,30 @@
 """Stage I of Algorithm 1: imitation learning of the AR-NF policy and of a Gaussian-BC baseline.
 
-Joins the pieces: a dataset file (data.py) -> chunk windows D_H split by episode -> a policy
-(policy.py) trained by `NLLLearner` in `trainer.fit` (eq. 6) -> rollouts on held-out goal
-variations (evaluate.py) -> per-task success counts in the shared results schema.
+    L_IL = - E_{(c, a) ~ D_H} [ log pi_theta(a | c) ]                         (eq. 6)
 
-Benchmark shapes follow the paper: MetaWorld MT50 chunks of H = 5 four-dim actions, one
-multitask network for the 50 tasks (the task id is a context token); robosuite chunks of
-H = 10 seven-dim actions, one network per task (Lift, Can and Square observe objects of
-different sizes, like RoboMimic's per-task training).
+A policy (policy.py) is built for a stage's windows (`stages.StageData`: D_H split by episode,
+with the state statistics), trained by `NLLLearner` in the shared loop `trainer.fit`, reloaded
+from its checkpoint, and wrapped as the rollout harness's policy callable (`policy_fn`). The
+benchmark's chunk length and action size arrive in the FlowConfig (`Stage.flow_config`): this
+module knows no benchmark.
 """
 from __future__ import annotations
 
-import dataclasses
-from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
 
-from .sim import mt50 as mw
-from .sim import rollout as evaluate
 from .config import FlowConfig, ILConfig
-from .data import ChunkDataset, Dataset, obs_stats, split_episodes
+from .data import ChunkDataset
 from .tools.files import load_checkpoint
 from .policy import FlowPolicy, GaussianBC
+if TYPE_CHECKING:
+    from .stages import StageData
 from .trainer import Learner, fit, gradient_step, lr_factor, nll_per_dim
 
-SHAPES = {"metaworld": dict(chunk=5, action_dim=4), "robosuite": dict(chunk=10, action_dim=7)}
 METHODS = {"flow": "RoMAN-Flow IL", "bc": "BC (Gaussian MLP)"}
-
-
-def stage_config(il_cfg: ILConfig, benchmark: str) -> ILConfig:
-    """The IL settings for one benchmark: robosuite trains per task, for `robosuite_steps`."""
-    if benchmark not in SHAPES:
-        raise ValueError(f"unknown benchmark {benchmark!r}: choose one of {sorted(SHAPES)}")
-    if benchmark == "robosuite":
-        return dataclasses.replace(il_cfg, steps=il_cfg.robosuite_steps)
-    return il_cfg
-
-
-def flow_config(benchmark: str, scale: str, **overrides) -> FlowConfig:
-    """The scale's FlowConfig with the benchmark's chunk length and action size."""
-    if benchmark not in SHAPES:
-        raise ValueError(f"unknown benchmark {benchmark!r}: choose one of {sorted(SHAPES)}")
-    return FlowConfig.at(scale, **{**SHAPES[benchmark], **overrides})
-
-
-def task_index(benchmark: str) -> dict[str, int]:
-    """Task name -> the id the policy sees: evaluate.task_index, which rollouts pass too."""
-    if benchmark == "metaworld":
-        tasks = mw.MT50_TASKS
-    else:
-        from .sim.robosuite_tasks import ROBOSUITE_TASKS as tasks
-    return {t: evaluate.task_index(t) for t in tasks}
-
-
-@dataclass
-class StageData:
-    """Train/validation windows of one benchmark's dataset, and what a policy needs to know."""
-
-    train: ChunkDataset
-    val: ChunkDataset
-    obs_keys: list[str]
-    task_index: dict[str, int]
-    stats: dict[str, np.ndarray]
-    tasks: list[str]
-    train_episodes: list = dataclasses.field(default_factory=list)  # ChunkDataset.episode indexes these
-    val_episodes: list = dataclasses.field(default_factory=list)
-    window_options: dict = dataclasses.field(default_factory=dict)
-
-    @property
-    def obs_dim(self) -> int:
-        return self.train.obs_dim
-
-    @property
-    def n_tasks(self) -> int:
-        return max(self.task_index.values()) + 1
-
-
-def prepare(dataset: Dataset, benchmark: str, chunk: int, val_fraction: float,
-            seed: int = 0, **window_options) -> StageData:
-    """Split by episode (per task), window both parts, and take state statistics from train.
-
-    window_options go to ChunkDataset (gamma, drop_truncated): the split depends only on the
-    episodes and the seed, so every stage trained with one seed sees the same episodes."""
-    index = task_index(benchmark)
-    train_eps, val_eps = split_episodes(dataset.episodes, val_fraction, seed)
-    if not val_eps:
-        raise ValueError(f"{dataset.path}: too few episodes per task for a validation split")
-    return _stage_data(train_eps, val_eps, chunk, dataset.obs_keys, index, window_options)
-
-
-def _stage_data(train_eps, val_eps, chunk, keys, index, window_options) -> StageData:
-    return StageData(train=ChunkDataset(train_eps, chunk, keys, index, **window_options),
-                     val=ChunkDataset(val_eps, chunk, keys, index, **window_options), obs_keys=keys,
-                     task_index=index, stats=obs_stats(train_eps, keys),
-                     tasks=sorted({str(ep.attrs["task"]) for ep in train_eps + val_eps}),
-                     train_episodes=train_eps, val_episodes=val_eps, window_options=window_options)
-
-
-def restrict(data: StageData, keep) -> StageData:
-    """The same split with only the episodes where keep(episode) is true (filtered BC: the
-    successful ones), so a baseline on a subset never trains on another stage's validation."""
-    train_eps = [ep for ep in data.train_episodes if keep(ep)]
-    val_eps = [ep for ep in data.val_episodes if keep(ep)]
-    if not train_eps or not val_eps:
-        raise ValueError(f"restrict: {len(train_eps)} training and {len(val_eps)} validation episodes "
-                         "pass the filter; both parts need at least one")
-    return _stage_data(train_eps, val_eps, data.train.H, data.obs_keys, data.task_index,
-                       data.window_options)
 
 
 def build_policy(kind: str, data: StageData, flow_cfg: FlowConfig, il_cfg: ILConfig,
@@ -212,7 +128,7 @@ def load_policy(kind: str, data: StageData, flow_cfg: FlowConfig, il_cfg: ILConf
 
 
 def policy_fn(model: torch.nn.Module, temperature: float, seed: int = 0):
-    """The evaluate.py policy callable: (obs (N, D), task ids (N,)) -> chunks (N, H, d)."""
+    """The rollout harness's policy callable (sim/rollout.py): (obs (N, D), task ids (N,)) -> chunks (N, H, d)."""
     generator = torch.Generator().manual_seed(seed)
 
     def policy(obs, task_ids):

@@ -109,7 +109,8 @@ class RunOptions:
     """How a run is operated, not what it teaches (set with `pipeline --option name=value`)."""
 
     seeds: tuple | None = None          # stage seeds to run; None: EvalConfig's (per benchmark)
-    control_seeds: tuple | None = None  # notebook 03: seeds with a plain-NLL control; None: all
+    control_benchmarks: tuple = ("metaworld",)  # notebook 03: benchmarks with a plain-NLL control
+    control_seeds: tuple | None = None  # ... and its seeds; None: all
     baselines: bool = True              # train and evaluate the baselines (off in a parallel run)
     skip_evaluated: bool = False        # keep rows already in the results file (resume a run)
     tasks: tuple | None = None          # per-task benchmarks: these tasks only; None: all with data

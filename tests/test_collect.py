@@ -17,6 +17,7 @@ from romanflow_lite.sim import collect
 from romanflow_lite.sim.collect import (OPERATOR_MIX, SEGMENT_STEPS, Operator, assign_operators,
                                     bisect_strength, operator_param, perturbed_target, sparse_reward)
 from romanflow_lite.config import CollectConfig
+from romanflow_lite.sim.benchmarks import METAWORLD, ROBOSUITE
 
 
 class ConstantExpert:
@@ -134,17 +135,17 @@ def test_sloppy_segment_lengths_when_isolated():
 
 
 def test_miscal_operator_fixed_offset_per_episode():
-    see = collect.shift_positions(collect.METAWORLD_SEEN_POSITIONS)
+    see = collect.shift_positions(METAWORLD.miscal_slices("reach"))
     obs = np.arange(39, dtype=np.float64)
     offsets = []
     for seed in range(400):
         acts, pert, expert, op = run_operator("miscal", 0.03, 5, seed=seed, see=see, obs=obs)
         seen = np.stack(expert.seen)
         diff = seen - obs
-        for s in collect.METAWORLD_SEEN_POSITIONS:   # same offset on object, object 2 and goal
+        for s in METAWORLD.miscal_slices("reach"):   # same offset on object, object 2 and goal
             np.testing.assert_allclose(diff[:, s], np.tile(op.offset, (5, 1)), atol=1e-12)
         rest = np.ones(39, bool)
-        for s in collect.METAWORLD_SEEN_POSITIONS:
+        for s in METAWORLD.miscal_slices("reach"):
             rest[s] = False
         assert np.all(diff[:, rest] == 0) and pert.all()
         offsets.append(op.offset)
@@ -241,7 +242,7 @@ def test_perturbed_target():
 
 
 def test_plan_episodes_train_goals_and_seeds():
-    sim = collect.simulator("metaworld")
+    sim = METAWORLD
     specs = collect.plan_episodes(sim, "reach", 45, seed=0)
     from romanflow_lite.sim.mt50 import eval_goal_ids
     assert [s.goal_id for s in specs] == [i % 40 for i in range(45)]
@@ -265,6 +266,12 @@ def test_tiny_generation_writes_reloads_and_replays(tmp_path, monkeypatch):
     ds = load_dataset(out)
     assert len(ds.episodes) == 8 and ds.attrs["env"] == "metaworld"
     assert ds.attrs["generator_version"] == collect.GENERATOR_VERSION
+    # robomimic's layout: a JSON env_args attribute on the data group, read back as a dict
+    import h5py
+    with h5py.File(out) as f:
+        raw = json.loads(f["data"].attrs["env_args"])
+    assert raw == ds.attrs["env_args"] == METAWORLD.env_args(["reach", "drawer-open"])
+    assert raw["env_type"] == "metaworld" and raw["env_kwargs"]["tasks"] == ["reach", "drawer-open"]
     cal = json.loads((tmp_path / "smoke" / "metaworld_calibration.json").read_text())
     assert set(cal["tasks"]) == {"reach", "drawer-open"} and len(cal["tasks"]["reach"]["probes"]) == 1
     for ep in ds.episodes:
@@ -297,7 +304,7 @@ def test_tiny_generation_writes_reloads_and_replays(tmp_path, monkeypatch):
 
 @pytest.mark.sim
 def test_pool_matches_in_process():
-    sim = collect.simulator("metaworld")
+    sim = METAWORLD
     strengths = {"reach": 2.0, "push": 1.0}
     one, _ = collect.generate(sim, ["reach", "push"], 2, strengths, seed=5, workers=1)
     two, stats = collect.generate(sim, ["reach", "push"], 2, strengths, seed=5, workers=2)
@@ -318,10 +325,10 @@ def test_cli_smoke_and_summary(tmp_path, capsys):
     total = [r for r in rows if r["operator"] == "all"]
     assert len(total) == 1 and total[0]["episodes"] == 2
     assert sum(r["episodes"] for r in rows if r["operator"] != "all") == 2
-    with pytest.raises(ValueError, match="unknown MetaWorld task"):
+    with pytest.raises(SystemExit, match="collect: error: unknown MetaWorld task 'reech'"):
         collect.main(["metaworld", "--scale", "smoke", "--tasks", "reech", "--data-dir", str(tmp_path),
                       "--force"])
-    with pytest.raises(ValueError, match="unknown scale"):
+    with pytest.raises(SystemExit, match="collect: error: unknown scale"):
         collect.main(["metaworld", "--scale", "huge"])
     # the generation benchmark: env steps counted from the episodes it played
     assert collect.main(["bench", "--tasks", "reach", "--episodes", "1", "--workers", "1",
@@ -333,15 +340,15 @@ def test_cli_smoke_and_summary(tmp_path, capsys):
 @pytest.mark.sim
 def test_robosuite_operator_path():
     from romanflow_lite.sim.robosuite_tasks import make_env
-    sim = collect.simulator("robosuite")
+    sim = ROBOSUITE
     env, expert = make_env("lift"), sim.make_expert("Lift")
-    spec = collect.EpisodeSpec("Lift", 0, "clean", collect.robosuite_train_goal_ids(1)[0], seed=0)
+    spec = collect.EpisodeSpec("Lift", 0, "clean", sim.train_ids(1)[0], seed=0)
     ep = collect.play(sim, env, expert, spec, strength=1.0)
     assert ep.success[-1] == 1 and ep.success.sum() == 1 and ep.dones[-1] == 1 and len(ep) < 200
     assert set(ep.obs) == {"robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos", "object"}
     # a mis-calibrated operator sees the cube position (the first part of "object") shifted
     obs = env.reset(3)
-    see = sim.miscal_view("Lift")
+    see = collect.shift_positions(sim.miscal_slices("Lift"))
     offset = np.array([0.01, -0.02, 0.03])
     shifted = env.obs_dict(see(obs, offset).astype(np.float32))
     plain = env.obs_dict(obs)
@@ -358,6 +365,6 @@ def test_existing_dataset_with_other_settings_is_refused(tmp_path):
     manifest = {"attrs": {"env": "metaworld", "seed": 0, "generator_version": collect.GENERATOR_VERSION},
                 "per_task": {"reach": {"episodes": 3}, "push": {"episodes": 3}}}
     (tmp_path / "metaworld_mt50.hdf5.manifest.json").write_text(json.dumps(manifest))
-    collect.check_existing(out, "metaworld", ["push", "reach"], 3, 0)  # same settings: fine
+    collect.check_existing(out, METAWORLD, ["push", "reach"], 3, 0)  # same settings: fine
     with pytest.raises(DataError, match=r"metaworld_mt50.hdf5: exists but was made with other settings \(seed 0 != 2; episodes per task \[3\] != 5"):
-        collect.check_existing(out, "metaworld", ["reach", "push"], 5, 2)
+        collect.check_existing(out, METAWORLD, ["reach", "push"], 5, 2)

@@ -3,8 +3,9 @@ import numpy as np
 import pytest
 import torch
 
-from romanflow_lite import il
-from romanflow_lite.config import ILConfig
+from romanflow_lite import il, stages
+from romanflow_lite.config import FlowConfig, ILConfig
+from romanflow_lite.sim.benchmarks import METAWORLD
 from romanflow_lite.data import Dataset, Episode
 
 
@@ -24,13 +25,13 @@ def fake_metaworld_dataset(tasks=("reach", "push"), per_task=4, T=15, seed=0):
 
 
 def test_stage_round_trip(tmp_path):
-    data = il.prepare(fake_metaworld_dataset(), "metaworld", chunk=5, val_fraction=0.25)
+    data = stages.prepare(fake_metaworld_dataset(), METAWORLD, val_fraction=0.25)
     assert data.n_tasks == 50 and data.obs_dim == 39 and data.tasks == ["push", "reach"]
     val_eps = {int(e) for e in np.unique(data.val.episode)}
     assert len(val_eps) == 2  # one validation episode per task
     torch.testing.assert_close(torch.as_tensor(data.stats["mean"]),
                                torch.as_tensor(data.train.obs.mean(0)), atol=1e-5, rtol=0)
-    flow_cfg = il.flow_config("metaworld", "smoke")
+    flow_cfg = FlowConfig.at("smoke", chunk=METAWORLD.chunk, action_dim=METAWORLD.action_dim)
     assert (flow_cfg.chunk, flow_cfg.action_dim) == (5, 4)
     cfg = ILConfig.at("smoke", steps=6, ckpt_every=3, val_every=3, batch_size=8)
     for kind in il.METHODS:
@@ -39,37 +40,14 @@ def test_stage_round_trip(tmp_path):
         for p, q in zip(model.state_dict().values(), again.state_dict().values()):
             assert torch.equal(p, q)
         obs = data.val.obs[:3]
-        tasks = np.array([il.task_index("metaworld")["reach"]] * 3)
+        tasks = np.array([METAWORLD.task_id("reach")] * 3)
         a1 = il.policy_fn(model, 0.5, seed=1)(obs, tasks)
         a2 = il.policy_fn(again, 0.5, seed=1)(obs, tasks)
         assert a1.shape == (3, 5, 4) and np.array_equal(a1, a2)
         assert np.isfinite(hist["val_nll"]).all()
 
 
-def test_bad_benchmark_and_kind():
-    with pytest.raises(ValueError, match="unknown benchmark 'libero'"):
-        il.flow_config("libero", "smoke")
-    data = il.prepare(fake_metaworld_dataset(), "metaworld", chunk=5, val_fraction=0.25)
+def test_bad_kind():
+    data = stages.prepare(fake_metaworld_dataset(), METAWORLD, val_fraction=0.25)
     with pytest.raises(ValueError, match="unknown policy kind 'diffusion'"):
-        il.build_policy("diffusion", data, il.flow_config("metaworld", "smoke"), ILConfig.at("smoke"))
-
-
-def test_stage_config_per_benchmark():
-    cfg = ILConfig.at("lite")
-    assert il.stage_config(cfg, "metaworld").steps == cfg.steps
-    assert il.stage_config(cfg, "robosuite").steps == cfg.robosuite_steps
-
-
-def test_restrict_keeps_the_split_and_filters_episodes():
-    ds = fake_metaworld_dataset(per_task=6)
-    for i, ep in enumerate(ds.episodes):
-        ep.attrs["operator"] = "clean" if i % 2 == 0 else "eps"
-    data = il.prepare(ds, "metaworld", chunk=5, val_fraction=0.34)
-    sub = il.restrict(data, lambda ep: ep.attrs["operator"] == "clean")
-    assert all(ep.attrs["operator"] == "clean" for ep in sub.train_episodes + sub.val_episodes)
-    assert {id(e) for e in sub.train_episodes} <= {id(e) for e in data.train_episodes}
-    assert {id(e) for e in sub.val_episodes} <= {id(e) for e in data.val_episodes}
-    assert len(sub.train) == sum(len(ep) for ep in sub.train_episodes)
-    assert sub.task_index == data.task_index
-    with pytest.raises(ValueError, match="pass the filter"):
-        il.restrict(data, lambda ep: False)
+        il.build_policy("diffusion", data, FlowConfig.at("smoke", chunk=5, action_dim=4), ILConfig.at("smoke"))

@@ -1,4 +1,4 @@
-"""MetaWorld env protocol: task lists, goal split, determinism, horizon, expert, rendering."""
+"""MetaWorld MT50 (sim/mt50.py): tasks, groups, goal variations, the env protocol, rendering."""
 import pickle
 
 import numpy as np
@@ -26,12 +26,10 @@ def test_goal_ids_are_disjoint_and_cycle():
     assert not set(train) & set(ev)
     assert envs.eval_goal_ids(23) == list(range(40, 63))  # distinct layouts, no cycling
     assert envs.train_goal_ids(45)[40:] == [0, 1, 2, 3, 4]
-    from romanflow_lite.config import EvalConfig
-    assert len(envs.eval_goal_ids("lite")) == EvalConfig.at("lite").episodes_per_task
     with pytest.raises(ValueError, match="n must be"):
         envs.eval_goal_ids(-1)
-    with pytest.raises(ValueError, match="unknown scale"):
-        envs.train_goal_ids("huge")
+    with pytest.raises(ValueError, match="n must be"):
+        envs.train_goal_ids("lite")
 
 
 def test_goal_variations_match_metaworld_mt1(tmp_path, monkeypatch):
@@ -94,7 +92,7 @@ def test_step_checks_action_and_horizon(reach):
 
 
 def test_scripted_expert_succeeds_on_held_out_reach(reach):
-    expert = envs.scripted_expert("reach")
+    expert = envs.ScriptedExpert("reach")
     obs, success = reach.reset(envs.eval_goal_ids()[0]), False
     for _ in range(reach.horizon):
         obs, reward, success = reach.step(expert.act(obs))

@@ -64,6 +64,13 @@ class Benchmark:
         groups = {g: [t for t in ts if t in tasks] for g, ts in self.groups.items()}
         return {g: ts for g, ts in groups.items() if ts}
 
+    def group_of(self, task: str) -> str:
+        """The result column of `task`: its difficulty group, or the task itself."""
+        task = self.canonical(task)
+        if self.groups is None:
+            return task
+        return next(g for g, ts in self.groups.items() if task in ts)
+
     def config(self, cls: type, scale: str, **changes):
         """`cls.at(scale)` with this benchmark's overrides, then `changes`, applied."""
         check_scale(scale)

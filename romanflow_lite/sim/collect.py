@@ -674,13 +674,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.out:
             write_json(args.out, rows)
         return 0
-    scale = check_scale(args.scale)
-    sim = benchmark(args.cmd)
-    over = {k: v for k, v in (("workers", args.workers), ("episodes_per_task", args.episodes)) if v}
-    if args.tasks:
-        over["tasks"] = tuple(sim.tasks) if args.tasks == "all" else tuple(args.tasks.split(","))
-    cfg = sim.config(CollectConfig, scale, **over)
     try:
+        scale = check_scale(args.scale)
+        sim = benchmark(args.cmd)
+        over = {k: v for k, v in (("workers", args.workers), ("episodes_per_task", args.episodes)) if v}
+        if args.tasks:
+            over["tasks"] = tuple(sim.tasks) if args.tasks == "all" else tuple(args.tasks.split(","))
+        cfg = sim.config(CollectConfig, scale, **over)
         collect_benchmark(sim.name, cfg, args.data_dir, scale, force=args.force,
                           recalibrate=args.recalibrate, out=args.out)
     except ValueError as e:

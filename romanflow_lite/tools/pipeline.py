@@ -1,15 +1,18 @@
 """Run the notebook series headless with papermill: `python -m romanflow_lite.tools.pipeline`.
 
     python -m romanflow_lite.tools.pipeline --scale smoke|lite|full [--only 00,01] [--run-dir DIR]
-                                      [--data-dir DIR] [--seed N] [--force]
+                                            [--data-dir DIR] [--seed N] [--force]
+                                            [--option NAME=VALUE ...]
 
 Notebooks run in order (00, 01, ...), each with the parameters SCALE, SEED, RUN_DIR and
 DATA_DIR injected by papermill and the repository root as working directory. The executed copy
 of each notebook lands in RUN_DIR/notebooks/. A notebook is skipped (unless --force) when its
 declared outputs (OUTPUTS below) all exist and its stamp RUN_DIR/notebooks/<name>.done.json says
-it last finished without error under the same scale, seed, data folder and notebook source, and
-no notebook before it ran in this invocation (a rerun upstream makes everything after it stale). On failure the runner stops, names the notebook and the
-failing cell, and keeps the partially executed notebook. RUN_DIR/timings.json records each
+it last finished without error under the same scale, seed, data folder, run options and
+notebook source, and no notebook before it ran in this invocation (a rerun upstream makes
+everything after it stale). `--option` sets the stage layer's run options (`stages.RunOptions`:
+which seeds, baselines on or off, keep already evaluated rows), the operations knobs that are
+not notebook parameters. On failure the runner stops, names the notebook and the failing cell, and keeps the partially executed notebook. RUN_DIR/timings.json records each
 notebook's wall time and peak memory, and the package versions used.
 
 Each notebook runs in a worker subprocess of its own, so that the peak resident memory of its
@@ -143,14 +146,37 @@ def declared_outputs(nb: Notebook, run_dir: Path, data_dir: Path, scale: str) ->
     if nb.number not in OUTPUTS:
         raise PipelineError(
             f"{nb.path}: no declared outputs for notebook {nb.number} in "
-            "romanflow_lite/pipeline.py OUTPUTS; add the files it writes there")
+            "romanflow_lite/tools/pipeline.py OUTPUTS; add the files it writes there")
     return [Path(t.format(run_dir=run_dir, data_dir=data_dir, scale=scale)) for t in OUTPUTS[nb.number]]
 
 
-def stamp_for(nb: Notebook, scale: str, seed: int, data_dir: Path) -> dict:
+def stamp_for(nb: Notebook, scale: str, seed: int, data_dir: Path, options: dict | None = None) -> dict:
     """What a finished run of `nb` depended on; a different stamp means its outputs are stale."""
-    return {"scale": scale, "seed": seed, "data_dir": str(data_dir),
-            "notebook_sha256": hashlib.sha256(nb.path.read_bytes()).hexdigest()}
+    stamp = {"scale": scale, "seed": seed, "data_dir": str(data_dir),
+             "notebook_sha256": hashlib.sha256(nb.path.read_bytes()).hexdigest()}
+    if options:
+        stamp["options"] = options
+    return stamp
+
+
+def parse_options(items: list[str] | None) -> dict:
+    """`name=value` pairs (value as JSON, else as text) checked against stages.RunOptions."""
+    options = {}
+    for item in items or []:
+        name, eq, text = item.partition("=")
+        if not eq or not name:
+            raise PipelineError(f"--option {item!r}: expected name=value, e.g. seeds=[0,1] or baselines=false")
+        try:
+            options[name] = json.loads(text)
+        except json.JSONDecodeError:
+            options[name] = text
+    if options:
+        from ..stages import RunOptions
+        try:
+            RunOptions.make(**options)
+        except (TypeError, ValueError) as e:
+            raise PipelineError(f"--option: {e}") from None
+    return options
 
 
 def is_done(nb: Notebook, outputs: list[Path], stamp: dict, stamp_path: Path) -> bool:
@@ -172,13 +198,17 @@ def package_versions() -> dict[str, str]:
     return versions
 
 
-def run_one(nb_path: Path, out_path: Path, parameters: dict, cwd: Path) -> dict:
-    """Execute one notebook in a worker process; return wall time, peak memory and any error."""
+def run_one(nb_path: Path, out_path: Path, parameters: dict, cwd: Path, options: dict | None = None) -> dict:
+    """Execute one notebook in a worker process; return wall time, peak memory and any error.
+
+    `options` (stages.RunOptions) reach the kernel, which inherits the worker's environment,
+    as the JSON of $ROMANFLOW_OPTIONS."""
     spec = json.dumps({"input": str(nb_path), "output": str(out_path),
                        "parameters": parameters, "cwd": str(cwd)})
+    env = {**os.environ, "ROMANFLOW_OPTIONS": json.dumps(options or {})}
     start = time.perf_counter()
     proc = subprocess.run([sys.executable, "-m", "romanflow_lite.tools.pipeline", "--_worker", spec],
-                          stdout=subprocess.PIPE, text=True)  # stderr: papermill's cell bar
+                          stdout=subprocess.PIPE, text=True, env=env)  # stderr: papermill's cell bar
     wall = time.perf_counter() - start
     result = None
     for line in reversed(proc.stdout.splitlines()):
@@ -218,8 +248,12 @@ def _worker(spec_json: str) -> None:
 
 def run_pipeline(scale: str = "lite", only: str | None = None, run_dir: str | Path | None = None,
                  data_dir: str | Path = "data", seed: int = 0, force: bool = False,
-                 notebooks_dir: Path = NOTEBOOKS_DIR, cwd: Path = REPO_ROOT) -> dict:
-    """Run (part of) the series; return the timings record. Raises PipelineError on failure."""
+                 notebooks_dir: Path = NOTEBOOKS_DIR, cwd: Path = REPO_ROOT,
+                 options: dict | None = None) -> dict:
+    """Run (part of) the series; return the timings record. Raises PipelineError on failure.
+
+    options: run options of the stage layer (`stages.RunOptions`: seeds, baselines, ...), the
+    operations knobs that are not notebook parameters; they are part of the stamp."""
     from tqdm.auto import tqdm
 
     check_scale(scale)
@@ -246,7 +280,7 @@ def run_pipeline(scale: str = "lite", only: str | None = None, run_dir: str | Pa
     for nb in bar:
         bar.set_postfix_str(nb.name)
         outputs = declared_outputs(nb, run_dir, data_dir, scale)
-        stamp = stamp_for(nb, scale, seed, data_dir)
+        stamp = stamp_for(nb, scale, seed, data_dir, options)
         stamp_path = paths.notebooks / f"{nb.name}.done.json"
         if not force and not upstream_ran and is_done(nb, outputs, stamp, stamp_path):
             tqdm.write(f"skip {nb.name}: done with these settings (use --force to rerun)",
@@ -256,7 +290,7 @@ def run_pipeline(scale: str = "lite", only: str | None = None, run_dir: str | Pa
         upstream_ran = True
         stamp_path.unlink(missing_ok=True)
         out_path = paths.notebooks / nb.path.name
-        result = run_one(nb.path, out_path, parameters, cwd)
+        result = run_one(nb.path, out_path, parameters, cwd, options)
         entry = {"wall_s": result["wall_s"], "peak_rss_mb": result.get("peak_rss_mb"),
                  "ok": result["ok"], "finished": time.strftime("%Y-%m-%dT%H:%M:%S"),
                  "skipped_last_run": False}
@@ -302,11 +336,15 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--data-dir", default="data", help="dataset folder (default data)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--force", action="store_true", help="rerun notebooks whose outputs exist")
+    parser.add_argument("--option", action="append", metavar="NAME=VALUE",
+                        help="a stage run option (romanflow_lite.stages.RunOptions), e.g. "
+                             "seeds=[1,2], baselines=false, skip_evaluated=true, tasks=[\"lift\"]")
     args = parser.parse_args(argv)
     try:
         check_scale(args.scale)
         run_pipeline(scale=args.scale, only=args.only, run_dir=args.run_dir,
-                     data_dir=args.data_dir, seed=args.seed, force=args.force)
+                     data_dir=args.data_dir, seed=args.seed, force=args.force,
+                     options=parse_options(args.option))
     except (PipelineError, ValueError) as e:
         print(f"pipeline: error: {e}", file=sys.stderr)
         return 1

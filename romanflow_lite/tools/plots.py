@@ -1,11 +1,22 @@
-"""Figures that several notebooks draw the same way."""
+"""Figures that several notebooks draw the same way, and the one way every figure is saved."""
 from __future__ import annotations
 
+import os
 from typing import Mapping, Sequence
 
 import numpy as np
 
 from . import results as evaluate
+from .files import atomic_path
+
+DPI = 120  # every saved figure: sharp enough to read, small enough for a course folder
+
+
+def save_figure(fig, path: str | os.PathLike, dpi: int = DPI):
+    """Save `fig` as PNG atomically (a crash leaves the old file or the new one, never half)."""
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=dpi, format="png")
+    return path
 
 
 def success_bars(ax, results: Mapping, benchmark: str, methods: Sequence[str] | None = None) -> None:

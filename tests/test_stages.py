@@ -1,0 +1,93 @@
+"""The stage layer: data for a stage, names, seeds, run options, evaluation and merged results."""
+import json
+
+import numpy as np
+import pytest
+
+import romanflow_lite  # noqa: F401
+from romanflow_lite import stages
+from romanflow_lite.data import Dataset, Episode, write_dataset
+from romanflow_lite.sim.benchmarks import METAWORLD
+from romanflow_lite.sim.rollout import zero_policy
+from romanflow_lite.tools.results import load_results
+
+
+def fake_episodes(tasks=("reach", "push"), per_task=4, T=15, seed=0):
+    rng = np.random.default_rng(seed)
+    eps = []
+    for task in tasks:
+        for i in range(per_task):
+            obs = rng.normal(size=(T + 1, 39)).astype(np.float32)
+            z = np.zeros(T, np.float32)
+            eps.append(Episode(obs={"state": obs[:-1]}, next_obs={"state": obs[1:]},
+                               actions=rng.uniform(-1, 1, (T, 4)).astype(np.float32), rewards=z,
+                               dones=z.astype(np.uint8), success=z.astype(np.uint8), dense_rewards=z,
+                               attrs={"env": "metaworld", "task": task, "operator": "clean" if i % 2 else "eps",
+                                      "goal_id": i, "seed": i, "demo": f"demo_{len(eps)}"}))
+    return eps
+
+
+def test_prepare_windows_with_the_records_chunk_and_restrict_keeps_the_split():
+    ds = Dataset(path="fake.hdf5", attrs={}, episodes=fake_episodes(per_task=6))
+    data = stages.prepare(ds, METAWORLD, val_fraction=0.34)
+    assert data.train.H == METAWORLD.chunk and data.n_tasks == 50 and data.obs_dim == 39
+    assert data.tasks == ["push", "reach"] and data.task_index == METAWORLD.task_index()
+    sub = stages.restrict(data, lambda ep: ep.attrs["operator"] == "clean")
+    assert all(ep.attrs["operator"] == "clean" for ep in sub.train_episodes + sub.val_episodes)
+    assert {id(e) for e in sub.train_episodes} <= {id(e) for e in data.train_episodes}
+    assert {id(e) for e in sub.val_episodes} <= {id(e) for e in data.val_episodes}
+    assert len(sub.train) == sum(len(ep) for ep in sub.train_episodes)
+    with pytest.raises(ValueError, match="pass the filter"):
+        stages.restrict(data, lambda ep: False)
+    with pytest.raises(ValueError, match="too few episodes"):
+        stages.prepare(Dataset(path="one.hdf5", attrs={}, episodes=fake_episodes(per_task=1)), METAWORLD, 0.1)
+
+
+def test_run_options_come_from_the_environment_and_unknown_ones_are_refused(monkeypatch):
+    monkeypatch.setenv(stages.OPTIONS_ENV, json.dumps({"seeds": [1, 2], "baselines": False}))
+    opts = stages.RunOptions.from_env()
+    assert opts.seeds == (1, 2) and opts.baselines is False and opts.skip_evaluated is False
+    with pytest.raises(ValueError, match=r"unknown run option\(s\) \['seed'\]"):
+        stages.RunOptions.make(seed=3)
+    monkeypatch.setenv(stages.OPTIONS_ENV, "{not json")
+    with pytest.raises(ValueError, match="ROMANFLOW_OPTIONS is not JSON"):
+        stages.RunOptions.from_env()
+
+
+def test_names_seeds_configs_and_checkpoints(tmp_path):
+    stage = stages.Stage("smoke", 0, tmp_path / "run", tmp_path / "data", options=stages.RunOptions())
+    assert stage.names == ["metaworld", "robosuite/lift"]          # smoke: notebook 00's datasets
+    assert stage.seeds("metaworld") == [0] and stage.seeds("robosuite/lift") == [0]
+    lite = stages.Stage("lite", 0, tmp_path / "run", tmp_path / "data",
+                        options=stages.RunOptions(tasks=("can",)))
+    assert lite.names == ["metaworld", "robosuite/can"] and lite.seeds("metaworld") == [0, 1, 2]
+    assert stages.Stage("lite", 0, tmp_path / "r", tmp_path / "d", ["metaworld"],
+                        stages.RunOptions(seeds=(2,))).seeds("metaworld") == [2]
+    flow = stage.flow_config("robosuite/lift")
+    assert (flow.chunk, flow.action_dim) == (10, 7)
+    assert stage.checkpoint("03_nfiql", "robosuite/lift", seed=1, tag="_b2").name == "03_nfiql_robosuite_lift_s1_b2.pt"
+    with pytest.raises(FileNotFoundError, match=r"run notebook 02 first") as err:
+        stage.upstream(stage.checkpoint("02_il_flow", "metaworld"), "02")
+    assert str((tmp_path / "run").resolve()) in str(err.value)     # an absolute path in the message
+
+
+def test_evaluate_on_held_out_layouts_and_merge_results(tmp_path):
+    stage = stages.Stage("smoke", 0, tmp_path / "run", tmp_path / "data", ["metaworld"], stages.RunOptions())
+    path = tmp_path / "data" / "smoke" / METAWORLD.dataset_file()
+    write_dataset(path, fake_episodes(), {"env": "metaworld"}, progress=False)
+    counts = stage.evaluate("metaworld", "zero", zero_policy(4, 5), seed=0)
+    assert counts == {"push": {"successes": 0, "episodes": 2}, "reach": {"successes": 0, "episodes": 2}}
+    assert stage.eval_log[0]["episodes"] == 4 and stage.eval_log[0]["env_steps"] == 4 * METAWORLD.horizon
+    stage.save_results("x_results.json")
+    # a second run with another seed adds its row, and the first row stays
+    again = stages.Stage("smoke", 0, tmp_path / "run", tmp_path / "data", ["metaworld"],
+                         stages.RunOptions(skip_evaluated=True))
+    again.load_earlier("x_results.json")
+    again.evaluate("metaworld", "zero", None, seed=0)              # kept: the policy is never called
+    again.evaluate("metaworld", "zero", zero_policy(4, 5), seed=1)
+    merged = again.save_results("x_results.json")
+    assert merged == load_results(tmp_path / "run" / "results" / "x_results.json")
+    assert sorted(merged["metaworld"]["zero"]) == ["0", "1"]
+    assert len(json.loads((tmp_path / "run" / "results" / "x_eval_log.json").read_text())) == 2
+    tables = again.write_tables(merged, "09_x", lambda b: f"# {b.title}", ["zero"])
+    assert "| zero |" in tables["metaworld"] and (tmp_path / "run" / "tables" / "09_x_metaworld.md").exists()
