@@ -9,7 +9,33 @@ from romanflow_lite.sim import mt50 as mw
 from romanflow_lite.sim import rollout as ev
 
 
-# ----------------------------------------------------------------------------- statistics
+# ----------------------------------------------------------------------------- harness logic
+class FakeEnv:
+    """A TaskEnv with no physics: obs[0] is the step count; success at step `goal_id`
+    (goal 0, or never=True: no success)."""
+
+    obs_dim, action_dim = 3, 2
+
+    def __init__(self, task="reach", horizon=23, never=False):
+        self.task, self.horizon, self.never, self.log = task, horizon, never, []
+
+    def reset(self, goal_id):
+        self.goal, self.t = goal_id, 0
+        return np.array([0, goal_id, 0], np.float32)
+
+    def step(self, action):
+        assert self.t < self.horizon, "stepped past the horizon"
+        self.log.append((self.goal, self.t, np.asarray(action).copy()))
+        self.t += 1
+        return np.array([self.t, self.goal, 0], np.float32), 0.0, self.t == self.goal and not self.never
+
+    def obs_dict(self, obs):
+        return {"state": obs}
+
+    def render(self):
+        return np.full((4, 4, 3), self.t, np.uint8)
+
+
 def recording_policy(H, calls):
     def policy(obs, task_ids):
         calls.append((obs.copy(), task_ids.copy()))
