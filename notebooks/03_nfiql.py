@@ -79,7 +79,7 @@ from IPython.display import display
 import romanflow_lite  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)
 from romanflow_lite import il, offline_rl, trainer
 from romanflow_lite.config import ILConfig, NFIQLConfig
-from romanflow_lite.nfiql import prefix_targets, saturation_point
+from romanflow_lite.nfiql import prefix_targets
 from romanflow_lite.stages import Stage, restrict
 from romanflow_lite.tools import plots, results as res, widgets
 from romanflow_lite.tools.files import read_json, write_json

@@ -29,7 +29,6 @@ import json
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterator
 
 import h5py
 import numpy as np
@@ -481,16 +480,6 @@ def split_episodes(episodes: list[Episode], val_fraction: float, seed: int = 0) 
             [ep for i, ep in enumerate(episodes) if i in val])
 
 
-def action_stats(episodes: list[Episode], saturation: float = 1e-3) -> dict[str, np.ndarray]:
-    """Per-dimension mean, std, min, max of the actions, and the fraction within `saturation` of +-1.
-
-    The saturated fraction matters for a flow that clips actions into (-1, 1).
-    """
-    a = np.concatenate([ep.actions for ep in episodes]).astype(np.float64)
-    return {"mean": a.mean(0), "std": a.std(0), "min": a.min(0), "max": a.max(0),
-            "saturated": (np.abs(a) >= 1.0 - saturation).mean(0), "steps": len(a)}
-
-
 def obs_stats(episodes: list[Episode], obs_keys: list[str], min_std: float = 1e-6) -> dict[str, np.ndarray]:
     """Mean and std of the flat context (obs_keys concatenated), std floored for constant dims."""
     x = np.concatenate([flat_obs(ep.obs, obs_keys, "obs_stats") for ep in episodes]).astype(np.float64)
@@ -632,11 +621,3 @@ class ChunkDataset(torch.utils.data.Dataset):
     def sample(self, batch_size: int, rng: np.random.Generator) -> dict[str, torch.Tensor]:
         """A batch of windows drawn uniformly with replacement."""
         return self.batch(rng.integers(len(self), size=batch_size))
-
-    def iter_batches(self, batch_size: int, shuffle: bool = True, seed: int = 0,
-                     drop_last: bool = False) -> Iterator[dict[str, torch.Tensor]]:
-        """One pass over all windows in batches."""
-        order = np.random.default_rng(seed).permutation(len(self)) if shuffle else np.arange(len(self))
-        stop = len(order) - batch_size + 1 if drop_last else len(order)
-        for i in range(0, max(stop, 0), batch_size):
-            yield self.batch(order[i:i + batch_size])

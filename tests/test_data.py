@@ -13,29 +13,19 @@ import pytest
 import torch
 
 from romanflow_lite.data import (
-    ChunkDataset, DataError, Episode, action_stats, load_dataset, manifest_path, mc_returns,
+    ChunkDataset, DataError, Episode, load_dataset, manifest_path, mc_returns,
     obs_stats, split_episodes, write_dataset,
 )
+
+from conftest import make_episode
 
 # ----------------------------------------------------------------------------- fixtures
 
 
 def random_episode(rng, T, task="reach", operator="clean", goal_id=0, seed=0, success_at=None):
-    """A valid episode in our format; success (and the terminal) at step `success_at`, if any."""
-    obs = rng.normal(size=(T + 1, 5)).astype(np.float32)
-    success = np.zeros(T, np.uint8)
-    rewards = np.zeros(T, np.float32)
-    dones = np.zeros(T, np.uint8)
-    if success_at is not None:
-        success[success_at] = rewards[success_at] = dones[success_at] = 1
-    return Episode(obs={"state": obs[:-1], "extra": obs[:-1, :2] * 2},
-                   next_obs={"state": obs[1:], "extra": obs[1:, :2] * 2},
-                   actions=rng.uniform(-1, 1, size=(T, 4)).astype(np.float32),
-                   rewards=rewards, dones=dones, success=success,
-                   dense_rewards=rng.uniform(0, 10, size=T).astype(np.float32),
-                   attrs={"env": "metaworld", "task": task, "operator": operator,
-                          "goal_id": goal_id, "seed": seed})
-
+    """A valid episode in our format, two obs keys; success (and the terminal) at `success_at`."""
+    return make_episode(rng, T, task=task, operator=operator, goal_id=goal_id, seed=seed,
+                        success_at=success_at, extra_obs=True, random_dense=True)
 
 def mixed_episodes(rng):
     """Six episodes over two tasks and two operators; successes known by construction."""
@@ -431,9 +421,6 @@ def test_chunk_dataset_errors_and_batching():
     with pytest.raises(ValueError, match="episode 2 .*actions have width 3, episode 0 has 2"):
         ChunkDataset(wide, 3, ["s"], TASKS)
     cd = ChunkDataset(eps, 3, ["s"], TASKS)
-    seen = np.concatenate([b["t"].numpy() * 100 + b["episode"].numpy() for b in cd.iter_batches(5, seed=1)])
-    assert sorted(seen.tolist()) == sorted((cd.t[cd.starts] * 100 + cd.episode[cd.starts]).tolist())
-    assert sum(1 for _ in cd.iter_batches(5, drop_last=True)) == 2
     assert cd.sample(256, np.random.default_rng(0))["actions"].shape == (256, 3, 2)
     loader = torch.utils.data.DataLoader(cd, batch_size=4)
     assert next(iter(loader))["next_obs"].shape == (4, 3, 1)
@@ -459,20 +446,9 @@ def test_split_by_episode_per_task():
         split_episodes(eps, 1.0)
 
 
-def test_action_and_obs_stats():
+def test_obs_stats():
     rng = np.random.default_rng(6)
     eps = [random_episode(rng, T) for T in (3, 5)]
-    eps[0].actions[0] = [1.0, -1.0, 0.9995, 0.0]
-    stats = action_stats(eps)
-    rows = [a for ep in eps for a in ep.actions.tolist()]
-    for dim in range(4):
-        col = [r[dim] for r in rows]
-        mean = sum(col) / len(col)
-        assert stats["mean"][dim] == pytest.approx(mean, abs=1e-6)
-        assert stats["std"][dim] == pytest.approx((sum((x - mean) ** 2 for x in col) / len(col)) ** 0.5, abs=1e-6)
-        assert stats["min"][dim] == pytest.approx(min(col)) and stats["max"][dim] == pytest.approx(max(col))
-        assert stats["saturated"][dim] == pytest.approx(sum(abs(x) >= 0.999 for x in col) / len(col))
-    assert stats["steps"] == 8
     o = obs_stats(eps, ["extra", "state"])
     assert o["mean"].shape == (7,)
     assert o["mean"][0] == pytest.approx(np.mean([r[0] for ep in eps for r in ep.obs["extra"]]), abs=1e-6)

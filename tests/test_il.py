@@ -6,23 +6,16 @@ import torch
 from romanflow_lite import il, stages
 from romanflow_lite.config import FlowConfig, ILConfig
 from romanflow_lite.sim.benchmarks import METAWORLD
-from romanflow_lite.data import Dataset, Episode
+from romanflow_lite.data import Dataset
+
+from conftest import make_episode
 
 
 def fake_metaworld_dataset(tasks=("reach", "push"), per_task=4, T=15, seed=0):
     rng = np.random.default_rng(seed)
-    eps = []
-    for task in tasks:
-        for i in range(per_task):
-            obs = rng.normal(size=(T + 1, 39)).astype(np.float32)
-            z = np.zeros(T, np.float32)
-            eps.append(Episode(obs={"state": obs[:-1]}, next_obs={"state": obs[1:]},
-                               actions=rng.uniform(-1, 1, (T, 4)).astype(np.float32), rewards=z,
-                               dones=z.astype(np.uint8), success=z.astype(np.uint8), dense_rewards=z,
-                               attrs={"task": task, "operator": "clean", "goal_id": i, "seed": i,
-                                      "demo": f"demo_{len(eps)}"}))
+    eps = [make_episode(rng, T, 39, 4, task=task, goal_id=i, seed=i, demo=f"demo_{n}")
+           for n, (task, i) in enumerate((t, i) for t in tasks for i in range(per_task))]
     return Dataset(path="fake.hdf5", attrs={}, episodes=eps)
-
 
 def test_stage_round_trip(tmp_path):
     data = stages.prepare(fake_metaworld_dataset(), METAWORLD, val_fraction=0.25)

@@ -9,12 +9,14 @@ import torch
 from romanflow_lite import offline_rl, trainer
 from romanflow_lite.config import FlowConfig, NFIQLConfig
 from romanflow_lite.critics import CriticEnsemble, PrefixCritic, ValueNet
-from romanflow_lite.data import ChunkDataset, Episode
+from romanflow_lite.data import ChunkDataset
 from romanflow_lite.nfiql import (advantage_weights, at_clip, chunk_q, clipped_fraction,
                                   critic_loss, effective_sample_size, expectile_loss,
                                   polyak_update, prefix_targets, saturation_point, weighted_nll)
 from romanflow_lite.policy import FlowPolicy, GaussianBC
 from romanflow_lite.trainer import NonFiniteError
+
+from conftest import make_episode
 
 OBS_DIM, ACT_DIM, H = 5, 2, 4
 
@@ -56,15 +58,8 @@ def test_prefix_targets_equal_a_brute_force_loop_with_a_terminal_inside_the_chun
 
 
 def episode(T, rewards, dones, seed=0, task="t0"):
-    rng = np.random.default_rng(seed)
-    obs = rng.normal(size=(T + 1, OBS_DIM)).astype(np.float32)
-    r = np.asarray(rewards, np.float32)
-    d = np.asarray(dones, np.uint8)
-    return Episode(obs={"state": obs[:-1]}, next_obs={"state": obs[1:]},
-                   actions=rng.uniform(-1, 1, (T, ACT_DIM)).astype(np.float32), rewards=r, dones=d,
-                   success=d.copy(), dense_rewards=r,
-                   attrs={"task": task, "operator": "clean", "goal_id": seed, "seed": seed})
-
+    return make_episode(np.random.default_rng(seed), T, OBS_DIM, ACT_DIM, task=task, goal_id=seed,
+                        seed=seed, rewards=rewards, dones=dones)
 
 def test_prefix_targets_on_chunk_windows_match_a_loop_over_the_episode():
     """D_H padding + eq. 7 against a loop over the raw episode: the window starting 2 steps

@@ -116,7 +116,13 @@ def test_reset_is_deterministic_per_goal_id(envs, task):
 
 def test_scene_constants_used_by_the_experts(envs):
     np.testing.assert_allclose(envs["NutAssemblySquare"].place_target, rt.PEG_XY, atol=1e-6)
-    low, high = envs["PickPlaceCan"].can_bin_quadrant()
+    env = envs["PickPlaceCan"]._env   # the can's target quadrant, as robosuite's not_in_bin reads it
+    low = np.array(env.bin2_pos[:2], dtype=float)
+    if env.object_id in (0, 2):
+        low[0] -= env.bin_size[0] / 2
+    if env.object_id < 2:
+        low[1] -= env.bin_size[1] / 2
+    high = low + np.array(env.bin_size[:2]) / 2
     assert np.all(low + 0.03 < rt.CAN_BIN_XY) and np.all(rt.CAN_BIN_XY < high - 0.03)
 
 

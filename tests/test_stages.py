@@ -6,26 +6,19 @@ import pytest
 
 import romanflow_lite  # noqa: F401
 from romanflow_lite import stages
-from romanflow_lite.data import Dataset, Episode, write_dataset
+from romanflow_lite.data import Dataset, write_dataset
 from romanflow_lite.sim.benchmarks import METAWORLD
 from romanflow_lite.sim.rollout import zero_policy
 from romanflow_lite.tools.results import load_results
 
+from conftest import make_episode
+
 
 def fake_episodes(tasks=("reach", "push"), per_task=4, T=15, seed=0):
     rng = np.random.default_rng(seed)
-    eps = []
-    for task in tasks:
-        for i in range(per_task):
-            obs = rng.normal(size=(T + 1, 39)).astype(np.float32)
-            z = np.zeros(T, np.float32)
-            eps.append(Episode(obs={"state": obs[:-1]}, next_obs={"state": obs[1:]},
-                               actions=rng.uniform(-1, 1, (T, 4)).astype(np.float32), rewards=z,
-                               dones=z.astype(np.uint8), success=z.astype(np.uint8), dense_rewards=z,
-                               attrs={"env": "metaworld", "task": task, "operator": "clean" if i % 2 else "eps",
-                                      "goal_id": i, "seed": i, "demo": f"demo_{len(eps)}"}))
-    return eps
-
+    return [make_episode(rng, T, 39, 4, task=task, operator="clean" if i % 2 else "eps", goal_id=i,
+                         seed=i, demo=f"demo_{n}")
+            for n, (task, i) in enumerate((t, i) for t in tasks for i in range(per_task))]
 
 def test_prepare_windows_with_the_records_chunk_and_restrict_keeps_the_split():
     ds = Dataset(path="fake.hdf5", attrs={}, episodes=fake_episodes(per_task=6))

@@ -7,28 +7,25 @@ import torch
 
 from romanflow_lite import trainer
 from romanflow_lite.config import FlowConfig, ILConfig
-from romanflow_lite.data import ChunkDataset, Episode
+from romanflow_lite.data import ChunkDataset
 from romanflow_lite.il import NLLLearner
 from romanflow_lite.policy import ContextEncoder, FlowPolicy, GaussianBC
 from romanflow_lite.trainer import NonFiniteError, lr_factor
 from romanflow_lite.tools.files import load_checkpoint, save_checkpoint
 
+from conftest import make_episode
+
 OBS_DIM, ACT_DIM, H = 5, 2, 3
 
 
 def toy_episodes(n=6, T=12, seed=0):
+    """Actions that follow the state (so the NLL can fall), two tasks."""
     rng = np.random.default_rng(seed)
-    episodes = []
-    for i in range(n):
-        obs = rng.normal(size=(T + 1, OBS_DIM)).astype(np.float32)
-        actions = np.tanh(obs[:-1, :ACT_DIM] + 0.1 * rng.normal(size=(T, ACT_DIM))).astype(np.float32)
-        zeros = np.zeros(T, np.float32)
-        episodes.append(Episode(obs={"state": obs[:-1]}, next_obs={"state": obs[1:]},
-                                actions=actions, rewards=zeros, dones=zeros.astype(np.uint8),
-                                success=zeros.astype(np.uint8), dense_rewards=zeros,
-                                attrs={"task": f"t{i % 2}", "operator": "x", "goal_id": i, "seed": i}))
-    return episodes
 
+    def follow(obs, rng):
+        return np.tanh(obs[:-1, :ACT_DIM] + 0.1 * rng.normal(size=(T, ACT_DIM)))
+    return [make_episode(rng, T, OBS_DIM, ACT_DIM, task=f"t{i % 2}", operator="x", goal_id=i, seed=i,
+                         actions=follow) for i in range(n)]
 
 def toy_data():
     eps = toy_episodes()

@@ -267,16 +267,6 @@ class RobosuiteTaskEnv:
             return CAN_BIN_XY.copy()
         return None
 
-    def can_bin_quadrant(self) -> tuple[np.ndarray, np.ndarray]:
-        """(low, high) xy corners of the can's target bin quadrant, as robosuite's not_in_bin."""
-        env = self._env
-        low = np.array(env.bin2_pos[:2], dtype=float)
-        if env.object_id in (0, 2):
-            low[0] -= env.bin_size[0] / 2
-        if env.object_id < 2:
-            low[1] -= env.bin_size[1] / 2
-        return low, low + np.array(env.bin_size[:2]) / 2
-
     def _fast_render_settings(self):
         """No multisampling, shadows or reflections: about 10x faster software (Mesa) EGL frames."""
         import mujoco

@@ -23,7 +23,6 @@ The per-task counts an evaluation returns go into the results schema of `tools/r
 from __future__ import annotations
 
 import argparse
-import math
 import random
 import sys
 import time
