@@ -610,14 +610,18 @@ save_figure(fig, "block_jacobians")
 
 # %% [markdown]
 # Finally the inverse: blocks in reverse order, positions one at a time within each block.
-# `cache=True` keeps a key-value cache of the context and the recovered positions, so each step
-# feeds one new token; `cache=False` recomputes the whole prefix at every step. Both must
-# return the original chunk and the same intermediate states as the forward pass.
+# `decode="fast"` (the default) keeps a key-value cache of the context and the recovered
+# positions, so each step feeds one new token (`decode.FastCache`, a CPU-tuned twin of the
+# few-line `nets.KVCache` that `decode="reference"` uses); `decode="naive"` recomputes the whole
+# prefix at every step. Both must return the original chunk and the same intermediate states as
+# the forward pass.
 
 # %%
 with torch.no_grad():
-    a_cached, states_cached = flow.inverse(out.z, c_ex, cache=True)
-    a_naive, states_naive = flow.inverse(out.z, c_ex, cache=False)
+    inv_cached = flow.inverse(out.z, c_ex, decode="fast")
+    inv_naive = flow.inverse(out.z, c_ex, decode="naive")
+a_cached, states_cached = inv_cached.actions, inv_cached.states
+a_naive, states_naive = inv_naive.actions, inv_naive.states
 gap_rt = (a_cached - a_ex).abs().max().item()
 gap_cn = (a_cached - a_naive).abs().max().item()
 print(f"max |F^-1(F(a)) - a| = {gap_rt:.1e};  max |cached - naive| = {gap_cn:.1e}")
@@ -655,11 +659,11 @@ for H, L in tqdm(cells, desc="timing (H, L) cells"):
             torch.nn.init.normal_(block.head.weight, std=0.05, generator=timing_gen)
         ctx = torch.randn(1, cfg.n_context, cfg.context_dim, generator=timing_gen)
         z = torch.randn(1, H, cfg.action_dim, generator=timing_gen)
-        a_c, a_n = f.inverse(z, ctx, cache=True)[0], f.inverse(z, ctx, cache=False)[0]
+        a_c, a_n = f.inverse(z, ctx, "fast").actions, f.inverse(z, ctx, "naive").actions
         assert (a_c - a_n).abs().max() < 1e-4, f"cached and naive inverse disagree at H={H}, L={L}"
         t = median_seconds_interleaved({"forward": lambda: f(a_c, ctx),
-                                        "cached": lambda: f.inverse(z, ctx, cache=True),
-                                        "naive": lambda: f.inverse(z, ctx, cache=False)},
+                                        "cached": lambda: f.inverse(z, ctx, "fast"),
+                                        "naive": lambda: f.inverse(z, ctx, "naive")},
                                        repeats)
     rows.append(dict(chunk=H, n_blocks=L, sequential_steps=H * L, forward_ms=1e3 * t["forward"],
                      inverse_cached_ms=1e3 * t["cached"], inverse_naive_ms=1e3 * t["naive"],

@@ -18,6 +18,11 @@ blocks would save L-1 small matrices (context_dim x width each, ~1% of a block) 
 input layers of otherwise independent transformers; keeping them per block also means
 `flow.blocks[l](h, context)` takes the same `context` as the flow itself.
 
+Sampling (ar_nf_inverse) runs each block's transformer one position at a time; `ARFlow.inverse`'s
+`decode` picks how: a key-value cache tuned for the CPU (`decode.FastCache`, the default), the
+few-line reference cache it is tested against (`nets.KVCache`), or the whole prefix again at
+every position ("naive").
+
 The module knows nothing about simulators, files or notebooks.
 """
 from __future__ import annotations
@@ -26,11 +31,13 @@ import math
 from dataclasses import dataclass
 
 import torch
-import torch.nn.functional as F
 from torch import Tensor, nn
 
 from .config import FlowConfig
+from .decode import FastCache
 from .nets import KVCache, Transformer, prefix_causal_mask
+
+DECODES = ("fast", "reference", "naive")  # how ARFlow.inverse runs each block's transformer
 
 
 @dataclass
@@ -41,6 +48,14 @@ class FlowOutput:
     log_prob: Tensor          # (B,) exact log pi(a | c), including -D/2 log(2 pi)
     states: list[Tensor]      # [h^0, ..., h^{L-1}], each (B, H, d); h^0 is the (noised) input
     log_scales: list[Tensor]  # [s^1, ..., s^L], each (B, H, d), natural time order
+
+
+@dataclass
+class InverseOutput:
+    """What the inverse z -> a returns."""
+
+    actions: Tensor           # (B, H, d) the action chunk h^0
+    states: list[Tensor]      # [h^0, ..., h^{L-1}], each (B, H, d), as the forward pass has them
 
 
 def standard_normal_log_prob(z: Tensor) -> Tensor:
@@ -117,42 +132,40 @@ class ARBlock(nn.Module):
         return (h_in - mu) * torch.exp(-s), s
 
     # -- inverse: position by position ----------------------------------------------------
-    def inverse(self, h_out: Tensor, context: Tensor, cache: bool = True,
-                share: KVCache | None = None) -> Tensor:
-        """h_in from h_out, recovering one position at a time in this block's order.
+    def inverse(self, h_out: Tensor, context: Tensor,
+                cache: KVCache | FastCache | None = None) -> Tensor:
+        """h_in from h_out: ar_nf_affine (eq. 4) solved for h_in, one position at a time in
+        this block's order,
 
-        cache=True: the context and the start token go through the transformer once, into a
-        key-value cache, then each step feeds one new token (one token's work per step);
-        `share`: a cache whose buffers this one reuses (see nets.KVCache).
-        cache=False: each step recomputes the whole prefix [context ; tokens 0..j].
+            h_in_j = h_out_j * exp(s_j) + mu_j,   (mu_j, s_j) from C and h_in_{<j}.
+
+        cache=None: the transformer recomputes the whole prefix [context ; tokens 0..j] for
+        position j. With a cache (`nets.KVCache`, or its tuned twin `decode.FastCache`), the
+        context and the start token go through it once, then each position feeds one token.
         """
         y = self._order(h_out)
-        B, H = y.shape[:2]
         ctx = self._context_tokens(context)
         xs: list[Tensor] = []
-        if cache:
-            n = self.n_context + 1
-            kv = self.transformer.new_cache(self.n_context + H, share)
-            # token 0 (the start token) depends on nothing recovered, so it goes in with the
-            # context (which never sees it: the mask keeps this exact): one step less
-            start = (self.start + self.action_pos[0]).expand(B, 1, -1)
-            out = self.transformer.prefill(torch.cat([ctx, start], 1), kv, self.mask[:n, :n])
-            # action_in's bias plus the position embeddings, summed once instead of every step
-            bias = (self.action_in.bias + self.action_pos).unbind(0)
-            for j, y_j in enumerate(y.unbind(1)):
-                mu, s = self._affine(out)
-                xs.append(torch.addcmul(mu, y_j, torch.exp(s)))  # y_j * exp(s) + mu
-                if j + 1 < H:
-                    token = F.linear(xs[-1], self.action_in.weight, bias[j + 1])
-                    out = self.transformer.step(token, kv)
-        else:
-            for j in range(H):
-                n = self.n_context + j + 1
-                known = torch.stack(xs, 1) if xs else y[:, :0]
-                seq = torch.cat([ctx, self._action_tokens(known, j + 1)], 1)
-                mu, s = self._affine(self.transformer(seq, self.mask[:n, :n])[:, -1])
-                xs.append(y[:, j] * torch.exp(s) + mu)
+        for j, y_j in enumerate(y.unbind(1)):
+            mu, s = self._affine(self._output_at(j, ctx, xs, cache))
+            xs.append(y_j * torch.exp(s) + mu)
         return self._order(torch.stack(xs, 1))
+
+    def _output_at(self, j: int, ctx: Tensor, xs: list[Tensor],
+                   cache: KVCache | FastCache | None) -> Tensor:
+        """The transformer's output (B, W) at action token j, which reads ctx and xs[:j]."""
+        if cache is None:
+            n = self.n_context + j + 1
+            known = torch.stack(xs, 1) if xs else ctx.new_empty(ctx.shape[0], 0, self.action_dim)
+            seq = torch.cat([ctx, self._action_tokens(known, j + 1)], 1)
+            return self.transformer(seq, self.mask[:n, :n])[:, -1]
+        if j == 0:
+            # the start token depends on nothing recovered, so it goes in with the context
+            # (which never sees it: the mask keeps this exact): one step less
+            n = self.n_context + 1
+            start = (self.start + self.action_pos[0]).expand(ctx.shape[0], 1, -1)
+            return cache.prefill(self.transformer, torch.cat([ctx, start], 1), self.mask[:n, :n])
+        return cache.step(self.action_in(xs[-1]) + self.action_pos[j])
 
 
 class ARFlow(nn.Module):
@@ -229,28 +242,34 @@ class ARFlow(nn.Module):
         return self.forward(actions, context).log_prob
 
     # -- generation ---------------------------------------------------------------------------
-    def inverse(self, z: Tensor, context: Tensor, cache: bool = True) -> tuple[Tensor, list]:
-        """z -> a through f_1^{-1} o ... o f_L^{-1}; also the states [h^0, ..., h^{L-1}].
+    def inverse(self, z: Tensor, context: Tensor, decode: str = "fast") -> InverseOutput:
+        """z -> a through f_1^{-1} o ... o f_L^{-1}, with the states [h^0, ..., h^{L-1}].
 
         The states are the ones the forward pass would produce for the returned actions
         (h^0 = actions), which is what the one-step distillation trains on.
+        decode: how each block runs its transformer, position by position (`DECODES`):
+        "fast" (`decode.FastCache`, the default), "reference" (`nets.KVCache`, the same
+        numbers up to rounding) or "naive" (the whole prefix again at every position).
         Gradient tracking is left to the caller (wrap in torch.no_grad() for sampling); to
-        differentiate through the inverse use cache=False (the cache is written in place).
+        differentiate through the inverse use "naive" or "reference" (the fast cache is
+        written in place).
         """
+        if decode not in DECODES:
+            raise ValueError(f"decode must be one of {DECODES}, got {decode!r}")
         z = self._check_chunk("z", z)
         context = self._check_context(context, z.shape[0])
+        # one cache serves all blocks: each block's prefill starts its decode afresh
+        cache = (FastCache(self.cfg.n_context + self.cfg.chunk) if decode == "fast"
+                 else KVCache() if decode == "reference" else None)
         h, states = z, []
-        # the blocks run one after another, so their key-value caches share one set of buffers
-        share = (self.blocks[0].transformer.new_cache(self.cfg.n_context + self.cfg.chunk)
-                 if cache else None)
         for block in reversed(self.blocks):
-            h = block.inverse(h, context, cache=cache, share=share)
+            h = block.inverse(h, context, cache)
             states.append(h)
         states.reverse()
-        return h, states
+        return InverseOutput(actions=h, states=states)
 
     def sample(self, context: Tensor, temperature: float = 1.0,
-               generator: torch.Generator | None = None, cache: bool = True) -> Tensor:
+               generator: torch.Generator | None = None, decode: str = "fast") -> Tensor:
         """Actions (B, H, d) from z ~ N(0, temperature^2 I); temperature 0 gives z = 0."""
         if not temperature >= 0:
             raise ValueError(f"temperature must be >= 0, got {temperature}")
@@ -258,4 +277,4 @@ class ARFlow(nn.Module):
         p = self._param()
         shape = (context.shape[0], self.cfg.chunk, self.cfg.action_dim)
         z = temperature * torch.randn(shape, generator=generator, dtype=p.dtype, device=p.device)
-        return self.inverse(z, context, cache=cache)[0]
+        return self.inverse(z, context, decode).actions

@@ -91,10 +91,11 @@ class FlowPolicy(nn.Module):
 
     @torch.no_grad()
     def act(self, obs, task, temperature: float = 0.5, generator: torch.Generator | None = None,
-            cache: bool = True) -> np.ndarray:
-        """Action chunks (B, H, d) in [-1, 1] for observations (B, obs_dim) and task ids (B,)."""
+            decode: str = "fast") -> np.ndarray:
+        """Action chunks (B, H, d) in [-1, 1] for observations (B, obs_dim) and task ids (B,);
+        `decode` as in ARFlow.inverse."""
         obs, task = _as_tensors(self, obs, task)
-        a = self.flow.sample(self.encoder(obs, task), temperature, generator, cache)
+        a = self.flow.sample(self.encoder(obs, task), temperature, generator, decode)
         return a.clamp(-1, 1).cpu().numpy()
 
 
@@ -131,8 +132,9 @@ class GaussianBC(nn.Module):
 
     @torch.no_grad()
     def act(self, obs, task, temperature: float = 0.0, generator: torch.Generator | None = None,
-            cache: bool = True) -> np.ndarray:
-        """The mean chunk at temperature 0 (the usual BC deployment), else a scaled sample."""
+            decode: str = "fast") -> np.ndarray:
+        """The mean chunk at temperature 0 (the usual BC deployment), else a scaled sample.
+        `decode` is accepted for a common interface with FlowPolicy and ignored."""
         obs, task = _as_tensors(self, obs, task)
         mu, log_std = self.mean_log_std(obs, task)
         eps = torch.randn(mu.shape, generator=generator, dtype=mu.dtype, device=mu.device)

@@ -11,8 +11,9 @@ import torch
 from scipy.integrate import trapezoid
 
 from romanflow_lite.config import FlowConfig
-from romanflow_lite.flow import ARFlow, FlowOutput
-from romanflow_lite.nets import Transformer, prefix_causal_mask
+from romanflow_lite.decode import FastCache
+from romanflow_lite.flow import DECODES, ARFlow, FlowOutput, InverseOutput
+from romanflow_lite.nets import KVCache, Transformer, prefix_causal_mask
 
 D64 = torch.float64
 
@@ -69,51 +70,64 @@ def test_prefix_causal_mask_matches_its_definition():
 
 
 @pytest.mark.parametrize("depth", [1, 2])
-def test_kv_cache_matches_full_masked_pass(depth):
+@pytest.mark.parametrize("make_cache", [KVCache, lambda: FastCache(7)], ids=["reference", "fast"])
+def test_kv_cache_matches_full_masked_pass(depth, make_cache):
     torch.manual_seed(0)
     net = Transformer(width=16, depth=depth, heads=4).double()
     x = torch.randn(3, 2 + 5, 16, dtype=D64)
     mask = prefix_causal_mask(2, 5)
     full = net(x, mask)
+    cache = make_cache()
+    with pytest.raises(ValueError, match="prefill first"):
+        cache.step(x[:, 0])
     # the context and the first token in one prefill (the flow inverse's start token: it sees
     # the whole prefix, which never sees it), then one token per step
-    for grad in (True, False):  # a step writes its cache slot in place only without autograd
+    for grad in (True, False):  # the fast cache writes its slots in place
         with torch.set_grad_enabled(grad):
-            cache = net.new_cache(7)
-            outs = [net.prefill(x[:, :3], cache, mask[:3, :3])]
-            outs += [net.step(x[:, t], cache) for t in range(3, 7)]
+            outs = [cache.prefill(net, x[:, :3], mask[:3, :3])]  # a prefill starts afresh
+            outs += [cache.step(x[:, t]) for t in range(3, 7)]
         assert len(cache) == 7
         assert max_diff(torch.stack(outs, 1), full[:, 2:]) < 1e-12
-    with pytest.raises(ValueError, match="exceed max_len=7"):
-        net.step(x[:, 0], cache)
-    with pytest.raises(ValueError, match="cache must be empty"):
-        net.prefill(x[:, :3], cache, mask[:3, :3])
     # the context alone in the prefill (its last token sees the whole context), then steps
-    cache = net.new_cache(7)
-    outs = [net.prefill(x[:, :2], cache)] + [net.step(x[:, t], cache) for t in range(2, 7)]
+    outs = [cache.prefill(net, x[:, :2])] + [cache.step(x[:, t]) for t in range(2, 7)]
     assert max_diff(torch.stack(outs, 1), full[:, 1:]) < 1e-12
+    if isinstance(cache, FastCache):
+        with pytest.raises(ValueError, match="8 tokens exceed max_len=7"):
+            cache.step(x[:, 0])
 
 
-def test_kv_caches_sharing_buffers_decode_one_after_another():
-    # the flow inverse's blocks share one set of cache buffers: each decode must still match its
-    # own network's full masked pass, and a cache of another shape must be refused
+def test_fast_cache_steps_equal_the_reference_steps():
+    # the tuned decode against the few-line one, step by step, on a stack with a wider MLP
+    torch.manual_seed(2)
+    net = Transformer(width=24, depth=3, heads=3, mlp_ratio=2).double()
+    x = torch.randn(5, 9, 24, dtype=D64)
+    ref, fast = KVCache(), FastCache(9)
+    assert max_diff(ref.prefill(net, x[:, :4]), fast.prefill(net, x[:, :4])) < 1e-13
+    for t in range(4, 9):
+        assert max_diff(ref.step(x[:, t]), fast.step(x[:, t])) < 1e-13
+    assert len(ref) == len(fast) == 9
+
+
+def test_one_fast_cache_serves_decodes_one_after_another():
+    # the flow inverse's blocks decode one after another in one cache: each decode must match
+    # its own network's full masked pass, whatever the previous one's batch size or shape
     torch.manual_seed(1)
-    nets = [Transformer(width=16, depth=2, heads=4).double() for _ in range(2)]
+    nets = [Transformer(width=16, depth=2, heads=4).double(),
+            Transformer(width=16, depth=3, heads=2).double(),
+            Transformer(width=8, depth=1, heads=1).double()]
     x = torch.randn(3, 6, 16, dtype=D64)
     mask = prefix_causal_mask(2, 4)
-    donor = nets[0].new_cache(6)
-    for net in nets + nets[::-1]:
-        cache = net.new_cache(6, share=donor)
-        outs = [net.prefill(x[:, :3], cache, mask[:3, :3])]
-        outs += [net.step(x[:, t], cache) for t in range(3, 6)]
-        assert cache.slots is donor.slots and len(donor.slots) == 2
-        assert max_diff(torch.stack(outs, 1), net(x, mask)[:, 2:]) < 1e-12
-    # another batch size on the shared buffers: they are made again at the new size
-    cache = nets[1].new_cache(6, share=donor)
-    assert max_diff(nets[1].prefill(x[:2, :3], cache, mask[:3, :3]), nets[1](x[:2], mask)[:, 2]) < 1e-12
-    assert donor.slots[0].shape == (6, 48, 2)
-    with pytest.raises(ValueError, match="cannot share buffers of max_len=6"):
-        nets[0].new_cache(7, share=donor)
+    cache, buffers = FastCache(6), []
+    for net, B in zip([nets[0]] + nets + nets, (3, 3, 3, 3, 2, 1, 3)):
+        xb = x[:B, :, :net.ln_out.normalized_shape[0]]
+        outs = [cache.prefill(net, xb[:, :3], mask[:3, :3])]
+        outs += [cache.step(xb[:, t]) for t in range(3, 6)]
+        assert max_diff(torch.stack(outs, 1), net(xb, mask)[:, 2:]) < 1e-12
+        buffers.append(cache.slots)
+    assert buffers[1] is buffers[0]  # the same shape again: the buffers are kept
+    assert buffers[2] is not buffers[1]  # a deeper network: made again
+    with pytest.raises(ValueError, match="7 tokens exceed max_len=6"):
+        FastCache(6).prefill(nets[0], torch.randn(3, 7, 16, dtype=D64))
 
 
 # -- identity at init --------------------------------------------------------------------------
@@ -127,19 +141,18 @@ def test_identity_at_init_and_standard_normal_log_prob():
     assert len(out.states) == cfg.n_blocks and all(torch.equal(h, a) for h in out.states)
     expected = torch.distributions.Normal(0.0, 1.0).log_prob(a).sum(dim=(1, 2))
     assert max_diff(out.log_prob, expected) < 1e-12
-    assert max_diff(flow.inverse(a, c)[0], a) < 1e-12
+    assert max_diff(flow.inverse(a, c).actions, a) < 1e-12
 
 
 # -- forward <-> inverse -----------------------------------------------------------------------
-@pytest.mark.parametrize("cache", [True, False])
-def test_round_trip_fresh_weights(cache):
+@pytest.mark.parametrize("decode", DECODES)
+def test_round_trip_fresh_weights(decode):
     cfg = tiny_cfg()
     flow = make_flow(cfg)
     a, c = inputs(cfg, 8)
     out = flow(a, c)
     assert max_diff(out.z, a) > 0.1  # the flow is far from the identity
-    back, _ = flow.inverse(out.z, c, cache=cache)
-    assert max_diff(back, a) < 1e-9
+    assert max_diff(flow.inverse(out.z, c, decode).actions, a) < 1e-9
 
 
 def test_round_trip_after_training():
@@ -168,36 +181,52 @@ def test_round_trip_after_training():
     a, c = toy_batch(16)
     with torch.no_grad():
         z = flow(a, c).z
-        for cache in (True, False):
-            assert max_diff(flow.inverse(z, c, cache=cache)[0], a) < 1e-9
+        for decode in DECODES:
+            assert max_diff(flow.inverse(z, c, decode).actions, a) < 1e-9
         z_prior = torch.randn(z.shape, generator=g, dtype=D64)
-        assert max_diff(flow(flow.inverse(z_prior, c)[0], c).z, z_prior) < 1e-9
+        assert max_diff(flow(flow.inverse(z_prior, c).actions, c).z, z_prior) < 1e-9
 
 
-def test_cached_and_naive_inverse_agree_and_return_forward_states():
+def test_decodes_agree_and_return_forward_states():
     cfg = tiny_cfg()
     flow = make_flow(cfg)
     z, c = inputs(cfg, 6, seed=5)
-    a_cached, s_cached = flow.inverse(z, c, cache=True)
-    a_naive, s_naive = flow.inverse(z, c, cache=False)
-    assert max_diff(a_cached, a_naive) < 1e-9
-    out = flow(a_cached, c)
+    results = {decode: flow.inverse(z, c, decode) for decode in DECODES}
+    fast = results["fast"]
+    assert isinstance(fast, InverseOutput)
+    out = flow(fast.actions, c)
     assert max_diff(out.z, z) < 1e-9
-    assert len(s_cached) == len(s_naive) == cfg.n_blocks
-    assert torch.equal(s_cached[0], a_cached)  # h^0 is the action chunk
-    for h_cached, h_naive, h_fwd in zip(s_cached, s_naive, out.states):
-        assert max_diff(h_cached, h_naive) < 1e-9
-        assert max_diff(h_cached, h_fwd) < 1e-9
+    assert torch.equal(fast.states[0], fast.actions)  # h^0 is the action chunk
+    for decode, result in results.items():
+        assert max_diff(result.actions, fast.actions) < 1e-12, decode
+        assert len(result.states) == cfg.n_blocks
+        for h, h_fwd in zip(result.states, out.states):
+            assert max_diff(h, h_fwd) < 1e-9, decode
+    with pytest.raises(ValueError, match="decode must be one of"):
+        flow.inverse(z, c, "cached")
+
+
+def test_reference_and_naive_decodes_are_differentiable_alike():
+    cfg = tiny_cfg()
+    flow = make_flow(cfg)
+    z, c = inputs(cfg, 2, seed=6)
+    grads = []
+    for decode in ("reference", "naive"):
+        zr = z.clone().requires_grad_()
+        flow.inverse(zr, c, decode).actions.pow(2).sum().backward()
+        grads.append(zr.grad)
+    assert grads[0].abs().max() > 0.1 and max_diff(*grads) < 1e-12
 
 
 def test_block_inverse_inverts_block():
     cfg = tiny_cfg()
     flow = make_flow(cfg)
     h, c = inputs(cfg, 4)
+    n_tokens = cfg.n_context + cfg.chunk
     for block in flow.blocks:
         h_out, _ = block(h, c)
-        for cache in (True, False):
-            assert max_diff(block.inverse(h_out, c, cache=cache), h) < 1e-9
+        for cache in (None, KVCache(), FastCache(n_tokens)):
+            assert max_diff(block.inverse(h_out, c, cache), h) < 1e-9
 
 
 # -- exact likelihood --------------------------------------------------------------------------
@@ -311,10 +340,10 @@ def test_temperature_scales_z():
     shape = (5, cfg.chunk, cfg.action_dim)
     z = torch.randn(shape, generator=torch.Generator().manual_seed(11), dtype=D64)
     for T in (0.0, 0.5, 1.0):
-        for cache in (True, False):
+        for decode in DECODES:
             a = flow.sample(c, temperature=T, generator=torch.Generator().manual_seed(11),
-                            cache=cache)
-            assert max_diff(a, flow.inverse(T * z, c)[0]) < 1e-10
+                            decode=decode)
+            assert max_diff(a, flow.inverse(T * z, c).actions) < 1e-10
             assert max_diff(flow(a, c).z, T * z) < 1e-9
 
 

@@ -97,11 +97,11 @@ def bench_flow(args) -> dict:
         z = torch.randn(B, cfg.chunk, cfg.action_dim)
         with torch.inference_mode():
             # a speed-up only counts between correct paths: they must give the same chunk
-            diff = (flow.inverse(z, c, cache=True)[0] - flow.inverse(z, c, cache=False)[0])
+            diff = flow.inverse(z, c, "fast").actions - flow.inverse(z, c, "naive").actions
             r[f"max_abs_diff_cached_naive_b{B}"] = diff.abs().max().item()
             t = median_seconds_interleaved(
-                {"cached": lambda: flow.inverse(z, c, cache=True),
-                 "naive": lambda: flow.inverse(z, c, cache=False)}, args.repeats)
+                {"cached": lambda: flow.inverse(z, c, "fast"),
+                 "naive": lambda: flow.inverse(z, c, "naive")}, args.repeats)
         for name, seconds in t.items():
             r[f"inverse_{name}_ms_b{B}"] = 1e3 * seconds
         r[f"speedup_cached_over_naive_b{B}"] = r[f"inverse_naive_ms_b{B}"] / r[
