@@ -36,7 +36,7 @@
 # - how the sequential inverse scales with chunk length $H$ and number of blocks $L$.
 #
 # **Why it matters later.** Notebook 02 trains the flow by maximising $\log\pi_\theta(\mathbf a
-# \mid c)$ on demonstration chunks (eq. 6, `ar_nf_il`). Notebook 03 (NF-IQL) *weights* that
+# \mid c)$ on demonstration chunks (eq. 6). Notebook 03 (NF-IQL) *weights* that
 # same $\log\pi_\theta$ by $\exp(\beta A)$ (`nf_iql_policy`): no sampling is needed, only the
 # exact, parallel likelihood of dataset chunks. Acting, though, needs the inverse
 # $F_\theta^{-1}$, which is sequential; notebook 05 distils it into a one-step student and
@@ -71,7 +71,8 @@ from romanflow_lite import toy
 from romanflow_lite.tools.bench import median_seconds_interleaved
 from romanflow_lite.config import FlowConfig, check_scale
 from romanflow_lite.flow import ARFlow
-from romanflow_lite.tools.files import atomic_path, load_checkpoint, run_paths, save_checkpoint, write_csv
+from romanflow_lite.tools.files import load_checkpoint, run_paths, save_checkpoint, write_csv
+from romanflow_lite.tools.plots import save_figure
 
 check_scale(SCALE)
 torch.manual_seed(SEED)
@@ -81,12 +82,9 @@ LITE_OR_BIGGER = SCALE != "smoke"   # quality claims are asserted only when trai
 print(f"scale={SCALE} seed={SEED} run_dir={paths.root} torch threads={torch.get_num_threads()}")
 
 
-def save_figure(fig, name):
+def show_figure(fig, name):
     """Save a figure as RUN_DIR/figures/01_<name>.png (atomically) and show it."""
-    target = paths.figures / f"01_{name}.png"
-    with atomic_path(target) as tmp:
-        fig.savefig(tmp, dpi=110, bbox_inches="tight", format="png")
-    print("saved", target)
+    print("saved", save_figure(fig, paths.figures / f"01_{name}.png"))
     plt.show()
 
 
@@ -145,7 +143,7 @@ ax_a.set(title=f"action: $\\mu={mu}$, $s={s}$", xlabel="action a (task units)",
          ylabel="density (1 / task unit)", xlim=(-1.0, 1.6))
 ax_a.legend(fontsize=8)
 fig.suptitle("Change of variables: the density of an affine map")
-save_figure(fig, "change_of_variables")
+show_figure(fig, "change_of_variables")
 
 # %% [markdown]
 # ## 2. Two positions, autoregressively
@@ -234,7 +232,7 @@ ax_j.set(title="Jacobian $\\partial z / \\partial a$ (autograd)", xticks=[0, 1],
          xticklabels=["$a_1$", "$a_2$"], yticklabels=["$z_1$", "$z_2$"],
          xlabel="input position", ylabel="output position")
 fig.suptitle("A triangular Jacobian: log det = $-(s_1+s_2)$")
-save_figure(fig, "two_position_flow")
+show_figure(fig, "two_position_flow")
 
 # %% [markdown]
 # ## 3. A multimodal action problem: pass the obstacle above or below
@@ -372,7 +370,7 @@ for name, color in (("flow", "C0"), ("gauss", "C3")):
 ax.set(title="Toy obstacle task: negative log-likelihood", xlabel="gradient step",
        ylabel="NLL (nats per action dimension)")
 ax.legend(fontsize=8)
-save_figure(fig, "training_curves")
+show_figure(fig, "training_curves")
 
 # %% [markdown]
 # ### Where do the samples go?
@@ -416,7 +414,7 @@ axes[0].set_ylabel("y (task units)")
 axes[0].legend(fontsize=7, loc="lower left")
 fig.suptitle("Samples over the demonstrations (grey): the Gaussian averages the two modes",
              y=1.06)
-save_figure(fig, "toy_samples")
+show_figure(fig, "toy_samples")
 
 # %% [markdown]
 # Now over the whole held-out set: one sampled chunk per held-out context. We count how often
@@ -480,16 +478,16 @@ ax_p.set(title="Which side? Mode weights as a function of the context",
          ylim=(-0.05, 1.05))
 ax_p.legend(fontsize=8)
 fig.suptitle("Held-out contexts, one sampled chunk each")
-save_figure(fig, "mode_probability")
+show_figure(fig, "mode_probability")
 
 # %% [markdown]
 # ## 4. The package `ARFlow` is exactly this math
 #
 # `romanflow_lite.flow.ARFlow` stacks $L$ blocks. Block $l$ maps $\mathbf h^{(l-1)}$ to
-# $\mathbf h^{(l)}$ with (eq. 3-4, `ar_nf_parameters`, `ar_nf_affine`)
+# $\mathbf h^{(l)}$ with (eq. 3-4)
 # $$(\boldsymbol\mu_j, \mathbf s_j) = T_l(\mathbf C, \mathbf h^{(l-1)}_{<j}), \qquad
 #   \mathbf h^{(l)}_j = (\mathbf h^{(l-1)}_j - \boldsymbol\mu_j)\odot e^{-\mathbf s_j},$$
-# and the likelihood is (eq. 5, `ar_nf_likelihood`)
+# and the likelihood is (eq. 5)
 # $$\log\pi_\theta(\mathbf a\mid c) = \log\mathcal N(\mathbf z; 0, I) - \sum_{l=1}^{L}\sum_{j=1}^{H}
 #   \sum_{k=1}^{d} s^{(l)}_{j,k}.$$
 # How $T_l$ sees only $\mathbf h_{<j}$: the action tokens are **shifted right by one**, token
@@ -606,7 +604,7 @@ for l, (ax, Jl) in enumerate(zip(np.atleast_1d(axes), jacobians)):
     ax.set(xticks=range(0, DIMS, 2), yticks=range(0, DIMS, 2))
     fig.colorbar(im, ax=ax, fraction=0.046, label="derivative (dimensionless)")
 fig.suptitle("Jacobians of trained flow blocks are triangular (autograd)")
-save_figure(fig, "block_jacobians")
+show_figure(fig, "block_jacobians")
 
 # %% [markdown]
 # Finally the inverse: blocks in reverse order, positions one at a time within each block.
@@ -700,7 +698,7 @@ ax_h.set_ylabel("median wall time (ms)")
 ax_h.legend(fontsize=8)
 fig.suptitle(f"Sampling is H*L sequential steps; the likelihood is L parallel passes "
              f"({SCALE} FlowConfig, width {rows[0]['width']})")
-save_figure(fig, "inverse_timing")
+show_figure(fig, "inverse_timing")
 
 big = cell(max(CHUNKS), L_FIXED)
 per_step = [r["inverse_cached_ms"] / r["sequential_steps"] for r in rows]

@@ -1,10 +1,10 @@
-"""The conditional autoregressive normalizing flow (AR-NF) policy, paper eq. 2-6.
+"""The conditional autoregressive normalizing flow (AR-NF) policy, paper section 4.2.
 
-    h^0 = a,   h^l = f_l(h^{l-1}; C),   z = h^L                          (ar_nf_blocks)
-    (mu_j, s_j) = T_l(C, h^{l-1}_{<j})                                   (ar_nf_parameters)
-    h^l_j = (h^{l-1}_j - mu_j) * exp(-s_j)                               (ar_nf_affine)
-    log pi(a | c) = log N(z; 0, I) - sum_{l, j, dims} s^l_j               (ar_nf_likelihood)
-    a = f_1^{-1}( ... f_L^{-1}(z; C) ... )                               (ar_nf_inverse)
+    h^0 = a,   h^l = f_l(h^{l-1}; C),   z = h^L                          (eq. 2, the blocks)
+    (mu_j, s_j) = T_l(C, h^{l-1}_{<j})                                   (eq. 3, the parameters)
+    h^l_j = (h^{l-1}_j - mu_j) * exp(-s_j)                               (eq. 4, the affine map)
+    log pi(a | c) = log N(z; 0, I) - sum_{l, j, dims} s^l_j               (eq. 5, the likelihood)
+    a = f_1^{-1}( ... f_L^{-1}(z; C) ... )                               (the inverse, sequential)
 
 Each block is a small transformer over [context tokens ; action tokens] with the prefix-causal
 mask of `nets.prefix_causal_mask`. Odd blocks (1, 3, ...) run over the time-reversed chunk, so
@@ -18,7 +18,7 @@ blocks would save L-1 small matrices (context_dim x width each, ~1% of a block) 
 input layers of otherwise independent transformers; keeping them per block also means
 `flow.blocks[l](h, context)` takes the same `context` as the flow itself.
 
-Sampling (ar_nf_inverse) runs each block's transformer one position at a time; `ARFlow.inverse`'s
+Sampling (the inverse) runs each block's transformer one position at a time; `ARFlow.inverse`'s
 `decode` picks how: a key-value cache tuned for the CPU (`decode.FastCache`, the default), the
 few-line reference cache it is tested against (`nets.KVCache`), or the whole prefix again at
 every position ("naive").
@@ -62,6 +62,13 @@ def standard_normal_log_prob(z: Tensor) -> Tensor:
     """log N(z; 0, I) summed over the chunk: (B, H, d) -> (B,)."""
     D = z.shape[1] * z.shape[2]
     return -0.5 * z.pow(2).sum(dim=(1, 2)) - 0.5 * D * math.log(2 * math.pi)
+
+
+def diagonal_gaussian_log_prob(x: Tensor, mean: Tensor, log_std: Tensor) -> Tensor:
+    """log N(x; mean, diag exp(log_std)^2) summed over the chunk: (B, H, d) -> (B,). The
+    density of the Gaussian baselines (policy.GaussianBC, toy.GaussianMLP)."""
+    z = (x - mean) * torch.exp(-log_std)
+    return (-0.5 * z.pow(2) - log_std - 0.5 * math.log(2 * math.pi)).sum(dim=(1, 2))
 
 
 def soft_clip(x: Tensor, bound: float) -> Tensor:
@@ -134,7 +141,7 @@ class ARBlock(nn.Module):
     # -- inverse: position by position ----------------------------------------------------
     def inverse(self, h_out: Tensor, context: Tensor,
                 cache: KVCache | FastCache | None = None) -> Tensor:
-        """h_in from h_out: ar_nf_affine (eq. 4) solved for h_in, one position at a time in
+        """h_in from h_out: the affine map (eq. 4) solved for h_in, one position at a time in
         this block's order,
 
             h_in_j = h_out_j * exp(s_j) + mu_j,   (mu_j, s_j) from C and h_in_{<j}.
@@ -175,16 +182,7 @@ class ARFlow(nn.Module):
         super().__init__()
         if not isinstance(cfg, FlowConfig):
             raise TypeError(f"ARFlow: cfg must be a FlowConfig, got {type(cfg).__name__}")
-        for name in ("action_dim", "chunk", "context_dim", "n_context", "n_blocks", "width",
-                     "depth", "heads"):
-            if getattr(cfg, name) < 1:
-                raise ValueError(f"FlowConfig.{name} must be >= 1, got {getattr(cfg, name)}")
-        if cfg.width % cfg.heads:
-            raise ValueError(f"FlowConfig.width {cfg.width} is not divisible by "
-                             f"FlowConfig.heads {cfg.heads}")
-        if not cfg.log_scale_bound > 0:
-            raise ValueError(f"FlowConfig.log_scale_bound must be > 0, got {cfg.log_scale_bound}")
-        self.cfg = cfg
+        self.cfg = cfg  # sizes and bounds were checked when the FlowConfig was made
         # alternate identity / time reversal between blocks
         self.blocks = nn.ModuleList(ARBlock(cfg, reverse=l % 2 == 1) for l in range(cfg.n_blocks))
 

@@ -3,7 +3,7 @@
 A pre-LN layer is x + Attn(LN x) followed by x + MLP(LN x). The stack takes an optional
 boolean attention mask (True = may attend).
 
-Incremental decoding (the AR-NF inverse, ar_nf_inverse in `flow.py`; `flow.ARBlock.inverse`):
+Incremental decoding (the AR-NF's sequential inverse, `flow.ARBlock.inverse`):
 `KVCache` keeps, per layer, the keys and values of the tokens fed so far; a new token's keys
 and values are appended and it attends over all of them, so each token's work is done once.
 This is the reference: `decode.FastCache` does the same steps, tuned for a small CPU, and is

@@ -13,14 +13,13 @@ plays that role. Nothing here knows about simulators or files: `act` maps arrays
 """
 from __future__ import annotations
 
-import math
 
 import numpy as np
 import torch
 from torch import Tensor, nn
 
 from .config import FlowConfig
-from .flow import ARFlow
+from .flow import ARFlow, diagonal_gaussian_log_prob
 
 
 class ContextEncoder(nn.Module):
@@ -127,8 +126,7 @@ class GaussianBC(nn.Module):
         mu, log_std = self.mean_log_std(obs, task)
         if actions.shape != mu.shape:
             raise ValueError(f"actions: expected shape {tuple(mu.shape)}, got {tuple(actions.shape)}")
-        z = (actions - mu) * torch.exp(-log_std)
-        return (-0.5 * z.pow(2) - log_std - 0.5 * math.log(2 * math.pi)).sum(dim=(1, 2))
+        return diagonal_gaussian_log_prob(actions, mu, log_std)
 
     @torch.no_grad()
     def act(self, obs, task, temperature: float = 0.0, generator: torch.Generator | None = None,

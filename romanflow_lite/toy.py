@@ -10,13 +10,14 @@ Nothing here knows about files, simulators or notebooks; the flow itself lives i
 """
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from typing import Callable, Iterable, NamedTuple
 
 import torch
 from torch import nn
 from tqdm.auto import tqdm
+
+from .flow import diagonal_gaussian_log_prob
 
 
 @dataclass(frozen=True)
@@ -159,8 +160,7 @@ class GaussianMLP(nn.Module):
             raise ValueError(f"GaussianMLP.log_prob: actions must be (B, {want[0]}, {want[1]}), "
                              f"got {tuple(actions.shape)}")
         mean, log_std = self(context)
-        z = (actions - mean) * torch.exp(-log_std)
-        return (-0.5 * z**2 - log_std - 0.5 * math.log(2 * math.pi)).sum(dim=(1, 2))
+        return diagonal_gaussian_log_prob(actions, mean, log_std)
 
     @torch.no_grad()
     def sample(self, context: torch.Tensor, temperature: float = 1.0,

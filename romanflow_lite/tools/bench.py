@@ -2,7 +2,7 @@
 
 A small dispatcher: BENCHES maps a sub-command name to a function(args) -> dict of figures.
 Every timing is the median over `repeats` calls after warm-up calls, with the torch thread
-count stated (DESIGN.md section 8). By default each bench runs twice, at 1 thread and at
+count stated (the README's Benchmark section). By default each bench runs twice, at 1 thread and at
 torch's default count (this machine's cores), one column each: on a small CPU the cached
 inverse's ratio to the naive one depends on it, because the naive path's larger products
 use a second core better than the cached path's one-token steps do.

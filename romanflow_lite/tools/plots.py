@@ -15,7 +15,7 @@ DPI = 120  # every saved figure: sharp enough to read, small enough for a course
 def save_figure(fig, path: str | os.PathLike, dpi: int = DPI):
     """Save `fig` as PNG atomically (a crash leaves the old file or the new one, never half)."""
     with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=dpi, format="png")
+        fig.savefig(tmp, dpi=dpi, bbox_inches="tight", format="png")
     return path
 
 
