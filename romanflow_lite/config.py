@@ -95,10 +95,13 @@ class EvalConfig(_Preset):
     seeds: tuple = (0, 1, 2)                # stage seeds (see above)
     il_seeds: int = 1                       # notebook 02: IL evaluated on seeds[:il_seeds]
     max_envs: int = 50                      # envs stepped together in one batched loop
+    max_steps: int | None = None            # episodes end (failed) after this many steps; None: horizon
     video_episodes: int = 1                 # episodes per task recorded as mp4 (notebook 07)
 
     PRESETS: ClassVar[dict[str, dict]] = {
-        "smoke": dict(seeds=(0,)),
+        # smoke only proves the code runs: short episodes keep every notebook within its minutes
+        # (a 500-step robosuite episode of a sampling flow took about 30 s on a loaded machine)
+        "smoke": dict(seeds=(0,), max_steps=60),
         "lite": dict(seeds=(0, 1, 2)),
         "full": dict(seeds=(0, 1, 2), il_seeds=3),
     }

@@ -232,7 +232,8 @@ class Stage:
                 self._pools[name] = rollout.make_env_pool(tasks, cfg.episodes_per_task, cfg.max_envs)
             run = rollout.evaluate(policy, tasks, cfg.episodes_per_task, seed=seed,
                                    chunk=record.chunk if chunk is None else chunk,
-                                   max_envs=cfg.max_envs, envs=self._pools[name])
+                                   max_envs=cfg.max_envs, envs=self._pools[name],
+                                   max_steps=cfg.max_steps)
             counts = run.counts
             s, n = (sum(c[k] for c in counts.values()) for k in ("successes", "episodes"))
             self.eval_log.append(dict(dataset=name, method=method, seed=seed, successes=s, episodes=n,

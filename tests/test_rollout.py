@@ -69,6 +69,19 @@ def test_finished_envs_drop_out_of_the_batch():
     assert [r["steps"] for r in run.episodes] == [3, 20]
 
 
+def test_max_steps_ends_episodes_early_as_failures():
+    calls = []
+    pool = {"reach": [FakeEnv("reach", 20)], "push": [FakeEnv("push", 20, never=True)]}
+    run = ev.evaluate(recording_policy(4, calls), ["reach", "push"], 1, goal_ids=[9], chunk=4,
+                      envs=pool, progress=False, max_steps=6)
+    # success would come at step 9: past the cap, so both episodes fail after 6 steps
+    assert [r["steps"] for r in run.episodes] == [6, 6] and run.env_steps == 12
+    assert run.counts["reach"] == {"successes": 0, "episodes": 1}
+    assert len(calls) == 2                                    # chunks of 4: steps 1-4, 5-6
+    with pytest.raises(ValueError, match="max_steps must be None or an integer >= 1"):
+        ev.evaluate(recording_policy(4, []), ["reach"], 1, envs=pool, progress=False, max_steps=0)
+
+
 def test_idle_env_takes_the_next_episode_at_a_chunk_boundary_and_frames_are_kept():
     calls, env = [], FakeEnv("reach", 20)
     run = ev.evaluate(recording_policy(4, calls), ["reach"], 3, goal_ids=[3, 0, 6], chunk=4,

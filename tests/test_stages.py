@@ -70,7 +70,8 @@ def test_evaluate_on_held_out_layouts_and_merge_results(tmp_path):
     write_dataset(path, fake_episodes(), {"env": "metaworld"}, progress=False)
     counts = stage.evaluate("metaworld", "zero", zero_policy(4, 5), seed=0)
     assert counts == {"push": {"successes": 0, "episodes": 2}, "reach": {"successes": 0, "episodes": 2}}
-    assert stage.eval_log[0]["episodes"] == 4 and stage.eval_log[0]["env_steps"] == 4 * METAWORLD.horizon
+    # smoke episodes end after EvalConfig.max_steps (a failure), not the 200-step horizon
+    assert stage.eval_log[0]["episodes"] == 4 and stage.eval_log[0]["env_steps"] == 4 * 60
     stage.save_results("x_results.json")
     # a second run with another seed adds its row, and the first row stays
     again = stages.Stage("smoke", 0, tmp_path / "run", tmp_path / "data", ["metaworld"],

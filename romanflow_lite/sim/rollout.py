@@ -90,7 +90,7 @@ def _check_chunk(actions, n: int, chunk: int, action_dim: int) -> np.ndarray:
 def evaluate(policy: Policy, tasks: Sequence[str], episodes_per_task: int, goal_ids=None,
              seed: int = 0, chunk: int = 5, max_envs: int = 50, render: bool = False,
              render_episodes: int = 1, size: int = 224, envs: Mapping[str, list] | None = None,
-             progress: bool = True) -> EvalRun:
+             progress: bool = True, max_steps: int | None = None) -> EvalRun:
     """Roll `policy` out on every task for `episodes_per_task` episodes, many envs at once.
 
     goal_ids: None -> the benchmark record's `eval_ids(episodes_per_task)`; or a list used for
@@ -101,11 +101,15 @@ def evaluate(policy: Policy, tasks: Sequence[str], episodes_per_task: int, goal_
         after every step) into `EvalRun.frames`.
     envs: optional pre-built {task: [TaskEnv, ...]} to reuse (e.g. across seeds); they must be
         built with render=True when render is requested.
+    max_steps: end episodes after this many steps (a failure, like the env's own horizon,
+        whichever comes first); None: the env's horizon. Only the smoke scale shortens them.
     """
     from tqdm.auto import tqdm
 
     if not tasks:
         raise ValueError("evaluate: tasks is empty")
+    if max_steps is not None and not (isinstance(max_steps, int) and max_steps >= 1):
+        raise ValueError(f"evaluate: max_steps must be None or an integer >= 1, got {max_steps!r}")
     if episodes_per_task < 1 or chunk < 1 or max_envs < 1:
         raise ValueError(f"evaluate: episodes_per_task={episodes_per_task}, chunk={chunk} and "
                          f"max_envs={max_envs} must all be >= 1")
@@ -164,7 +168,7 @@ def evaluate(policy: Policy, tasks: Sequence[str], episodes_per_task: int, goal_
                 run.env_steps += 1
                 if st["frames"] is not None:
                     st["frames"].append(env.render())
-                if success or st["t"] >= env.horizon:
+                if success or st["t"] >= min(env.horizon, max_steps or env.horizon):
                     _finish(run, task, goal_ids[st["k"]], st, success, st["t"])
                     state[i] = None
                     bar.update(1)
