@@ -33,7 +33,7 @@ from typing import Callable, Sequence
 import numpy as np
 
 from .config import CollectConfig, EvalConfig, FlowConfig, check_scale
-from .data import ChunkDataset, Dataset, load_dataset, obs_stats, split_episodes
+from .data import ChunkDataset, Dataset, load_dataset, manifest_path, obs_stats, sha256_file, split_episodes
 from .sim import collect, rollout
 from .sim.benchmarks import BENCHMARKS, Benchmark, benchmark, of_dataset
 from .tools import results as res
@@ -151,6 +151,7 @@ class Stage:
         self.names = [n for b in self.benchmarks for n in self._dataset_names(b)]
         self.results: dict = {}
         self.eval_log: list[dict] = []
+        self.consumed: dict[str, str] = {}  # what this run read, by sha256 (for the summaries)
         self.started = time.perf_counter()
         self._datasets: dict[str, Dataset] = {}
         self._data: dict = {}
@@ -200,6 +201,29 @@ class Stage:
             self._data[key] = prepare(self.dataset(name), self.record(name), val_fraction,
                                       self.seed, **window_options)
         return self._data[key]
+
+    # -- provenance ----------------------------------------------------------------------------
+    def dataset_id(self, name: str) -> str:
+        """The sha256 of dataset `name`'s file: its manifest's (checked against the file when it
+        is loaded), else the file's own. Recorded in `self.consumed`."""
+        path = collect.dataset_path(self.data_dir, self.scale, name)
+        self.dataset(name)  # generated if missing, and validated
+        manifest = manifest_path(path)
+        sha = read_json(manifest)["sha256"] if manifest.exists() else sha256_file(path)
+        self.consumed[f"dataset {name}"] = sha
+        return sha
+
+    def file_id(self, path) -> str:
+        """The sha256 of an upstream file (a checkpoint), recorded in `self.consumed`."""
+        sha = sha256_file(path)
+        self.consumed[str(Path(path).name)] = sha
+        return sha
+
+    def inputs(self, name: str, **upstream) -> dict:
+        """What a training run on dataset `name` consumes, by sha256: the dataset and the
+        upstream files given by keyword (e.g. il_flow=path). A checkpoint made from other
+        inputs is stale and is trained afresh (trainer.fit)."""
+        return {"dataset": self.dataset_id(name), **{k: self.file_id(p) for k, p in upstream.items()}}
 
     # -- files ---------------------------------------------------------------------------------
     def checkpoint(self, stem: str, name: str, seed: int | None = None, tag: str = "") -> Path:

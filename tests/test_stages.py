@@ -85,3 +85,16 @@ def test_evaluate_on_held_out_layouts_and_merge_results(tmp_path):
     assert len(json.loads((tmp_path / "run" / "results" / "x_eval_log.json").read_text())) == 2
     tables = again.write_tables(merged, "09_x", lambda b: f"# {b.title}", ["zero"])
     assert "| zero |" in tables["metaworld"] and (tmp_path / "run" / "tables" / "09_x_metaworld.md").exists()
+
+
+def test_inputs_identify_the_dataset_and_upstream_files_by_sha256(tmp_path):
+    import hashlib
+    stage = stages.Stage("smoke", 0, tmp_path / "run", tmp_path / "data", ["metaworld"], stages.RunOptions())
+    path = tmp_path / "data" / "smoke" / METAWORLD.dataset_file()
+    manifest = write_dataset(path, fake_episodes(), {"env": "metaworld"}, progress=False)
+    ckpt = tmp_path / "run" / "checkpoints" / "02_il_flow_metaworld.pt"
+    ckpt.write_bytes(b"weights")
+    got = stage.inputs("metaworld", il_flow=ckpt)
+    assert got == {"dataset": manifest["sha256"], "il_flow": hashlib.sha256(b"weights").hexdigest()}
+    assert manifest["sha256"] == hashlib.sha256(path.read_bytes()).hexdigest()
+    assert stage.consumed == {"dataset metaworld": manifest["sha256"], "02_il_flow_metaworld.pt": got["il_flow"]}
