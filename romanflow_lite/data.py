@@ -14,19 +14,33 @@ File layout (the robomimic low-dim layout, plus two optional per-step datasets):
     data/demo_N/dense_rewards (T,)  float32       the env's dense reward, analysis only (ours only)
     mask/<name>               demo names (bytes), optional (robomimic train/valid filter keys)
 
-A time-limit end is not a terminal (done 0 at the last step): the value after it is unknown,
-not zero. A real robomimic file has no success/dense_rewards and may lack next_obs; the loader
-then derives them (success = reward > 0, dense = reward, next_obs[t] = obs[t+1]) and lists what it
-derived in `episode.attrs["derived"]`.
+Every dataset is written chunked with HDF5's fletcher32 filter (a checksum per chunk), so a
+file damaged after writing is caught on read even without its manifest (which holds the whole
+file's sha256). Writing is deterministic: the same episodes give the same bytes.
 
-The chunk dataset (paper eq. 1) turns episodes into overlapping windows of H steps; see
-`ChunkDataset` for the padding and masking rules.
+The reward contract: rewards are 0/1, with at most one 1, at the last step, where done is 1 too;
+every other done is 0. A time-limit end is not a terminal (done 0 at the last step): the value
+after it is unknown, not zero. `write_dataset` refuses episodes that break the contract. On load:
+
+- a demo in robomimic's convention (reward 1 on every step after success, done only at the end)
+  is converted: cut after its first success step, which gets reward 1 and done 1; the episode
+  keeps its success; `episode.attrs["converted"]` says what changed and a warning counts them;
+- done 1 in a demo that never succeeds, done 1 before the first success, or rewards other than
+  0/1 are DataErrors (a terminal on failure would teach the critic that failing is worth 0);
+- a real robomimic file has no success/dense_rewards and may lack next_obs; the loader then
+  derives them (success = reward > 0, dense = reward, next_obs[t] = obs[t+1], the last step
+  repeating obs[T-1]) and lists what it derived in `episode.attrs["derived"]`; derived next_obs
+  is also named in a warning (its last step is a stand-in).
+
+Warnings are `DataWarning`s. The chunk dataset (paper eq. 1) turns episodes into overlapping
+windows of H steps; see `ChunkDataset` for the padding and masking rules.
 """
 from __future__ import annotations
 
 import hashlib
 import json
 import os
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -47,6 +61,10 @@ _FLAG_KEYS = ("dones", "success")
 
 class DataError(ValueError):
     """A file or episode that breaks the data contract; the message names file, demo and key."""
+
+
+class DataWarning(UserWarning):
+    """A file that loads, but only after a conversion or a derivation the caller should know of."""
 
 
 @dataclass
@@ -117,6 +135,56 @@ def check_episode(ep: Episode, where: str, action_tol: float = ACTION_TOL) -> Ep
     return Episode(obs=obs, next_obs=next_obs, attrs=dict(ep.attrs), **out)
 
 
+def check_rewards(ep: Episode, where: str, convert: bool = False) -> Episode:
+    """Check the reward contract of a validated episode (see the module docstring).
+
+    rewards 0/1 with at most one 1, at the last step, where done is 1; every other done 0.
+    With `convert`, an episode in robomimic's convention (reward 1 on every step after success,
+    done at the end or nowhere) is cut after its first success step, which gets reward 1 and
+    done 1, and `attrs["converted"]` says what changed. Anything else is a DataError.
+    """
+    r, d, T = ep.rewards, ep.dones, len(ep)
+    not_sparse = (r != 0) & (r != 1)
+    if not_sparse.any():
+        t = int(np.argmax(not_sparse))
+        raise DataError(f"{where}/rewards: value {r[t]:.4g} at step {t} is not a sparse 0/1 reward; the RL "
+                        "reward here is 1 at the first success (robomimic: make the file with sparse "
+                        "rewards, reward_shaping=False)")
+    if not r.any():
+        if d.any():
+            # a terminal on failure would teach the critic that failing is worth 0; here an
+            # episode without success ends only at the time limit, whose value is unknown
+            t = int(np.argmax(d))
+            raise DataError(f"{where}/dones: done 1 at step {t} of {T}, but the episode never succeeds "
+                            "(rewards all 0); a time-limit end must have done 0: set dones to 0 there")
+        return ep
+    first = int(np.argmax(r))
+    if d[:first].any():
+        raise DataError(f"{where}/dones: done 1 at step {int(np.argmax(d[:first]))}, before the first "
+                        f"success (reward 1) at step {first}")
+    if first == T - 1 and d[first] == 1:
+        return ep  # the contract (the only 1 is at the last step)
+    what = []
+    if r.sum() > 1:
+        what.append(f"reward 1 on {int(r.sum())} steps (the first at step {first} of {T})")
+    elif first < T - 1:
+        what.append(f"reward 1 at step {first}, but the episode runs to step {T - 1}")
+    if d[first] == 0:
+        what.append(f"done 0 at the success step {first}")
+    what = "; ".join(what)
+    if not convert:
+        raise DataError(f"{where}/rewards: {what}; expected reward 1 and done 1 at the first success "
+                        "step, where the episode ends")
+    keep = slice(0, first + 1)
+    sparse = np.zeros(first + 1, np.float32)
+    sparse[first] = 1.0
+    attrs = {**ep.attrs, "converted": f"{what}: cut to {first + 1} steps, reward 1 and done 1 at step {first}"}
+    return Episode(obs={k: v[keep] for k, v in ep.obs.items()},
+                   next_obs={k: v[keep] for k, v in ep.next_obs.items()},
+                   actions=ep.actions[keep], rewards=sparse, dones=sparse.astype(np.uint8),
+                   success=ep.success[keep], dense_rewards=ep.dense_rewards[keep], attrs=attrs)
+
+
 def _as_float(arr, where: str) -> np.ndarray:
     arr = np.asarray(arr)
     if arr.dtype.kind != "f":
@@ -178,14 +246,16 @@ def write_dataset(path: str | os.PathLike, episodes: list[Episode], attrs: dict,
     """Validate and write `episodes` atomically in the robomimic layout; return the manifest.
 
     `attrs` become attributes of the `data` group (dicts and lists of strings as JSON text);
-    `env` is required there or in every episode's attrs. The manifest (counts, success per task
-    and per operator, sha256 of the file) goes to `<path>.manifest.json`.
+    `env` is required there or in every episode's attrs. Episodes must follow the reward
+    contract (`check_rewards`). Every dataset carries a fletcher32 checksum per chunk. The
+    manifest (counts, success per task and per operator, sha256 of the file) goes to
+    `<path>.manifest.json`.
     """
     path = Path(path)
     if not episodes:
         raise DataError(f"{path}: no episodes to write")
     names = [f"{path}: episode {i} (demo_{i})" for i in range(len(episodes))]
-    episodes = [check_episode(ep, name) for ep, name in zip(episodes, names)]
+    episodes = [check_rewards(check_episode(ep, name), name) for ep, name in zip(episodes, names)]
     _check_same_layout(episodes, names)
     for ep, name in zip(episodes, names):
         missing = [k for k in REQUIRED_ATTRS if k not in ep.attrs]
@@ -206,11 +276,13 @@ def write_dataset(path: str | os.PathLike, episodes: list[Episode], attrs: dict,
             for i, ep in enumerate(tqdm(episodes, desc=f"write {path.name}", disable=not progress, leave=False)):
                 demo = data.create_group(f"demo_{i}")
                 _write_attrs(demo.attrs, {**ep.attrs, "num_samples": len(ep)}, f"{path}: data/demo_{i}")
-                for key in ep.obs:
-                    demo.create_dataset(f"obs/{key}", data=ep.obs[key], compression=compression)
-                    demo.create_dataset(f"next_obs/{key}", data=ep.next_obs[key], compression=compression)
-                for key in ("actions", "rewards", "dones", "success", "dense_rewards"):
-                    demo.create_dataset(key, data=getattr(ep, key), compression=compression)
+                # fletcher32: a checksum per chunk, so damage is caught on read even when the
+                # manifest (and its sha256) did not travel with the file
+                arrays = {**{f"obs/{k}": v for k, v in ep.obs.items()},
+                          **{f"next_obs/{k}": v for k, v in ep.next_obs.items()},
+                          **{k: getattr(ep, k) for k in ("actions", "rewards", "dones", "success", "dense_rewards")}}
+                for key, arr in arrays.items():
+                    demo.create_dataset(key, data=arr, compression=compression, fletcher32=True)
         digest = sha256_file(tmp)
         size = tmp.stat().st_size
     manifest = {"file": path.name, "sha256": digest, "bytes": size, **summarize(episodes),
@@ -309,8 +381,11 @@ def load_dataset(path: str | os.PathLike, obs_keys: list[str] | None = None,
     """Read and validate a robomimic-layout HDF5 file (ours, or a real robomimic low-dim file).
 
     `obs_keys` picks observation keys (default: the file's `obs_keys` attr, else every obs key
-    found in any demo, sorted; pass it for files that also hold image keys). With `verify_checksum`, a manifest beside the file must match its sha256.
-    Every problem raises DataError naming the file, demo and key.
+    found in any demo, sorted; pass it for files that also hold image keys). With `verify_checksum`,
+    a manifest beside the file must match its sha256; HDF5 checks each chunk's fletcher32 checksum
+    (where the file has them) on every read regardless. Demos in robomimic's reward convention are
+    converted (`check_rewards`), with a DataWarning. Every problem raises DataError naming the
+    file, demo and key.
     """
     path = Path(path)
     if not path.exists():
@@ -342,7 +417,26 @@ def load_dataset(path: str | os.PathLike, obs_keys: list[str] | None = None,
             for name, ds in f["mask"].items():
                 masks[name] = [m.decode() if isinstance(m, bytes) else str(m) for m in np.asarray(ds[()]).ravel()]
     _check_same_layout(episodes, [f"{path}: data/{d}" for d in demos])
+    _warn_about(path, episodes)
     return Dataset(path=path, attrs=file_attrs, episodes=episodes, masks=masks)
+
+
+def _warn_about(path: Path, episodes: list[Episode]) -> None:
+    """One summary warning per kind of change the loader made: conversions, derived next_obs."""
+    def listing(names):
+        return ", ".join(names[:5]) + (f" and {len(names) - 5} more" if len(names) > 5 else "")
+
+    n = len(episodes)
+    converted = [ep.attrs["demo"] for ep in episodes if "converted" in ep.attrs]
+    if converted:
+        warnings.warn(f"{path}: {len(converted)} of {n} demos converted from robomimic's reward convention "
+                      f"(reward 1 on every step after success) to reward 1 and done 1 at the first success, "
+                      f"cut there ({listing(converted)}); see episode.attrs['converted']", DataWarning, stacklevel=3)
+    derived = [ep.attrs["demo"] for ep in episodes if "next_obs" in ep.attrs.get("derived", ())]
+    if derived:
+        warnings.warn(f"{path}: next_obs missing in {len(derived)} of {n} demos ({listing(derived)}); derived as "
+                      "next_obs[t] = obs[t + 1], the last step repeating obs[T - 1] (a stand-in where an "
+                      "episode ends at the time limit)", DataWarning, stacklevel=3)
 
 
 def _demo_number(path: Path, name: str) -> int:
@@ -386,7 +480,11 @@ def _read_demo(path: Path, data, name: str, obs_keys: list[str], defaults: dict,
             raise DataError(f"{where}/{key}: is a group, expected a dataset")
         try:
             return node[()]
-        except Exception as e:  # h5py raises OSError/RuntimeError on cut-off chunks
+        except Exception as e:  # h5py raises OSError/RuntimeError on cut-off or damaged chunks
+            if node.fletcher32 and "filter" in str(e):
+                # on read the checksum runs before any decompression, so it is what failed
+                raise DataError(f"{where}/{key}: unreadable, HDF5's fletcher32 checksum fails: the stored "
+                                f"bytes changed after writing ({e})") from None
             raise DataError(f"{where}/{key}: unreadable, the file may be truncated ({e})") from None
 
     obs = {k: read(f"obs/{k}") for k in obs_keys}
@@ -414,7 +512,8 @@ def _read_demo(path: Path, data, name: str, obs_keys: list[str], defaults: dict,
         attrs["derived"] = derived
     ep = Episode(obs=obs, next_obs=next_obs, actions=actions, rewards=rewards, dones=dones,
                  success=success, dense_rewards=dense, attrs=attrs)
-    return check_episode(ep, where, action_tol)
+    # next_obs is derived before a conversion cuts the episode, so the cut keeps a real obs[t + 1]
+    return check_rewards(check_episode(ep, where, action_tol), where, convert=True)
 
 
 def _read_attrs(attrs) -> dict:

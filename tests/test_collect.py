@@ -368,3 +368,59 @@ def test_existing_dataset_with_other_settings_is_refused(tmp_path):
     collect.check_existing(out, METAWORLD, ["push", "reach"], 3, 0)  # same settings: fine
     with pytest.raises(DataError, match=r"metaworld_mt50.hdf5: exists but was made with other settings \(seed 0 != 2; episodes per task \[3\] != 5"):
         collect.check_existing(out, METAWORLD, ["reach", "push"], 5, 2)
+
+
+# ----------------------------------------------------------------------------- inputs and the CLI
+
+def test_counts_are_errors_not_presets(tmp_path):
+    smoke = METAWORLD.config(CollectConfig, "smoke")
+    for field, value in (("episodes_per_task", 0), ("workers", 0), ("workers", -2), ("cal_episodes", 0),
+                         ("cal_iters", -1)):
+        cfg = METAWORLD.config(CollectConfig, "smoke", **{field: value})
+        with pytest.raises(ValueError, match=rf"CollectConfig\.{field} must be an integer >= \d, got {value}"):
+            collect.collect("metaworld", ["reach"], 2, cfg, tmp_path / "x.hdf5", "smoke", quiet=True)
+    assert collect.check_config(METAWORLD.config(CollectConfig, "smoke", cal_iters=0)).cal_iters == 0
+    with pytest.raises(ValueError, match="episodes_per_task must be an integer >= 1, got 0"):
+        collect.collect("metaworld", ["reach"], 0, smoke, tmp_path / "x.hdf5", "smoke", quiet=True)
+    with pytest.raises(ValueError, match="workers must be an integer >= 1, got 0"):
+        collect.generate(METAWORLD, ["reach"], 2, {"reach": 1.0}, seed=0, workers=0)
+    with pytest.raises(ValueError, match="workers must be an integer >= 1, got 0"):
+        collect.bench(["reach"], 1, workers=(1, 0))
+    assert list(tmp_path.iterdir()) == []  # nothing ran, nothing was written
+
+
+def test_cli_none_means_preset_and_zero_is_refused(tmp_path, monkeypatch, capsys):
+    got = []
+    monkeypatch.setattr(collect, "collect_benchmark", lambda name, cfg, *a, **k: got.append(cfg))
+    assert collect.main(["metaworld", "--scale", "smoke", "--data-dir", str(tmp_path)]) == 0
+    preset = METAWORLD.config(CollectConfig, "smoke")
+    assert (got[-1].episodes_per_task, got[-1].workers) == (preset.episodes_per_task, preset.workers)
+    assert collect.main(["metaworld", "--scale", "smoke", "--episodes", "1", "--workers", "1"]) == 0
+    assert (got[-1].episodes_per_task, got[-1].workers) == (1, 1)
+    for argv, option in ((["metaworld", "--episodes", "0"], "--episodes"), (["robosuite", "--workers", "-1"], "--workers"),
+                         (["bench", "--workers", "1,0"], "--workers"), (["bench", "--episodes", "0"], "--episodes")):
+        with pytest.raises(SystemExit) as exit_:
+            collect.main(argv)
+        assert exit_.value.code == 2
+        assert f"error: argument {option}: must be an integer >= 1" in capsys.readouterr().err
+    assert len(got) == 2
+
+
+def test_cli_errors_are_one_line_and_a_nonzero_status(tmp_path):
+    import subprocess
+    import sys
+    out = tmp_path / "mt.hdf5"
+    out.write_bytes(b"")
+    (tmp_path / "mt.hdf5.manifest.json").write_text(json.dumps(
+        {"attrs": {"env": "metaworld", "seed": 1, "generator_version": collect.GENERATOR_VERSION},
+         "per_task": {"reach": {"episodes": 3}}}))
+    cases = [(["metaworld", "--scale", "huge"], 1, "collect: error: unknown scale 'huge'"),
+             (["metaworld", "--scale", "smoke", "--tasks", "reach", "--episodes", "3", "--out", str(out)], 1,
+              f"collect: error: {out}: exists but was made with other settings (seed 1 != 0)"),
+             (["bench", "--tasks", "reech"], 1, "collect: error: unknown MetaWorld task 'reech'"),
+             (["metaworld", "--episodes", "0"], 2, "error: argument --episodes: must be an integer >= 1, got '0'")]
+    for argv, status, message in cases:
+        run = subprocess.run([sys.executable, "-m", "romanflow_lite.sim.collect", *argv],
+                             capture_output=True, text=True, timeout=120)
+        assert run.returncode == status, (argv, run.stderr)
+        assert message in run.stderr and "Traceback" not in run.stderr, (argv, run.stderr)

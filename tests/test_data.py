@@ -13,8 +13,8 @@ import pytest
 import torch
 
 from romanflow_lite.data import (
-    ChunkDataset, DataError, Episode, load_dataset, manifest_path, mc_returns,
-    obs_stats, split_episodes, write_dataset,
+    ChunkDataset, DataError, DataWarning, Episode, check_rewards, load_dataset, manifest_path,
+    mc_returns, obs_stats, split_episodes, write_dataset,
 )
 
 from conftest import make_episode
@@ -29,7 +29,7 @@ def random_episode(rng, T, task="reach", operator="clean", goal_id=0, seed=0, su
 
 def mixed_episodes(rng):
     """Six episodes over two tasks and two operators; successes known by construction."""
-    spec = [("reach", "clean", 7, 6), ("reach", "gauss", 9, None), ("reach", "gauss", 5, 2),
+    spec = [("reach", "clean", 7, 6), ("reach", "gauss", 9, None), ("reach", "gauss", 5, 4),
             ("push", "clean", 8, 7), ("push", "gauss", 6, None), ("push", "gauss", 4, None)]
     return [random_episode(rng, T, task, op, goal_id=i, seed=100 + i, success_at=s)
             for i, (task, op, T, s) in enumerate(spec)]
@@ -147,7 +147,9 @@ def test_reads_a_real_robomimic_layout(tmp_path):
         ds.filter("test")
     # without next_obs: obs[t + 1], the last step repeats itself
     no_next = write_robomimic(tmp_path / "no_next.hdf5", next_obs=False, mask=False)
-    ds2 = load_dataset(no_next, obs_keys=["robot0_eef_pos"], progress=False)
+    with pytest.warns(DataWarning, match=re.escape(f"{no_next}: next_obs missing in 3 of 3 demos "
+                                                   "(demo_0, demo_2, demo_10); derived")):
+        ds2 = load_dataset(no_next, obs_keys=["robot0_eef_pos"], progress=False)
     ep2 = ds2.episodes[0]
     assert list(ep2.obs) == ["robot0_eef_pos"] and "next_obs" in ep2.attrs["derived"]
     np.testing.assert_array_equal(ep2.next_obs["robot0_eef_pos"][:-1], ep2.obs["robot0_eef_pos"][1:])
@@ -222,6 +224,13 @@ BAD_FILES = {
     "no demos": (lambda f: [f["data"].__delitem__(k) for k in list(f["data"])], "data has no demo_N groups"),
     "no data group": (_delete("data"), "no 'data' group"),
     "bad demo name": (lambda f: f["data"].move("demo_2", "demo_x"), "data/demo_x: group name is not demo_<integer>"),
+    "done on a failed demo": (lambda f: (_set("data/demo_0/rewards", np.zeros(6))(f),
+                                         _set("data/demo_0/dones", np.eye(6)[5])(f)),
+                              "data/demo_0/dones: done 1 at step 5 of 6, but the episode never succeeds"),
+    "done before success": (_poke("data/demo_0/dones", 1, 1),
+                            "data/demo_0/dones: done 1 at step 1, before the first success (reward 1) at step 5"),
+    "shaped rewards": (_poke("data/demo_10/rewards", 2, 0.25),
+                       "data/demo_10/rewards: value 0.25 at step 2 is not a sparse 0/1 reward"),
 }
 
 
@@ -231,6 +240,56 @@ def test_validation_names_file_demo_and_key(tmp_path, case):
     path = write_robomimic(tmp_path / "bad.hdf5", edit=edit)
     with pytest.raises(DataError, match=re.escape(f"{path}: ") + ".*" + re.escape(message)):
         load_dataset(path, progress=False)
+
+
+def _robomimic_rewards(f):
+    """demo_0 (6 steps) in robomimic's convention: success from step 2 on, reward 1 on every
+    step after it, done at the end only; demo_2 (4 steps): success at its last step, done 0."""
+    _set("data/demo_0/rewards", np.array([0, 0, 1, 1, 0, 1.0]))(f)
+    _set("data/demo_0/dones", np.array([0, 0, 0, 0, 0, 1]))(f)
+    _set("data/demo_2/dones", np.zeros(4, np.int64))(f)
+
+
+@pytest.mark.filterwarnings("ignore:.*next_obs missing:romanflow_lite.data.DataWarning")
+@pytest.mark.parametrize("next_obs", [True, False])
+def test_robomimic_reward_convention_is_converted_with_a_record(tmp_path, next_obs):
+    path = write_robomimic(tmp_path / "rm.hdf5", edit=_robomimic_rewards, next_obs=next_obs)
+    with h5py.File(path) as f:
+        raw = {k: f[f"data/demo_0/{k}"][()] for k in ("actions", "obs/object")}
+    with pytest.warns(DataWarning, match=re.escape(f"{path}: 2 of 3 demos converted from robomimic's reward "
+                                                   "convention") + ".*demo_0, demo_2"):
+        ds = load_dataset(path, progress=False)
+    ep, ep2, ep10 = ds.episodes
+    assert len(ep) == 3 and ep.attrs["converted"] == (
+        "reward 1 on 3 steps (the first at step 2 of 6); done 0 at the success step 2: "
+        "cut to 3 steps, reward 1 and done 1 at step 2")
+    np.testing.assert_array_equal(ep.rewards, [0, 0, 1])
+    np.testing.assert_array_equal(ep.dones, [0, 0, 1])
+    np.testing.assert_array_equal(ep.success, [0, 0, 1])
+    np.testing.assert_allclose(ep.actions, raw["actions"][:3], rtol=1e-6)
+    # the cut keeps the real observation after the success step, derived or stored
+    np.testing.assert_allclose(ep.next_obs["object"][2], raw["obs/object"][3], rtol=1e-6)
+    # robomimic's rewards would give returns above 1 (1 + 0.99 + 0.99^3 from step 2); these cannot
+    G = mc_returns(ep.rewards, ep.dones, 0.99)
+    np.testing.assert_allclose(G, [0.99 ** 2, 0.99, 1.0], rtol=1e-6)
+    assert len(ep2) == 4 and ep2.dones[-1] == 1 and ep2.attrs["converted"].startswith("done 0 at the success step 3")
+    assert "converted" not in ep10.attrs
+    # the writer takes no such episode: it must come in the contract already
+    with pytest.raises(DataError, match=re.escape("x: episode 0/rewards: reward 1 on 2 steps (the first at step 1 of 4)")):
+        check_rewards(make_episode(np.random.default_rng(0), 4, rewards=[0, 1, 1, 0], dones=[0, 0, 0, 1]),
+                      "x: episode 0")
+    with pytest.raises(DataError, match=re.escape("episode 0 (demo_0)/dones: done 1 at step 3 of 4, but the "
+                                                 "episode never succeeds")):
+        write_dataset(tmp_path / "w.hdf5", [make_episode(np.random.default_rng(0), 4, dones=[0, 0, 0, 1])],
+                      {"env": "metaworld"}, progress=False)
+
+
+def test_next_obs_missing_in_one_demo_is_derived_with_a_warning(tmp_path):
+    path = write_robomimic(tmp_path / "part.hdf5", edit=_delete("data/demo_2/next_obs"))
+    with pytest.warns(DataWarning, match=re.escape(f"{path}: next_obs missing in 1 of 3 demos (demo_2)")):
+        ds = load_dataset(path, progress=False)
+    assert ds.episodes[1].attrs["derived"] == ["next_obs", "success", "dense_rewards"]
+    assert "next_obs" not in ds.episodes[0].attrs["derived"]
 
 
 def test_actions_within_tolerance_are_clipped(tmp_path):
@@ -269,8 +328,35 @@ def test_corrupt_data_inside_a_readable_file(tmp_path):
         fh.write(b"\xff" * chunk.size)
     with pytest.raises(DataError, match="sha256 differs"):
         load_dataset(path)
-    with pytest.raises(DataError, match=re.escape(f"{path}: data/demo_2/actions: unreadable, the file may be truncated")):
+    with pytest.raises(DataError, match=re.escape(f"{path}: data/demo_2/actions: unreadable, HDF5's fletcher32 checksum fails")):
         load_dataset(path, verify_checksum=False, progress=False)
+
+
+def test_writing_is_deterministic_and_checksums_every_dataset(tmp_path):
+    a, b = tmp_path / "a.hdf5", tmp_path / "b.hdf5"
+    for path in (a, b):
+        write_dataset(path, mixed_episodes(np.random.default_rng(4)), {"env": "metaworld"}, progress=False)
+    assert a.read_bytes() == b.read_bytes()
+    with h5py.File(a) as f:
+        datasets = []
+        f.visititems(lambda name, node: datasets.append(node) if isinstance(node, h5py.Dataset) else None)
+        assert len(datasets) == 6 * 9 and all(d.fletcher32 for d in datasets)
+
+
+def test_two_flipped_bytes_are_caught_without_the_manifest(tmp_path):
+    path = tmp_path / "f.hdf5"
+    write_dataset(path, mixed_episodes(np.random.default_rng(5)), {"env": "metaworld"}, progress=False)
+    manifest_path(path).unlink()
+    with h5py.File(path) as f:
+        chunk = f["data/demo_3/actions"].id.get_chunk_info(0)
+    with open(path, "r+b") as fh:  # two bytes of the raw float32 actions (the chunk's last 4 are its checksum)
+        fh.seek(chunk.byte_offset + 10)
+        two = fh.read(2)
+        fh.seek(chunk.byte_offset + 10)
+        fh.write(bytes(x ^ 0x5A for x in two))
+    with pytest.raises(DataError, match=re.escape(f"{path}: data/demo_3/actions: unreadable, HDF5's fletcher32 "
+                                                  "checksum fails: the stored bytes changed after writing")):
+        load_dataset(path, progress=False)
 
 
 # ----------------------------------------------------------------------------- returns

@@ -77,6 +77,25 @@ STRENGTH_RANGE = (1 / 8, 8.0)     # bracket of the strength bisection
 CAL_TOLERANCE = 0.05              # a probe this close to the target ends the bisection
 
 
+def check_count(name: str, value, minimum: int = 1) -> int:
+    """`value` as an int if it is an integer >= minimum, else a ValueError naming `name`.
+
+    Counts are never "0 means the default": a zero is a mistake said out loud.
+    """
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
+        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
+    return int(value)
+
+
+def check_config(cfg: CollectConfig) -> CollectConfig:
+    """The counts of a CollectConfig: episodes, workers and probe sizes >= 1, probes >= 0
+    (cal_iters = 0 is legitimate: no calibration, strength 1)."""
+    for name, minimum in (("episodes_per_task", 1), ("workers", 1), ("cal_episodes", 1), ("cal_iters", 0)):
+        check_count(f"CollectConfig.{name}", getattr(cfg, name), minimum)
+    if not 0 < cfg.target_success < 1:
+        raise ValueError(f"CollectConfig.target_success must be in (0, 1), got {cfg.target_success!r}")
+    return cfg
+
 
 # ----------------------------------------------------------------------------- operators
 
@@ -379,7 +398,7 @@ def _indexed(fn: Callable, item: tuple):
 def calibrate(sim: Benchmark, tasks: Sequence[str], cfg: CollectConfig, cache_path: Path,
               recalibrate: bool = False) -> dict[str, dict]:
     """Per-task strength entries {task: {"strength", "probes", ...}}, from the cache when valid."""
-    settings = calibration_settings(cfg)
+    settings = calibration_settings(check_config(cfg))
     cache = {}
     if cache_path.exists() and not recalibrate:
         cached = read_json(cache_path)
@@ -402,6 +421,8 @@ def calibrate(sim: Benchmark, tasks: Sequence[str], cfg: CollectConfig, cache_pa
 def generate(sim: Benchmark, tasks: Sequence[str], episodes_per_task: int, strengths: dict[str, float],
              seed: int, workers: int, episodes_per_job: int | None = None) -> tuple[list, dict]:
     """Play every task's planned episodes; returns (episodes in task order, timing stats)."""
+    check_count("episodes_per_task", episodes_per_task)
+    check_count("workers", workers)
     jobs = []
     for task in tasks:
         specs = plan_episodes(sim, task, episodes_per_task, seed)
@@ -531,6 +552,8 @@ def collect(name: str, tasks: Sequence[str], episodes_per_task: int, cfg: Collec
     `name` is the benchmark; `cfg` its CollectConfig (`benchmark(name).config(CollectConfig, scale)`).
     An existing `out` is left alone unless `force`: the report then comes from its manifest.
     """
+    check_count("episodes_per_task", episodes_per_task)
+    check_config(cfg)
     out = Path(out)
     sim = benchmark(name)
     if out.exists() and not force:
@@ -580,6 +603,7 @@ def collect_benchmark(name: str, cfg: CollectConfig, data_dir, scale: str, tasks
     A per-task benchmark (robosuite) gets one file per task; the tasks still to generate are then
     calibrated side by side first (one pool job each), since each file is generated on its own.
     """
+    check_config(cfg)
     sim = benchmark(name)
     tasks = [sim.canonical(t) for t in (tasks or cfg.tasks)] or list(sim.tasks)
     if not sim.per_task:
@@ -629,6 +653,9 @@ def check_existing(out: Path, sim: Benchmark, tasks: Sequence[str], episodes_per
 def bench(tasks: Sequence[str], episodes: int, strength: float = 1.0, workers: Sequence[int] = (1, 2),
           seed: int = 0) -> list[dict]:
     """Generation throughput (env steps/s incl. the operator) at a fixed strength, per worker count."""
+    check_count("episodes", episodes)
+    for w in workers:
+        check_count("workers", w)
     tasks = [METAWORLD.canonical(t) for t in tasks]
     rows = []
     for w in workers:
@@ -639,6 +666,22 @@ def bench(tasks: Sequence[str], episodes: int, strength: float = 1.0, workers: S
 
 # ----------------------------------------------------------------------------- CLI
 
+def _count_arg(text: str) -> int:
+    """argparse type of --episodes / --workers: an integer >= 1 (argparse names the option)."""
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0  # not an integer: the same message
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be an integer >= 1, got {text!r}")
+    return value
+
+
+def _counts_arg(text: str) -> list[int]:
+    """argparse type of bench --workers: comma-separated integers >= 1."""
+    return [_count_arg(part) for part in text.split(",")]
+
+
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m romanflow_lite.sim.collect", description=__doc__.split("\n\n")[0])
     sub = p.add_subparsers(dest="cmd", required=True)
@@ -647,45 +690,54 @@ def _parser() -> argparse.ArgumentParser:
         q.add_argument("--scale", default="lite")
         q.add_argument("--out", default=None, help="dataset file (default data/<scale>/...)")
         q.add_argument("--data-dir", default="data")
-        q.add_argument("--episodes", type=int, default=None, help="episodes per task (default: scale preset)")
-        q.add_argument("--workers", type=int, default=None)
+        q.add_argument("--episodes", type=_count_arg, default=None, help="episodes per task (default: scale preset)")
+        q.add_argument("--workers", type=_count_arg, default=None, help="processes (default: scale preset)")
         q.add_argument("--force", action="store_true", help="overwrite an existing dataset")
         q.add_argument("--recalibrate", action="store_true", help="ignore the cached strengths")
         q.add_argument("--tasks", "--task", default=None,
                        help="comma-separated tasks (default: the scale preset; 'all': every task)")
     b = sub.add_parser("bench", help="generation throughput in env steps/s (MetaWorld)")
     b.add_argument("--tasks", default=None, help="comma-separated tasks (default: all 50)")
-    b.add_argument("--episodes", type=int, default=2)
+    b.add_argument("--episodes", type=_count_arg, default=2)
     b.add_argument("--strength", type=float, default=1.0)
-    b.add_argument("--workers", default="1,2")
+    b.add_argument("--workers", type=_counts_arg, default=[1, 2], help="worker counts to time, e.g. 1,2")
     b.add_argument("--out", default=None, help="also write the rows as JSON here")
     return p
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    """The CLI. Bad arguments exit with status 2 (argparse), other errors in the input (a
+    ValueError or DataError, or a file that cannot be read or written) with status 1; both
+    print one `...: error: ...` line, no traceback."""
     args = _parser().parse_args(argv)
-    if args.cmd == "bench":
-        tasks = args.tasks.split(",") if args.tasks else list(METAWORLD.tasks)
-        rows = bench(tasks, args.episodes, args.strength, [int(w) for w in args.workers.split(",")])
-        for r in rows:
-            print(f"workers {r['workers']}: {r['env_steps']} env steps in {r['wall_seconds']:.1f} s = "
-                  f"{r['steps_per_second']:.0f} steps/s ({r['steps_per_second_per_process']:.0f} per process, "
-                  f"{r['steps_per_cpu_second']:.0f} per CPU-second)")
-        if args.out:
-            write_json(args.out, rows)
-        return 0
     try:
-        scale = check_scale(args.scale)
-        sim = benchmark(args.cmd)
-        over = {k: v for k, v in (("workers", args.workers), ("episodes_per_task", args.episodes)) if v}
-        if args.tasks:
-            over["tasks"] = tuple(sim.tasks) if args.tasks == "all" else tuple(args.tasks.split(","))
-        cfg = sim.config(CollectConfig, scale, **over)
-        collect_benchmark(sim.name, cfg, args.data_dir, scale, force=args.force,
-                          recalibrate=args.recalibrate, out=args.out)
-    except ValueError as e:
+        if args.cmd == "bench":
+            _bench_cli(args)
+        else:
+            scale = check_scale(args.scale)
+            sim = benchmark(args.cmd)
+            # None means "the scale preset"; a 0 never gets here (argparse refuses it)
+            over = {k: v for k, v in (("workers", args.workers), ("episodes_per_task", args.episodes))
+                    if v is not None}
+            if args.tasks:
+                over["tasks"] = tuple(sim.tasks) if args.tasks == "all" else tuple(args.tasks.split(","))
+            cfg = sim.config(CollectConfig, scale, **over)
+            collect_benchmark(sim.name, cfg, args.data_dir, scale, force=args.force,
+                              recalibrate=args.recalibrate, out=args.out)
+    except (ValueError, OSError) as e:
         raise SystemExit(f"collect: error: {e}") from None
     return 0
+
+
+def _bench_cli(args) -> None:
+    tasks = args.tasks.split(",") if args.tasks else list(METAWORLD.tasks)
+    rows = bench(tasks, args.episodes, args.strength, args.workers)
+    for r in rows:
+        print(f"workers {r['workers']}: {r['env_steps']} env steps in {r['wall_seconds']:.1f} s = "
+              f"{r['steps_per_second']:.0f} steps/s ({r['steps_per_second_per_process']:.0f} per process, "
+              f"{r['steps_per_cpu_second']:.0f} per CPU-second)")
+    if args.out:
+        write_json(args.out, rows)
 
 
 if __name__ == "__main__":
