@@ -194,3 +194,19 @@ def test_same_goal_id_gives_same_start_in_a_fresh_env(envs):
     fresh = rt.make_env("square")
     np.testing.assert_array_equal(fresh.reset(11), expected)
     fresh.close()
+
+
+@pytest.mark.sim
+def test_two_fresh_envs_play_the_same_episode():
+    """The model is drawn once per env (Lift's cube size, from env.rng): seeded at make, a new
+    env (a new worker process) replays the same episode, so generated data is reproducible."""
+    runs = []
+    for _ in range(2):
+        env, expert = rt.make_env("lift"), rt.scripted_expert("lift")
+        expert.reset(0)
+        obs = [env.reset(10_000)]
+        for _ in range(15):
+            obs.append(env.step(expert.act(env))[0])
+        runs.append(np.stack(obs))
+        env.close()
+    np.testing.assert_array_equal(runs[0], runs[1])

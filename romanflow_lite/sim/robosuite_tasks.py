@@ -62,11 +62,13 @@ CAN_BIN_XY = np.array([0.15, 0.36])   # inside the can's bin quadrant x (0.10, 0
                                       # gripper pointing down, the arm stalls short of it
 
 
-# robosuite.make arguments of every env here (ignore_done: this wrapper owns the time limit)
+# robosuite.make arguments of every env here. ignore_done: this wrapper owns the time limit.
+# seed: the model is built once (hard_reset=False) from env.rng, which draws e.g. Lift's cube size;
+# unseeded, every new env had another cube, so generated data differed from process to process.
 CONTROLLER = "BASIC"
 MAKE_KWARGS = dict(robots="Panda", has_renderer=False, use_camera_obs=False, use_object_obs=True,
                    reward_shaping=True, control_freq=CONTROL_FREQ, horizon=HORIZON, hard_reset=False,
-                   ignore_done=True)
+                   ignore_done=True, seed=0)
 
 
 def env_args(tasks) -> dict:
