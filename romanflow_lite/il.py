@@ -22,7 +22,8 @@ from .tools.files import load_checkpoint
 from .policy import FlowPolicy, GaussianBC
 if TYPE_CHECKING:
     from .stages import StageData
-from .trainer import Learner, fit, gradient_step, lr_factor, nll_per_dim
+from .trainer import (Learner, check_model_config, fit, gradient_step, load_error, lr_factor,
+                      nll_per_dim)
 
 METHODS = {"flow": "RoMAN-Flow IL", "bc": "BC (Gaussian MLP)"}
 
@@ -41,6 +42,25 @@ def build_policy(kind: str, data: StageData, flow_cfg: FlowConfig, il_cfg: ILCon
         raise ValueError(f"unknown policy kind {kind!r}: choose one of {sorted(METHODS)}")
     model.encoder.set_normalization(data.stats["mean"], data.stats["std"])
     return model
+
+
+def policy_config(model: torch.nn.Module) -> dict:
+    """The plain values that shape a policy's weights and log-probs, named by the config they
+    come from (what its checkpoint records and `load_policy` checks).
+
+    A FlowPolicy depends on every FlowConfig field (log_scale_bound and train_noise change
+    log-probs and training, not shapes); a GaussianBC only on the chunk and context sizes."""
+    enc = model.encoder
+    if isinstance(model, FlowPolicy):
+        kind, flow = "flow", model.flow_cfg.to_dict()
+    elif isinstance(model, GaussianBC):
+        kind = "bc"
+        flow = {"chunk": model.chunk, "action_dim": model.action_dim,
+                "n_context": enc.n_context, "context_dim": enc.context_dim}
+    else:  # any other model with log_prob trains too; its kind is all that is known
+        return {"kind": type(model).__name__}
+    return {"kind": kind, "obs_dim": enc.obs_dim, "n_tasks": enc.n_tasks,
+            "ILConfig": {"encoder_hidden": enc.hidden}, "FlowConfig": flow}
 
 
 class NLLLearner(Learner):
@@ -67,6 +87,9 @@ class NLLLearner(Learner):
 
     def settings(self) -> dict:
         return {**{k: getattr(self.cfg, k) for k in self.RESUME_FIELDS}, "val_seed": self.val_seed}
+
+    def model_config(self) -> dict:
+        return policy_config(self.model)
 
     def update(self, batch: dict, step: int, noise_gen: torch.Generator) -> dict:
         """Eq. 6 on one batch (with the training noise on the actions), then the lr schedule."""
@@ -104,26 +127,34 @@ class NLLLearner(Learner):
 
 
 def train_policy(kind: str, data: StageData, flow_cfg: FlowConfig, il_cfg: ILConfig,
-                 ckpt_path: str | Path, seed: int = 0, progress: bool = True):
-    """Train to il_cfg.steps (resuming, or returning at once if the checkpoint is finished)."""
+                 ckpt_path: str | Path, seed: int = 0, progress: bool = True,
+                 inputs: dict | None = None):
+    """Train to il_cfg.steps (resuming, or returning at once if the checkpoint is finished).
+
+    inputs: what the run consumes (e.g. {"dataset_sha256": ...}), recorded in the checkpoint;
+    a checkpoint that records other inputs is moved aside and retrained (trainer.fit)."""
     model = build_policy(kind, data, flow_cfg, il_cfg, seed)
     learner = NLLLearner(model, il_cfg, data.val, val_seed=seed)
-    history = fit(learner, data.train, ckpt_path, seed=seed, desc=f"IL {kind}", progress=progress)
+    history = fit(learner, data.train, ckpt_path, seed=seed, desc=f"IL {kind}", progress=progress,
+                  inputs=inputs)
     return model, history
 
 
 def load_policy(kind: str, data: StageData, flow_cfg: FlowConfig, il_cfg: ILConfig,
                 ckpt_path: str | Path) -> torch.nn.Module:
-    """Rebuild a trained policy from its checkpoint (weights_only load)."""
+    """Rebuild a trained policy from its checkpoint (weights_only load), refusing one made with
+    another kind or settings in one line that names the setting."""
     model = build_policy(kind, data, flow_cfg, il_cfg)
     state = load_checkpoint(ckpt_path)
     if "model" not in state:
         raise KeyError(f"{ckpt_path}: no 'model' weights; it holds {sorted(state)}")
+    if "model_config" in state:  # older checkpoints record none: only their shapes are checked
+        check_model_config(state["model_config"], policy_config(model), ckpt_path)
     try:
         model.load_state_dict(state["model"])
     except RuntimeError as e:
         raise ValueError(f"{ckpt_path}: the weights do not fit a {kind!r} policy of these "
-                         f"settings: {str(e).splitlines()[0]}") from None
+                         f"settings: {load_error(e)}") from None
     return model.eval()
 
 

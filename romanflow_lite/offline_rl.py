@@ -36,11 +36,12 @@ from torch import nn
 
 from .config import NFIQLConfig
 from .critics import CriticEnsemble, ValueNet
+from .il import policy_config
 from .tools.files import load_checkpoint
 from .nfiql import (advantage_weights, chunk_q, clipped_fraction, critic_loss,
                     effective_sample_size, expectile_loss, polyak_update, prefix_targets,
                     weighted_nll)
-from .trainer import Learner, gradient_step
+from .trainer import Learner, check_model_config, gradient_step, load_error
 
 
 @dataclass
@@ -64,6 +65,19 @@ def build_critics(obs_dim: int, n_tasks: int, chunk: int, action_dim: int, cfg: 
     critics.set_normalization(stats["mean"], stats["std"])
     value.set_normalization(stats["mean"], stats["std"])
     return critics, value
+
+
+def critic_config(critics: CriticEnsemble, value: ValueNet) -> dict:
+    """The sizes that shape the critics and V, read off the modules and named by the
+    NFIQLConfig field (or data size) they come from, as `build_critics` uses them."""
+    q = critics.members[0]
+    return {"obs_dim": q.encoder.obs_dim, "n_tasks": q.encoder.n_tasks, "chunk": q.chunk,
+            "action_dim": q.action_dim, "n_context": q.n_context,
+            "NFIQLConfig": {"n_critics": len(critics.members), "critic_width": q.encoder.context_dim,
+                            "critic_depth": len(q.body.layers),
+                            "critic_heads": q.body.layers[0].attn.heads,
+                            "value_hidden": value.encoder.hidden,
+                            "value_width": value.encoder.context_dim}}
 
 
 def next_values(value: ValueNet, batch: dict) -> torch.Tensor:
@@ -110,6 +124,10 @@ class NFIQL(Learner):
     def settings(self) -> dict:
         actors = {f"actor {n} [beta, clip]": [a.beta, a.clip] for n, a in self.actors.items()}
         return {**{k: getattr(self.cfg, k) for k in self.RESUME_FIELDS}, **actors}
+
+    def model_config(self) -> dict:
+        return {**critic_config(self.critics, self.value),
+                "actors": {n: policy_config(a.model) for n, a in self.actors.items()}}
 
     def update(self, batch: dict, step: int, noise_gen: torch.Generator) -> dict:
         """One step of Algorithm 1's stage II: critics, V, the target critics, then the actors."""
@@ -207,16 +225,32 @@ class NFIQL(Learner):
 
 def load_nfiql(ckpt_path: str | Path, critics: CriticEnsemble, value: ValueNet,
                actors: dict[str, nn.Module]) -> CriticEnsemble:
-    """Load trained weights into the given modules; return the target critics (eq. 9 uses them)."""
+    """Load trained weights into the given modules (any subset of the run's actors); return the
+    target critics (eq. 9 uses them). A checkpoint made with other sizes or actor kinds is
+    refused in one line that names the setting."""
     state = load_checkpoint(ckpt_path)
-    critics.load_state_dict(state["critics"])
-    value.load_state_dict(state["value"])
-    target = copy.deepcopy(critics).requires_grad_(False)
-    target.load_state_dict(state["target"])
-    for n, model in actors.items():
+    missing = sorted({"critics", "target", "value", "actors"} - set(state))
+    if missing:
+        raise KeyError(f"{ckpt_path}: not an NF-IQL checkpoint (no {missing}); "
+                       f"it holds {sorted(state)}")
+    for n in actors:
         if n not in state["actors"]:
             raise KeyError(f"{ckpt_path}: no actor {n!r}; it holds {sorted(state['actors'])}")
-        model.load_state_dict(state["actors"][n])
+    if "model_config" in state:  # older checkpoints record none: only their shapes are checked
+        saved = state["model_config"]
+        check_model_config({**saved, "actors": {n: saved["actors"][n] for n in actors}},
+                           {**critic_config(critics, value),
+                            "actors": {n: policy_config(m) for n, m in actors.items()}}, ckpt_path)
+    target = copy.deepcopy(critics).requires_grad_(False)
+    try:
+        critics.load_state_dict(state["critics"])
+        value.load_state_dict(state["value"])
+        target.load_state_dict(state["target"])
+        for n, model in actors.items():
+            model.load_state_dict(state["actors"][n])
+    except RuntimeError as e:
+        raise ValueError(f"{ckpt_path}: the weights do not fit these networks: "
+                         f"{load_error(e)}") from None
     for net in (critics, value, target, *actors.values()):
         net.eval()
     return target

@@ -36,7 +36,7 @@ class ContextEncoder(nn.Module):
         if n_context < 2:
             raise ValueError(f"ContextEncoder: n_context must be >= 2 (state + task), got {n_context}")
         self.obs_dim, self.n_tasks = obs_dim, n_tasks
-        self.n_context, self.context_dim = n_context, context_dim
+        self.n_context, self.context_dim, self.hidden = n_context, context_dim, hidden
         self.register_buffer("obs_mean", torch.zeros(obs_dim))
         self.register_buffer("obs_std", torch.ones(obs_dim))
         self.state_mlp = nn.Sequential(

@@ -17,10 +17,17 @@ bit the weights and history of an uninterrupted run.
 
 The checkpoint is flat: the learner's state_dict keys (IL: model, optimizer, schedule) next to
 the loop's own (LOOP_KEYS), so `load_checkpoint(path)["model"]` reads a policy's weights.
+Beside the weights it records what they were made from: `model_config` (the plain values that
+shape the networks, checked by the loaders and on resume) and `inputs` (what the run consumed,
+as the caller identifies it: the dataset's and upstream checkpoints' file_sha256). A checkpoint
+whose recorded inputs differ from the given ones is stale: it is moved aside to
+`<name>.stale.pt` and the run trains afresh.
 """
 from __future__ import annotations
 
+import hashlib
 import math
+import os
 from pathlib import Path
 
 import numpy as np
@@ -29,7 +36,8 @@ from torch import nn
 
 from .tools.files import load_checkpoint, save_checkpoint
 
-LOOP_KEYS = ("rng", "noise_rng", "history", "step", "running", "settings", "seed")
+LOOP_KEYS = ("rng", "noise_rng", "history", "step", "running", "settings", "seed",
+             "model_config", "inputs")
 
 
 class NonFiniteError(RuntimeError):
@@ -56,6 +64,11 @@ class Learner:
     def settings(self) -> dict:
         """Plain values that shape the run; resuming a checkpoint written under others is refused."""
         raise NotImplementedError
+
+    def model_config(self) -> dict:
+        """Plain values that shape the networks (nested dicts, named by the config they come from);
+        a checkpoint made under others is refused before its weights are loaded."""
+        return {}
 
     def update(self, batch: dict, step: int, noise_gen: torch.Generator) -> dict:
         """One training step on `batch`; returns the scalars to log (tensors or floats)."""
@@ -124,12 +137,86 @@ def check_resumable(saved: dict, now: dict, ckpt_path: Path) -> None:
                          f"({'; '.join(diff)}); delete the checkpoint to train afresh")
 
 
+def _flatten(config: dict, prefix: str = "") -> dict:
+    """{"FlowConfig": {"width": 32}} -> {"FlowConfig.width": 32}: one name per setting."""
+    flat = {}
+    for key, value in config.items():
+        if isinstance(value, dict) and value:
+            flat.update(_flatten(value, f"{prefix}{key}."))
+        else:
+            flat[f"{prefix}{key}"] = value
+    return flat
+
+
+def _differing(saved: dict, now: dict) -> tuple[list[str], dict, dict]:
+    """The flat names whose values differ (in `now`'s order, then `saved`'s), and both flat dicts."""
+    flat_saved, flat_now = _flatten(saved), _flatten(now)
+    names = [k for k in dict.fromkeys([*flat_now, *flat_saved]) if flat_saved.get(k) != flat_now.get(k)]
+    return names, flat_saved, flat_now
+
+
+def check_model_config(saved: dict, now: dict, ckpt_path: str | Path) -> None:
+    """Refuse weights made for another model, in one line naming the file and the setting.
+
+    `saved` is the checkpoint's model_config, `now` the model's. A different policy kind is
+    named alone (every other difference follows from it); otherwise the first differing
+    setting with both values, then the names of the others."""
+    diff, flat_saved, flat_now = _differing(saved, now)
+    if not diff:
+        return
+    for key in diff:
+        was, asked = flat_saved.get(key), flat_now.get(key)
+        if key == "kind":
+            raise ValueError(f"{ckpt_path} is a {was!r} checkpoint, asked to load a {asked!r}")
+        if key.endswith(".kind"):  # one of several networks (an NF-IQL actor)
+            raise ValueError(f"{ckpt_path}: its {key.removesuffix('.kind')} is a {was!r}, "
+                             f"asked to load a {asked!r}")
+    first, others = diff[0], diff[1:]
+    also = f" (also differ: {', '.join(others)})" if others else ""
+    raise ValueError(f"{ckpt_path}: made with {first} {flat_saved.get(first)!r}, this model has "
+                     f"{flat_now.get(first)!r}{also}")
+
+
+def load_error(e: Exception) -> str:
+    """torch's load_state_dict error in one line (its first; the rest lists every key)."""
+    lines = str(e).strip().splitlines()
+    return lines[0] if lines else type(e).__name__
+
+
 def _load(learner: Learner, state: dict, ckpt_path: Path) -> None:
     try:
         learner.load_state_dict(state)
     except (RuntimeError, KeyError) as e:
         raise ValueError(f"{ckpt_path}: the checkpoint's weights do not fit this model "
-                         f"(another size or benchmark?): {str(e).splitlines()[0]}") from None
+                         f"(another size or benchmark?): {load_error(e)}") from None
+
+
+def file_sha256(path: str | Path) -> str:
+    """The SHA-256 (hex) of a file's bytes: how a stage names the dataset or upstream checkpoint
+    it consumed in `fit(..., inputs=...)`."""
+    path = Path(path)
+    digest = hashlib.sha256()
+    try:
+        with open(path, "rb") as f:
+            for block in iter(lambda: f.read(1 << 20), b""):
+                digest.update(block)
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{path}: file not found") from None
+    return digest.hexdigest()
+
+
+def stale_path(ckpt_path: Path) -> Path:
+    """Where a stale checkpoint is kept: <name>.stale.pt beside it."""
+    return ckpt_path.with_name(f"{ckpt_path.stem}.stale.pt")
+
+
+def _stale_reason(saved: dict | None, now: dict) -> str | None:
+    """Why a checkpoint that recorded the inputs `saved` is stale for the inputs `now` (None: it
+    is not). Older checkpoints record none: what they were trained on is unknown."""
+    if saved is None:
+        return "it records no inputs"
+    changed = _differing(saved, now)[0]
+    return f"input {', '.join(changed)} changed" if changed else None
 
 
 def _append_row(history: dict, step: int, running: dict, extras: dict) -> None:
@@ -146,12 +233,16 @@ def _append_row(history: dict, step: int, running: dict, extras: dict) -> None:
 
 
 def fit(learner: Learner, data, ckpt_path: str | Path, seed: int = 0, desc: str = "train",
-        stop_after: int | None = None, progress: bool = True) -> dict:
+        stop_after: int | None = None, progress: bool = True, inputs: dict | None = None) -> dict:
     """Train `learner` on batches of `data` to learner.steps, resuming from `ckpt_path` if it
     exists (and returning at once if that run is finished); return the history.
 
     data: anything with `sample(batch_size, rng)` (a ChunkDataset).
     stop_after: return after this many steps of this call (used to test interruption).
+    inputs: what the run consumes, as JSON-able values the caller chooses (e.g.
+        {"dataset_sha256": ..., "il_checkpoint_sha256": {...}}), recorded in the checkpoint. If
+        the checkpoint records other inputs, it is moved to <name>.stale.pt and the run starts
+        afresh. None: not checked (a resumed checkpoint keeps what it recorded).
     """
     from tqdm.auto import tqdm
 
@@ -159,13 +250,27 @@ def fit(learner: Learner, data, ckpt_path: str | Path, seed: int = 0, desc: str 
     rng = np.random.default_rng(seed)
     noise_gen = torch.Generator().manual_seed(seed)
     settings = {**learner.settings(), "seed": seed}
+    model_config = learner.model_config()
     history, step, running = {}, 0, {}  # running: logged scalars since the last history row
-    if ckpt_path.exists():
-        state = load_checkpoint(ckpt_path)
+    state = load_checkpoint(ckpt_path) if ckpt_path.exists() else None
+    if state is not None and inputs is not None:
+        reason = _stale_reason(state.get("inputs"), inputs)
+        if reason:
+            # the old run was trained on something else: keep it aside (one atomic rename,
+            # replacing an older .stale) and train afresh rather than resume or return it
+            os.replace(ckpt_path, stale_path(ckpt_path))
+            print(f"{ckpt_path}: stale ({reason}); moved to {stale_path(ckpt_path).name}, "
+                  "training afresh")
+            state = None
+    if state is not None:
         if "settings" not in state:
             raise ValueError(f"{ckpt_path}: no 'settings' key (written by an older trainer?); "
                              "delete the checkpoint to train afresh")
         check_resumable(state["settings"], settings, ckpt_path)
+        if "model_config" in state:  # older checkpoints record none: their weights are checked
+            check_model_config(state["model_config"], model_config, ckpt_path)
+        if inputs is None:
+            inputs = state.get("inputs")
         _load(learner, state, ckpt_path)
         rng.bit_generator.state = state["rng"]
         noise_gen.set_state(state["noise_rng"])
@@ -178,7 +283,8 @@ def fit(learner: Learner, data, ckpt_path: str | Path, seed: int = 0, desc: str 
             raise ValueError(f"{type(learner).__name__}.state_dict uses the loop's keys {clash}")
         save_checkpoint({**own, "rng": rng.bit_generator.state, "noise_rng": noise_gen.get_state(),
                          "history": history, "step": step, "running": running,
-                         "settings": settings, "seed": seed}, ckpt_path)
+                         "settings": settings, "seed": seed, "model_config": model_config,
+                         "inputs": inputs}, ckpt_path)
 
     learner.train(True)
     end = learner.steps if stop_after is None else min(learner.steps, step + stop_after)

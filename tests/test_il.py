@@ -5,8 +5,9 @@ import torch
 
 from romanflow_lite import il, stages
 from romanflow_lite.config import FlowConfig, ILConfig
-from romanflow_lite.sim.benchmarks import METAWORLD
+from romanflow_lite.sim.benchmarks import METAWORLD, ROBOSUITE
 from romanflow_lite.data import Dataset
+from romanflow_lite.tools.files import load_checkpoint, save_checkpoint
 
 from conftest import make_episode
 
@@ -44,3 +45,88 @@ def test_bad_kind():
     data = stages.prepare(fake_metaworld_dataset(), METAWORLD, val_fraction=0.25)
     with pytest.raises(ValueError, match="unknown policy kind 'diffusion'"):
         il.build_policy("diffusion", data, FlowConfig.at("smoke", chunk=5, action_dim=4), ILConfig.at("smoke"))
+
+
+def fake_robosuite_dataset(per_task=4, T=15, seed=0):
+    rng = np.random.default_rng(seed)
+    eps = [make_episode(rng, T, 19, 7, task="Lift", goal_id=i, seed=i, demo=f"demo_{i}",
+                        env="robosuite") for i in range(per_task)]
+    return Dataset(path="fake_lift.hdf5", attrs={}, episodes=eps)
+
+
+SMOKE_IL = ILConfig.at("smoke", steps=2, ckpt_every=2, val_every=2, batch_size=8)
+
+
+def trained(tmp_path, kind, name, data=None, flow_cfg=None):
+    data = data or stages.prepare(fake_metaworld_dataset(), METAWORLD, val_fraction=0.25)
+    flow_cfg = flow_cfg or FlowConfig.at("smoke", chunk=5, action_dim=4)
+    il.train_policy(kind, data, flow_cfg, SMOKE_IL, tmp_path / name, progress=False)
+    return data, tmp_path / name
+
+
+def refused(kind, data, flow_cfg, il_cfg, path) -> str:
+    with pytest.raises(ValueError) as e:
+        il.load_policy(kind, data, flow_cfg, il_cfg, path)
+    message = str(e.value)
+    assert "\n" not in message and len(message) < 300, message  # one short line
+    return message
+
+
+def test_a_smoke_checkpoint_into_a_lite_model_names_the_sizes(tmp_path):
+    data, path = trained(tmp_path, "flow", "02_il_flow_metaworld.pt")
+    message = refused("flow", data, FlowConfig.at("lite", chunk=5, action_dim=4), ILConfig.at("lite"), path)
+    assert message == (f"{path}: made with ILConfig.encoder_hidden 64, this model has 256 (also "
+                       "differ: FlowConfig.n_blocks, FlowConfig.width, FlowConfig.depth, FlowConfig.heads)")
+
+
+def test_a_robosuite_checkpoint_into_a_metaworld_model_names_the_shapes(tmp_path):
+    lift = stages.prepare(fake_robosuite_dataset(), ROBOSUITE, val_fraction=0.25)
+    _, path = trained(tmp_path, "bc", "02_il_bc_robosuite_lift.pt", lift,
+                      FlowConfig.at("smoke", chunk=10, action_dim=7))
+    metaworld = stages.prepare(fake_metaworld_dataset(), METAWORLD, val_fraction=0.25)
+    message = refused("bc", metaworld, FlowConfig.at("smoke", chunk=5, action_dim=4), SMOKE_IL, path)
+    assert message == (f"{path}: made with obs_dim 19, this model has 39 (also differ: n_tasks, "
+                       "FlowConfig.chunk, FlowConfig.action_dim)")
+
+
+def test_a_bc_checkpoint_loaded_as_a_flow_is_named(tmp_path):
+    data, path = trained(tmp_path, "bc", "bc.pt")
+    message = refused("flow", data, FlowConfig.at("smoke", chunk=5, action_dim=4), SMOKE_IL, path)
+    assert message == f"{path} is a 'bc' checkpoint, asked to load a 'flow'"
+
+
+def test_same_shapes_another_log_scale_bound_is_refused(tmp_path):
+    data, path = trained(tmp_path, "flow", "flow.pt")
+    other = FlowConfig.at("smoke", chunk=5, action_dim=4, log_scale_bound=3.0)
+    message = refused("flow", data, other, SMOKE_IL, path)
+    assert message == f"{path}: made with FlowConfig.log_scale_bound 5.0, this model has 3.0"
+    # a BC does not depend on the flow's sizes: another flow ablation still loads the BC
+    _, bc_path = trained(tmp_path, "bc", "bc.pt", data)
+    il.load_policy("bc", data, FlowConfig.at("smoke", chunk=5, action_dim=4, n_blocks=3), SMOKE_IL,
+                   bc_path)
+
+
+def test_an_older_checkpoint_without_a_record_fails_in_one_line(tmp_path):
+    data, path = trained(tmp_path, "flow", "old.pt")
+    state = load_checkpoint(path)
+    del state["model_config"]
+    save_checkpoint(state, path)
+    message = refused("flow", data, FlowConfig.at("lite", chunk=5, action_dim=4), ILConfig.at("lite"), path)
+    assert message.startswith(f"{path}: the weights do not fit a 'flow' policy of these settings: ")
+
+
+def test_train_policy_records_its_inputs(tmp_path):
+    data = stages.prepare(fake_metaworld_dataset(), METAWORLD, val_fraction=0.25)
+    flow_cfg = FlowConfig.at("smoke", chunk=5, action_dim=4)
+    inputs = {"dataset_sha256": "abc"}
+    il.train_policy("bc", data, flow_cfg, SMOKE_IL, tmp_path / "bc.pt", progress=False, inputs=inputs)
+    state = load_checkpoint(tmp_path / "bc.pt")
+    assert state["inputs"] == inputs
+    assert state["model_config"] == {"kind": "bc", "obs_dim": 39, "n_tasks": 50,
+                                     "ILConfig": {"encoder_hidden": 64},
+                                     "FlowConfig": {"chunk": 5, "action_dim": 4, "n_context": 2,
+                                                    "context_dim": 64}}
+    il.train_policy("bc", data, flow_cfg, SMOKE_IL, tmp_path / "bc.pt", progress=False,
+                    inputs={"dataset_sha256": "abd"})
+    assert (tmp_path / "bc.stale.pt").exists()
+    assert load_checkpoint(tmp_path / "bc.pt")["inputs"] == {"dataset_sha256": "abd"}

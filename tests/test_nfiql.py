@@ -14,6 +14,7 @@ from romanflow_lite.nfiql import (advantage_weights, at_clip, chunk_q, clipped_f
                                   critic_loss, effective_sample_size, expectile_loss,
                                   polyak_update, prefix_targets, saturation_point, weighted_nll)
 from romanflow_lite.policy import FlowPolicy, GaussianBC
+from romanflow_lite.tools.files import load_checkpoint, save_checkpoint
 from romanflow_lite.trainer import NonFiniteError
 
 from conftest import make_episode
@@ -354,3 +355,74 @@ def test_a_plain_nll_control_run_sees_the_batches_and_noise_of_the_nfiql_flow(tm
     assert all(torch.equal(a, b) for a, b in zip(in_run, state_of(alone["control"].model)))
     assert all(torch.equal(a, b) for a, b in zip(critic0, state_of(critics)))  # untouched
     assert "q_loss" not in hist and np.isfinite(hist["control/nll"][-1])
+
+
+def one_line(excinfo) -> str:
+    message = str(excinfo.value)
+    assert "\n" not in message and len(message) < 300, message
+    return message
+
+
+def test_load_nfiql_refuses_other_sizes_and_kinds_by_name(tmp_path):
+    data, critics, value, actors = build()
+    path = tmp_path / "n.pt"
+    fit(critics, value, actors, data, CFG, path, progress=False)
+    stats = {"mean": data.obs.mean(0), "std": data.obs.std(0)}
+    models = {n: a.model for n, a in actors.items()}
+    offline_rl.load_nfiql(path, critics, value, models)  # the same networks load
+    offline_rl.load_nfiql(path, critics, value, {"gauss": models["gauss"]})  # and a subset
+
+    wide = NFIQLConfig.at("smoke", **{**CFG.to_dict(), "critic_width": 32})
+    other_critics, other_value = offline_rl.build_critics(OBS_DIM, 2, H, ACT_DIM, wide, stats)
+    with pytest.raises(ValueError) as e:
+        offline_rl.load_nfiql(path, other_critics, other_value, models)
+    assert one_line(e) == f"{path}: made with NFIQLConfig.critic_width 16, this model has 32"
+
+    swapped = {"flow": models["gauss"], "gauss": models["flow"]}
+    with pytest.raises(ValueError) as e:
+        offline_rl.load_nfiql(path, critics, value, swapped)
+    assert one_line(e) == f"{path}: its actors.flow is a 'flow', asked to load a 'bc'"
+
+    bound = FlowPolicy(OBS_DIM, 2, FlowConfig(**{**FLOW.to_dict(), "log_scale_bound": 3.0}), hidden=16)
+    with pytest.raises(ValueError) as e:
+        offline_rl.load_nfiql(path, critics, value, {"flow": bound})
+    assert one_line(e) == (f"{path}: made with actors.flow.FlowConfig.log_scale_bound 5.0, "
+                           "this model has 3.0")
+
+    # an older checkpoint records no model_config: torch's error, its first line only
+    state = load_checkpoint(path)
+    del state["model_config"]
+    save_checkpoint(state, path)
+    with pytest.raises(ValueError) as e:
+        offline_rl.load_nfiql(path, other_critics, other_value, models)
+    assert one_line(e).startswith(f"{path}: the weights do not fit these networks: ")
+
+
+def test_resume_refuses_another_actor_flow(tmp_path):
+    data, critics, value, actors = build()
+    fit(critics, value, actors, data, CFG, tmp_path / "f.pt", progress=False, stop_after=2)
+    torch.manual_seed(0)
+    noisier = FlowPolicy(OBS_DIM, 2, FlowConfig(**{**FLOW.to_dict(), "train_noise": 0.1}), hidden=16)
+    actors["flow"] = offline_rl.Actor(noisier, 1.0, 5.0)
+    with pytest.raises(ValueError, match=r"f.pt: made with actors.flow.FlowConfig.train_noise "
+                                         r"0.05, this model has 0.1$"):
+        fit(critics, value, actors, data, CFG, tmp_path / "f.pt", progress=False)
+
+
+def test_nfiql_records_its_inputs_and_retrains_when_the_il_checkpoint_changed(tmp_path, capsys):
+    inputs = {"dataset_sha256": "d0", "il_checkpoint_sha256": {"flow": "f0", "bc": "b0"}}
+    data, critics, value, actors = build()
+    full = fit(critics, value, actors, data, CFG, tmp_path / "a.pt", progress=False)
+    data, critics, value, actors = build()
+    fit(critics, value, actors, data, CFG, tmp_path / "i.pt", progress=False, inputs=inputs)
+    state = load_checkpoint(tmp_path / "i.pt")
+    assert state["inputs"] == inputs
+    assert state["model_config"]["NFIQLConfig"]["critic_width"] == 16
+    assert state["model_config"]["actors"]["gauss"]["kind"] == "bc"
+    capsys.readouterr()
+    changed = {**inputs, "il_checkpoint_sha256": {"flow": "f1", "bc": "b0"}}
+    data, critics, value, actors = build()
+    again = fit(critics, value, actors, data, CFG, tmp_path / "i.pt", progress=False, inputs=changed)
+    assert "stale (input il_checkpoint_sha256.flow changed)" in capsys.readouterr().out
+    assert (tmp_path / "i.stale.pt").exists() and exactly_equal(again, full)
+    assert load_checkpoint(tmp_path / "i.pt")["inputs"] == changed

@@ -150,8 +150,25 @@ def test_resume_refuses_changed_settings(tmp_path):
             tmp_path / "d.pt", progress=False)
     with pytest.raises(ValueError, match="seed: checkpoint 0, now 1"):
         fit(make_policy(), train, val, CFG, tmp_path / "d.pt", seed=1, progress=False)
-    with pytest.raises(ValueError, match="weights do not fit this model"):
+    with pytest.raises(ValueError, match=r"d.pt is a 'flow' checkpoint, asked to load a 'bc'$"):
         fit(make_policy("bc"), train, val, CFG, tmp_path / "d.pt", progress=False)
+    torch.manual_seed(0)
+    other = FlowPolicy(OBS_DIM, 2, FlowConfig(**{**FLOW.to_dict(), "log_scale_bound": 3.0}), hidden=16)
+    with pytest.raises(ValueError, match=r"d.pt: made with FlowConfig.log_scale_bound 5.0, "
+                                         r"this model has 3.0$"):
+        fit(other, train, val, CFG, tmp_path / "d.pt", progress=False)
+
+
+def test_weights_that_do_not_fit_are_named_in_one_line(tmp_path):
+    """A checkpoint recording no model_config (an older one): torch's error, first line only."""
+    train, val = toy_data()
+    fit(make_policy(), train, val, CFG, tmp_path / "g.pt", stop_after=4, progress=False)
+    state = load_checkpoint(tmp_path / "g.pt")
+    del state["model_config"]
+    save_checkpoint(state, tmp_path / "g.pt")
+    with pytest.raises(ValueError, match="g.pt: the checkpoint's weights do not fit") as e:
+        fit(make_policy("bc"), train, val, CFG, tmp_path / "g.pt", progress=False)
+    assert "\n" not in str(e.value) and len(str(e.value)) < 200
 
 
 def test_checkpoint_is_flat_and_an_old_one_is_refused_by_name(tmp_path):
@@ -174,3 +191,61 @@ def test_a_non_finite_gradient_norm_is_named(tmp_path):
         p.register_hook(lambda g: g * float("inf"))
     with pytest.raises(NonFiniteError, match=r"step 0: the gradient norm of the NLL loss"):
         fit(policy, train, val, CFG, tmp_path / "f.pt", progress=False)
+
+
+A, B = {"dataset_sha256": "aaa"}, {"dataset_sha256": "bbb"}
+
+
+def test_same_inputs_resume_bit_identically(tmp_path):
+    train, val = toy_data()
+    plain = make_policy()
+    h0 = fit(plain, train, val, CFG, tmp_path / "plain.pt", progress=False)
+    fit(make_policy(), train, val, CFG, tmp_path / "r.pt", stop_after=6, progress=False, inputs=A)
+    resumed = make_policy()
+    h1 = fit(resumed, train, val, CFG, tmp_path / "r.pt", progress=False, inputs=dict(A))
+    assert h1 == h0  # recording the inputs changes nothing in the run
+    for (name, p), q in zip(plain.state_dict().items(), resumed.state_dict().values()):
+        assert torch.equal(p, q), name
+    assert load_checkpoint(tmp_path / "r.pt")["inputs"] == A
+    assert not (tmp_path / "r.stale.pt").exists()
+    # no inputs given: not checked, and the record stays
+    fit(make_policy(), train, val, CFG, tmp_path / "r.pt", progress=False)
+    assert load_checkpoint(tmp_path / "r.pt")["inputs"] == A
+
+
+def test_a_changed_input_retrains_and_keeps_the_stale_file(tmp_path, capsys):
+    train, val = toy_data()
+    h0 = fit(make_policy(), train, val, CFG, tmp_path / "plain.pt", progress=False)
+    ckpt, stale = tmp_path / "s.pt", tmp_path / "s.stale.pt"
+    fit(make_policy(), train, val, CFG, ckpt, stop_after=6, progress=False, inputs=A)
+    made_with_a = trainer.file_sha256(ckpt)
+    capsys.readouterr()
+    policy = make_policy()
+    h1 = fit(policy, train, val, CFG, ckpt, progress=False, inputs=B)
+    out = capsys.readouterr().out.strip().splitlines()
+    assert out == [f"{ckpt}: stale (input dataset_sha256 changed); moved to s.stale.pt, "
+                   "training afresh"]
+    assert h1 == h0 and load_checkpoint(ckpt)["step"] == CFG.steps  # a whole fresh run
+    assert load_checkpoint(ckpt)["inputs"] == B
+    assert trainer.file_sha256(stale) == made_with_a  # the old run, untouched
+    made_with_b = trainer.file_sha256(ckpt)
+    # a further change replaces the older .stale
+    fit(make_policy(), train, val, CFG, ckpt, progress=False, inputs=A)
+    assert trainer.file_sha256(stale) == made_with_b
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["plain.pt", "s.pt", "s.stale.pt"]
+
+
+def test_a_checkpoint_without_recorded_inputs_is_stale_when_inputs_are_given(tmp_path, capsys):
+    train, val = toy_data()
+    fit(make_policy(), train, val, CFG, tmp_path / "o.pt", progress=False)
+    fit(make_policy(), train, val, CFG, tmp_path / "o.pt", progress=False, inputs=A)
+    assert "stale (it records no inputs)" in capsys.readouterr().out
+    assert (tmp_path / "o.stale.pt").exists() and load_checkpoint(tmp_path / "o.pt")["inputs"] == A
+
+
+def test_file_sha256(tmp_path):
+    import hashlib
+    (tmp_path / "x.bin").write_bytes(b"abc" * 1000)
+    assert trainer.file_sha256(tmp_path / "x.bin") == hashlib.sha256(b"abc" * 1000).hexdigest()
+    with pytest.raises(FileNotFoundError, match="y.bin: file not found"):
+        trainer.file_sha256(tmp_path / "y.bin")
