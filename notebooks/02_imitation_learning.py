@@ -131,8 +131,10 @@ trained = {}
 for name in stage.names:
     data = stage.data(name, il_cfg[name].val_fraction)
     for kind in il.METHODS:
+        # inputs: what the run consumes; a checkpoint made from other data is trained afresh
         model, history = il.train_policy(kind, data, stage.flow_config(name), il_cfg[name],
-                                         stage.checkpoint(f"02_il_{kind}", name), SEED)
+                                         stage.checkpoint(f"02_il_{kind}", name), SEED,
+                                         inputs=stage.inputs(name))
         trained[(name, kind)] = dict(model=model, history=history, data=data)
         print(f"{name} {kind}: final val NLL {history['val_nll'][-1]:.3f} nats/dim")
         assert np.isfinite(history["val_nll"]).all()
@@ -263,7 +265,7 @@ summary = {"scale": SCALE, "seed": SEED, "temperature": temperature, "stage_wall
            "train": {f"{name}/{kind}": dict(final_val_nll=t["history"]["val_nll"][-1],
                                             final_train_nll=t["history"]["train_nll"][-1])
                      for (name, kind), t in trained.items()},
-           "groups": stage.summaries(results)}
+           "groups": stage.summaries(results), "inputs": stage.consumed}
 write_json(paths.results / "il_summary.json", summary)
 print(json.dumps(summary["train"], indent=1))
 print(f"stage wall time {summary['stage_wall_s'] / 60:.1f} min")

@@ -203,7 +203,9 @@ for name, data in data_of.items():
         actors = actors_for(name, data)
         agent = offline_rl.NFIQL(critics, value, actors, cfg)
         ckpt = stage.checkpoint("03_nfiql", name, seed, tag)
-        h = trainer.fit(agent, data.train, ckpt, seed=seed, desc=f"NF-IQL {name} s{seed}")
+        upstream = dict(il_flow=il_checkpoint("flow", name), il_bc=il_checkpoint("bc", name))
+        h = trainer.fit(agent, data.train, ckpt, seed=seed, desc=f"NF-IQL {name} s{seed}",
+                        inputs=stage.inputs(name, **upstream))
         target = offline_rl.load_nfiql(ckpt, critics, value, {k: a.model for k, a in actors.items()})
         runs[(name, seed)] = dict(target=target, value=value, actors=actors, history=h,
                                   adv_std=math.sqrt(agent.adv_var))
@@ -217,7 +219,8 @@ for name, data in data_of.items():
             control = {"control": offline_rl.Actor(actors_for(name, data)["flow"].model, 0.0, cfg.clip)}
             c_hist = trainer.fit(offline_rl.NFIQL(critics, value, control, cfg), data.train,
                                  stage.checkpoint("03_control", name, seed), seed=seed,
-                                 desc=f"control {name} s{seed}")
+                                 desc=f"control {name} s{seed}",
+                                 inputs=stage.inputs(name, il_flow=upstream["il_flow"]))
             runs[(name, seed)]["actors"]["control"] = control["control"]
             print(f"  control (beta 0): plain NLL {c_hist['control/nll'][-1]:.3f} nats/dim")
 
@@ -381,7 +384,8 @@ if stage.options.baselines:
             print(f"{name}: filtered BC skipped: {e}")
             continue
         model, hist = il.train_policy("bc", sub, stage.flow_config(name), il_cfg[name],
-                                      stage.checkpoint("03_filtered_bc", name), SEED)
+                                      stage.checkpoint("03_filtered_bc", name), SEED,
+                                      inputs=stage.inputs(name))
         filtered[name] = model
         print(f"{name}: filtered BC on {len(sub.train_episodes)} successful training episodes, final val NLL "
               f"{hist['val_nll'][-1]:.3f} nats/dim")
@@ -439,7 +443,7 @@ stage.write_tables(results, "03_nfiql", lambda b: (
 summary = {"scale": SCALE, "seed": SEED, "seeds": {name: stage.seeds(name) for name in stage.names},
            "temperature": temperature, "nfiql_config": {name: cfg.to_dict() for name, cfg in rl_cfg.items()},
            "benchmarks": stage.summaries(results), "operators": {name0: per_op},
-           "weight_checks": weight_checks}
+           "weight_checks": weight_checks, "inputs": stage.consumed}
 for benchmark, entry in summary["benchmarks"].items():
     if METHOD["il"] in results[benchmark] and main_flow in results[benchmark]:
         diff = res.seed_difference(results[benchmark][main_flow], results[benchmark][METHOD["il"]],
