@@ -59,7 +59,10 @@ case "$cmd" in
         ;;
     lab)
         setup
-        exec "$VENV/bin/jupyter" lab notebooks "$@"
+        # these machines run as root, and Lab refuses root unless told
+        root=()
+        [[ $(id -u) -eq 0 ]] && root=(--allow-root)
+        exec "$VENV/bin/jupyter" lab notebooks "${root[@]}" "$@"
         ;;
     *)
         echo "usage: ./run.sh {pipeline|test|lab|setup} [args]" >&2

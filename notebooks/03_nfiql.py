@@ -110,14 +110,14 @@ print(f"scale {SCALE}: beta {beta} ({'on A / std(A)' if NFIQLConfig.at(SCALE).ad
 # by a success stay (the terminal's value is known: the episode is over).
 
 # %%
-data_of = {name: stage.data(name, il_cfg[name].val_fraction, gamma=rl_cfg[name].gamma,
-                            drop_truncated=True) for name in stage.names}
-
-
 def il_checkpoint(kind, name):
     return stage.upstream(stage.checkpoint(f"02_il_{kind}", name), "02")
 
 
+for name in stage.names:  # notebook 02's checkpoints first: a wrong RUN_DIR fails here, at once
+    il_checkpoint("flow", name), il_checkpoint("bc", name)
+data_of = {name: stage.data(name, il_cfg[name].val_fraction, gamma=rl_cfg[name].gamma,
+                            drop_truncated=True) for name in stage.names}
 for name, data in data_of.items():
     ds = stage.dataset(name)
     ok = sum(ep.succeeded for ep in ds.episodes)
