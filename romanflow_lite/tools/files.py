@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import tempfile
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -34,6 +35,34 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     finally:
         if tmp.exists():
             tmp.unlink()
+
+
+# The names atomic_path's temporaries get from mkstemp: ".<target name>.<8 random chars>.tmp".
+_TEMP_NAME = re.compile(r"^\..+\.[a-z0-9_]{8}\.tmp$")
+
+
+def remove_orphaned_temporaries(folder: str | os.PathLike, older_than: float) -> list[Path]:
+    """Delete the temporaries atomic_path left under `folder` that were last modified before
+    `older_than` (seconds since the epoch); return them.
+
+    A process killed outright (SIGKILL, the out-of-memory killer) never runs atomic_path's
+    cleanup, so its temporary (for a lite HDF5 dataset, a large one) stays. Only the caller can
+    know that no live process still writes one: the pipeline calls this holding its run-folder
+    lock, with an age margin, since a file being written keeps a fresh modification time."""
+    removed = []
+    folder = Path(folder)
+    if not folder.is_dir():
+        return removed
+    for path in folder.rglob(".*.tmp"):
+        if not _TEMP_NAME.match(path.name) or path.is_symlink() or not path.is_file():
+            continue
+        try:
+            if path.stat().st_mtime < older_than:
+                path.unlink()
+                removed.append(path)
+        except FileNotFoundError:  # its owner renamed or removed it meanwhile
+            continue
+    return removed
 
 
 def write_text(path: str | os.PathLike, text: str) -> Path:

@@ -1,51 +1,83 @@
 """Run the notebook series headless with papermill: `python -m romanflow_lite.tools.pipeline`.
 
     python -m romanflow_lite.tools.pipeline --scale smoke|lite|full [--only 00,01] [--run-dir DIR]
-                                            [--data-dir DIR] [--seed N] [--force]
+                                            [--data-dir DIR] [--seed N] [--force | --fresh]
                                             [--option NAME=VALUE ...]
 
 Notebooks run in order (00, 01, ...), each with the parameters SCALE, SEED, RUN_DIR and
 DATA_DIR injected by papermill and the repository root as working directory. The executed copy
-of each notebook lands in RUN_DIR/notebooks/. A notebook is skipped (unless --force) when its
-declared outputs (OUTPUTS below) all exist and its stamp RUN_DIR/notebooks/<name>.done.json says
-it last finished without error under the same scale, seed, data folder, run options and
-notebook source, and no notebook before it ran in this invocation (a rerun upstream makes
-everything after it stale). `--option` sets the stage layer's run options (`stages.RunOptions`:
-which seeds, baselines on or off, keep already evaluated rows), the operations knobs that are
-not notebook parameters. On failure the runner stops, names the notebook and the failing cell, and keeps the partially executed notebook. RUN_DIR/timings.json records each
-notebook's wall time and peak memory, and the package versions used.
+of each notebook lands in RUN_DIR/notebooks/ (written to a temporary file and renamed into place;
+a failed run's partial copy is kept as <name>.failed.ipynb).
+
+Skipping. A notebook is skipped when its declared outputs (OUTPUTS below) all exist and its
+stamp RUN_DIR/notebooks/<name>.done.json says it last finished without error under the same
+scale, seed, data folder, run options, notebook source and inputs (INPUTS below: the datasets
+and checkpoints it reads, by sha256), and its outputs are still the files it wrote. A changed
+input reruns the notebooks that read it, and through their changed outputs the ones that read
+those; unrelated notebooks stay skipped. `--force` re-executes the selected notebooks anyway;
+training is resumable and deterministic, so the stage layer still reuses finished checkpoints
+whose recorded inputs match. `--fresh` also deletes the selected notebooks' checkpoints
+(RUN_DIR/checkpoints/<NN>_*) first, so everything retrains.
+
+`--option` sets the stage layer's run options (`stages.RunOptions`: which seeds, baselines on or
+off, keep already evaluated rows), the operations knobs that are not notebook parameters.
+
+Faults end in one line `pipeline: error: ...` naming the notebook, the cell (when known) and the
+cause, with an exit status a script can test (EXIT_* below). RUN_DIR/timings.json records each
+notebook's status (ok, failed, interrupted, kernel_died, disk_full; `running` while it runs, so a
+runner killed outright never leaves the previous run's `ok`), wall time, peak memory, and the
+package versions used. The runner holds RUN_DIR/.pipeline.lock while it runs, so a second
+runner on the same folder is refused and the temporaries a killed process left (atomic writes'
+`.<name>.*.tmp`) in the run folder and DATA_DIR/<scale> can be removed at the start of a run.
 
 Each notebook runs in a worker subprocess of its own, so that the peak resident memory of its
 kernel (a grandchild) can be read exactly from getrusage(RUSAGE_CHILDREN) once the kernel is
-reaped, instead of being sampled.
+reaped, instead of being sampled; the worker also learns how the kernel ended (its exit signal).
 """
 from __future__ import annotations
 
 import argparse
+import errno
+import fcntl
+import glob
 import hashlib
 import json
 import os
 import platform
 import re
+import signal
 import subprocess
 import sys
+import tempfile
 import time
 from dataclasses import dataclass
 from importlib import metadata
 from pathlib import Path
 
 from ..config import SCALES, check_scale
-from .files import read_json, run_paths, write_json
+from .files import read_json, remove_orphaned_temporaries, run_paths, write_json
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 NOTEBOOKS_DIR = REPO_ROOT / "notebooks"
 
-# Declared outputs per notebook number, as templates over {run_dir}, {data_dir} and {scale}.
-# They and the notebook's stamp decide whether it is done (see the module docstring). A notebook in
-# notebooks/ without an entry here is an error: the runner would not know when it is done.
+# Exit statuses of the command line (documented in --help and the README).
+EXIT_OK = 0
+EXIT_NOTEBOOK = 1      # a cell raised, or a notebook did not write its declared outputs
+EXIT_REQUEST = 2       # a bad request: unknown scale or option, --only naming nothing, ... (as argparse)
+EXIT_DISK_FULL = 3     # no space left (ENOSPC/EDQUOT), in a cell or in the runner's own writes
+EXIT_KERNEL_DIED = 4   # the kernel died, e.g. killed by SIGKILL (the out-of-memory killer)
+EXIT_INTERRUPTED = 130  # Ctrl-C (SIGINT) or SIGTERM: the kernel was stopped
+STATUS_EXIT = {"failed": EXIT_NOTEBOOK, "disk_full": EXIT_DISK_FULL,
+               "kernel_died": EXIT_KERNEL_DIED, "interrupted": EXIT_INTERRUPTED}
+
+# Declared outputs per notebook number, as templates over {run_dir}, {data_dir} and {scale} (a glob
+# is allowed: it must match at least one file). They and the notebook's stamp decide whether it is
+# done (see the module docstring). A notebook without an entry here is an error: the runner would
+# not know when it is done.
 OUTPUTS: dict[str, list[str]] = {
     "00": [
         "{data_dir}/{scale}/metaworld_mt50.hdf5",
+        "{data_dir}/{scale}/robosuite_*.hdf5",
         "{run_dir}/tables/00_dataset_summary.csv",
     ],
     "01": [
@@ -62,15 +94,42 @@ OUTPUTS: dict[str, list[str]] = {
     ],
 }
 
+# What each notebook reads that another step makes, same templates. Their sha256 goes into the
+# stamp, so new data reruns exactly the notebooks that read it. [] says "reads nothing"; a notebook
+# without an entry is an error, so a new notebook cannot silently skip over changed data.
+DATASETS = ["{data_dir}/{scale}/metaworld_mt50.hdf5", "{data_dir}/{scale}/robosuite_*.hdf5"]
+INPUTS: dict[str, list[str]] = {
+    "00": [],
+    "01": [],
+    "02": DATASETS,
+    "03": DATASETS + ["{run_dir}/checkpoints/02_il_*.pt"],
+}
+
 VERSIONED_PACKAGES = (
     "torch", "numpy", "metaworld", "mujoco", "robosuite", "gymnasium", "h5py", "matplotlib",
     "papermill", "jupytext", "nbclient", "jupyter_client", "ipykernel", "ipywidgets", "mediapy",
     "imageio-ffmpeg",
 )
 
+# A temporary older than this before the runner started belongs to no live writer: a file being
+# written keeps a fresh modification time. The margin spares a JupyterLab kernel or a collect run
+# writing into the same folders without the runner's lock.
+ORPHAN_AGE_S = 60.0
+# An interrupted kernel gets SIGINT (the cell raises KeyboardInterrupt, as with JupyterLab's
+# interrupt button); one still running this much later is killed.
+KILL_AFTER_S = 10
+# How long an interrupted worker may take to stop its kernel and report before it is killed.
+STOP_TIMEOUT_S = 30.0
+NO_SPACE = (errno.ENOSPC, errno.EDQUOT)
+
 
 class PipelineError(Exception):
-    """A problem with the request or a notebook; the message says what and where."""
+    """A problem with the request or a notebook; the message says what and where, `code` is
+    the exit status (EXIT_*)."""
+
+    def __init__(self, message: str, code: int = EXIT_REQUEST):
+        super().__init__(message)
+        self.code = code
 
 
 @dataclass(frozen=True)
@@ -83,10 +142,11 @@ class Notebook:
         return self.path.stem
 
 
-def discover(notebooks_dir: Path = NOTEBOOKS_DIR) -> list[Notebook]:
+def discover(notebooks_dir: Path | None = None) -> list[Notebook]:
     """The series in order: every notebooks/NN_*.ipynb."""
+    notebooks_dir = NOTEBOOKS_DIR if notebooks_dir is None else Path(notebooks_dir)
     found = []
-    for path in sorted(Path(notebooks_dir).glob("[0-9][0-9]_*.ipynb")):
+    for path in sorted(notebooks_dir.glob("[0-9][0-9]_*.ipynb")):
         found.append(Notebook(path.name[:2], path))
     if not found:
         raise PipelineError(f"no notebooks named NN_*.ipynb in {notebooks_dir}")
@@ -131,29 +191,132 @@ def check_parameters_cell(path: Path) -> None:
         raise PipelineError(f"{path}: the parameters cell does not define {', '.join(missing)}")
 
 
+def write_failure(path: Path, e: OSError, context: str = "") -> PipelineError:
+    """The one-line error for a failed write of the runner's own files (timings, stamps, ...)."""
+    where = f" ({context})" if context else ""
+    if e.errno in NO_SPACE:
+        return PipelineError(f"disk full: cannot write {path}{where}: {e.strerror}", EXIT_DISK_FULL)
+    return PipelineError(f"cannot write {path}{where}: {e.strerror or e}", EXIT_NOTEBOOK)
+
+
+def save_json(path: Path, obj, context: str = "") -> None:
+    try:
+        write_json(path, obj)
+    except OSError as e:
+        raise write_failure(path, e, context) from None
+
+
 def check_writable(run_dir: Path) -> None:
     """Fail early, not after an hour of training, if results could not be saved."""
+    probe = run_dir / f".write-probe-{os.getpid()}"
     try:
         run_dir.mkdir(parents=True, exist_ok=True)
-        probe = run_dir / f".write-probe-{os.getpid()}"
         probe.write_text("ok")
         probe.unlink()
     except OSError as e:
+        if e.errno in NO_SPACE:
+            raise PipelineError(f"run folder {run_dir}: disk full ({e.strerror})", EXIT_DISK_FULL) from None
         raise PipelineError(f"run folder {run_dir} is not writable: {e.strerror or e}") from None
 
 
-def declared_outputs(nb: Notebook, run_dir: Path, data_dir: Path, scale: str) -> list[Path]:
+def lock_run_dir(run_dir: Path):
+    """Hold RUN_DIR/.pipeline.lock (flock, released by the kernel when this process ends, however it
+    ends): one runner per run folder, which is what makes removing orphaned temporaries safe."""
+    path = run_dir / ".pipeline.lock"
+    try:
+        handle = open(path, "a+")
+    except OSError as e:
+        raise write_failure(path, e, "the run folder's lock") from None
+    try:
+        fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        handle.seek(0)
+        owner = handle.read().strip() or "unknown"
+        handle.close()
+        raise PipelineError(f"another pipeline (pid {owner}) is running in {run_dir}; "
+                            f"wait for it or use another --run-dir") from None
+    handle.seek(0)
+    handle.truncate()
+    handle.write(str(os.getpid()))
+    handle.flush()
+    return handle
+
+
+def _expand(templates: list[str], run_dir: Path, data_dir: Path, scale: str) -> dict[str, list[Path]]:
+    """Each template as {path or glob pattern: the files it names now}."""
+    found = {}
+    for template in templates:
+        literal = template.format(run_dir=run_dir, data_dir=data_dir, scale=scale)
+        if glob.has_magic(template):  # escape the folders, which may hold [ ] (pytest's tmp names)
+            pattern = template.format(run_dir=glob.escape(str(run_dir)),
+                                      data_dir=glob.escape(str(data_dir)), scale=scale)
+            found[literal] = sorted(Path(p) for p in glob.glob(pattern))
+        else:
+            found[literal] = [Path(literal)]
+    return found
+
+
+def declared_outputs(nb: Notebook, run_dir: Path, data_dir: Path, scale: str) -> dict[str, list[Path]]:
     if nb.number not in OUTPUTS:
         raise PipelineError(
             f"{nb.path}: no declared outputs for notebook {nb.number} in "
             "romanflow_lite/tools/pipeline.py OUTPUTS; add the files it writes there")
-    return [Path(t.format(run_dir=run_dir, data_dir=data_dir, scale=scale)) for t in OUTPUTS[nb.number]]
+    return _expand(OUTPUTS[nb.number], run_dir, data_dir, scale)
 
 
-def stamp_for(nb: Notebook, scale: str, seed: int, data_dir: Path, options: dict | None = None) -> dict:
+def declared_inputs(nb: Notebook, run_dir: Path, data_dir: Path, scale: str) -> dict[str, list[Path]]:
+    if nb.number not in INPUTS:
+        raise PipelineError(
+            f"{nb.path}: no declared inputs for notebook {nb.number} in "
+            "romanflow_lite/tools/pipeline.py INPUTS; list the datasets and checkpoints it reads "
+            "there ([] if it reads none)")
+    return _expand(INPUTS[nb.number], run_dir, data_dir, scale)
+
+
+def missing_files(declared: dict[str, list[Path]]) -> list[str]:
+    return [name for name, paths in declared.items() if not paths or not all(p.exists() for p in paths)]
+
+
+def file_sha256(path: Path) -> str | None:
+    """sha256 of a file, None if it does not exist. A dataset's comes from its manifest
+    (`<file>.manifest.json`, written by data.write_dataset after the file) while that still
+    describes the file (same size, not older), so a large HDF5 file is not read on every run."""
+    try:
+        size, mtime = path.stat().st_size, path.stat().st_mtime
+    except FileNotFoundError:
+        return None
+    manifest = Path(f"{path}.manifest.json")
+    try:
+        info = read_json(manifest)
+        if (isinstance(info, dict) and info.get("sha256") and info.get("bytes") == size
+                and manifest.stat().st_mtime >= mtime):
+            return info["sha256"]
+    except (OSError, ValueError):  # no manifest, or a damaged one: read the file itself
+        pass
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def identities(declared: dict[str, list[Path]]) -> dict[str, str | None]:
+    """{file: sha256} for every file named; a template that names nothing maps to None."""
+    ids: dict[str, str | None] = {}
+    for name, paths in declared.items():
+        if not paths:
+            ids[name] = None
+        for p in paths:
+            ids[str(p)] = file_sha256(p)
+    return ids
+
+
+def stamp_for(nb: Notebook, scale: str, seed: int, data_dir: Path, options: dict | None = None,
+              inputs: dict | None = None) -> dict:
     """What a finished run of `nb` depended on; a different stamp means its outputs are stale."""
     stamp = {"scale": scale, "seed": seed, "data_dir": str(data_dir),
-             "notebook_sha256": hashlib.sha256(nb.path.read_bytes()).hexdigest()}
+             "notebook_sha256": hashlib.sha256(nb.path.read_bytes()).hexdigest(),
+             "inputs": inputs or {}}
     if options:
         stamp["options"] = options
     return stamp
@@ -179,13 +342,19 @@ def parse_options(items: list[str] | None) -> dict:
     return options
 
 
-def is_done(nb: Notebook, outputs: list[Path], stamp: dict, stamp_path: Path) -> bool:
-    if not all(p.exists() for p in outputs) or not stamp_path.exists():
+def is_done(outputs: dict[str, list[Path]], stamp: dict, stamp_path: Path) -> bool:
+    """Outputs exist, the stamp matches, and the outputs are still what the notebook wrote
+    (a dataset regenerated by hand makes notebook 00's summary table stale too)."""
+    if missing_files(outputs) or not stamp_path.exists():
         return False
     try:
-        return read_json(stamp_path) == stamp
+        done = read_json(stamp_path)
     except ValueError:  # a damaged stamp proves nothing
         return False
+    if not isinstance(done, dict):
+        return False
+    wrote = done.pop("outputs", None)
+    return done == stamp and wrote == identities(outputs)
 
 
 def package_versions() -> dict[str, str]:
@@ -198,64 +367,239 @@ def package_versions() -> dict[str, str]:
     return versions
 
 
+def _signal_name(returncode: int | None) -> str:
+    """How a process ended, from its Popen returncode (negative: killed by that signal)."""
+    if returncode is None:
+        return "killed (signal unknown)"
+    if returncode >= 0:
+        return f"exited with code {returncode}"
+    try:
+        name = signal.Signals(-returncode).name
+    except ValueError:
+        name = f"signal {-returncode}"
+    return f"killed by {name}" + (" (out of memory?)" if -returncode == signal.SIGKILL else "")
+
+
 def run_one(nb_path: Path, out_path: Path, parameters: dict, cwd: Path, options: dict | None = None) -> dict:
-    """Execute one notebook in a worker process; return wall time, peak memory and any error.
+    """Execute one notebook in a worker process; return its status, wall time, peak memory and
+    any error with the cell at fault.
 
     `options` (stages.RunOptions) reach the kernel, which inherits the worker's environment,
-    as the JSON of $ROMANFLOW_OPTIONS."""
+    as the JSON of $ROMANFLOW_OPTIONS. On Ctrl-C (KeyboardInterrupt here) the worker is told to
+    stop its kernel with SIGTERM and still reports the cell it was in."""
     spec = json.dumps({"input": str(nb_path), "output": str(out_path),
                        "parameters": parameters, "cwd": str(cwd)})
     env = {**os.environ, "ROMANFLOW_OPTIONS": json.dumps(options or {})}
     start = time.perf_counter()
-    proc = subprocess.run([sys.executable, "-m", "romanflow_lite.tools.pipeline", "--_worker", spec],
-                          stdout=subprocess.PIPE, text=True, env=env)  # stderr: papermill's cell bar
+    proc = subprocess.Popen([sys.executable, "-m", "romanflow_lite.tools.pipeline", "--_worker", spec],
+                            stdout=subprocess.PIPE, text=True, env=env)  # stderr: papermill's cell bar
+    interrupted = None
+    try:
+        stdout, _ = proc.communicate()
+    except KeyboardInterrupt as e:
+        interrupted = str(e) or "SIGINT"
+        proc.terminate()
+        try:
+            stdout, _ = proc.communicate(timeout=STOP_TIMEOUT_S)
+        except (KeyboardInterrupt, subprocess.TimeoutExpired):  # a second Ctrl-C, or a stuck worker
+            proc.kill()  # its kernel follows: ipykernel exits when its parent is gone
+            stdout, _ = proc.communicate()
     wall = time.perf_counter() - start
     result = None
-    for line in reversed(proc.stdout.splitlines()):
+    for line in reversed((stdout or "").splitlines()):
         if line.startswith("ROMANFLOW_RESULT "):
             result = json.loads(line[len("ROMANFLOW_RESULT "):])
             break
     if result is None:  # the worker itself died (import error, killed for memory, ...)
-        result = {"ok": False, "error": f"worker exited with code {proc.returncode} "
-                  f"(see its messages above): {proc.stdout[-2000:]}"}
+        result = {"status": "kernel_died",
+                  "error": f"the runner's worker process {_signal_name(proc.returncode)}"}
+        if proc.returncode is not None and proc.returncode > 0:
+            result = {"status": "failed", "error": f"the runner's worker process exited with code "
+                      f"{proc.returncode} (see its messages above)"}
+    if interrupted:  # whatever the worker saw, the user stopped it
+        result["status"] = "interrupted"
+        result["error"] = f"interrupted by the user ({interrupted})"
     result["wall_s"] = round(wall, 2)
     return result
 
 
+# Popen objects of the kernels this worker started: after the kernel dies, its returncode says
+# by which signal (jupyter_client forgets the process once it has reaped it).
+_KERNELS: list = []
+_STOPPING = False  # the runner asked this worker to stop (SIGTERM)
+
+
+def _signal_kernels(sig: int) -> None:
+    """Send `sig` to each live kernel's process group (a kernel leads its own, with whatever
+    subprocesses it started)."""
+    for process in _KERNELS:
+        if process.poll() is None:
+            try:
+                os.killpg(process.pid, sig)
+            except ProcessLookupError:
+                pass
+
+
+def _on_stop(signum, frame) -> None:
+    """SIGTERM from the runner: interrupt the running cell, so papermill reports it and shuts the
+    kernel down as after any error; kill the kernel if it has not stopped KILL_AFTER_S later (an
+    interrupt between cells is lost). With no kernel yet there is nothing to wait for."""
+    global _STOPPING
+    _STOPPING = True
+    if not any(p.poll() is None for p in _KERNELS):
+        raise KeyboardInterrupt
+    _signal_kernels(signal.SIGINT)
+    signal.signal(signal.SIGALRM, lambda *_: _signal_kernels(signal.SIGKILL))
+    signal.alarm(KILL_AFTER_S)
+
+
+def _kernel_manager_class():
+    from jupyter_client.manager import AsyncKernelManager
+
+    class RecordingKernelManager(AsyncKernelManager):
+        """nbclient's default kernel manager, remembering the kernel's process."""
+
+        async def start_kernel(self, **kw):
+            await super().start_kernel(**kw)
+            process = getattr(self.provisioner, "process", None)
+            if process is not None:
+                _KERNELS.append(process)
+
+    return RecordingKernelManager
+
+
+def _stop_kernels() -> None:
+    """Kill what is left of the kernels, when papermill's own shutdown did not get to them."""
+    _signal_kernels(signal.SIGKILL)
+    for process in _KERNELS:
+        process.wait()
+
+
+def _cell_at(notebook_path: str) -> dict:
+    """The cell that was running, from the partial notebook papermill wrote: the last cell it
+    started (papermill sets start_time when a cell starts). {} if it cannot be read."""
+    try:
+        cells = json.loads(Path(notebook_path).read_text()).get("cells", [])
+    except (OSError, ValueError):
+        return {}
+    started = [i for i, c in enumerate(cells) if c.get("metadata", {}).get("papermill", {}).get("start_time")]
+    if not started:
+        return {}
+    cell = cells[started[-1]]
+    source = "".join(cell.get("source", ""))
+    return {"cell_index": started[-1], "exec_count": cell.get("execution_count"),
+            "cell_first_line": next((l for l in source.splitlines() if l.strip()), "")}
+
+
+def _is_no_space(text: str) -> bool:
+    return "No space left on device" in text or "[Errno 28]" in text or "Disk quota exceeded" in text
+
+
 def _worker(spec_json: str) -> None:
-    """Inside the worker: run papermill, then report the kernel's peak RSS."""
+    """Inside the worker: run papermill, then report the outcome and the kernel's peak RSS."""
     import resource
+    import warnings
 
     import papermill as pm
+    from nbclient.exceptions import DeadKernelError
     from papermill.exceptions import PapermillExecutionError
 
+    # The runner decides about Ctrl-C: the terminal's SIGINT reaches this process too, but only
+    # the runner's SIGTERM stops it, so the stop happens once, here (_on_stop).
+    signal.signal(signal.SIGINT, lambda *_: None)
+    signal.signal(signal.SIGTERM, _on_stop)
+    # The output is a temporary `.<name>.*.tmp` (renamed by the runner); papermill would warn.
+    warnings.filterwarnings("ignore", message=r"The specified file .* does not end in one of")
+
     spec = json.loads(spec_json)
-    result: dict = {"ok": True}
+    result: dict = {"status": "ok"}
     try:
         pm.execute_notebook(spec["input"], spec["output"], parameters=spec["parameters"],
                             cwd=spec["cwd"], kernel_name="python3", progress_bar=True,
-                            log_output=False)
+                            log_output=False, kernel_manager_class=_kernel_manager_class())
     except PapermillExecutionError as e:
         first_line = next((l for l in e.source.splitlines() if l.strip()), "")
-        result = {"ok": False, "cell_index": e.cell_index, "exec_count": e.exec_count,
-                  "cell_first_line": first_line, "error": f"{e.ename}: {e.evalue}"}
-    except Exception as e:  # kernel died, bad notebook JSON, ...
-        result = {"ok": False, "error": f"{type(e).__name__}: {e}"}
+        error = f"{e.ename}: {e.evalue}"
+        status = ("disk_full" if _is_no_space(error) else
+                  "interrupted" if e.ename == "KeyboardInterrupt" else "failed")
+        result = {"status": status, "cell_index": e.cell_index, "exec_count": e.exec_count,
+                  "cell_first_line": first_line, "error": error}
+    except DeadKernelError:
+        process = _KERNELS[-1] if _KERNELS else None
+        how = _signal_name(process.poll()) if process is not None else "killed (signal unknown)"
+        result = {"status": "kernel_died", "error": f"kernel {how}", **_cell_at(spec["output"])}
+    except KeyboardInterrupt:  # the runner's SIGTERM before a kernel ran; `finally` stops it
+        result = {"status": "interrupted", **_cell_at(spec["output"])}
+    except OSError as e:  # papermill could not save the executed notebook
+        status = "disk_full" if e.errno in NO_SPACE else "failed"
+        result = {"status": status, "error": f"cannot write the executed notebook: {e.strerror or e}",
+                  **_cell_at(spec["output"])}
+    except Exception as e:  # bad notebook JSON, a kernel that did not start, ...
+        status = "kernel_died" if "Kernel died" in str(e) else "failed"
+        result = {"status": status, "error": f"{type(e).__name__}: {e}", **_cell_at(spec["output"])}
+    finally:
+        signal.alarm(0)
+        _stop_kernels()
+    if _STOPPING:  # however the notebook ended meanwhile, the user stopped it
+        result.update(status="interrupted", error="interrupted by the user")
     # ru_maxrss is in KiB on Linux; children = the kernel, reaped by papermill at shutdown.
     result["peak_rss_mb"] = round(resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024, 1)
     print("ROMANFLOW_RESULT " + json.dumps(result), flush=True)
 
 
+def _failure_message(nb: Notebook, result: dict) -> str:
+    """One line: the notebook, the cause, the cell when known."""
+    error = (result.get("error") or "").strip().splitlines()
+    error = error[0] if error else "unknown error"
+    where = ""
+    if result.get("cell_index") is not None:
+        count = result.get("exec_count")
+        where = (f" in cell {result['cell_index']}"
+                 + (f" (In [{count}])" if count is not None else "")
+                 + f", starting {result.get('cell_first_line', '')!r}")
+    what = {"failed": "failed", "disk_full": "hit a full disk",
+            "kernel_died": "lost its kernel", "interrupted": "was interrupted"}[result["status"]]
+    return f"notebook {nb.path.name} {what}{where}: {error}"
+
+
+def _publish(tmp: Path, path: Path) -> None:
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(tmp, 0o666 & ~umask)  # mkstemp made it owner-only
+    os.replace(tmp, path)
+
+
+def _keep_executed(tmp: Path, out_path: Path, failed_path: Path, ok: bool) -> str:
+    """Rename papermill's temporary output into place; a failure's partial copy becomes
+    <name>.failed.ipynb (if it is whole JSON: a disk-full write can leave it cut short), and
+    the last complete executed copy stays. Returns a note for the error message."""
+    if ok:
+        _publish(tmp, out_path)
+        failed_path.unlink(missing_ok=True)
+        return ""
+    try:
+        json.loads(tmp.read_text())
+    except (OSError, ValueError):
+        tmp.unlink(missing_ok=True)
+        return "; no partial notebook kept (it could not be written whole)"
+    _publish(tmp, failed_path)
+    return f"; partial notebook kept at {failed_path}"
+
+
 def run_pipeline(scale: str = "lite", only: str | None = None, run_dir: str | Path | None = None,
                  data_dir: str | Path = "data", seed: int = 0, force: bool = False,
-                 notebooks_dir: Path = NOTEBOOKS_DIR, cwd: Path = REPO_ROOT,
-                 options: dict | None = None) -> dict:
-    """Run (part of) the series; return the timings record. Raises PipelineError on failure.
+                 notebooks_dir: Path | None = None, cwd: Path = REPO_ROOT,
+                 options: dict | None = None, fresh: bool = False) -> dict:
+    """Run (part of) the series; return the timings record. Raises PipelineError on failure
+    (its `code` is the exit status).
 
     options: run options of the stage layer (`stages.RunOptions`: seeds, baselines, ...), the
-    operations knobs that are not notebook parameters; they are part of the stamp."""
+    operations knobs that are not notebook parameters; they are part of the stamp.
+    force: re-execute the selected notebooks even if done. fresh: also delete their checkpoints
+    first (implies force)."""
     from tqdm.auto import tqdm
 
+    started = time.time()
     check_scale(scale)
     run_dir = Path(run_dir if run_dir is not None else Path("runs") / scale)
     run_dir = (cwd / run_dir) if not run_dir.is_absolute() else run_dir
@@ -265,53 +609,119 @@ def run_pipeline(scale: str = "lite", only: str | None = None, run_dir: str | Pa
     for nb in notebooks:  # check every request before spending time on any notebook
         check_parameters_cell(nb.path)
         declared_outputs(nb, run_dir, data_dir, scale)
+        declared_inputs(nb, run_dir, data_dir, scale)
     check_writable(run_dir)
-    paths = run_paths(run_dir)
+    lock = lock_run_dir(run_dir)
+    try:
+        try:
+            paths = run_paths(run_dir)
+        except OSError as e:
+            raise write_failure(run_dir, e, "making the run folder layout") from None
+        for folder in (run_dir, data_dir / scale):
+            for path in remove_orphaned_temporaries(folder, started - ORPHAN_AGE_S):
+                tqdm.write(f"removed orphaned temporary {path}", file=sys.stderr)
+        if fresh:
+            force = True
+            for nb in notebooks:
+                for path in sorted(paths.checkpoints.glob(f"{nb.number}_*")):
+                    path.unlink()
+                    tqdm.write(f"fresh: removed checkpoint {path}", file=sys.stderr)
+        return _run_series(notebooks, scale, seed, run_dir, data_dir, paths, force, cwd, options)
+    finally:
+        lock.close()
+
+
+def _run_series(notebooks, scale, seed, run_dir, data_dir, paths, force, cwd, options) -> dict:
+    from tqdm.auto import tqdm
 
     timings_path = run_dir / "timings.json"
-    record = read_json(timings_path) if timings_path.exists() else {}
+    try:
+        record = read_json(timings_path) if timings_path.exists() else {}
+    except ValueError:  # damaged: start a new record rather than refuse to run
+        record = {}
     record.update({"scale": scale, "seed": seed, "versions": package_versions(),
                    "torch_threads": _torch_threads(), "cpu_count": os.cpu_count()})
     record.setdefault("notebooks", {})
-    parameters = {"SCALE": scale, "SEED": seed, "RUN_DIR": str(run_dir), "DATA_DIR": str(data_dir)}
 
     bar = tqdm(notebooks, desc=f"pipeline ({scale})", unit="notebook")
-    upstream_ran = False
     for nb in bar:
         bar.set_postfix_str(nb.name)
-        outputs = declared_outputs(nb, run_dir, data_dir, scale)
-        stamp = stamp_for(nb, scale, seed, data_dir, options)
-        stamp_path = paths.notebooks / f"{nb.name}.done.json"
-        if not force and not upstream_ran and is_done(nb, outputs, stamp, stamp_path):
-            tqdm.write(f"skip {nb.name}: done with these settings (use --force to rerun)",
-                       file=sys.stderr)
-            record["notebooks"].setdefault(nb.name, {})["skipped_last_run"] = True
-            continue
-        upstream_ran = True
-        stamp_path.unlink(missing_ok=True)
-        out_path = paths.notebooks / nb.path.name
-        result = run_one(nb.path, out_path, parameters, cwd, options)
-        entry = {"wall_s": result["wall_s"], "peak_rss_mb": result.get("peak_rss_mb"),
-                 "ok": result["ok"], "finished": time.strftime("%Y-%m-%dT%H:%M:%S"),
-                 "skipped_last_run": False}
-        record["notebooks"][nb.name] = entry
-        write_json(timings_path, record)
-        if not result["ok"]:
-            where = ""
-            if "cell_index" in result:
-                where = (f" in cell {result['cell_index']} of the executed notebook (In "
-                         f"[{result['exec_count']}], starting "
-                         f"{result['cell_first_line']!r})")
-            raise PipelineError(f"notebook {nb.path.name} failed{where}: {result['error']}\n"
-                                f"partially executed notebook kept at {out_path}")
-        missing = [str(p) for p in outputs if not p.exists()]
-        if missing:
-            raise PipelineError(f"notebook {nb.path.name} ran but did not write its declared "
-                                f"outputs: {', '.join(missing)}")
-        write_json(stamp_path, stamp)
-        tqdm.write(f"done {nb.name}: {result['wall_s']:.1f} s, peak {result.get('peak_rss_mb')} MB", file=sys.stderr)
-    write_json(timings_path, record)
+        try:
+            _run_notebook(nb, record, scale, seed, run_dir, data_dir, paths, force, cwd, options)
+        except KeyboardInterrupt as e:  # outside the worker (hashing inputs, saving): record it
+            entry = record["notebooks"].get(nb.name, {})
+            if entry.get("status") == "running":
+                entry.update({"status": "interrupted", "ok": False})
+                try:
+                    write_json(timings_path, record)
+                except OSError:
+                    pass  # the interruption is the news
+            raise PipelineError(f"interrupted by the user ({e or 'SIGINT'}) at notebook "
+                                f"{nb.path.name}, outside its cells", EXIT_INTERRUPTED) from None
+    save_json(timings_path, record, "at the end of the run")
     return record
+
+
+def _run_notebook(nb, record, scale, seed, run_dir, data_dir, paths, force, cwd, options) -> None:
+    """Skip `nb` if done, else run it and record the outcome; raise PipelineError on a fault."""
+    from tqdm.auto import tqdm
+
+    timings_path = run_dir / "timings.json"
+    parameters = {"SCALE": scale, "SEED": seed, "RUN_DIR": str(run_dir), "DATA_DIR": str(data_dir)}
+    # Inputs are read now, after the notebooks before this one ran: their new outputs count.
+    outputs = declared_outputs(nb, run_dir, data_dir, scale)
+    inputs = identities(declared_inputs(nb, run_dir, data_dir, scale))
+    stamp = stamp_for(nb, scale, seed, data_dir, options, inputs)
+    stamp_path = paths.notebooks / f"{nb.name}.done.json"
+    if not force and is_done(outputs, stamp, stamp_path):
+        tqdm.write(f"skip {nb.name}: done with these settings and inputs (use --force to rerun)",
+                   file=sys.stderr)
+        record["notebooks"].setdefault(nb.name, {})["skipped_last_run"] = True
+        return
+    stamp_path.unlink(missing_ok=True)
+    out_path = paths.notebooks / nb.path.name
+    failed_path = paths.notebooks / f"{nb.name}.failed.ipynb"
+    # Before it runs, timings.json says so: a runner killed outright leaves "running",
+    # never the previous run's "ok".
+    entry = {"status": "running", "ok": False, "started": time.strftime("%Y-%m-%dT%H:%M:%S"),
+             "skipped_last_run": False}
+    record["notebooks"][nb.name] = entry
+    save_json(timings_path, record, f"before running {nb.path.name}")
+    try:  # papermill saves after every cell; it writes a temporary renamed into place
+        fd, tmp = tempfile.mkstemp(prefix=f".{out_path.name}.", suffix=".tmp", dir=out_path.parent)
+        os.close(fd)
+    except OSError as e:
+        raise write_failure(out_path, e, f"the executed copy of {nb.path.name}") from None
+    tmp = Path(tmp)
+    result = run_one(nb.path, tmp, parameters, cwd, options)
+    status = result["status"]
+    if status == "ok" and missing_files(outputs):
+        status = result["status"] = "failed"
+        result["error"] = ("ran but did not write its declared outputs: "
+                           + ", ".join(missing_files(outputs)))
+    entry.update({"status": status, "ok": status == "ok", "wall_s": result["wall_s"],
+                  "peak_rss_mb": result.get("peak_rss_mb"),
+                  "finished": time.strftime("%Y-%m-%dT%H:%M:%S")})
+    if status != "ok":
+        entry.update({k: result[k] for k in ("cell_index", "cell_first_line", "error") if k in result})
+    message = _failure_message(nb, result) if status != "ok" else ""
+    try:
+        message += _keep_executed(tmp, out_path, failed_path, status == "ok")
+        save_json(timings_path, record, f"after running {nb.path.name}")
+        if status == "ok":
+            stamp["outputs"] = identities(declared_outputs(nb, run_dir, data_dir, scale))
+            save_json(stamp_path, stamp, f"the stamp of {nb.path.name}")
+    except (OSError, PipelineError) as e:
+        tmp.unlink(missing_ok=True)
+        if isinstance(e, OSError):
+            e = write_failure(out_path, e, f"the executed copy of {nb.path.name}")
+        if status == "ok":  # the notebook ran, but its results could not be recorded
+            raise PipelineError(f"notebook {nb.path.name} ran, but {e}", e.code) from None
+        message += f"; also {e}"  # the notebook's own failure comes first
+    if status != "ok":
+        raise PipelineError(message, STATUS_EXIT[status])
+    tqdm.write(f"done {nb.name}: {result['wall_s']:.1f} s, peak {result.get('peak_rss_mb')} MB",
+               file=sys.stderr)
 
 
 def _torch_threads() -> int | None:
@@ -322,33 +732,71 @@ def _torch_threads() -> int | None:
         return None
 
 
+EPILOG = """\
+skipping: a notebook is skipped when its outputs exist and its stamp matches: scale, seed, data
+  folder, --option values, notebook source, and the sha256 of what it reads (INPUTS in
+  romanflow_lite/tools/pipeline.py: the datasets, 02's checkpoints for 03). New data reruns the
+  notebooks that read it, and what reads their new outputs; unrelated notebooks stay skipped.
+--force   re-executes the selected notebooks; training is resumable and deterministic, so finished
+          checkpoints are reused unless their recorded inputs changed.
+--fresh   deletes the selected notebooks' checkpoints (RUN_DIR/checkpoints/<NN>_*) first, then
+          re-executes them: everything retrains.
+
+exit status:
+  0    every selected notebook is done
+  1    a notebook failed (a cell raised, or its declared outputs are missing)
+  2    bad request (unknown scale or option, --only naming nothing, a run folder in use, ...)
+  3    disk full (in a cell, or writing the executed notebook, timings.json or a stamp)
+  4    the kernel died (killed by a signal; SIGKILL usually means out of memory)
+  130  interrupted (Ctrl-C or SIGTERM); the kernel is stopped, timings.json says "interrupted"
+"""
+
+
+def _interrupt(signum, frame):
+    """SIGTERM (and SIGINT) as KeyboardInterrupt naming the signal, so both stop the kernel."""
+    raise KeyboardInterrupt(signal.Signals(signum).name)
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     if argv[:1] == ["--_worker"]:
         _worker(argv[1])
         return 0
     parser = argparse.ArgumentParser(prog="python -m romanflow_lite.tools.pipeline",
-                                     description="Run the notebook series with papermill.")
+                                     description="Run the notebook series with papermill.",
+                                     epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--scale", default="lite",
                         help=f"one of {', '.join(SCALES)} (default lite)")
     parser.add_argument("--only", help="comma-separated notebook numbers, e.g. 02,03")
     parser.add_argument("--run-dir", help="output folder (default runs/<scale>)")
     parser.add_argument("--data-dir", default="data", help="dataset folder (default data)")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--force", action="store_true", help="rerun notebooks whose outputs exist")
+    parser.add_argument("--force", action="store_true",
+                        help="re-execute the selected notebooks even if done (checkpoints are reused)")
+    parser.add_argument("--fresh", action="store_true",
+                        help="delete the selected notebooks' checkpoints first, then re-execute them")
     parser.add_argument("--option", action="append", metavar="NAME=VALUE",
                         help="a stage run option (romanflow_lite.stages.RunOptions), e.g. "
                              "seeds=[1,2], baselines=false, skip_evaluated=true, tasks=[\"lift\"]")
     args = parser.parse_args(argv)
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, _interrupt)
     try:
         check_scale(args.scale)
         run_pipeline(scale=args.scale, only=args.only, run_dir=args.run_dir,
-                     data_dir=args.data_dir, seed=args.seed, force=args.force,
+                     data_dir=args.data_dir, seed=args.seed, force=args.force, fresh=args.fresh,
                      options=parse_options(args.option))
-    except (PipelineError, ValueError) as e:
+    except PipelineError as e:
+        print("pipeline: error: " + " ".join(str(e).split("\n")), file=sys.stderr)
+        return e.code
+    except ValueError as e:
         print(f"pipeline: error: {e}", file=sys.stderr)
-        return 1
-    return 0
+        return EXIT_REQUEST
+    except KeyboardInterrupt as e:  # between notebooks: nothing was running
+        print(f"pipeline: error: interrupted by the user ({e or 'SIGINT'}) between notebooks",
+              file=sys.stderr)
+        return EXIT_INTERRUPTED
+    return EXIT_OK
 
 
 if __name__ == "__main__":
