@@ -103,6 +103,16 @@ def test_skips_done_notebooks_unless_forced(series, tmp_path, capsys):
     assert marker.stat().st_mtime_ns != before
 
 
+def test_a_glob_output_names_the_files_the_notebook_writes(series, tmp_path, monkeypatch):
+    """A glob output (notebook 00's robosuite_*.hdf5) matches nothing before the first run: it is
+    checked against what the notebook wrote, not against what was there when it started."""
+    monkeypatch.setattr(pipeline, "OUTPUTS", {"00": ["{run_dir}/tables/fir*.txt"],
+                                              "01": ["{run_dir}/tables/second.txt"]})
+    run(series, tmp_path, scale="smoke")
+    timings = json.loads((tmp_path / "run" / "timings.json").read_text())
+    assert timings["notebooks"]["00_first"]["status"] == "ok"
+
+
 def test_stale_outputs_are_rerun(series, tmp_path):
     run(series, tmp_path, scale="smoke")
     first = tmp_path / "run" / "tables" / "first.txt"

@@ -695,6 +695,7 @@ def _run_notebook(nb, record, scale, seed, run_dir, data_dir, paths, force, cwd,
     tmp = Path(tmp)
     result = run_one(nb.path, tmp, parameters, cwd, options)
     status = result["status"]
+    outputs = declared_outputs(nb, run_dir, data_dir, scale)  # again: a glob names what was written
     if status == "ok" and missing_files(outputs):
         status = result["status"] = "failed"
         result["error"] = ("ran but did not write its declared outputs: "
