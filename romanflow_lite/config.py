@@ -177,6 +177,7 @@ class NFIQLConfig(_Preset):
     adv_norm: bool = True        # divide A by a running std before exp(beta A)
     adv_norm_decay: float = 0.99  # EMA decay of that std
     reward_scale: float = 1.0    # r <- reward_scale * r (sparse 0/1 success reward)
+    hubl_alpha: float = 0.0      # HUBL relabeling strength alpha (hubl.py); 0: eq. 7's targets
     # target critics: w_bar <- (1 - polyak) w_bar + polyak w. Each Q -> V round moves value H
     # steps back from a success and waits ~1/polyak steps for the targets, so 0.005 left V at
     # a fifth of its level after 2500 warm-up steps on MT50 lite; 0.05 had settled by 2000

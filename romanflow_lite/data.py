@@ -609,21 +609,30 @@ class ChunkDataset(torch.utils.data.Dataset):
         next_obs  (H, D)   c_{t+j+1}, the context after prefix j (the prefix TD target's bootstrap)
         mask      (H,)     1 where position j is a real step of this episode
         returns   (H,)     Monte Carlo G_{t+j} (see mc_returns)
+        mc_return_next (H,) G_{t+j+1}, the return after step t+j (0 after the episode's last step)
+        hubl_rank (H,)     lambda_n / alpha of the window's episode: its score's rank among this
+                           dataset's episodes (hubl.rank_lambdas with alpha 1), in (0, 1]
         episode, t ()      which episode (index into `episodes`) and step
 
     Decisions. Windows never cross episodes. Windows that run past the end are kept (so the last
     steps before a success, the most informative ones, are chunk starts too): position j is valid
     while t + j < T and no earlier position of the window was a terminal; the terminal itself is
     valid (done 1, reward 1). Positions after the last valid one are padding: they repeat the last
-    valid step's action, next context and done flag, with reward and return 0. So after a
-    terminal a prefix target y_j = sum gamma^i r + gamma^(j+1) prod(1 - d) V keeps the terminal's
-    value (an absorbing state), and past a time-limit end done stays 0 (mask those positions:
-    their bootstrap is unknown). `drop_truncated=True` drops the windows cut by a time-limit end
-    (those cut by a terminal are complete and stay). Padded actions are stand-ins: mask them out
-    of any per-position loss.
+    valid step's action, next context, done flag and hubl_rank, with reward, return and
+    mc_return_next 0. So after a terminal a prefix target y_j = sum gamma^i r + gamma^(j+1)
+    prod(1 - d) V keeps the terminal's value (an absorbing state), and past a time-limit end done
+    stays 0 (mask those positions: their bootstrap is unknown). `drop_truncated=True` drops the
+    windows cut by a time-limit end (those cut by a terminal are complete and stay). Padded
+    actions are stand-ins: mask them out of any per-position loss. HUBL's relabeled reward
+    r + gamma (1 - d) lambda G_{t+1} is 0 on padding too and its discount 0 after a terminal, so
+    the relabeled prefix targets keep the same absorbing state.
+
+    HUBL ranks the episodes given here (build it from the training split's episodes); the
+    returns use this dataset's `gamma`, which must be the critic's.
 
     All per-step arrays are precomputed over the concatenated episodes (attributes `obs`,
-    `next_obs`, `actions`, `rewards`, `dones`, `returns`, `task`, `episode`, `t`), so a batch is a
+    `next_obs`, `actions`, `rewards`, `dones`, `returns`, `mc_return_next`, `hubl_rank`, `task`,
+    `episode`, `t`), so a batch is a
     few numpy gathers. `positions(idx)` gives the step indices behind a batch, to gather other
     per-step arrays (such as HUBL-relabeled rewards) with the same padding.
     """
@@ -655,7 +664,12 @@ class ChunkDataset(torch.utils.data.Dataset):
         self.actions = np.concatenate([ep.actions for ep in episodes]).astype(np.float32)
         self.rewards = np.concatenate([ep.rewards for ep in episodes]).astype(np.float32)
         self.dones = np.concatenate([ep.dones for ep in episodes]).astype(np.float32)
-        self.returns = np.concatenate([mc_returns(ep.rewards, ep.dones, gamma) for ep in episodes])
+        from .hubl import next_returns, rank_lambdas, trajectory_scores  # hubl imports mc_returns from here
+        returns = [mc_returns(ep.rewards, ep.dones, gamma) for ep in episodes]
+        self.returns = np.concatenate(returns)
+        self.mc_return_next = np.concatenate([next_returns(G) for G in returns])
+        # alpha 1: the rank itself; the learner scales it by its own alpha
+        self.hubl_rank = np.repeat(rank_lambdas(trajectory_scores(returns), 1.0), lengths).astype(np.float32)
         self.episode = np.repeat(np.arange(len(episodes)), lengths)
         self.task = np.repeat(np.asarray(tasks, dtype=np.int64), lengths)
         self.t = np.concatenate([np.arange(n) for n in lengths])
@@ -707,6 +721,8 @@ class ChunkDataset(torch.utils.data.Dataset):
             "next_obs": self.next_obs[pos],
             "mask": mask.astype(np.float32),
             "returns": np.where(mask, self.returns[pos], 0.0).astype(np.float32),
+            "mc_return_next": np.where(mask, self.mc_return_next[pos], 0.0).astype(np.float32),
+            "hubl_rank": self.hubl_rank[pos],
             "episode": self.episode[start], "t": self.t[start],
         }
 

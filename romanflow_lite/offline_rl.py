@@ -2,6 +2,7 @@
 
     NFIQL.update(batch), in this order:
         critic_step   y_j = prefix_targets(r, d, sg V(c_{t+j+1}))                       eq. 7
+                      hubl_alpha > 0: y_j = hubl_prefix_targets(r~, gamma~, sg V)       hubl.py
                       L_Q = critic_loss(Q_m^(j)(c, a_{0:j}), y_j)                       eq. 8
         value_step    Q-bar = chunk_q(target critics)                                   eq. 9
                       L_V = expectile_loss(sg Q-bar - V(c), tau)                        eq. 10
@@ -16,6 +17,11 @@ have their own Adam and gradient clipping. The critics learn from dataset action
 do not depend on the actor: several actors (the AR-NF, a Gaussian IQL baseline, a plain-NLL
 control with beta = 0) can share one critic run and see the same batches and weights.
 Nothing is sampled from the policy: the stage never runs the flow's sequential inverse.
+
+HUBL (cfg.hubl_alpha > 0): lambda = hubl_alpha * the batch's `hubl_rank`, and the critics regress
+on the relabeled targets built from the batch's `mc_return_next` (G_{t+1}); the data must be
+windowed with gamma = cfg.gamma (checked on every batch). With hubl_alpha 0 the step is eq. 7's,
+unchanged, and the run's settings (so its checkpoints) are those of a run before HUBL existed.
 
 A run whose actors all have beta = 0 (the plain-NLL control) skips the critics and V: they
 cannot change its actors. It still draws the same batches and training noise as an NF-IQL run
@@ -38,6 +44,7 @@ from .config import NFIQLConfig
 from .critics import CriticEnsemble, ValueNet
 from .il import policy_config
 from .tools.files import load_checkpoint
+from .hubl import hubl_prefix_targets, relabel
 from .nfiql import (advantage_weights, chunk_q, clipped_fraction, critic_loss,
                     effective_sample_size, expectile_loss, polyak_update, prefix_targets,
                     weighted_nll)
@@ -86,6 +93,21 @@ def next_values(value: ValueNet, batch: dict) -> torch.Tensor:
     return value(batch["next_obs"].reshape(B * H, D), batch["task"].repeat_interleave(H)).view(B, H)
 
 
+def check_window_gamma(batch: dict, gamma: float) -> None:
+    """Refuse windows whose returns were computed with another discount than the critic's.
+
+    G_t = r_t + gamma (1 - d_t) G_{t+1} holds at every window's first (always real) step only
+    for the gamma the ChunkDataset was built with."""
+    missing = [k for k in ("mc_return_next", "hubl_rank", "returns") if k not in batch]
+    if missing:
+        raise KeyError(f"NFIQL: hubl_alpha > 0 needs the batch keys {missing} (a ChunkDataset "
+                       f"batch); the batch has {sorted(batch)}")
+    G, r, d, G_next = (batch[k][:, 0] for k in ("returns", "rewards", "dones", "mc_return_next"))
+    if not torch.allclose(G, r + gamma * (1 - d) * G_next, rtol=1e-4, atol=1e-6):
+        raise ValueError(f"NFIQL: the batch's returns were not computed with NFIQLConfig.gamma "
+                         f"{gamma}; build the ChunkDataset with gamma={gamma}")
+
+
 class NFIQL(Learner):
     """NF-IQL post-training of `actors` (name -> Actor) with prefix critics and V (trainer.fit).
 
@@ -123,7 +145,10 @@ class NFIQL(Learner):
 
     def settings(self) -> dict:
         actors = {f"actor {n} [beta, clip]": [a.beta, a.clip] for n, a in self.actors.items()}
-        return {**{k: getattr(self.cfg, k) for k in self.RESUME_FIELDS}, **actors}
+        # hubl_alpha only when on: a checkpoint from before HUBL has no such key, and listing
+        # alpha 0 would refuse to resume it; a HUBL run still differs from it (None vs alpha)
+        hubl = {"hubl_alpha": self.cfg.hubl_alpha} if self.cfg.hubl_alpha > 0 else {}
+        return {**{k: getattr(self.cfg, k) for k in self.RESUME_FIELDS}, **hubl, **actors}
 
     def model_config(self) -> dict:
         return {**critic_config(self.critics, self.value),
@@ -149,11 +174,23 @@ class NFIQL(Learner):
         """Eq. 7-8: every prefix critic Q_m^(j) regressed on y_j, bootstrapped from V before
         V's own step of this update."""
         with torch.no_grad():
-            y = prefix_targets(self.cfg.reward_scale * batch["rewards"], batch["dones"],
-                               next_values(self.value, batch), self.cfg.gamma)
+            if self.cfg.hubl_alpha > 0:
+                y = self.hubl_targets(batch)
+            else:
+                y = prefix_targets(self.cfg.reward_scale * batch["rewards"], batch["dones"],
+                                   next_values(self.value, batch), self.cfg.gamma)
         q_loss = critic_loss(self.critics(batch["obs"], batch["task"], batch["actions"]), y)
         gradient_step(q_loss, self.q_opt, self.cfg.grad_clip, step, "the critic loss")
         return q_loss
+
+    def hubl_targets(self, batch: dict) -> torch.Tensor:
+        """The prefix targets on HUBL-relabeled rewards and discounts, (B, H)."""
+        check_window_gamma(batch, self.cfg.gamma)
+        scale = self.cfg.reward_scale  # G is linear in r, so it scales with r
+        rewards, discounts = relabel(scale * batch["rewards"], batch["dones"],
+                                     scale * batch["mc_return_next"],
+                                     self.cfg.hubl_alpha * batch["hubl_rank"], self.cfg.gamma)
+        return hubl_prefix_targets(rewards, discounts, next_values(self.value, batch))
 
     def value_step(self, batch: dict, step: int):
         """Eq. 9-10: V(c) to the tau-expectile of Q-bar from the target critics; (Q-bar, V, L_V)."""

@@ -444,6 +444,16 @@ def test_chunks_by_hand():
     np.testing.assert_allclose(y, [0.5 * 3, 0.5, 0.5])
 
 
+def test_chunks_carry_hubl_returns_and_ranks_by_hand():
+    cd = ChunkDataset(hand_episodes(), H=3, obs_keys=["s"], task_index=TASKS, gamma=0.5)
+    w = cd.window(np.arange(len(cd)))
+    # G: A [1/8, 1/4, 1/2, 1], B 0, C [1/2, 1, 0, 0, 0]; scores 15/32, 0, 3/10; ranks 1, 1/3, 2/3
+    np.testing.assert_allclose(w["mc_return_next"][0], [0.25, 0.5, 1.0])
+    np.testing.assert_allclose(w["mc_return_next"][2], [1.0, 0.0, 0.0])  # after the end, padding: 0
+    np.testing.assert_allclose(w["mc_return_next"][7], [1.0, 0.0, 0.0])  # C: padding after the terminal
+    np.testing.assert_allclose(w["hubl_rank"][[0, 3, 5, 7]], [[1] * 3, [1] * 3, [1 / 3] * 3, [2 / 3] * 3])
+
+
 def brute_force_windows(episodes, H, gamma):
     """Every window built with explicit loops, straight from the rules in ChunkDataset's docstring."""
     rows = []

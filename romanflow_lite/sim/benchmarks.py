@@ -7,7 +7,7 @@
 Every consumer (data generation, rollouts, results tables, the stages and the notebooks) asks
 the record instead of testing a benchmark's name: `benchmark("robosuite").chunk`,
 `METAWORLD.make_env("reach")`, `ROBOSUITE.config(NFIQLConfig, "lite")` (the scale's preset
-with the benchmark's own steps, discount and clip). Adding a benchmark means adding a record.
+with the benchmark's own steps, discount, clip and HUBL alpha). Adding a benchmark means adding a record.
 
 A task's id, the integer a multitask policy is conditioned on, is its index in `tasks`.
 """
@@ -107,7 +107,7 @@ METAWORLD = Benchmark(
     env_args=mt50.env_args, train_ids=mt50.train_goal_ids, eval_ids=mt50.eval_goal_ids,
     overrides={
         ILConfig: {"smoke": dict(steps=30), "lite": dict(steps=8000), "full": dict(steps=50000)},
-        NFIQLConfig: {"*": dict(gamma=0.995, clip=5.0),
+        NFIQLConfig: {"*": dict(gamma=0.995, clip=5.0, hubl_alpha=0.0),
                       "smoke": dict(warmup_steps=10, steps=10),
                       "lite": dict(warmup_steps=2000, steps=2000),
                       "full": dict(warmup_steps=5000, steps=30000)},
@@ -132,7 +132,7 @@ ROBOSUITE = Benchmark(
     env_args=rt.env_args, train_ids=rt.train_placement_ids, eval_ids=rt.eval_placement_ids,
     overrides={
         ILConfig: {"smoke": dict(steps=20), "lite": dict(steps=1000), "full": dict(steps=20000)},
-        NFIQLConfig: {"*": dict(gamma=0.997, clip=20.0),
+        NFIQLConfig: {"*": dict(gamma=0.997, clip=20.0, hubl_alpha=0.15),  # the paper's RoboMimic HUBL
                       "smoke": dict(warmup_steps=5, steps=5),
                       "lite": dict(warmup_steps=500, steps=500),
                       "full": dict(warmup_steps=5000, steps=20000)},
