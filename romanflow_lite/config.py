@@ -200,3 +200,66 @@ class NFIQLConfig(_Preset):
         "full": dict(polyak=0.005, critic_lr=1e-4, actor_lr=2e-5, actor_warmup=1000,
                      ckpt_every=2000, log_every=200),
     }
+
+
+@dataclass(frozen=True)
+class DistillConfig(_Preset):
+    """Stage III, one-step distillation (paper eq. 13-16; student.py, distill.py).
+
+    Paper defaults (appendix table): 20k steps, batch 64, student lr 1e-4, Adam without weight
+    decay, gradient clip 1, prior-loss weight lambda_p 1, prior-sample fraction 1, prior
+    temperature 0.5, EMA decay 0.9999. The student has one stage per teacher block plus one for
+    the action chunk (the paper's 7 student blocks against 6 flow blocks); `depth` is the
+    transformer layers of each stage, so it is L + 1 stages of `depth` layers at `width`,
+    narrower than the teacher's L blocks of FlowConfig.depth layers at FlowConfig.width.
+
+    EMA: the paper's 0.9999 averages over 1 / (1 - 0.9999) = 10k steps, half of its 20k-step
+    run, so the initial weights would still hold e^-2 = 14% of the average at the end. Here
+    the horizon is a fraction of the stage's steps: decay = 1 - 1 / (ema_horizon * steps),
+    with ema_horizon 0.1 giving decay = 1 - 10 / steps (0.9995 at 20k steps, 0.9975 at lite's
+    4k), where the initial weights are down to e^-10 by the end. A horizon under one step
+    (a smoke run) gives decay 0: the EMA is the student.
+    """
+
+    width: int = 96              # student transformer width (the teacher's lite width is 128)
+    depth: int = 1               # transformer layers per stage (L + 1 stages)
+    heads: int = 4
+    steps: int = 4000
+    batch_size: int = 64         # the paper's
+    lr: float = 3e-4             # 4k steps instead of 20k: larger than the paper's 1e-4
+    warmup: int = 200            # linear warm-up steps, then cosine decay to lr_floor * lr
+    lr_floor: float = 0.1
+    grad_clip: float = 1.0
+    lambda_s: float = 1.0        # weight of the intermediate-state alignment (eq. 14)
+    lambda_a: float = 1.0        # weight of the action-chunk reconstruction (eq. 14)
+    lambda_p: float = 1.0        # weight of the prior branch (eq. 16)
+    prior_fraction: float = 1.0  # share of the batch's contexts that also get a prior sample
+    prior_temperature: float = 0.5  # z^p ~ N(0, T^2 I) (eq. 15)
+    ema_horizon: float = 0.1     # EMA averaging horizon as a fraction of `steps` (see above)
+    log_every: int = 200
+    ckpt_every: int = 1000
+
+    PRESETS: ClassVar[dict[str, dict]] = {
+        "smoke": dict(width=16, depth=1, heads=2, steps=20, batch_size=16, warmup=2,
+                      log_every=5, ckpt_every=10),
+        "lite": dict(),
+        "full": dict(width=192, depth=1, heads=8, steps=20000, lr=1e-4, warmup=1000,
+                     log_every=500, ckpt_every=5000),
+    }
+
+    def __post_init__(self):
+        for name in ("width", "depth", "heads", "steps", "batch_size", "log_every", "ckpt_every"):
+            value = getattr(self, name)
+            if not (isinstance(value, int) and value >= 1):
+                raise ValueError(f"DistillConfig.{name} must be an integer >= 1, got {value!r}")
+        if self.width % self.heads:
+            raise ValueError(f"DistillConfig.width {self.width} is not divisible by "
+                             f"DistillConfig.heads {self.heads}")
+        for name in ("lambda_s", "lambda_a", "lambda_p", "prior_temperature", "warmup"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"DistillConfig.{name} must be >= 0, got {getattr(self, name)}")
+        if not 0 < self.prior_fraction <= 1:
+            raise ValueError(f"DistillConfig.prior_fraction must lie in (0, 1], got "
+                             f"{self.prior_fraction}")
+        if not self.ema_horizon > 0:
+            raise ValueError(f"DistillConfig.ema_horizon must be > 0, got {self.ema_horizon}")

@@ -1,0 +1,223 @@
+"""Stage III of Algorithm 1: one-step distillation of the frozen AR-NF teacher F_theta* into
+the student g_psi (student.py), as short pure functions and a learner for `trainer.fit`.
+
+    data_trajectory   a~ = a + N(0, sigma^2 I), (z, h^0..h^{L-1}) = F_theta*(a~; C)       eq. 14
+                      targets u^(r) <- h^(L-r), a-hat <- a (the clean chunk)
+    prior_trajectory  z^p ~ N(0, T^2 I), (a^p, h^p,0..h^p,L-1) = F_theta*^{-1}(z^p; C)    eq. 15
+                      targets u^(r) <- h^p,(L-r), a-hat <- a^p
+    trajectory_loss   lambda_s / L sum_r ||u^(r) - h^(L-r)||^2 + lambda_a ||a-hat - a||^2  eq. 14
+    distill_objective L = L_data + lambda_p L_prior                                       eq. 16
+    ema_update        psi_ema <- decay psi_ema + (1 - decay) psi, decay = ema_decay(steps, horizon)
+
+The student itself is eq. 13. ||.||^2 is the mean over the batch and the chunk's entries (the
+paper's squared norm divided by H d), so lambda_s and lambda_a mean the same at every chunk
+size. sigma is the teacher's own FlowConfig.train_noise (the forward pass adds it), so the data
+branch sees latents of the same noised chunks the teacher was trained on; its last target is
+the clean chunk, so the student also learns to denoise. The teacher's states are targets only:
+they are computed without gradient, and the teacher (encoder and flow) stays frozen.
+"""
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor, nn
+
+from .config import DistillConfig
+from .il import policy_config
+from .student import OneStepStudent, StudentOutput
+from .trainer import Learner, gradient_step, lr_factor
+
+
+@dataclass
+class Trajectory:
+    """A teacher trajectory as the student's input and targets."""
+
+    z: Tensor             # (B, H, d) the latent the student starts from
+    states: list[Tensor]  # [h^(L-1), ..., h^0]: states[r - 1] is the target of u^(r)
+    actions: Tensor       # (B, H, d) the target of a-hat
+
+
+def reverse_order(states: list[Tensor]) -> list[Tensor]:
+    """The flow's [h^0, ..., h^{L-1}] as the student's targets [h^(L-1), ..., h^0]: the
+    student runs the reverse way, from z towards the actions."""
+    return list(reversed(states))
+
+
+@torch.no_grad()
+def data_trajectory(flow: nn.Module, actions: Tensor, context: Tensor,
+                    generator: torch.Generator | None = None) -> Trajectory:
+    """Eq. 14's targets: the teacher's forward pass on the noised dataset chunk a~ (noise
+    N(0, train_noise^2) from `generator`), with the clean chunk as a-hat's target."""
+    out = flow(actions, context, noise=True, generator=generator)
+    return Trajectory(z=out.z, states=reverse_order(out.states), actions=actions)
+
+
+@torch.no_grad()
+def prior_trajectory(flow: nn.Module, context: Tensor, temperature: float,
+                     generator: torch.Generator | None = None, decode: str = "fast") -> Trajectory:
+    """Eq. 15's targets: z^p ~ N(0, temperature^2 I) decoded by the teacher's inverse; a-hat's
+    target is the teacher's sample a^p."""
+    B = context.shape[0]
+    H, d = flow.cfg.chunk, flow.cfg.action_dim
+    z = temperature * torch.randn((B, H, d), generator=generator, dtype=context.dtype,
+                                  device=context.device)
+    out = flow.inverse(z, context, decode=decode)
+    return Trajectory(z=z, states=reverse_order(out.states), actions=out.actions)
+
+
+def _check_pair(name: str, pred: Tensor, target: Tensor) -> None:
+    if pred.shape != target.shape:
+        raise ValueError(f"{name}: the student's {tuple(pred.shape)} and the teacher's "
+                         f"{tuple(target.shape)} differ in shape")
+
+
+def alignment_errors(pred: list[Tensor], target: list[Tensor]) -> Tensor:
+    """Per-stage ||u^(r) - h^(L-r)||^2 (mean over batch and entries), (L,), r = 1..L."""
+    if len(pred) != len(target):
+        raise ValueError(f"alignment_errors: {len(pred)} student states for {len(target)} "
+                         "teacher states (the student needs one stage per teacher block)")
+    for r, (u, h) in enumerate(zip(pred, target), start=1):
+        _check_pair(f"state u^({r})", u, h)
+    return torch.stack([(u - h).pow(2).mean() for u, h in zip(pred, target)])
+
+
+def action_error(pred: Tensor, target: Tensor) -> Tensor:
+    """||a-hat - a||^2 (mean over batch and entries)."""
+    _check_pair("action chunk", pred, target)
+    return (pred - target).pow(2).mean()
+
+
+def trajectory_loss(out: StudentOutput, target: Trajectory, lambda_s: float,
+                    lambda_a: float) -> tuple[Tensor, Tensor, Tensor]:
+    """Eq. 14 (and L_prior, the same on a prior trajectory): (loss, per-stage errors (L,),
+    action error). lambda_s / L sum_r is lambda_s times the mean over stages."""
+    errors = alignment_errors(out.states, target.states)
+    act = action_error(out.actions, target.actions)
+    return lambda_s * errors.mean() + lambda_a * act, errors, act
+
+
+def distill_objective(data_loss: Tensor, prior_loss: Tensor | float, lambda_p: float) -> Tensor:
+    """Eq. 16: L_distill = L_data + lambda_p L_prior."""
+    return data_loss + lambda_p * prior_loss
+
+
+def ema_decay(steps: int, horizon: float) -> float:
+    """The EMA decay whose averaging horizon 1 / (1 - decay) is `horizon` times the stage's
+    steps: 1 - 1 / (horizon steps) (horizon 0.1: 1 - 10 / steps); 0 (no averaging) where that
+    horizon is under one step."""
+    if not (horizon > 0 and steps >= 1):
+        raise ValueError(f"ema_decay: need horizon > 0 and steps >= 1, got {horizon}, {steps}")
+    return max(0.0, 1.0 - 1.0 / (horizon * steps))
+
+
+@torch.no_grad()
+def ema_update(ema: nn.Module, online: nn.Module, decay: float) -> None:
+    """psi_ema <- decay psi_ema + (1 - decay) psi, parameter by parameter (buffers copied)."""
+    if not 0.0 <= decay <= 1.0:
+        raise ValueError(f"ema_update: decay must lie in [0, 1], got {decay}")
+    for e, p in zip(ema.parameters(), online.parameters()):
+        e.lerp_(p, 1.0 - decay)
+    for e, b in zip(ema.buffers(), online.buffers()):
+        e.copy_(b)
+
+
+def prior_count(batch_size: int, fraction: float) -> int:
+    """How many of a batch's contexts get a prior sample (at least one)."""
+    return max(1, round(fraction * batch_size))
+
+
+class Distiller(Learner):
+    """Stage III for `trainer.fit`: Adam on eq. 16 for the student, the teacher frozen.
+
+        distiller = Distiller(teacher, OneStepStudent(teacher.flow_cfg, cfg), cfg)
+        history = trainer.fit(distiller, data.train, ckpt_path, seed=seed)
+        distiller.ema  # the averaged student, the one to deploy
+
+    teacher: a FlowPolicy (`.encoder` gives the context tokens C, `.flow` the AR-NF); it is put
+    in eval mode with requires_grad False, and no optimiser sees it. Each update: C from the
+    encoder, the data trajectory of the batch's chunks, the prior trajectory of the first
+    prior_count(B, prior_fraction) contexts (skipped if lambda_p is 0), one Adam step on eq. 16
+    with gradient clipping (warm-up then cosine lr), then the EMA. The training noise and z^p
+    both come from `fit`'s noise generator, so a resumed run is bit for bit an uninterrupted one.
+    decode: how the teacher's inverse runs (ARFlow.inverse), "fast" by default.
+
+    Logged per step (history: means over each log interval): loss (eq. 16); data/loss,
+    data/u1..data/uL (per-stage alignment errors, u^(r) against h^(L-r)), data/action; the
+    same under prior/.
+    """
+
+    # the settings that shape the optimisation trajectory (checked on resume)
+    RESUME_FIELDS = ("steps", "batch_size", "lr", "warmup", "lr_floor", "grad_clip", "lambda_s",
+                     "lambda_a", "lambda_p", "prior_fraction", "prior_temperature", "ema_horizon")
+    postfix = {"loss": "loss", "data": "data/loss", "prior": "prior/loss"}
+
+    def __init__(self, teacher: nn.Module, student: OneStepStudent, cfg: DistillConfig,
+                 decode: str = "fast"):
+        if not isinstance(cfg, DistillConfig):
+            raise TypeError(f"Distiller: cfg must be a DistillConfig, got {type(cfg).__name__}")
+        t, s = teacher.flow.cfg, student.flow_cfg
+        fields = ("n_blocks", "chunk", "action_dim", "n_context", "context_dim")
+        diff = [f"{f} {getattr(s, f)} (teacher {getattr(t, f)})" for f in fields
+                if getattr(s, f) != getattr(t, f)]
+        if diff:
+            raise ValueError(f"Distiller: the student was built for another teacher: {', '.join(diff)}")
+        self.teacher = teacher.eval().requires_grad_(False)
+        self.student, self.cfg, self.decode = student, cfg, decode
+        self.ema = copy.deepcopy(student).requires_grad_(False).eval()
+        self.ema_decay = ema_decay(cfg.steps, cfg.ema_horizon)
+        self.steps, self.batch_size = cfg.steps, cfg.batch_size
+        self.log_every, self.ckpt_every = cfg.log_every, cfg.ckpt_every
+        self.optimizer = torch.optim.Adam(student.parameters(), lr=cfg.lr)  # no weight decay
+        self.schedule = torch.optim.lr_scheduler.LambdaLR(
+            self.optimizer, lambda n: lr_factor(n, cfg.warmup, cfg.steps, cfg.lr_floor))
+
+    def settings(self) -> dict:
+        return {**{k: getattr(self.cfg, k) for k in self.RESUME_FIELDS}, "decode": self.decode}
+
+    def model_config(self) -> dict:
+        return {"teacher": policy_config(self.teacher),
+                "DistillConfig": {k: getattr(self.cfg, k) for k in ("width", "depth", "heads")}}
+
+    def branch(self, name: str, target: Trajectory, context: Tensor) -> tuple[Tensor, dict]:
+        """One branch's loss (eq. 14 form) and its logged terms under `name`/."""
+        loss, errors, act = trajectory_loss(self.student(target.z, context), target,
+                                            self.cfg.lambda_s, self.cfg.lambda_a)
+        logged = {f"{name}/loss": loss.detach(), f"{name}/action": act.detach()}
+        logged.update({f"{name}/u{r}": e for r, e in enumerate(errors.detach(), start=1)})
+        return loss, logged
+
+    def update(self, batch: dict, step: int, noise_gen: torch.Generator) -> dict:
+        """Eq. 14-16 on one batch, then the lr schedule and the EMA."""
+        cfg = self.cfg
+        with torch.no_grad():
+            context = self.teacher.encoder(batch["obs"], batch["task"])
+        data = data_trajectory(self.teacher.flow, batch["actions"], context, noise_gen)
+        data_loss, logged = self.branch("data", data, context)
+        prior_loss = 0.0
+        if cfg.lambda_p > 0:
+            c = context[: prior_count(len(context), cfg.prior_fraction)]
+            prior = prior_trajectory(self.teacher.flow, c, cfg.prior_temperature, noise_gen,
+                                     self.decode)
+            prior_loss, prior_logged = self.branch("prior", prior, c)
+            logged.update(prior_logged)
+        loss = distill_objective(data_loss, prior_loss, cfg.lambda_p)
+        gradient_step(loss, self.optimizer, cfg.grad_clip, step, "the distillation loss")
+        self.schedule.step()
+        ema_update(self.ema, self.student, self.ema_decay)
+        return {"loss": loss.detach(), **logged}
+
+    def state_dict(self) -> dict:
+        return {"student": self.student.state_dict(), "ema": self.ema.state_dict(),
+                "optimizer": self.optimizer.state_dict(), "schedule": self.schedule.state_dict()}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.student.load_state_dict(state["student"])
+        self.ema.load_state_dict(state["ema"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.schedule.load_state_dict(state["schedule"])
+
+    def train(self, mode: bool = True) -> None:
+        self.student.train(mode)
+        self.teacher.eval()  # frozen whatever the loop asks

@@ -1,0 +1,137 @@
+"""The one-step student g_psi of the distillation stage, paper section 4.4.
+
+    (u^(1), ..., u^(L), a-hat) = g_psi(z; C)                                 (eq. 13)
+    u^(r) ~ h^(L-r):  u^(1) ~ h^(L-1), ..., u^(L) ~ h^0 (the perturbed input chunk)
+
+The teacher's inverse z -> a runs L blocks one after another, and each block one position
+after another (H L sequential steps). The student is one bidirectional transformer (no mask:
+every token sees every token) over [context tokens ; H latent tokens], so the whole chunk comes
+out of one parallel pass. It has L + 1 stages of `DistillConfig.depth` layers each, with a
+projection head after every stage: stage r reads out u^(r), the teacher's state after r of its
+inverse blocks, and the last stage reads out the clean action chunk a-hat. Reading the states
+out at successive depths (rather than all from the top) asks the student to walk the teacher's
+reverse trajectory layer by layer, which is what the alignment term of eq. 14 supervises.
+
+Context: the student takes the context tokens C (B, n_context, context_dim) that the frozen
+teacher's encoder produces, so it has no encoder of its own. That is the simplest choice and
+what a one-step deployment runs anyway (`OneStepPolicy`: the teacher's encoder, then the
+student); the parameter counts below report the encoder once, beside both models.
+
+The module knows nothing about simulators, files or notebooks.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from .config import DistillConfig, FlowConfig
+from .nets import Layer
+
+
+@dataclass
+class StudentOutput:
+    """What g_psi(z; C) returns (eq. 13)."""
+
+    states: list[Tensor]  # [u^(1), ..., u^(L)], each (B, H, d); u^(r) predicts h^(L-r)
+    actions: Tensor       # (B, H, d) a-hat, the clean action chunk
+
+
+class OneStepStudent(nn.Module):
+    """g_psi: (z (B, H, d), context C (B, n_context, context_dim)) -> StudentOutput.
+
+    The chunk and context sizes and L come from the teacher's FlowConfig; width, depth (layers
+    per stage) and heads from the DistillConfig.
+    """
+
+    def __init__(self, flow_cfg: FlowConfig, cfg: DistillConfig):
+        super().__init__()
+        if not isinstance(flow_cfg, FlowConfig) or not isinstance(cfg, DistillConfig):
+            raise TypeError(f"OneStepStudent(flow_cfg: FlowConfig, cfg: DistillConfig), got "
+                            f"{type(flow_cfg).__name__}, {type(cfg).__name__}")
+        W = cfg.width
+        self.flow_cfg, self.cfg = flow_cfg, cfg
+        self.n_stages = flow_cfg.n_blocks  # L: one state per teacher block
+        self.context_in = nn.Linear(flow_cfg.context_dim, W)
+        self.latent_in = nn.Linear(flow_cfg.action_dim, W)
+        self.context_pos = nn.Parameter(0.02 * torch.randn(flow_cfg.n_context, W))
+        self.latent_pos = nn.Parameter(0.02 * torch.randn(flow_cfg.chunk, W))
+        # L + 1 stages: L states, then the action chunk
+        self.stages = nn.ModuleList(
+            nn.ModuleList(Layer(W, cfg.heads) for _ in range(cfg.depth))
+            for _ in range(self.n_stages + 1))
+        # pre-LN layers leave the residual stream unnormalised: each head normalises its read-out
+        self.heads = nn.ModuleList(nn.Sequential(nn.LayerNorm(W), nn.Linear(W, flow_cfg.action_dim))
+                                   for _ in range(self.n_stages + 1))
+
+    def _check(self, name: str, x: Tensor, tail: tuple[int, int], labels: str,
+               batch: int | None = None) -> Tensor:
+        if not isinstance(x, Tensor):
+            raise TypeError(f"{name}: expected a torch.Tensor, got {type(x).__name__}")
+        if x.ndim != 3 or tuple(x.shape[1:]) != tail or (batch is not None and x.shape[0] != batch):
+            B = "B" if batch is None else batch
+            raise ValueError(f"student {name}: expected shape ({B}, {tail[0]}, {tail[1]}) = "
+                             f"(batch, {labels}), got {tuple(x.shape)}")
+        return x
+
+    def forward(self, z: Tensor, context: Tensor) -> StudentOutput:
+        """One parallel pass: every stage's read-out of the latent tokens (eq. 13)."""
+        c = self.flow_cfg
+        z = self._check("z", z, (c.chunk, c.action_dim), "chunk H, action_dim d")
+        context = self._check("context", context, (c.n_context, c.context_dim),
+                              "n_context, context_dim", z.shape[0])
+        x = torch.cat([self.context_in(context) + self.context_pos,
+                       self.latent_in(z) + self.latent_pos], dim=1)
+        outs = []
+        for stage, head in zip(self.stages, self.heads):
+            for layer in stage:
+                x = layer(x)  # mask None: bidirectional
+            outs.append(head(x[:, c.n_context:]))
+        return StudentOutput(states=outs[:-1], actions=outs[-1])
+
+    def generate(self, context: Tensor, temperature: float = 0.0,
+                 generator: torch.Generator | None = None) -> Tensor:
+        """Actions (B, H, d) from z ~ N(0, temperature^2 I) in one pass; temperature 0 (the
+        default) gives z = 0, the chunk the student is evaluated with."""
+        if not temperature >= 0:
+            raise ValueError(f"temperature must be >= 0, got {temperature}")
+        p = self.latent_pos
+        shape = (context.shape[0], self.flow_cfg.chunk, self.flow_cfg.action_dim)
+        z = temperature * torch.randn(shape, generator=generator, dtype=p.dtype, device=p.device)
+        return self(z, context).actions
+
+
+class OneStepPolicy(nn.Module):
+    """The deployed one-step policy: the (teacher's) context encoder, then the student."""
+
+    def __init__(self, encoder: nn.Module, student: OneStepStudent):
+        super().__init__()
+        self.encoder, self.student = encoder, student
+
+    @torch.no_grad()
+    def act(self, obs, task, temperature: float = 0.0, generator: torch.Generator | None = None,
+            decode: str | None = None) -> np.ndarray:
+        """Action chunks (B, H, d) in [-1, 1], as FlowPolicy.act; `decode` is accepted for a
+        common interface and ignored (there is no sequential decode)."""
+        p = self.student.latent_pos
+        obs = torch.as_tensor(np.asarray(obs), dtype=p.dtype, device=p.device)
+        task = torch.as_tensor(np.asarray(task), dtype=torch.long, device=p.device)
+        a = self.student.generate(self.encoder(obs, task), temperature, generator)
+        return a.clamp(-1, 1).cpu().numpy()
+
+
+def count_parameters(module: nn.Module) -> int:
+    """Number of parameter entries of a module (trainable or not; buffers excluded)."""
+    return sum(p.numel() for p in module.parameters())
+
+
+def parameter_counts(teacher: nn.Module, student: OneStepStudent) -> dict:
+    """The student's size beside the teacher's (a FlowPolicy: `.encoder` and `.flow`).
+
+    encoder: shared by both deployments; teacher = encoder + flow, one_step = encoder + student;
+    ratio = student / flow (the part the distillation replaces)."""
+    encoder, flow, stu = (count_parameters(m) for m in (teacher.encoder, teacher.flow, student))
+    return {"encoder": encoder, "flow": flow, "student": stu, "teacher": encoder + flow,
+            "one_step": encoder + stu, "ratio": stu / flow}
