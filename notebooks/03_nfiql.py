@@ -97,7 +97,8 @@ beta = NFIQLConfig.at(SCALE).beta if BETA is None else float(BETA)
 tag = "" if BETA is None else f"_b{beta:g}"  # checkpoint and row suffix of an ablation
 for name, cfg in rl_cfg.items():
     print(f"{name}: warm-up {cfg.warmup_steps} + joint {cfg.steps} steps, batch {cfg.batch_size}, "
-          f"gamma {cfg.gamma}, clip {cfg.clip}, tau {cfg.tau}; seeds {stage.seeds(name)}")
+          f"gamma {cfg.gamma}, clip {cfg.clip}, tau {cfg.tau}, HUBL alpha {cfg.hubl_alpha}; "
+          f"seeds {stage.seeds(name)}")
 print(f"scale {SCALE}: beta {beta} ({'on A / std(A)' if NFIQLConfig.at(SCALE).adv_norm else 'on raw A'}), "
       f"AR-NF temperature {temperature}; threads {torch.get_num_threads()}")
 
@@ -439,7 +440,8 @@ main_flow = "RoMAN-Flow NF-IQL"
 stage.write_tables(results, "03_nfiql", lambda b: (
     f"NF-IQL results, {b.title}, scale {SCALE}, AR-NF temperature {temperature}, beta "
     f"{NFIQLConfig.at(SCALE).beta} on A/std(A) (rows marked 'beta X': that beta), clip "
-    f"{b.config(NFIQLConfig, SCALE).clip}"), order)
+    f"{b.config(NFIQLConfig, SCALE).clip}, HUBL alpha {b.config(NFIQLConfig, SCALE).hubl_alpha} "
+    f"(the paper's per-benchmark value; 0: plain eq. 7 targets)"), order)
 summary = {"scale": SCALE, "seed": SEED, "seeds": {name: stage.seeds(name) for name in stage.names},
            "temperature": temperature, "nfiql_config": {name: cfg.to_dict() for name, cfg in rl_cfg.items()},
            "benchmarks": stage.summaries(results), "operators": {name0: per_op},
