@@ -92,6 +92,15 @@ OUTPUTS: dict[str, list[str]] = {
         "{run_dir}/results/nfiql_results.json",
         "{run_dir}/results/nfiql_summary.json",
     ],
+    "04": [
+        "{run_dir}/results/hubl_results.json",
+        "{run_dir}/results/hubl_summary.json",
+    ],
+    "05": [
+        "{run_dir}/results/distill_results.json",
+        "{run_dir}/results/distill_summary.json",
+        "{run_dir}/checkpoints/05_student_*.pt",
+    ],
 }
 
 # What each notebook reads that another step makes, same templates. Their sha256 goes into the
@@ -103,6 +112,8 @@ INPUTS: dict[str, list[str]] = {
     "01": [],
     "02": DATASETS,
     "03": DATASETS + ["{run_dir}/checkpoints/02_il_*.pt"],
+    "04": DATASETS + ["{run_dir}/checkpoints/02_il_*.pt"],
+    "05": DATASETS + ["{run_dir}/checkpoints/03_nfiql_*.pt"],
 }
 
 VERSIONED_PACKAGES = (
