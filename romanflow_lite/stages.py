@@ -37,7 +37,7 @@ from .data import ChunkDataset, Dataset, load_dataset, manifest_path, obs_stats,
 from .sim import collect, rollout
 from .sim.benchmarks import BENCHMARKS, Benchmark, benchmark, of_dataset
 from .tools import results as res
-from .tools.files import read_json, run_paths, write_json, write_text
+from .tools.files import project_path, read_json, run_paths, write_json, write_text
 
 OPTIONS_ENV = "ROMANFLOW_OPTIONS"
 
@@ -143,7 +143,7 @@ class Stage:
                  options: RunOptions | None = None):
         self.scale, self.seed = check_scale(scale), int(seed)
         self.paths = run_paths(run_dir)
-        self.data_dir = Path(data_dir)
+        self.data_dir = project_path(data_dir)  # relative: from the project root, in Lab too
         self.options = RunOptions.from_env() if options is None else options
         self.benchmarks = [benchmark(b) for b in (benchmarks or list(BENCHMARKS))]
         if not self.benchmarks:

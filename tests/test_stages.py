@@ -98,3 +98,13 @@ def test_inputs_identify_the_dataset_and_upstream_files_by_sha256(tmp_path):
     assert got == {"dataset": manifest["sha256"], "il_flow": hashlib.sha256(b"weights").hexdigest()}
     assert manifest["sha256"] == hashlib.sha256(path.read_bytes()).hexdigest()
     assert stage.consumed == {"dataset metaworld": manifest["sha256"], "02_il_flow_metaworld.pt": got["il_flow"]}
+
+
+def test_relative_paths_mean_the_project_root_wherever_the_kernel_runs(tmp_path, monkeypatch):
+    """JupyterLab runs kernels in notebooks/, the pipeline in the root: "runs/smoke" is one folder."""
+    from romanflow_lite.sim import collect
+    from romanflow_lite.tools.files import PROJECT_ROOT, project_path
+    monkeypatch.chdir(PROJECT_ROOT / "notebooks")
+    assert project_path("runs/smoke") == PROJECT_ROOT / "runs" / "smoke"
+    assert project_path(tmp_path) == tmp_path
+    assert collect.dataset_path("data", "smoke", "metaworld") == PROJECT_ROOT / "data" / "smoke" / "metaworld_mt50.hdf5"

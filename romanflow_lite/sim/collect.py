@@ -62,7 +62,7 @@ from typing import Callable, Iterable, Sequence
 import numpy as np
 from tqdm.auto import tqdm
 
-from ..tools.files import read_json, write_json
+from ..tools.files import project_path, read_json, write_json
 from ..config import CollectConfig, check_scale
 from .benchmarks import BENCHMARKS, METAWORLD, Benchmark, benchmark, of_dataset
 
@@ -525,7 +525,7 @@ def dataset_path(data_dir, scale: str, name: str) -> Path:
     """Where dataset `name` ("metaworld", "robosuite/lift") lives: data/<scale>/<record's file>."""
     check_scale(scale)
     record, task = of_dataset(name)
-    return Path(data_dir) / scale / record.dataset_file(task)
+    return project_path(data_dir) / scale / record.dataset_file(task)
 
 
 def dataset_tasks(name: str, cfg: CollectConfig) -> list[str]:

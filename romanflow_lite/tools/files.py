@@ -155,9 +155,26 @@ class RunPaths:
         return self.root / "notebooks"
 
 
+PROJECT_ROOT = Path(__file__).resolve().parents[2]
+
+
+def project_path(path: str | os.PathLike) -> Path:
+    """`path` as the pipeline means it: a relative path is taken from the project root (the
+    folder holding notebooks/ and romanflow_lite/), not from the current folder. JupyterLab runs
+    a notebook's kernel in notebooks/ and the pipeline runs in the root, so "runs/lite" in a
+    parameters cell must not name two different folders. (An installed copy of the package,
+    with no notebooks/ beside it, keeps the current folder.)"""
+    p = Path(path).expanduser()
+    if p.is_absolute():
+        return p
+    root = PROJECT_ROOT if (PROJECT_ROOT / "notebooks").is_dir() else Path.cwd()
+    return root / p
+
+
 def run_paths(run_dir: str | os.PathLike, create: bool = True) -> RunPaths:
-    """Return the run folder layout, creating its sub-folders (figures, tables, ...)."""
-    paths = RunPaths(Path(run_dir))
+    """Return the run folder layout (a relative `run_dir` from the project root: see
+    `project_path`), creating its sub-folders (figures, tables, ...)."""
+    paths = RunPaths(project_path(run_dir))
     if create:
         for sub in ("figures", "tables", "checkpoints", "results", "videos", "notebooks"):
             getattr(paths, sub).mkdir(parents=True, exist_ok=True)
