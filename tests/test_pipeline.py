@@ -512,3 +512,18 @@ def test_disk_full_while_papermill_saves_the_executed_notebook(series, tmp_path)
     note = pipeline._keep_executed(out, tmp_path / "00_first.ipynb", tmp_path / "00_first.failed.ipynb", ok=False)
     assert note == "; no partial notebook kept (it could not be written whole)"
     assert not out.exists() and not (tmp_path / "00_first.failed.ipynb").exists()
+
+
+def test_the_stamp_ignores_outputs_lab_saves_into_the_notebook(tmp_path):
+    nb = jupytext.reads(GOOD.format(name="x"), fmt="py:percent")
+    path = tmp_path / "00_x.ipynb"
+    jupytext.write(nb, path)
+    before = pipeline.source_sha256(path)
+    data = json.loads(path.read_text())
+    data["cells"][1]["outputs"] = [{"output_type": "stream", "name": "stdout", "text": "hi\n"}]
+    data["cells"][1]["execution_count"] = 3
+    path.write_text(json.dumps(data))
+    assert pipeline.source_sha256(path) == before        # autosaved outputs: still done
+    data["cells"][0]["source"] = 'SCALE = "smoke"'
+    path.write_text(json.dumps(data))
+    assert pipeline.source_sha256(path) != before        # an edited cell: stale

@@ -322,12 +322,22 @@ def identities(declared: dict[str, list[Path]]) -> dict[str, str | None]:
     return ids
 
 
+def source_sha256(path: Path) -> str:
+    """sha256 of a notebook's cells (type and source) only: JupyterLab's autosave writes outputs
+    and execution counts into the .ipynb, which change nothing the notebook computes."""
+    try:
+        cells = json.loads(path.read_text())["cells"]
+        text = json.dumps([[c.get("cell_type"), "".join(c.get("source", ""))] for c in cells])
+    except (ValueError, KeyError, TypeError):  # not notebook JSON: the bytes are all there is
+        return hashlib.sha256(path.read_bytes()).hexdigest()
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
 def stamp_for(nb: Notebook, scale: str, seed: int, data_dir: Path, options: dict | None = None,
               inputs: dict | None = None) -> dict:
     """What a finished run of `nb` depended on; a different stamp means its outputs are stale."""
     stamp = {"scale": scale, "seed": seed, "data_dir": str(data_dir),
-             "notebook_sha256": hashlib.sha256(nb.path.read_bytes()).hexdigest(),
-             "inputs": inputs or {}}
+             "notebook_sha256": source_sha256(nb.path), "inputs": inputs or {}}
     if options:
         stamp["options"] = options
     return stamp
