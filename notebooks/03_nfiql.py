@@ -343,7 +343,11 @@ print(weight_checks)
 # Higher $\tau$ moves $V$ up, so advantages shift down and fewer chunks are up-weighted.
 #
 # Under papermill (no live kernel) the widget cannot be used, so the same cell also draws a
-# static figure at a few fixed settings.
+# static figure at a few fixed settings, below the controls.
+#
+# The controls redraw through the kernel: under *Run All* they appear while later cells are
+# still running, and a moved slider redraws only once those cells have finished. Run this
+# section on its own (or wait for the run to end) to explore.
 
 # %%
 taus = [0.5, 0.6, 0.7, 0.75, 0.8, 0.9]
@@ -359,12 +363,12 @@ assert all(np.mean(v_tau[a]) <= np.mean(v_tau[b]) + 1e-3 for a, b in zip(taus, t
 
 settings = [(beta, rl_cfg[name0].tau, clip0), (0.2, rl_cfg[name0].tau, clip0), (3.0, rl_cfg[name0].tau, clip0),
             (beta, 0.9, clip0)]
+explorer = widgets.AdvantageExplorer(adv_by_tau, task, operator, beta=beta, tau=rl_cfg[name0].tau,
+                                     clip=clip0, adv_label="A / std(A)")
+display(explorer.widget)  # the live controls first; the static figure below is for papermill
 fig = widgets.static_figure(adv_by_tau, task, operator, settings, adv_label="A / std(A)")
 save_figure(fig, paths.figures / "03_weights_static.png")
 plt.show()
-explorer = widgets.AdvantageExplorer(adv_by_tau, task, operator, beta=beta, tau=rl_cfg[name0].tau,
-                                     clip=clip0, adv_label="A / std(A)")
-display(explorer.widget)
 
 # %% [markdown]
 # ## 7 · Filtered BC: the baseline that only needs success labels

@@ -145,8 +145,11 @@ def test_explorer_reports_an_empty_selection(data):
     ex.operator.value = ("eps",)
     assert ex.data["n"] == 0 and "no sample matches" in ex.data["error"]
     assert "Nothing to show" in ex.status.value and not ex.figure.axes
+    assert ex.image.layout.display == "none"             # no broken-image icon in the browser
+    ex.operator.value = ()                               # every operator deselected
+    assert ex.data["n"] == 0 and ex.image.layout.display == "none"
     ex.operator.value = ("all",)
-    assert ex.data["n"] == 60 and ex.figure.axes
+    assert ex.data["n"] == 60 and ex.figure.axes and ex.image.layout.display is None
 
 
 def test_floor_keeps_every_sample_in_the_histogram(data):

@@ -277,8 +277,10 @@ class AdvantageExplorer:
             self.data = {"n": 0, "error": str(err), **filters}
             self.status.value = f"<b>Nothing to show:</b> {html.escape(str(err))}"
             self.figure.clear()
-            self.image.value = b""
+            # an Image with no bytes shows the browser's broken-image icon: hide it instead
+            self.image.layout.display = "none"
             return
+        self.image.layout.display = None
         summary = weight_summary(self._advantages[tau][mask], self.beta.value, self.clip.value,
                                  self._operator[mask])
         self.data = {**_panel_data(summary, self._operator_names), **filters}
