@@ -25,6 +25,9 @@ there is shrunk by lambda, not replaced.
 Ties count in the rank (<=), so every failure shares one lambda and the best trajectory gets
 alpha. `ChunkDataset` carries G_{t+1} (`mc_return_next`) and lambda_n / alpha (`hubl_rank`)
 per window position; NF-IQL multiplies by its own alpha, so the strength lives in one place.
+
+    critic_quality       how well a trained critic ranks dataset chunks (notebook 04): correlation
+                         of Q-bar with G, advantages and eq. 11's weight mass per operator, ESS
 """
 from __future__ import annotations
 
@@ -33,9 +36,10 @@ import torch
 from torch import Tensor
 
 from .data import mc_returns  # one definition of G_t, shared with ChunkDataset's returns
+from .nfiql import advantage_weights, clipped_fraction, effective_sample_size
 
 __all__ = ["mc_returns", "next_returns", "trajectory_scores", "rank_lambdas", "relabel",
-           "hubl_prefix_targets"]
+           "hubl_prefix_targets", "critic_quality"]
 
 
 def next_returns(returns) -> np.ndarray:
@@ -97,3 +101,83 @@ def hubl_prefix_targets(rewards: Tensor, discounts: Tensor, next_values: Tensor)
     after = torch.cumprod(discounts, dim=1)                                 # prod_{i<=k} gamma~_i
     before = torch.cat([torch.ones_like(after[:, :1]), after[:, :-1]], dim=1)  # prod_{i<j} gamma~_i
     return torch.cumsum(before * rewards, dim=1) + after * next_values.detach()
+
+
+def _corr(x: np.ndarray, y: np.ndarray) -> float:
+    """Pearson correlation; NaN when either side is constant (no ranking to measure)."""
+    if len(x) < 2 or np.std(x) == 0 or np.std(y) == 0:
+        return float("nan")
+    return float(np.corrcoef(x, y)[0, 1])
+
+
+def _ranks(x: np.ndarray) -> np.ndarray:
+    """Ranks 1..N with ties given their mean rank (as Spearman's correlation needs)."""
+    order = np.argsort(x, kind="stable")
+    sorted_x = x[order]
+    first = np.r_[True, sorted_x[1:] != sorted_x[:-1]]  # start of each run of equal values
+    group = np.cumsum(first) - 1
+    starts = np.flatnonzero(first)
+    ends = np.r_[starts[1:], len(x)]
+    mean_rank = (starts + ends + 1) / 2.0  # mean of ranks starts+1 .. ends
+    out = np.empty(len(x))
+    out[order] = mean_rank[group]
+    return out
+
+
+def critic_quality(q_bar, v, returns, operator, succeeded, beta: float, clip: float,
+                   adv_scale: float | None = None, reference: str = "clean") -> dict:
+    """How well a trained critic ranks N dataset chunks, from its outputs on their windows.
+
+    q_bar, v, returns: (N,) Q-bar (eq. 9), V(c_t) and the Monte Carlo return G_t of each window's
+    first step; operator (N,) the episode's operator; succeeded (N,) whether the episode succeeded.
+    adv_scale: the std that divided A before the weights in training (NFIQL's running std);
+    None: the std of A here. Returns
+
+        corr_q_return, rank_corr_q_return   Pearson and Spearman correlation of Q-bar with G
+        adv_std                             std(A), A = Q-bar - V (reward units)
+        fraction_positive                   share of chunks with A > 0
+        reference_gap                       mean A/s of `reference`'s chunks minus the others'
+        success_gap                         mean A/s of successful episodes' chunks minus failed
+        ess_fraction, fraction_clipped      of w = min(exp(beta A/s), clip) (eq. 11)
+        operators                           {name: n, sample_share, mean_adv (A/s), mean_weight,
+                                             mass_share (sum of w over the operator / sum of w)}
+
+    Correlations and gaps are NaN where undefined (a constant side, an empty group).
+    """
+    q, val, G = (np.asarray(x, dtype=np.float64) for x in (q_bar, v, returns))
+    ops, ok = np.asarray(operator), np.asarray(succeeded, dtype=bool)
+    if q.ndim != 1 or len(q) == 0:
+        raise ValueError(f"critic_quality: q_bar must be a non-empty (N,) array, got shape {q.shape}")
+    for label, x in (("v", val), ("returns", G), ("operator", ops), ("succeeded", ok)):
+        if x.shape != q.shape:
+            raise ValueError(f"critic_quality: {label} must have q_bar's shape {q.shape}, got {x.shape}")
+    if not (np.all(np.isfinite(q)) and np.all(np.isfinite(val))):
+        raise ValueError("critic_quality: q_bar or v contains non-finite values")
+    if not beta >= 0 or not clip > 0:
+        raise ValueError(f"critic_quality: need beta >= 0 and clip > 0, got beta {beta}, clip {clip}")
+    adv = q - val
+    scale = float(np.std(adv)) if adv_scale is None else float(adv_scale)
+    a = adv / (scale + 1e-12)  # the scale beta reads on (NFIQLConfig.adv_norm)
+    w_t = advantage_weights(torch.from_numpy(a), beta, clip)  # eq. 11, as NF-IQL weighs
+    w = w_t.numpy()
+    total = float(w.sum())
+    mean_of = lambda x, m: float(x[m].mean()) if m.any() else float("nan")  # noqa: E731
+    ref = ops == reference
+    per_op = {}
+    for name in sorted(set(ops.tolist())):
+        m = ops == name
+        per_op[name] = {"n": int(m.sum()), "sample_share": float(m.mean()), "mean_adv": mean_of(a, m),
+                        "mean_weight": mean_of(w, m), "mass_share": float(w[m].sum()) / total}
+    return {
+        "n": int(len(q)),
+        "corr_q_return": _corr(q, G),
+        "rank_corr_q_return": _corr(_ranks(q), _ranks(G)),
+        "adv_std": float(np.std(adv)),
+        "fraction_positive": float((adv > 0).mean()),
+        "reference": reference,
+        "reference_gap": (mean_of(a, ref) - mean_of(a, ~ref)) if ref.any() and (~ref).any() else float("nan"),
+        "success_gap": (mean_of(a, ok) - mean_of(a, ~ok)) if ok.any() and (~ok).any() else float("nan"),
+        "ess_fraction": effective_sample_size(w_t) / len(w),
+        "fraction_clipped": clipped_fraction(w_t, clip),
+        "operators": per_op,
+    }

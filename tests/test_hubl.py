@@ -1,6 +1,6 @@
 """HUBL relabeling (hubl.py): hand-worked episodes, its limits (alpha 0: eq. 7; lambda 1: the MC
-return), the chunk dataset's G_{t+1} and rank against loops over the raw episodes, and NF-IQL
-with hubl_alpha > 0 (targets, resume, settings)."""
+return), the chunk dataset's G_{t+1} and rank against loops over the raw episodes, NF-IQL
+with hubl_alpha > 0 (targets, resume, settings), and the critic-quality statistics."""
 import numpy as np
 import pytest
 import torch
@@ -8,8 +8,8 @@ import torch
 from romanflow_lite import offline_rl, trainer
 from romanflow_lite.config import NFIQLConfig
 from romanflow_lite.data import ChunkDataset
-from romanflow_lite.hubl import (hubl_prefix_targets, mc_returns, next_returns, rank_lambdas,
-                                 relabel, trajectory_scores)
+from romanflow_lite.hubl import (critic_quality, hubl_prefix_targets, mc_returns, next_returns,
+                                 rank_lambdas, relabel, trajectory_scores)
 from romanflow_lite.nfiql import prefix_targets
 from romanflow_lite.policy import GaussianBC
 from romanflow_lite.sim.benchmarks import METAWORLD, ROBOSUITE
@@ -296,3 +296,44 @@ def test_hubl_alpha_is_a_setting_only_when_on(tmp_path):
     data, agent = build()
     with pytest.raises(ValueError, match=r"cannot resume.*hubl_alpha: checkpoint None, now 0.5"):
         trainer.fit(agent, data, tmp_path / "old.pt", progress=False)
+
+
+# ----------------------------------------------------------------------------- critic quality
+
+def test_critic_quality_on_a_hand_worked_sample():
+    q = np.array([1.0, 2.0, 3.0, 4.0])
+    v = np.array([2.0, 2.0, 2.0, 2.0])                 # A = -1, 0, 1, 2: std sqrt(1.25)
+    G = np.array([0.0, 0.0, 0.5, 1.0])
+    ops = np.array(["gauss", "gauss", "clean", "clean"])
+    ok = np.array([False, False, True, True])
+    out = critic_quality(q, v, G, ops, ok, beta=1.0, clip=np.exp(1.5), adv_scale=1.0)
+    assert out["corr_q_return"] == pytest.approx(np.corrcoef(q, G)[0, 1])
+    # Spearman with the tie in G at its mean rank 1.5: ranks (1, 2, 3, 4) against (1.5, 1.5, 3, 4)
+    assert out["rank_corr_q_return"] == pytest.approx(np.corrcoef([1, 2, 3, 4], [1.5, 1.5, 3, 4])[0, 1])
+    assert out["adv_std"] == pytest.approx(np.sqrt(1.25))
+    assert out["fraction_positive"] == 0.5
+    assert out["reference_gap"] == pytest.approx(1.5 - (-0.5)) == out["success_gap"]
+    w = np.array([np.exp(-1), 1.0, np.exp(1), np.exp(1.5)])  # the last at the clip
+    assert out["fraction_clipped"] == 0.25
+    assert out["ess_fraction"] == pytest.approx(w.sum() ** 2 / (w ** 2).sum() / 4)
+    assert out["operators"]["clean"]["mass_share"] == pytest.approx(w[2:].sum() / w.sum())
+    assert out["operators"]["gauss"]["mean_weight"] == pytest.approx(w[:2].mean())
+    assert out["operators"]["clean"]["mean_adv"] == pytest.approx(1.5)
+    assert sum(o["mass_share"] for o in out["operators"].values()) == pytest.approx(1.0)
+
+
+def test_critic_quality_scale_and_undefined_cases():
+    rng = np.random.default_rng(0)
+    q, v = rng.normal(size=50), rng.normal(size=50)
+    ops, ok = np.array(["clean"] * 50), np.zeros(50, bool)
+    out = critic_quality(q, v, np.zeros(50), ops, ok, beta=0.5, clip=5.0)
+    # G constant: no ranking to measure; one operator and no success: the gaps are undefined
+    assert np.isnan(out["corr_q_return"]) and np.isnan(out["rank_corr_q_return"])
+    assert np.isnan(out["reference_gap"]) and np.isnan(out["success_gap"])
+    # adv_scale None: A is divided by its own std, so the mean A/s has unit std
+    a = (q - v) / np.std(q - v)
+    assert out["operators"]["clean"]["mean_adv"] == pytest.approx(a.mean())
+    with pytest.raises(ValueError, match="operator must have q_bar's shape"):
+        critic_quality(q, v, np.zeros(50), ops[:3], ok, 0.5, 5.0)
+    with pytest.raises(ValueError, match="non-finite"):
+        critic_quality(np.r_[q[:-1], np.nan], v, np.zeros(50), ops, ok, 0.5, 5.0)
