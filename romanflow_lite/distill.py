@@ -15,19 +15,31 @@ size. sigma is the teacher's own FlowConfig.train_noise (the forward pass adds i
 branch sees latents of the same noised chunks the teacher was trained on; its last target is
 the clean chunk, so the student also learns to denoise. The teacher's states are targets only:
 they are computed without gradient, and the teacher (encoder and flow) stays frozen.
+`denoise=False` (an ablation) makes a-hat's data target the teacher's h^0 = a~ instead, so the
+last stage only copies u^(L): no learned denoising.
+
+    load_teacher      the frozen AR-NF actor of a notebook 03 (NF-IQL) checkpoint
+    build_student     a fresh g_psi sized for a teacher (seeded)
+    load_student      a notebook 05 checkpoint as the deployable OneStepPolicy (EMA weights)
 """
 from __future__ import annotations
 
 import copy
 from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING
 
 import torch
 from torch import Tensor, nn
 
-from .config import DistillConfig
-from .il import policy_config
-from .student import OneStepStudent, StudentOutput
-from .trainer import Learner, gradient_step, lr_factor
+from .config import DistillConfig, FlowConfig, ILConfig
+from .il import build_policy, policy_config
+from .student import OneStepPolicy, OneStepStudent, StudentOutput
+from .tools.files import load_checkpoint
+from .trainer import Learner, check_model_config, gradient_step, load_error, lr_factor
+
+if TYPE_CHECKING:
+    from .stages import StageData
 
 
 @dataclass
@@ -47,11 +59,13 @@ def reverse_order(states: list[Tensor]) -> list[Tensor]:
 
 @torch.no_grad()
 def data_trajectory(flow: nn.Module, actions: Tensor, context: Tensor,
-                    generator: torch.Generator | None = None) -> Trajectory:
+                    generator: torch.Generator | None = None, denoise: bool = True) -> Trajectory:
     """Eq. 14's targets: the teacher's forward pass on the noised dataset chunk a~ (noise
-    N(0, train_noise^2) from `generator`), with the clean chunk as a-hat's target."""
+    N(0, train_noise^2) from `generator`), with the clean chunk as a-hat's target
+    (denoise=False: the noised chunk h^0 = a~ itself, the ablation without denoising)."""
     out = flow(actions, context, noise=True, generator=generator)
-    return Trajectory(z=out.z, states=reverse_order(out.states), actions=actions)
+    return Trajectory(z=out.z, states=reverse_order(out.states),
+                      actions=actions if denoise else out.states[0])
 
 
 @torch.no_grad()
@@ -142,6 +156,8 @@ class Distiller(Learner):
     with gradient clipping (warm-up then cosine lr), then the EMA. The training noise and z^p
     both come from `fit`'s noise generator, so a resumed run is bit for bit an uninterrupted one.
     decode: how the teacher's inverse runs (ARFlow.inverse), "fast" by default.
+    denoise: a-hat's data target is the clean chunk (True, the paper's) or the teacher's h^0 = a~
+    (False: the ablation without learned denoising).
 
     Logged per step (history: means over each log interval): loss (eq. 16); data/loss,
     data/u1..data/uL (per-stage alignment errors, u^(r) against h^(L-r)), data/action; the
@@ -154,7 +170,7 @@ class Distiller(Learner):
     postfix = {"loss": "loss", "data": "data/loss", "prior": "prior/loss"}
 
     def __init__(self, teacher: nn.Module, student: OneStepStudent, cfg: DistillConfig,
-                 decode: str = "fast"):
+                 decode: str = "fast", denoise: bool = True):
         if not isinstance(cfg, DistillConfig):
             raise TypeError(f"Distiller: cfg must be a DistillConfig, got {type(cfg).__name__}")
         t, s = teacher.flow.cfg, student.flow_cfg
@@ -164,7 +180,7 @@ class Distiller(Learner):
         if diff:
             raise ValueError(f"Distiller: the student was built for another teacher: {', '.join(diff)}")
         self.teacher = teacher.eval().requires_grad_(False)
-        self.student, self.cfg, self.decode = student, cfg, decode
+        self.student, self.cfg, self.decode, self.denoise = student, cfg, decode, bool(denoise)
         self.ema = copy.deepcopy(student).requires_grad_(False).eval()
         self.ema_decay = ema_decay(cfg.steps, cfg.ema_horizon)
         self.steps, self.batch_size = cfg.steps, cfg.batch_size
@@ -174,11 +190,11 @@ class Distiller(Learner):
             self.optimizer, lambda n: lr_factor(n, cfg.warmup, cfg.steps, cfg.lr_floor))
 
     def settings(self) -> dict:
-        return {**{k: getattr(self.cfg, k) for k in self.RESUME_FIELDS}, "decode": self.decode}
+        return {**{k: getattr(self.cfg, k) for k in self.RESUME_FIELDS}, "decode": self.decode,
+                "denoise": self.denoise}
 
     def model_config(self) -> dict:
-        return {"teacher": policy_config(self.teacher),
-                "DistillConfig": {k: getattr(self.cfg, k) for k in ("width", "depth", "heads")}}
+        return student_config(self.teacher, self.cfg)
 
     def branch(self, name: str, target: Trajectory, context: Tensor) -> tuple[Tensor, dict]:
         """One branch's loss (eq. 14 form) and its logged terms under `name`/."""
@@ -193,7 +209,8 @@ class Distiller(Learner):
         cfg = self.cfg
         with torch.no_grad():
             context = self.teacher.encoder(batch["obs"], batch["task"])
-        data = data_trajectory(self.teacher.flow, batch["actions"], context, noise_gen)
+        data = data_trajectory(self.teacher.flow, batch["actions"], context, noise_gen,
+                               self.denoise)
         data_loss, logged = self.branch("data", data, context)
         prior_loss = 0.0
         if cfg.lambda_p > 0:
@@ -221,3 +238,61 @@ class Distiller(Learner):
     def train(self, mode: bool = True) -> None:
         self.student.train(mode)
         self.teacher.eval()  # frozen whatever the loop asks
+
+
+# ----------------------------------------------------------------------------- files
+
+def student_config(teacher: nn.Module, cfg: DistillConfig) -> dict:
+    """What shapes a student's weights: its teacher's policy_config and the student's sizes
+    (recorded in a distillation checkpoint, checked by `load_student`)."""
+    return {"teacher": policy_config(teacher),
+            "DistillConfig": {k: getattr(cfg, k) for k in ("width", "depth", "heads")}}
+
+
+def load_teacher(ckpt_path: str | Path, data: StageData, flow_cfg: FlowConfig, il_cfg: ILConfig,
+                 actor: str = "flow") -> nn.Module:
+    """The AR-NF actor of an NF-IQL checkpoint (notebook 03) as a FlowPolicy in eval mode with
+    requires_grad False: the teacher of the distillation. A checkpoint made for another model
+    is refused in one line naming the file and the setting."""
+    model = build_policy("flow", data, flow_cfg, il_cfg)
+    state = load_checkpoint(ckpt_path)
+    if actor not in state.get("actors", {}):
+        raise KeyError(f"{ckpt_path}: no actor {actor!r} (not an NF-IQL checkpoint?); it holds "
+                       f"{sorted(state.get('actors', state))}")
+    saved = state.get("model_config", {}).get("actors", {}).get(actor)
+    if saved is not None:
+        check_model_config(saved, policy_config(model), ckpt_path)
+    try:
+        model.load_state_dict(state["actors"][actor])
+    except RuntimeError as e:
+        raise ValueError(f"{ckpt_path}: the actor {actor!r} does not fit a flow policy of these "
+                         f"settings: {load_error(e)}") from None
+    return model.eval().requires_grad_(False)
+
+
+def build_student(teacher: nn.Module, cfg: DistillConfig, seed: int = 0) -> OneStepStudent:
+    """A fresh student for `teacher` (one stage per teacher block), initialised from `seed`."""
+    torch.manual_seed(seed)
+    return OneStepStudent(teacher.flow_cfg, cfg)
+
+
+def load_student(ckpt_path: str | Path, teacher: nn.Module, cfg: DistillConfig,
+                 weights: str = "ema") -> OneStepPolicy:
+    """A distillation checkpoint as the deployable OneStepPolicy (the teacher's encoder, then
+    the student) in eval mode. weights: "ema" (the averaged student, the one to deploy) or
+    "student" (the online weights). Refuses a checkpoint made for another teacher or size."""
+    if weights not in ("ema", "student"):
+        raise ValueError(f"load_student: weights must be 'ema' or 'student', got {weights!r}")
+    student = OneStepStudent(teacher.flow_cfg, cfg)
+    state = load_checkpoint(ckpt_path)
+    if weights not in state:
+        raise KeyError(f"{ckpt_path}: no {weights!r} weights (not a distillation checkpoint?); "
+                       f"it holds {sorted(state)}")
+    if "model_config" in state:
+        check_model_config(state["model_config"], student_config(teacher, cfg), ckpt_path)
+    try:
+        student.load_state_dict(state[weights])
+    except RuntimeError as e:
+        raise ValueError(f"{ckpt_path}: the weights do not fit a student of these settings: "
+                         f"{load_error(e)}") from None
+    return OneStepPolicy(teacher.encoder, student.requires_grad_(False)).eval()

@@ -314,3 +314,59 @@ def test_short_training_on_a_toy_teacher_reduces_the_loss(tmp_path):
     for key in ("data/u1", f"data/u{FLOW.n_blocks}", "data/action", "prior/action"):
         assert history[key][-1] < history[key][0], (key, history[key])
     assert math.isfinite(loss[-1])
+
+
+# -- the ablation without denoising, and the loaders notebooks 05-07 use ------------------------
+def test_no_denoise_targets_the_noised_chunk():
+    teacher = make_teacher()
+    C, a = context_and_actions()
+    clean = distill.data_trajectory(teacher.flow, a, C, torch.Generator().manual_seed(3))
+    noised = distill.data_trajectory(teacher.flow, a, C, torch.Generator().manual_seed(3), denoise=False)
+    assert torch.equal(clean.actions, a) and torch.equal(clean.z, noised.z)
+    assert torch.equal(noised.actions, noised.states[-1])  # h^0 = a~, u^(L)'s target too
+    assert not torch.allclose(noised.actions, a)
+    d = make_distiller(denoise=False)
+    assert d.settings()["denoise"] is False and make_distiller().settings()["denoise"] is True
+
+
+def fake_data():
+    """What load_teacher needs of a StageData: sizes and state statistics."""
+    from types import SimpleNamespace
+    return SimpleNamespace(obs_dim=OBS_DIM, n_tasks=N_TASKS,
+                           stats={"mean": np.zeros(OBS_DIM), "std": np.ones(OBS_DIM)})
+
+
+def test_load_teacher_student_round_trip_and_refusals(tmp_path):
+    from romanflow_lite.config import ILConfig
+    from romanflow_lite.il import policy_config
+    from romanflow_lite.tools.files import save_checkpoint
+
+    il_cfg = ILConfig.at("smoke", encoder_hidden=16)
+    source = make_teacher()
+    ckpt = save_checkpoint({"actors": {"flow": source.state_dict()},
+                            "model_config": {"actors": {"flow": policy_config(source)}}},
+                           tmp_path / "03_nfiql_x_s0.pt")
+    teacher = distill.load_teacher(ckpt, fake_data(), FLOW, il_cfg)
+    assert all(torch.equal(p, q) for p, q in zip(teacher.state_dict().values(), source.state_dict().values()))
+    assert not teacher.training and not any(p.requires_grad for p in teacher.parameters())
+    with pytest.raises(ValueError, match="FlowConfig.width"):
+        distill.load_teacher(ckpt, fake_data(), FlowConfig(**{**FLOW.to_dict(), "width": 32}), il_cfg)
+    with pytest.raises(KeyError, match="no actor 'gauss'"):
+        distill.load_teacher(ckpt, fake_data(), FLOW, il_cfg, actor="gauss")
+
+    student = distill.build_student(teacher, CFG, seed=4)
+    assert all(torch.equal(p, q) for p, q in zip(student.parameters(),
+                                                distill.build_student(teacher, CFG, seed=4).parameters()))
+    d = distill.Distiller(teacher, student, CFG)
+    trainer.fit(d, Batches(), tmp_path / "05_student_x_s0.pt", progress=False)
+    policy = distill.load_student(tmp_path / "05_student_x_s0.pt", teacher, CFG)
+    assert isinstance(policy, OneStepPolicy) and policy.encoder is teacher.encoder
+    assert all(torch.equal(p, q) for p, q in zip(policy.student.parameters(), d.ema.parameters()))
+    online = distill.load_student(tmp_path / "05_student_x_s0.pt", teacher, CFG, weights="student")
+    assert all(torch.equal(p, q) for p, q in zip(online.student.parameters(), d.student.parameters()))
+    obs, task = Batches().obs[:3].numpy(), Batches().task[:3].numpy()
+    assert np.isfinite(policy.act(obs, task)).all()
+    with pytest.raises(ValueError, match="DistillConfig.width"):
+        distill.load_student(tmp_path / "05_student_x_s0.pt", teacher, DistillConfig.at("smoke", width=32, heads=2))
+    with pytest.raises(KeyError, match="not a distillation checkpoint"):
+        distill.load_student(ckpt, teacher, CFG)

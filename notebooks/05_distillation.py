@@ -1,0 +1,535 @@
+# ---
+# jupyter:
+#   jupytext:
+#     cell_metadata_filter: tags,-all
+#     formats: ipynb,py:percent
+#     notebook_metadata_filter: kernelspec,jupytext
+#     text_representation:
+#       extension: .py
+#       format_name: percent
+#       format_version: '1.3'
+#       jupytext_version: 1.19.8
+#   kernelspec:
+#     display_name: Python 3 (ipykernel)
+#     language: python
+#     name: python3
+# ---
+
+# %% [markdown]
+# # 05 · One-step distillation
+#
+# Stage III of RoMAN-Flow's Algorithm 1 makes the NF-IQL policy of notebook 03 fast to run.
+# The AR-NF computes its likelihood in one parallel pass, but **sampling is sequential**: the
+# inverse undoes the blocks one after another ($f_L^{-1}$ first), and inside each block the
+# affine map of position $j$ needs the positions before it, $(\mu_j, s_j) = T_l(C, h_{<j})$.
+# A chunk of $H$ actions through $L$ blocks is $H \cdot L$ transformer steps that cannot run
+# side by side. The **student** $g_\psi$ replaces that loop with one bidirectional transformer
+# pass from the latent $z$ to the action chunk; the teacher's context encoder stays.
+#
+# **What you will learn**
+#
+# - why the inverse is sequential, and what one parallel pass costs instead (timed below);
+# - hidden-state alignment (BiFlow-style): the student reads out the teacher's intermediate
+#   states $h^{L-1}, \dots, h^0$ at successive depths, instead of learning only $z \mapsto a$;
+# - the two branches of the objective: latents of dataset chunks (data) and samples of the
+#   prior (what the deployed policy actually feeds in), and what each covers;
+# - how to check a distillation: per-stage errors during training, teacher against student on
+#   the same $z$ and context, success on the same held-out layouts and seeds, and ablations.
+#
+# **The equations** (teacher $F_{\theta^*}$ frozen, $L$ blocks, context tokens $C$):
+#
+# $$(u^{(1)}, \dots, u^{(L)}, \hat a) = g_\psi(z; C), \qquad u^{(r)} \approx h^{(L-r)}
+#   \qquad\text{(13)}$$
+# $$\tilde a = a + \epsilon,\ (z, h^0, \dots, h^{L-1}) = F_{\theta^*}(\tilde a; C):\quad
+#   \mathcal L_\text{data} = \frac{\lambda_s}{L}\sum_{r=1}^{L}\|u^{(r)} - h^{(L-r)}\|^2
+#   + \lambda_a \|\hat a - a\|^2 \qquad\text{(14)}$$
+# $$z^p \sim \mathcal N(0, T^2 I),\ (a^p, h^{p,0}, \dots) = F_{\theta^*}^{-1}(z^p; C):\quad
+#   \mathcal L_\text{prior} = \text{eq. 14 with } h^{p,\cdot},\ a^p \qquad\text{(15)}$$
+# $$\mathcal L_\text{distill} = \mathcal L_\text{data} + \lambda_p \mathcal L_\text{prior}
+#   \qquad\text{(16)}$$
+#
+# In the data branch the last target is the **clean** chunk $a$ while the student starts from
+# the latent of the noised $\tilde a$: the student also learns to remove the training noise.
+#
+# **Pseudocode** (`romanflow_lite/distill.py`: `Distiller.update` is one pass of the loop body,
+# `trainer.fit` the loop, shared with notebooks 02 and 03):
+#
+# ```
+# load the NF-IQL flow F (notebook 03) and freeze it; init g_psi and its EMA copy
+# repeat N times:  batch (c, a) -> C = encoder(c)
+#                  data:  F(a + eps; C) -> z, states; g_psi(z; C) vs states and a   (eq. 14)
+#                  prior: z^p ~ N(0, T^2 I); F^{-1}(z^p; C) -> a^p, states; the same (eq. 15)
+#                  Adam step on eq. 16; EMA of psi
+# deploy: a = g_psi_ema(z = 0; encoder(c)) in one pass
+# ```
+
+# %% tags=["parameters"]
+SCALE = "lite"
+SEED = 0
+RUN_DIR = "runs/lite"
+DATA_DIR = "data"
+BENCHMARKS = ["metaworld", "robosuite"]  # which benchmarks this run distils and evaluates
+TEMPERATURE = None       # AR-NF sampling temperature; None: ILConfig default (same as notebooks 02-03)
+TORCH_THREADS = 2
+
+# %%
+import hashlib
+import math
+import time
+
+import matplotlib.pyplot as plt
+import numpy as np
+import torch
+from scipy import stats as sstats
+
+import romanflow_lite  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)
+from romanflow_lite import distill, il, trainer
+from romanflow_lite.config import DistillConfig, ILConfig
+from romanflow_lite.stages import Stage
+from romanflow_lite.student import parameter_counts
+from romanflow_lite.tools import plots, results as res
+from romanflow_lite.tools.files import read_json, write_json
+from romanflow_lite.tools.plots import save_figure
+
+torch.set_num_threads(TORCH_THREADS)
+# Operations knobs (which seeds, keep rows already evaluated) are run options of the stage
+# layer, set with `pipeline --option`; see romanflow_lite/stages.py.
+stage = Stage(SCALE, SEED, RUN_DIR, DATA_DIR, BENCHMARKS)
+paths = stage.paths
+d_cfg = {name: stage.config(DistillConfig, name) for name in stage.names}
+il_cfg = {name: stage.config(ILConfig, name) for name in stage.names}
+temperature = ILConfig.at(SCALE).temperature if TEMPERATURE is None else TEMPERATURE
+ABLATION_SEEDS = 1  # the ablations train on the first seeds of each dataset only (cost: 3 more students each)
+for name, cfg in d_cfg.items():
+    print(f"{name}: {cfg.steps} steps, batch {cfg.batch_size}, lr {cfg.lr}, student width {cfg.width} x "
+          f"{cfg.depth} layer(s) per stage, lambda_s {cfg.lambda_s}, lambda_a {cfg.lambda_a}, "
+          f"lambda_p {cfg.lambda_p}, prior T {cfg.prior_temperature}, EMA decay "
+          f"{distill.ema_decay(cfg.steps, cfg.ema_horizon):.4f}; seeds {stage.seeds(name)}")
+print(f"scale {SCALE}: teacher sampling temperature {temperature}; threads {torch.get_num_threads()}")
+
+# %% [markdown]
+# ## 1 · The teachers and the data
+#
+# The teacher of seed $s$ is the AR-NF actor of notebook 03's NF-IQL run of seed $s$ (its
+# checkpoint holds the critics too; only the flow is loaded). The student trains on the same
+# training episodes as notebooks 02-03 (the same split, seed `SEED`); the validation episodes
+# give held-out contexts for section 6.
+
+# %%
+def teacher_checkpoint(name, seed):
+    return stage.upstream(stage.checkpoint("03_nfiql", name, seed), "03")
+
+
+def il_checkpoint(name):
+    return stage.upstream(stage.checkpoint("02_il_flow", name), "02")
+
+
+for name in stage.names:  # the upstream checkpoints first: a wrong RUN_DIR fails here, at once
+    il_checkpoint(name)
+    for seed in stage.seeds(name):
+        teacher_checkpoint(name, seed)
+data_of = {name: stage.data(name, il_cfg[name].val_fraction) for name in stage.names}
+teachers = {(name, seed): distill.load_teacher(teacher_checkpoint(name, seed), data_of[name],
+                                                stage.flow_config(name), il_cfg[name])
+            for name in stage.names for seed in stage.seeds(name)}
+
+
+def state_sha256(module):
+    """A fingerprint of every weight and buffer: equal before and after means untouched."""
+    digest = hashlib.sha256()
+    for key, value in sorted(module.state_dict().items()):
+        digest.update(key.encode())
+        digest.update(value.detach().cpu().contiguous().numpy().tobytes())
+    return digest.hexdigest()
+
+
+teacher_hash = {key: state_sha256(t) for key, t in teachers.items()}
+counts_of = {}
+for name, data in data_of.items():
+    teacher = teachers[(name, stage.seeds(name)[0])]
+    counts_of[name] = parameter_counts(teacher, distill.build_student(teacher, d_cfg[name]))
+    c, f = counts_of[name], teacher.flow_cfg
+    print(f"{name}: {len(data.train)} training and {len(data.val)} validation windows; teacher L={f.n_blocks} "
+          f"blocks, H={f.chunk}, d={f.action_dim}; parameters: encoder {c['encoder']:,}, flow {c['flow']:,}, "
+          f"student {c['student']:,} ({c['ratio']:.2f} of the flow)")
+
+# %% [markdown]
+# ## 2 · Why the inverse is sequential, and what the student replaces
+#
+# Time both ways of producing a chunk for the same contexts: the teacher's inverse (with its
+# key-value cache, the fastest sequential decode in the package) and one pass of a student of
+# the size trained below. The teacher's loop has $H \cdot L$ dependent steps; the student has
+# $L + 1$ stages of `DistillConfig.depth` layers, all positions at once. On a CPU with tiny
+# models the gap is smaller than on an accelerator with large ones, but the step count is the
+# point: it grows with the chunk length for the teacher and not for the student.
+
+# %%
+def median_time(fn, repeats):
+    fn()  # warm-up
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return float(np.median(times))
+
+
+timing = {}
+repeats = {"smoke": 3, "lite": 10, "full": 10}[SCALE]
+for name, data in data_of.items():
+    teacher = teachers[(name, stage.seeds(name)[0])]
+    student = distill.build_student(teacher, d_cfg[name])
+    batch = data.val.sample(64, np.random.default_rng(SEED))
+    with torch.no_grad():
+        ctx = teacher.encoder(batch["obs"], batch["task"])
+        z = torch.zeros(len(ctx), teacher.flow_cfg.chunk, teacher.flow_cfg.action_dim)
+        t_teacher = median_time(lambda: teacher.flow.inverse(z, ctx), repeats)
+        t_student = median_time(lambda: student(z, ctx), repeats)
+    f = teacher.flow_cfg
+    timing[name] = dict(batch=len(ctx), teacher_ms=1e3 * t_teacher, student_ms=1e3 * t_student,
+                        speedup=t_teacher / t_student, teacher_steps=f.chunk * f.n_blocks,
+                        student_stages=f.n_blocks + 1)
+    print(f"{name}: teacher inverse {1e3 * t_teacher:.1f} ms ({f.chunk} x {f.n_blocks} = "
+          f"{f.chunk * f.n_blocks} sequential steps), student {1e3 * t_student:.1f} ms "
+          f"({f.n_blocks + 1} stages, one pass): {t_teacher / t_student:.1f}x, batch of {len(ctx)}")
+
+# %% [markdown]
+# ## 3 · Two branches: where the student is asked to be right
+#
+# The student is a function of $z$, and it can only be trusted where it was trained. The
+# **data branch** feeds it the teacher's latents of (noised) dataset chunks: real behaviour,
+# with the teacher's states along the way. The **prior branch** feeds it $z^p \sim
+# \mathcal N(0, T^2 I)$ and the teacher's own samples. They cover different regions: if the
+# teacher fits the data, data latents look like $\mathcal N(0, I)$, and in $H d$ dimensions
+# their norm concentrates near $\sqrt{Hd}$ (an RMS entry near 1). The deployed student runs
+# at $z = 0$ (RMS 0) or at the teacher's temperature (RMS near $T$): regions no data latent
+# visits. The prior branch is what supervises the student there.
+
+# %%
+name0 = next((n for n in stage.names if not stage.record(n).per_task), stage.names[0])  # multitask, if run
+data0, seed0 = data_of[name0], stage.seeds(name0)[0]
+teacher0, cfg0 = teachers[(name0, seed0)], d_cfg[name0]
+n_z = min(len(data0.train), {"smoke": 512, "lite": 4000, "full": 4000}[SCALE])
+b0 = data0.train.sample(n_z, np.random.default_rng(SEED))
+gen = torch.Generator().manual_seed(SEED)
+with torch.no_grad():
+    ctx0 = teacher0.encoder(b0["obs"], b0["task"])
+    z_data = distill.data_trajectory(teacher0.flow, b0["actions"], ctx0, gen).z
+    z_prior = distill.prior_trajectory(teacher0.flow, ctx0, cfg0.prior_temperature, gen).z
+rms = lambda z: z.pow(2).mean(dim=(1, 2)).sqrt().numpy()  # noqa: E731  (RMS entry per chunk)
+branch_stats = {"data_rms_mean": float(rms(z_data).mean()), "prior_rms_mean": float(rms(z_prior).mean()),
+                "data_std_per_entry": float(z_data.std()), "prior_std_per_entry": float(z_prior.std())}
+print(f"{name0}, seed {seed0} teacher: {branch_stats}")
+
+fig, axes = plt.subplots(1, 2, figsize=(12, 4.5))
+axes[0].scatter(z_data[:, 0, 0], z_data[:, 0, 1], s=4, alpha=0.4, label="z of dataset chunks (data branch)")
+axes[0].scatter(z_prior[:, 0, 0], z_prior[:, 0, 1], s=4, alpha=0.4,
+                label=f"z ~ N(0, {cfg0.prior_temperature}² I) (prior branch)")
+axes[0].scatter([0], [0], marker="x", color="k", s=80, label="z = 0 (the student's default)")
+axes[0].set(title=f"{name0}: latents, first step, action dims 0 and 1", xlabel="z[0, 0] (latent units)",
+            ylabel="z[0, 1] (latent units)")
+axes[0].legend(fontsize=8)
+bins = np.linspace(0, max(2.0, float(rms(z_data).max())), 60)
+axes[1].hist(rms(z_data), bins=bins, histtype="step", density=True, label="data branch")
+axes[1].hist(rms(z_prior), bins=bins, histtype="step", density=True, label="prior branch")
+axes[1].axvline(0, color="k", ls="--", lw=0.8, label="z = 0")
+axes[1].axvline(temperature, color="grey", ls=":", lw=1, label=f"teacher temperature {temperature}")
+axes[1].set(title=f"{name0}: where each branch puts z (H d = {z_data[0].numel()} entries)",
+            xlabel="RMS entry of z per chunk (latent units)", ylabel="density")
+axes[1].legend(fontsize=8)
+fig.tight_layout()
+save_figure(fig, paths.figures / "05_branches.png")
+plt.show()
+
+# %% [markdown]
+# ## 4 · Train the student, and the ablations
+#
+# Per seed, the student of that seed's teacher (the one notebooks 06 and 07 load, from
+# `checkpoints/05_student_<dataset>_s<seed>.pt`). On the first seed, three ablations with
+# the same steps, batches and initial weights:
+#
+# - **no state alignment** ($\lambda_s = 0$): only $\hat a$ is supervised, the output-only
+#   distillation. The stages' read-outs are still logged, so the notebook can show how far the
+#   student's inside then drifts from the teacher's trajectory;
+# - **no prior branch** ($\lambda_p = 0$): dataset latents only;
+# - **no learned denoising**: the data branch's last target is the teacher's $h^0 = \tilde a$
+#   (the noised chunk) instead of the clean $a$ (`Distiller(..., denoise=False)`).
+#
+# Checkpoints resume; a finished run is loaded instead of retrained. The trained student is
+# read back with `distill.load_student` (its EMA weights), the same call later notebooks use.
+
+# %%
+VARIANTS = {  # key: (checkpoint stem, DistillConfig changes, denoise, row name)
+    "main": ("05_student", {}, True, "RoMAN-Flow One-Step"),
+    "no_state": ("05_nostate", dict(lambda_s=0.0), True, "One-Step, no state alignment (lambda_s 0)"),
+    "no_prior": ("05_noprior", dict(lambda_p=0.0), True, "One-Step, no prior branch (lambda_p 0)"),
+    "no_denoise": ("05_nodenoise", {}, False, "One-Step, no denoising (a-hat -> h^0)"),
+}
+runs = {}
+for name, data in data_of.items():
+    for k, seed in enumerate(stage.seeds(name)):
+        teacher, t_ckpt = teachers[(name, seed)], teacher_checkpoint(name, seed)
+        for variant, (stem, changes, denoise, _) in VARIANTS.items():
+            if variant != "main" and k >= ABLATION_SEEDS:
+                continue
+            cfg = stage.config(DistillConfig, name, **changes)
+            learner = distill.Distiller(teacher, distill.build_student(teacher, cfg, seed), cfg, denoise=denoise)
+            ckpt = stage.checkpoint(stem, name, seed)
+            h = trainer.fit(learner, data.train, ckpt, seed=seed, desc=f"distill {variant} {name} s{seed}",
+                            inputs=stage.inputs(name, teacher=t_ckpt))
+            policy = distill.load_student(ckpt, teacher, cfg)
+            assert all(torch.equal(p, q) for p, q in zip(policy.student.parameters(), learner.ema.parameters()))
+            runs[(name, seed, variant)] = dict(history=h, policy=policy, cfg=cfg)
+            L = teacher.flow_cfg.n_blocks
+            print(f"{name} seed {seed} {variant}: loss {h['loss'][-1]:.4f}; data branch: action "
+                  f"{h['data/action'][-1]:.4f}, states {[round(h[f'data/u{r}'][-1], 4) for r in range(1, L + 1)]}"
+                  + (f"; prior branch: action {h['prior/action'][-1]:.4f}" if "prior/action" in h else ""))
+            assert all(np.isfinite(h[key][-1]) for key in h if key != "step")
+        assert state_sha256(teacher) == teacher_hash[(name, seed)], f"{name} seed {seed}: the teacher changed"
+print("every teacher is bit for bit what notebook 03 saved")
+
+# %% [markdown]
+# ## 5 · Per-stage alignment error during training
+#
+# Each curve is one read-out $u^{(r)}$ against its target $h^{(L-r)}$ (mean squared error per
+# entry, eq. 14), logged by the `Distiller` as means over each log interval, for the data and
+# the prior branch: $u^{(1)}$ is one teacher block away from $z$, $u^{(L)}$ is $L$ blocks away,
+# and the action read-out comes last. Right: the final per-stage errors of each variant.
+# Without state alignment ($\lambda_s = 0$) nothing ties the inside of the student to the
+# teacher, so its read-outs there are unconstrained: the alignment is a choice of *path*, not
+# only of end point.
+
+# %%
+fig, axes = plt.subplots(len(stage.names), 3, figsize=(18, 3.8 * len(stage.names)), squeeze=False)
+for row, name in zip(axes, stage.names):
+    seed = stage.seeds(name)[0]
+    L = teachers[(name, seed)].flow_cfg.n_blocks
+    h = runs[(name, seed, "main")]["history"]
+    for ax, branch in zip(row[:2], ("data", "prior")):
+        for r in range(1, L + 1):
+            ax.semilogy(h["step"], h[f"{branch}/u{r}"], label=f"u({r}) vs h({L - r})")
+        ax.semilogy(h["step"], h[f"{branch}/action"], "k--", label="a-hat vs its target")
+        ax.set(title=f"{name}, seed {seed}: {branch} branch", xlabel="gradient step",
+               ylabel="squared error per entry (action units²)")
+        ax.legend(fontsize=7)
+    labels = [f"u({r})" for r in range(1, L + 1)] + ["a-hat"]
+    x = np.arange(L + 1)
+    done = [v for v in VARIANTS if (name, seed, v) in runs]
+    for j, v in enumerate(done):
+        hv = runs[(name, seed, v)]["history"]
+        final = [hv[f"data/u{r}"][-1] for r in range(1, L + 1)] + [hv["data/action"][-1]]
+        row[2].bar(x + j * 0.8 / len(done), final, 0.8 / len(done), label=v)
+    row[2].set_yscale("log")
+    row[2].set_xticks(x + 0.4 - 0.4 / len(done), labels)
+    row[2].set(title=f"{name}, seed {seed}: final data-branch errors per variant", xlabel="read-out",
+               ylabel="squared error per entry (action units²)")
+    row[2].legend(fontsize=7)
+fig.tight_layout()
+save_figure(fig, paths.figures / "05_alignment.png")
+plt.show()
+
+# %% [markdown]
+# ## 6 · Teacher against student on the same $z$ and context
+#
+# On contexts of held-out (validation) episodes, give the teacher's inverse and the student the
+# same $z$: $z = 0$ (the student's deployment) and $z \sim \mathcal N(0, T^2 I)$ at the
+# teacher's temperature. A perfect student puts every point on the diagonal. The numbers are
+# the mean squared and mean absolute differences per action entry, before the clamp to
+# $[-1, 1]$ that both policies apply when they act.
+
+# %%
+agreement = {}
+max_d = max(teachers[(n, stage.seeds(n)[0])].flow_cfg.action_dim for n in stage.names)
+fig, axes = plt.subplots(len(stage.names), max_d, figsize=(3.2 * max_d, 3.4 * len(stage.names)), squeeze=False)
+for row, name in zip(axes, stage.names):
+    data, seed = data_of[name], stage.seeds(name)[0]
+    teacher = teachers[(name, seed)]
+    f = teacher.flow_cfg
+    vb = data.val.sample(min(len(data.val), 512), np.random.default_rng(SEED + 1))
+    g = torch.Generator().manual_seed(SEED + 1)
+    with torch.no_grad():
+        ctx = teacher.encoder(vb["obs"], vb["task"])
+        zs = {"z = 0": torch.zeros(len(ctx), f.chunk, f.action_dim),
+              f"z ~ N(0, {temperature}² I)": temperature * torch.randn(len(ctx), f.chunk, f.action_dim, generator=g)}
+        teacher_a = {k: teacher.flow.inverse(z, ctx).actions for k, z in zs.items()}
+        student_a = {}
+        for variant in VARIANTS:
+            if (name, seed, variant) not in runs:
+                continue
+            student = runs[(name, seed, variant)]["policy"].student
+            for k, z in zs.items():
+                a = student(z, ctx).actions
+                assert torch.isfinite(a).all(), f"{name} {variant}: non-finite student actions"
+                diff = a - teacher_a[k]
+                agreement[f"{name}/s{seed}/{variant}/{k}"] = dict(mse=float(diff.pow(2).mean()),
+                                                                  mae=float(diff.abs().mean()))
+                if variant == "main":
+                    student_a[k] = a
+    for dim, ax in enumerate(row):  # teacher (x) against the main student (y), per action dimension
+        if dim >= f.action_dim:
+            ax.axis("off")
+            continue
+        for k, size in zip(reversed(zs), (3, 8)):  # z = 0 last, on top
+            mae = agreement[f"{name}/s{seed}/main/{k}"]["mae"]
+            ax.scatter(teacher_a[k][..., dim].flatten(), student_a[k][..., dim].flatten(), s=size, alpha=0.5,
+                       label=f"{k} (mean |diff| {mae:.3f})")
+        ax.plot([-1, 1], [-1, 1], "k--", lw=0.8)
+        ax.set(title=f"{name} s{seed}: action dim {dim}", xlabel="teacher action (normalised units)",
+               ylabel="student action (normalised)" if dim == 0 else "")
+        if dim == 0:
+            ax.legend(fontsize=6)
+fig.suptitle("teacher inverse against the one-step student on held-out contexts (same z, same context)",
+             fontsize=10)
+fig.tight_layout()
+save_figure(fig, paths.figures / "05_teacher_vs_student.png")
+plt.show()
+for key, v in agreement.items():
+    print(f"{key}: mean squared {v['mse']:.5f}, mean absolute {v['mae']:.4f} per entry")
+
+# %% [markdown]
+# ## 7 · Evaluation on held-out goal variations
+#
+# The same protocol, layouts and seeds as notebooks 02-03: the IL flow (notebook 02) and the
+# teacher (NF-IQL, notebook 03) sample at the temperature $T$; the student acts at its default
+# $z = 0$, and once more at $T$ to separate "what the student learned" from "how it is
+# decoded". The ablations act at $z = 0$. The evaluation log records each row's wall time
+# (most of it is the simulator, the same for every policy).
+
+# %%
+stage.load_earlier("distill_results.json")  # rows kept under the skip_evaluated run option
+T_ROW = f"One-Step, T={temperature:g}"
+
+
+def run_eval(name, method, model, temp, seed):
+    stage.evaluate(name, method, il.policy_fn(model, temp, seed), seed, temperature=temp)
+
+
+for name, data in data_of.items():
+    il_flow = il.load_policy("flow", data, stage.flow_config(name), il_cfg[name], il_checkpoint(name))
+    for seed in stage.seeds(name):
+        run_eval(name, il.METHODS["flow"], il_flow, temperature, seed)
+        run_eval(name, "RoMAN-Flow NF-IQL", teachers[(name, seed)], temperature, seed)
+        run_eval(name, VARIANTS["main"][3], runs[(name, seed, "main")]["policy"], 0.0, seed)
+        run_eval(name, T_ROW, runs[(name, seed, "main")]["policy"], temperature, seed)
+        for variant, (_, _, _, method) in VARIANTS.items():
+            if variant != "main" and (name, seed, variant) in runs:
+                run_eval(name, method, runs[(name, seed, variant)]["policy"], 0.0, seed)
+    stage.release(name)
+eval_log = list(stage.eval_log)  # save_results empties it
+results = stage.save_results("distill_results.json")  # merged with other runs' rows (other seeds)
+
+# %% [markdown]
+# ## 8 · Tables, and the student against its teacher
+#
+# Cells pool the seeds' episodes, with Wilson 95% intervals (the mean over groups: a normal
+# interval). The student's share of its teacher's success is computed **per seed** (the
+# student of seed $s$ against the teacher of seed $s$, same layouts, same seed) on the mean over
+# groups, with a Student-t 95% interval over seeds; the paired difference comes the same way.
+# With one seed (smoke) there is no interval.
+
+# %%
+TEACHER, STUDENT = "RoMAN-Flow NF-IQL", VARIANTS["main"][3]
+order = [il.METHODS["flow"], TEACHER, STUDENT, T_ROW] + [VARIANTS[v][3] for v in VARIANTS if v != "main"]
+stage.write_tables(results, "05_distill", lambda b: (
+    f"One-step distillation, {b.title}, scale {SCALE}: flows sample at temperature {temperature}, the "
+    f"one-step students act at z = 0 (row 'T=...': at that temperature); student {d_cfg[stage.names[0]].steps} "
+    f"steps, ablations on the first {ABLATION_SEEDS} seed(s)"), order)
+
+
+def t_interval(values):
+    values = [v for v in values if np.isfinite(v)]
+    mean = float(np.mean(values)) if values else math.nan
+    if len(values) < 2:
+        return dict(values=values, mean=mean, ci=(math.nan, math.nan))
+    half = float(sstats.t.ppf(0.975, len(values) - 1)) * float(np.std(values, ddof=1)) / math.sqrt(len(values))
+    return dict(values=values, mean=mean, ci=(mean - half, mean + half))
+
+
+summary = {"scale": SCALE, "seed": SEED, "seeds": {name: stage.seeds(name) for name in stage.names},
+           "temperature": temperature, "ablation_seeds": ABLATION_SEEDS,
+           "distill_config": {name: cfg.to_dict() for name, cfg in d_cfg.items()},
+           "parameter_counts": counts_of, "timing": timing, "branches": {name0: branch_stats},
+           "agreement": agreement, "benchmarks": stage.summaries(results), "inputs": stage.consumed}
+for benchmark, entry in summary["benchmarks"].items():
+    if not {TEACHER, STUDENT} <= set(results[benchmark]):
+        continue
+    groups = res.result_groups(results, benchmark)
+    seeds = sorted(set(results[benchmark][TEACHER]) & set(results[benchmark][STUDENT]), key=int)
+    mean_of = lambda m, s: res.group_summary(results[benchmark][m][s], groups)["Mean"]["mean"]  # noqa: E731
+    ratios = [mean_of(STUDENT, s) / mean_of(TEACHER, s) if mean_of(TEACHER, s) > 0 else math.nan for s in seeds]
+    ratio = {"seeds": seeds, **t_interval(ratios), "undefined_seeds": [s for s, r in zip(seeds, ratios)
+                                                                       if not np.isfinite(r)]}
+    diff = res.seed_difference(results[benchmark][STUDENT], results[benchmark][TEACHER], groups)
+    entry["one_step_over_teacher"], entry["one_step_minus_teacher"] = ratio, diff
+    print(f"{benchmark}: student / teacher success per seed {[round(r, 3) for r in ratios]} "
+          f"(teacher at 0 successes: undefined): mean {ratio['mean']:.3f}, 95% t-interval "
+          f"[{ratio['ci'][0]:.3f}, {ratio['ci'][1]:.3f}]; student - teacher {diff['mean']:+.3f}, "
+          f"[{diff['ci'][0]:+.3f}, {diff['ci'][1]:+.3f}] over {len(seeds)} seed(s)")
+
+# %%
+fig, axes = plt.subplots(1, len(results), figsize=(8 * len(results), 4.2), squeeze=False)
+for ax, benchmark in zip(axes[0], results):
+    plots.success_bars(ax, results, benchmark, [m for m in order if m in results[benchmark]])
+fig.tight_layout()
+save_figure(fig, paths.figures / "05_success.png")
+plt.show()
+
+# %% [markdown]
+# ## 9 · What we measured, and checks
+#
+# - **speed**: section 2's time per chunk of the teacher's inverse and of one student pass, and
+#   the sequential step counts ($H L$ against $L + 1$ stages);
+# - **fidelity**: the per-stage alignment errors (section 5) and the teacher-student action
+#   difference on held-out contexts at $z = 0$ and at $T$ (section 6);
+# - **behaviour**: success of IL, the teacher, the student at $z = 0$ and at $T$, and the
+#   ablations, on the same held-out layouts and seeds; the student/teacher ratio per seed.
+#
+# At smoke the models train for a few steps: every number above only proves the code path.
+# The ablation rows come from the first seed(s) only: compare them with the main student's
+# row of the same seed, not with a pooled one.
+
+# %%
+summary["stage_wall_s"] = stage.wall_s
+summary["eval_wall_s"] = {f"{e['dataset']}/{e['method']}/s{e['seed']}": e["wall_s"] for e in eval_log}
+summary["train"] = {f"{n}/s{s}/{v}": {k: r["history"][k][-1] for k in r["history"] if k != "step"}
+                    for (n, s, v), r in runs.items()}
+summary["checkpoints"] = {f"{n}/s{s}": str(stage.checkpoint("05_student", n, s).name)
+                          for (n, s, v) in runs if v == "main"}
+summary_path = paths.results / "distill_summary.json"
+if summary_path.exists():  # keep what a parallel run (other seeds) recorded
+    old = read_json(summary_path)
+    for key in ("train", "agreement", "eval_wall_s"):
+        summary[key] = {**old.get(key, {}), **summary[key]}
+write_json(summary_path, summary)
+print(f"stage wall time {summary['stage_wall_s'] / 60:.1f} min")
+for key, t in teachers.items():
+    assert state_sha256(t) == teacher_hash[key], f"{key}: the teacher changed"
+for benchmark, methods in results.items():
+    for m, per_seed in methods.items():
+        assert all(c["episodes"] > 0 for counts in per_seed.values() for c in counts.values()), m
+assert all(stage.checkpoint("05_student", n, s).exists() for n in stage.names for s in stage.seeds(n))
+
+# %% [markdown]
+# ## Summary
+#
+# - The AR-NF's inverse is $H \cdot L$ dependent steps; the student is one parallel pass of
+#   $L + 1$ stages, with the teacher's encoder in front (a deployment keeps both).
+# - The student reads out the teacher's states $h^{L-1}, \dots, h^0$ at successive depths
+#   (eq. 13-14). Without that alignment only the end point is supervised, and the student's
+#   inside is free to take any path (section 5's right panel).
+# - The data branch supervises the student on latents of real behaviour, which sit at an RMS
+#   near 1; the prior branch supervises it near $z = 0$ and at the temperature, where it is
+#   deployed (section 3). The ablation without it shows what that region is worth.
+# - The last data target is the clean chunk, so the student learns to remove the training
+#   noise; whether that (or acting at $z = 0$ instead of sampling) changes success is what the
+#   no-denoising row and the "T=..." row of section 7 measure.
+#
+# **Exercises**
+#
+# 1. Evaluate the teacher at $z = 0$ too (`run_eval(name, "NF-IQL, z=0", teacher, 0.0, seed)`).
+#    Is the student at $z = 0$ closer to the teacher at $z = 0$ or at $T$?
+# 2. Set `prior_temperature` to 1.0 (`stage.config(DistillConfig, name, prior_temperature=1.0)`,
+#    own checkpoint stem). Section 3's two histograms now overlap; how does the student's
+#    agreement with the teacher at $z = 0$ and at $T$ (section 6) change?
+# 3. Give the student one stage fewer than the teacher has blocks (drop one read-out). Which
+#    state would you stop aligning, and why is the action read-out not the one to drop?
