@@ -113,7 +113,7 @@ INPUTS: dict[str, list[str]] = {
     "02": DATASETS,
     "03": DATASETS + ["{run_dir}/checkpoints/02_il_*.pt"],
     "04": DATASETS + ["{run_dir}/checkpoints/02_il_*.pt"],
-    "05": DATASETS + ["{run_dir}/checkpoints/03_nfiql_*.pt"],
+    "05": DATASETS + ["{run_dir}/checkpoints/02_il_flow_*.pt", "{run_dir}/checkpoints/03_nfiql_*.pt"],
 }
 
 VERSIONED_PACKAGES = (
