@@ -245,10 +245,7 @@ tables = stage.write_tables(results, "02_il", lambda b: f"IL results, {b.title},
                             f"AR-NF temperature {temperature}", order)
 
 # %%
-fig, axes = plt.subplots(1, len(results), figsize=(6 * len(results), 4), squeeze=False)
-for ax, benchmark in zip(axes[0], results):
-    plots.success_bars(ax, results, benchmark)
-fig.tight_layout()
+fig = plots.success_figure(results, order)
 save_figure(fig, paths.figures / "02_success.png")
 plt.show()
 

@@ -80,7 +80,7 @@ import romanflow_lite  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)
 from romanflow_lite import il, offline_rl, trainer
 from romanflow_lite.config import ILConfig, NFIQLConfig
 from romanflow_lite.nfiql import prefix_targets
-from romanflow_lite.stages import Stage, restrict
+from romanflow_lite.stages import Stage
 from romanflow_lite.tools import plots, results as res, widgets
 from romanflow_lite.tools.files import read_json, write_json
 from romanflow_lite.tools.plots import save_figure
@@ -378,22 +378,12 @@ plt.show()
 # do better than this to justify its critics. Same Gaussian MLP, same steps as BC.
 
 # %%
-filtered = {}
+filtered = {}  # IL's split, successful episodes only (stages.restrict); tiny data: no row
 if stage.options.baselines:
     for name, data in data_of.items():
-        # IL's split, successful episodes only. They all end on a terminal, so dropping
-        # time-limit windows (stage data) drops none of theirs: the windows are BC's.
-        try:
-            sub = restrict(data, lambda ep: ep.succeeded)
-        except ValueError as e:  # tiny (smoke) data: too few successes to split; no row then
-            print(f"{name}: filtered BC skipped: {e}")
-            continue
-        model, hist = il.train_policy("bc", sub, stage.flow_config(name), il_cfg[name],
-                                      stage.checkpoint("03_filtered_bc", name), SEED,
-                                      inputs=stage.inputs(name))
-        filtered[name] = model
-        print(f"{name}: filtered BC on {len(sub.train_episodes)} successful training episodes, final val NLL "
-              f"{hist['val_nll'][-1]:.3f} nats/dim")
+        model = stage.filtered_bc(name, data, il_cfg[name])
+        if model is not None:
+            filtered[name] = model
 
 # %% [markdown]
 # ## 8 · Evaluation on held-out goal variations
@@ -460,10 +450,7 @@ for benchmark, entry in summary["benchmarks"].items():
               f"95% t-interval [{diff['ci'][0]:+.3f}, {diff['ci'][1]:+.3f}] over {len(diff['diffs'])} seed(s)")
 
 # %%
-fig, axes = plt.subplots(1, len(results), figsize=(7 * len(results), 4), squeeze=False)
-for ax, benchmark in zip(axes[0], results):
-    plots.success_bars(ax, results, benchmark, [m for m in order if m in results[benchmark]])
-fig.tight_layout()
+fig = plots.success_figure(results, order)
 save_figure(fig, paths.figures / "03_success.png")
 plt.show()
 

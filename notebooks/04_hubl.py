@@ -98,7 +98,7 @@ import romanflow_lite  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)
 from romanflow_lite import hubl, il, offline_rl, trainer
 from romanflow_lite.config import ILConfig, NFIQLConfig
 from romanflow_lite.nfiql import prefix_targets
-from romanflow_lite.stages import Stage, restrict
+from romanflow_lite.stages import Stage
 from romanflow_lite.tools import plots, results as res
 from romanflow_lite.tools.files import read_json, write_json
 from romanflow_lite.tools.plots import save_figure
@@ -471,20 +471,12 @@ plt.show()
 # a success filter does.
 
 # %%
-filtered = {}
+filtered = {}  # notebook 03's filtered BC, trained here only if 03 has not run
 if stage.options.baselines:
     for name, data in data_of.items():
-        try:
-            sub = restrict(data, lambda e: e.succeeded)
-        except ValueError as e:  # tiny (smoke) data: too few successes to split; no row then
-            print(f"{name}: filtered BC skipped: {e}")
-            continue
-        model, hist = il.train_policy("bc", sub, stage.flow_config(name), il_cfg[name],
-                                      stage.checkpoint("04_filtered_bc", name), SEED,
-                                      inputs=stage.inputs(name))
-        filtered[name] = model
-        print(f"{name}: filtered BC on {len(sub.train_episodes)} successful episodes, final val NLL "
-              f"{hist['val_nll'][-1]:.3f} nats/dim")
+        model = stage.filtered_bc(name, data, il_cfg[name])
+        if model is not None:
+            filtered[name] = model
 
 # %% [markdown]
 # ## 8 · Evaluation on held-out goal variations
@@ -564,10 +556,7 @@ for benchmark in results:
             differences[benchmark][label] = d
             print(f"{benchmark}: {label}: {show(d)}")
 
-fig, axes = plt.subplots(1, len(results), figsize=(8 * len(results), 4.2), squeeze=False)
-for ax, benchmark in zip(axes[0], results):
-    plots.success_bars(ax, results, benchmark, [m for m in order if m in results[benchmark]])
-fig.tight_layout()
+fig = plots.success_figure(results, order)
 save_figure(fig, paths.figures / "04_success.png")
 plt.show()
 

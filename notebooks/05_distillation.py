@@ -467,10 +467,7 @@ for benchmark, entry in summary["benchmarks"].items():
           f"[{diff['ci'][0]:+.3f}, {diff['ci'][1]:+.3f}] over {len(seeds)} seed(s)")
 
 # %%
-fig, axes = plt.subplots(1, len(results), figsize=(8 * len(results), 4.2), squeeze=False)
-for ax, benchmark in zip(axes[0], results):
-    plots.success_bars(ax, results, benchmark, [m for m in order if m in results[benchmark]])
-fig.tight_layout()
+fig = plots.success_figure(results, order)
 save_figure(fig, paths.figures / "05_success.png")
 plt.show()
 

@@ -238,6 +238,26 @@ class Stage:
                                     f"(same RUN_DIR, SCALE and BENCHMARKS)")
         return Path(path)
 
+    # -- baselines -----------------------------------------------------------------------------
+    def filtered_bc(self, name: str, data: StageData, il_cfg):
+        """Filtered BC on dataset `name`: the Gaussian-BC baseline cloned on the successful
+        episodes of `data`'s split only, trained once (notebook 03's checkpoint, which later
+        notebooks reuse) or loaded; None when tiny data leaves a part of the split without one."""
+        from . import il
+        try:
+            sub = restrict(data, lambda ep: ep.succeeded)
+        except ValueError as e:
+            print(f"{name}: filtered BC skipped: {e}")
+            return None
+        # the successful episodes all end on a terminal, so no option of `data`'s windowing
+        # (dropping time-limit windows) removes one of their windows: any stage's data gives BC's
+        model, history = il.train_policy("bc", sub, self.flow_config(name), il_cfg,
+                                         self.checkpoint("03_filtered_bc", name), self.seed,
+                                         inputs=self.inputs(name))
+        print(f"{name}: filtered BC on {len(sub.train_episodes)} successful training episodes, "
+              f"final val NLL {history['val_nll'][-1]:.3f} nats/dim")
+        return model
+
     # -- evaluation ----------------------------------------------------------------------------
     def evaluate(self, name: str, method: str, policy: rollout.Policy, seed: int,
                  chunk: int | None = None, **log) -> dict:

@@ -108,3 +108,12 @@ def test_relative_paths_mean_the_project_root_wherever_the_kernel_runs(tmp_path,
     assert project_path("runs/smoke") == PROJECT_ROOT / "runs" / "smoke"
     assert project_path(tmp_path) == tmp_path
     assert collect.dataset_path("data", "smoke", "metaworld") == PROJECT_ROOT / "data" / "smoke" / "metaworld_mt50.hdf5"
+
+
+def test_filtered_bc_needs_successes_in_both_parts_of_the_split(tmp_path, capsys):
+    from romanflow_lite.config import ILConfig
+    stage = stages.Stage("smoke", 0, tmp_path / "run", tmp_path / "data", ["metaworld"], stages.RunOptions())
+    data = stages.prepare(Dataset(path="fake.hdf5", attrs={}, episodes=fake_episodes()), METAWORLD, 0.25)
+    assert stage.filtered_bc("metaworld", data, ILConfig.at("smoke")) is None   # no success at all
+    assert "filtered BC skipped" in capsys.readouterr().out
+    assert not (tmp_path / "run" / "checkpoints" / "03_filtered_bc_metaworld.pt").exists()

@@ -36,3 +36,14 @@ def success_bars(ax, results: Mapping, benchmark: str, methods: Sequence[str] | 
     ax.set(title=f"{benchmark}: success on held-out goals", xlabel="difficulty group / task",
            ylabel="success rate", ylim=(0, 1.05))
     ax.legend(fontsize=7)
+
+
+def success_figure(results: Mapping, order: Sequence[str] | None = None, width: float = 7.0):
+    """One `success_bars` panel per benchmark in `results`, methods in `order` (those present)."""
+    import matplotlib.pyplot as plt
+    fig, axes = plt.subplots(1, len(results), figsize=(width * len(results), 4.2), squeeze=False)
+    for ax, benchmark in zip(axes[0], results):
+        methods = None if order is None else [m for m in order if m in results[benchmark]]
+        success_bars(ax, results, benchmark, methods)
+    fig.tight_layout()
+    return fig
