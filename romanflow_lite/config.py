@@ -43,6 +43,16 @@ class _Preset:
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
 
+    def _require_sizes(self, *names: str) -> None:
+        """Each of `names` an integer >= 1, and `heads` dividing `width` (the attention split)."""
+        for name in names:
+            value = getattr(self, name)
+            if not (isinstance(value, int) and value >= 1):
+                raise ValueError(f"{type(self).__name__}.{name} must be an integer >= 1, got {value!r}")
+        if self.width % self.heads:
+            raise ValueError(f"{type(self).__name__}.width {self.width} is not divisible by "
+                             f"{type(self).__name__}.heads {self.heads}")
+
 
 @dataclass(frozen=True)
 class FlowConfig(_Preset):
@@ -66,14 +76,8 @@ class FlowConfig(_Preset):
     }
 
     def __post_init__(self):
-        for name in ("action_dim", "chunk", "context_dim", "n_context", "n_blocks", "width",
-                     "depth", "heads"):
-            value = getattr(self, name)
-            if not (isinstance(value, int) and value >= 1):
-                raise ValueError(f"FlowConfig.{name} must be an integer >= 1, got {value!r}")
-        if self.width % self.heads:
-            raise ValueError(f"FlowConfig.width {self.width} is not divisible by "
-                             f"FlowConfig.heads {self.heads}")
+        self._require_sizes("action_dim", "chunk", "context_dim", "n_context", "n_blocks", "width",
+                            "depth", "heads")
         if not self.log_scale_bound > 0:
             raise ValueError(f"FlowConfig.log_scale_bound must be > 0, got {self.log_scale_bound}")
         if not self.train_noise >= 0:
@@ -248,13 +252,7 @@ class DistillConfig(_Preset):
     }
 
     def __post_init__(self):
-        for name in ("width", "depth", "heads", "steps", "batch_size", "log_every", "ckpt_every"):
-            value = getattr(self, name)
-            if not (isinstance(value, int) and value >= 1):
-                raise ValueError(f"DistillConfig.{name} must be an integer >= 1, got {value!r}")
-        if self.width % self.heads:
-            raise ValueError(f"DistillConfig.width {self.width} is not divisible by "
-                             f"DistillConfig.heads {self.heads}")
+        self._require_sizes("width", "depth", "heads", "steps", "batch_size", "log_every", "ckpt_every")
         for name in ("lambda_s", "lambda_a", "lambda_p", "prior_temperature", "warmup"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"DistillConfig.{name} must be >= 0, got {getattr(self, name)}")

@@ -37,7 +37,6 @@ windows of H steps; see `ChunkDataset` for the padding and masking rules.
 """
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import warnings
@@ -50,7 +49,7 @@ import torch
 from tqdm.auto import tqdm
 
 from . import __version__
-from .tools.files import atomic_path, read_json, write_json
+from .tools.files import atomic_path, read_json, sha256_file, write_json
 
 FORMAT_VERSION = 1
 ACTION_TOL = 1e-4  # actions may exceed [-1, 1] by float rounding only; they are clipped after
@@ -315,14 +314,6 @@ def summarize(episodes: list[Episode]) -> dict:
         "per_task_operator": {t: {o: cell(e) for o, e in group(eps, "operator").items()}
                               for t, eps in by_task.items()},
     }
-
-
-def sha256_file(path: str | os.PathLike) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def _write_attrs(target, values: dict, where: str) -> None:

@@ -33,11 +33,11 @@ from typing import Callable, Sequence
 import numpy as np
 
 from .config import CollectConfig, EvalConfig, FlowConfig, check_scale
-from .data import ChunkDataset, Dataset, load_dataset, manifest_path, obs_stats, sha256_file, split_episodes
+from .data import ChunkDataset, Dataset, load_dataset, manifest_path, obs_stats, split_episodes
 from .sim import collect, rollout
 from .sim.benchmarks import BENCHMARKS, Benchmark, benchmark, of_dataset
 from .tools import results as res
-from .tools.files import project_path, read_json, run_paths, write_json, write_text
+from .tools.files import project_path, read_json, run_paths, sha256_file, write_json, write_text
 
 OPTIONS_ENV = "ROMANFLOW_OPTIONS"
 

@@ -19,13 +19,12 @@ The checkpoint is flat: the learner's state_dict keys (IL: model, optimizer, sch
 the loop's own (LOOP_KEYS), so `load_checkpoint(path)["model"]` reads a policy's weights.
 Beside the weights it records what they were made from: `model_config` (the plain values that
 shape the networks, checked by the loaders and on resume) and `inputs` (what the run consumed,
-as the caller identifies it: the dataset's and upstream checkpoints' file_sha256). A checkpoint
+as the caller identifies it: the dataset's and upstream checkpoints' sha256, tools.files.sha256_file). A checkpoint
 whose recorded inputs differ from the given ones is stale: it is moved aside to
 `<name>.stale.pt` and the run trains afresh.
 """
 from __future__ import annotations
 
-import hashlib
 import math
 import os
 from pathlib import Path
@@ -189,20 +188,6 @@ def _load(learner: Learner, state: dict, ckpt_path: Path) -> None:
     except (RuntimeError, KeyError) as e:
         raise ValueError(f"{ckpt_path}: the checkpoint's weights do not fit this model "
                          f"(another size or benchmark?): {load_error(e)}") from None
-
-
-def file_sha256(path: str | Path) -> str:
-    """The SHA-256 (hex) of a file's bytes: how a stage names the dataset or upstream checkpoint
-    it consumed in `fit(..., inputs=...)`."""
-    path = Path(path)
-    digest = hashlib.sha256()
-    try:
-        with open(path, "rb") as f:
-            for block in iter(lambda: f.read(1 << 20), b""):
-                digest.update(block)
-    except FileNotFoundError:
-        raise FileNotFoundError(f"{path}: file not found") from None
-    return digest.hexdigest()
 
 
 def stale_path(ckpt_path: Path) -> Path:

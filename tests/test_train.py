@@ -11,7 +11,7 @@ from romanflow_lite.data import ChunkDataset
 from romanflow_lite.il import NLLLearner
 from romanflow_lite.policy import ContextEncoder, FlowPolicy, GaussianBC
 from romanflow_lite.trainer import NonFiniteError, lr_factor
-from romanflow_lite.tools.files import load_checkpoint, save_checkpoint
+from romanflow_lite.tools.files import load_checkpoint, save_checkpoint, sha256_file
 
 from conftest import make_episode
 
@@ -218,7 +218,7 @@ def test_a_changed_input_retrains_and_keeps_the_stale_file(tmp_path, capsys):
     h0 = fit(make_policy(), train, val, CFG, tmp_path / "plain.pt", progress=False)
     ckpt, stale = tmp_path / "s.pt", tmp_path / "s.stale.pt"
     fit(make_policy(), train, val, CFG, ckpt, stop_after=6, progress=False, inputs=A)
-    made_with_a = trainer.file_sha256(ckpt)
+    made_with_a = sha256_file(ckpt)
     capsys.readouterr()
     policy = make_policy()
     h1 = fit(policy, train, val, CFG, ckpt, progress=False, inputs=B)
@@ -227,11 +227,11 @@ def test_a_changed_input_retrains_and_keeps_the_stale_file(tmp_path, capsys):
                    "training afresh"]
     assert h1 == h0 and load_checkpoint(ckpt)["step"] == CFG.steps  # a whole fresh run
     assert load_checkpoint(ckpt)["inputs"] == B
-    assert trainer.file_sha256(stale) == made_with_a  # the old run, untouched
-    made_with_b = trainer.file_sha256(ckpt)
+    assert sha256_file(stale) == made_with_a  # the old run, untouched
+    made_with_b = sha256_file(ckpt)
     # a further change replaces the older .stale
     fit(make_policy(), train, val, CFG, ckpt, progress=False, inputs=A)
-    assert trainer.file_sha256(stale) == made_with_b
+    assert sha256_file(stale) == made_with_b
     assert sorted(p.name for p in tmp_path.iterdir()) == ["plain.pt", "s.pt", "s.stale.pt"]
 
 
@@ -246,6 +246,6 @@ def test_a_checkpoint_without_recorded_inputs_is_stale_when_inputs_are_given(tmp
 def test_file_sha256(tmp_path):
     import hashlib
     (tmp_path / "x.bin").write_bytes(b"abc" * 1000)
-    assert trainer.file_sha256(tmp_path / "x.bin") == hashlib.sha256(b"abc" * 1000).hexdigest()
+    assert sha256_file(tmp_path / "x.bin") == hashlib.sha256(b"abc" * 1000).hexdigest()
     with pytest.raises(FileNotFoundError, match="y.bin: file not found"):
-        trainer.file_sha256(tmp_path / "y.bin")
+        sha256_file(tmp_path / "y.bin")

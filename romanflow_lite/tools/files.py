@@ -5,6 +5,7 @@ crash or Ctrl-C leaves either the old file or the new one, never a truncated mix
 """
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import re
@@ -63,6 +64,19 @@ def remove_orphaned_temporaries(folder: str | os.PathLike, older_than: float) ->
         except FileNotFoundError:  # its owner renamed or removed it meanwhile
             continue
     return removed
+
+
+def sha256_file(path: str | os.PathLike) -> str:
+    """The SHA-256 (hex) of a file's bytes, read in 1 MiB blocks: how datasets (their manifest)
+    and checkpoints (a stage's recorded inputs) are identified."""
+    digest = hashlib.sha256()
+    try:
+        with open(path, "rb") as f:
+            for block in iter(lambda: f.read(1 << 20), b""):
+                digest.update(block)
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{path}: file not found") from None
+    return digest.hexdigest()
 
 
 def write_text(path: str | os.PathLike, text: str) -> Path:

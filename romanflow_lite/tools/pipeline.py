@@ -55,7 +55,7 @@ from importlib import metadata
 from pathlib import Path
 
 from ..config import SCALES, check_scale
-from .files import read_json, remove_orphaned_temporaries, run_paths, write_json
+from .files import read_json, remove_orphaned_temporaries, run_paths, sha256_file, write_json
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 NOTEBOOKS_DIR = REPO_ROOT / "notebooks"
@@ -304,11 +304,7 @@ def file_sha256(path: Path) -> str | None:
             return info["sha256"]
     except (OSError, ValueError):  # no manifest, or a damaged one: read the file itself
         pass
-    digest = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
+    return sha256_file(path)
 
 
 def identities(declared: dict[str, list[Path]]) -> dict[str, str | None]:
@@ -329,7 +325,7 @@ def source_sha256(path: Path) -> str:
         cells = json.loads(path.read_text())["cells"]
         text = json.dumps([[c.get("cell_type"), "".join(c.get("source", ""))] for c in cells])
     except (ValueError, KeyError, TypeError):  # not notebook JSON: the bytes are all there is
-        return hashlib.sha256(path.read_bytes()).hexdigest()
+        return sha256_file(path)
     return hashlib.sha256(text.encode()).hexdigest()
 
 
