@@ -3,12 +3,14 @@
 #
 #   ./run.sh pipeline [--scale smoke|lite|full] [--only 02,03] [--force] ...   (default scale: lite)
 #   ./run.sh test [pytest args]       unit tests + every notebook executed at smoke scale
-#   ./run.sh lab                      JupyterLab on notebooks/ (widgets work out of the box)
+#   ./run.sh lab                      JupyterLab on your copies of the notebooks (workspace/)
 #   ./run.sh setup                    only the set-up step
 #
 # The set-up step creates .venv with Python 3.11, installs the pinned requirements.txt (torch is
 # the CPU build 2.13.0; see environment.md for a GPU machine) and the package in editable mode.
 # It records a stamp of requirements.txt + pyproject.toml, so a second run installs nothing.
+# `setup` and `test` also install Debian's chromium (as root, when it is missing) for the
+# widget's browser test.
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")"
 
@@ -27,10 +29,40 @@ find_python() {
     return 1
 }
 
+# The browser test of the widget (tests/test_browser_widget.py) drives Debian's chromium through
+# the playwright package (requirements.txt); Playwright's own browser download is not used.
+# `./run.sh setup` and `./run.sh test` install it when it is missing and we are root; otherwise
+# the test skips and says how (in CI, ROMANFLOW_CI=1, a missing chromium fails set-up instead).
+setup_chromium() {
+    command -v "${ROMANFLOW_CHROMIUM:-chromium}" >/dev/null 2>&1 && return 0
+    local how="apt-get install -y chromium"
+    if [[ $(id -u) -ne 0 ]] || ! command -v apt-get >/dev/null 2>&1; then
+        echo "run.sh: chromium is missing, so the widget's browser test will skip" \
+            "(install it with: sudo $how)" >&2
+        [[ "${ROMANFLOW_CI:-}" != 1 ]] || { echo "run.sh: CI needs chromium" >&2; return 1; }
+        return 0
+    fi
+    local log="${TMPDIR:-/tmp}/romanflow-apt-chromium.log" start=$SECONDS
+    echo "run.sh: installing Debian's chromium for the widget's browser test ($how, 1-2 min;" \
+        "log: $log)" >&2
+    if ! DEBIAN_FRONTEND=noninteractive apt-get install -y -q chromium >"$log" 2>&1; then
+        # a fresh image has no package lists yet
+        apt-get update -q >>"$log" 2>&1 &&
+            DEBIAN_FRONTEND=noninteractive apt-get install -y -q chromium >>"$log" 2>&1 || {
+            tail -n 5 "$log" >&2
+            echo "run.sh: could not install chromium; the widget's browser test will skip" >&2
+            [[ "${ROMANFLOW_CI:-}" != 1 ]] || return 1
+            return 0
+        }
+    fi
+    echo "run.sh: chromium installed in $((SECONDS - start)) s" >&2
+}
+
 setup() {
     local stamp="$VENV/.romanflow-installed"
     local want
     want=$(cat requirements.txt pyproject.toml | sha256sum | cut -d' ' -f1)
+    case "$cmd" in setup | test) setup_chromium ;; esac  # the pipeline and Lab do not need it
     if [[ -f "$stamp" && "$(cat "$stamp")" == "$want" ]]; then
         return 0
     fi
@@ -59,10 +91,23 @@ case "$cmd" in
         ;;
     lab)
         setup
+        # Lab autosaves outputs and parameter edits into the notebooks it opens, and the tracked
+        # notebooks/ pair must stay as the course ships it (the pipeline runs it, the convention
+        # tests check it). So Lab opens a copy in workspace/ (git-ignored by its own .gitignore);
+        # a copy that exists is never overwritten: delete it to start that notebook over.
+        work=${ROMANFLOW_WORKSPACE:-workspace}
+        mkdir -p "$work"
+        [[ -f "$work/.gitignore" ]] || echo '*' >"$work/.gitignore"
+        for nb in notebooks/[0-9]*.ipynb; do
+            name=$(basename "$nb" .ipynb)
+            [[ -e "$work/$name.ipynb" || -e "$work/$name.py" ]] && continue
+            cp -p "$nb" "notebooks/$name.py" "$work/"
+            echo "run.sh: copied $name into $work/" >&2
+        done
         # these machines run as root, and Lab refuses root unless told
         root=()
         [[ $(id -u) -eq 0 ]] && root=(--allow-root)
-        exec "$VENV/bin/jupyter" lab notebooks "${root[@]}" "$@"
+        exec "$VENV/bin/jupyter" lab "$work" "${root[@]}" "$@"
         ;;
     *)
         echo "usage: ./run.sh {pipeline|test|lab|setup} [args]" >&2

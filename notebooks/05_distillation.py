@@ -74,13 +74,11 @@ TORCH_THREADS = 2
 
 # %%
 import hashlib
-import math
 import time
 
 import matplotlib.pyplot as plt
 import numpy as np
 import torch
-from scipy import stats as sstats
 
 import romanflow_lite  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)
 from romanflow_lite import distill, il, trainer
@@ -436,15 +434,6 @@ stage.write_tables(results, "05_distill", lambda b: (
     f"steps, ablations on the first {ABLATION_SEEDS} seed(s)"), order)
 
 
-def t_interval(values):
-    values = [v for v in values if np.isfinite(v)]
-    mean = float(np.mean(values)) if values else math.nan
-    if len(values) < 2:
-        return dict(values=values, mean=mean, ci=(math.nan, math.nan))
-    half = float(sstats.t.ppf(0.975, len(values) - 1)) * float(np.std(values, ddof=1)) / math.sqrt(len(values))
-    return dict(values=values, mean=mean, ci=(mean - half, mean + half))
-
-
 summary = {"scale": SCALE, "seed": SEED, "seeds": {name: stage.seeds(name) for name in stage.names},
            "temperature": temperature, "ablation_seeds": ABLATION_SEEDS,
            "distill_config": {name: cfg.to_dict() for name, cfg in d_cfg.items()},
@@ -454,17 +443,13 @@ for benchmark, entry in summary["benchmarks"].items():
     if not {TEACHER, STUDENT} <= set(results[benchmark]):
         continue
     groups = res.result_groups(results, benchmark)
-    seeds = sorted(set(results[benchmark][TEACHER]) & set(results[benchmark][STUDENT]), key=int)
-    mean_of = lambda m, s: res.group_summary(results[benchmark][m][s], groups)["Mean"]["mean"]  # noqa: E731
-    ratios = [mean_of(STUDENT, s) / mean_of(TEACHER, s) if mean_of(TEACHER, s) > 0 else math.nan for s in seeds]
-    ratio = {"seeds": seeds, **t_interval(ratios), "undefined_seeds": [s for s, r in zip(seeds, ratios)
-                                                                       if not np.isfinite(r)]}
+    ratio = res.seed_ratio(results[benchmark][STUDENT], results[benchmark][TEACHER], groups)
     diff = res.seed_difference(results[benchmark][STUDENT], results[benchmark][TEACHER], groups)
     entry["one_step_over_teacher"], entry["one_step_minus_teacher"] = ratio, diff
-    print(f"{benchmark}: student / teacher success per seed {[round(r, 3) for r in ratios]} "
-          f"(teacher at 0 successes: undefined): mean {ratio['mean']:.3f}, 95% t-interval "
+    print(f"{benchmark}: student / teacher success per seed {[round(r, 3) for r in ratio['values']]} "
+          f"(undefined where the teacher has 0 successes: seeds {ratio['undefined_seeds']}): mean {ratio['mean']:.3f}, 95% t-interval "
           f"[{ratio['ci'][0]:.3f}, {ratio['ci'][1]:.3f}]; student - teacher {diff['mean']:+.3f}, "
-          f"[{diff['ci'][0]:+.3f}, {diff['ci'][1]:+.3f}] over {len(seeds)} seed(s)")
+          f"[{diff['ci'][0]:+.3f}, {diff['ci'][1]:+.3f}] over {len(ratio['seeds'])} seed(s)")
 
 # %%
 fig = plots.success_figure(results, order)

@@ -16,6 +16,9 @@ from dataclasses import dataclass
 from typing import ClassVar
 
 SCALES = ("smoke", "lite", "full")
+# how a stage's training passes compute (trainer.autocast): "auto" picks bf16 autocast where the
+# CPU has bf16 matrix units (trainer.cpu_bf16_units), else fp32; inverses and evaluation are fp32
+PRECISIONS = ("auto", "bf16", "fp32")
 
 
 def check_scale(scale: str) -> str:
@@ -42,6 +45,11 @@ class _Preset:
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
+
+    def _require_precision(self) -> None:
+        if self.precision not in PRECISIONS:
+            raise ValueError(f"{type(self).__name__}.precision must be one of "
+                             f"{', '.join(PRECISIONS)}, got {self.precision!r}")
 
     def _require_sizes(self, *names: str) -> None:
         """Each of `names` an integer >= 1, and `heads` dividing `width` (the attention split)."""
@@ -145,6 +153,7 @@ class ILConfig(_Preset):
     ckpt_every: int = 2000
     encoder_hidden: int = 256
     temperature: float = 0.5     # sampling temperature of the AR-NF at evaluation (z = T * eps)
+    precision: str = "auto"      # training passes: "auto" | "bf16" | "fp32" (PRECISIONS)
 
     PRESETS: ClassVar[dict[str, dict]] = {
         "smoke": dict(batch_size=64, warmup=5, val_every=10, val_batches=2, ckpt_every=10,
@@ -152,6 +161,9 @@ class ILConfig(_Preset):
         "lite": dict(val_every=500, ckpt_every=1000),
         "full": dict(warmup=2000, ckpt_every=5000),
     }
+
+    def __post_init__(self):
+        self._require_precision()
 
 
 @dataclass(frozen=True)
@@ -196,6 +208,7 @@ class NFIQLConfig(_Preset):
     grad_clip: float = 1.0
     log_every: int = 100
     ckpt_every: int = 500
+    precision: str = "auto"      # training passes: "auto" | "bf16" | "fp32" (PRECISIONS)
 
     PRESETS: ClassVar[dict[str, dict]] = {
         "smoke": dict(critic_width=32, critic_depth=1, critic_heads=2, value_hidden=64,
@@ -204,6 +217,9 @@ class NFIQLConfig(_Preset):
         "full": dict(polyak=0.005, critic_lr=1e-4, actor_lr=2e-5, actor_warmup=1000,
                      ckpt_every=2000, log_every=200),
     }
+
+    def __post_init__(self):
+        self._require_precision()
 
 
 @dataclass(frozen=True)
@@ -242,6 +258,10 @@ class DistillConfig(_Preset):
     ema_horizon: float = 0.1     # EMA averaging horizon as a fraction of `steps` (see above)
     log_every: int = 200
     ckpt_every: int = 1000
+    # the student's training passes (PRECISIONS). fp32: at lite sizes (width 96, batch 64) a
+    # bf16 step measured no faster (147 against 146 ms of CPU time): the teacher's fp32 targets
+    # and the small student's per-op costs dominate, so bf16 would change results for nothing
+    precision: str = "fp32"
 
     PRESETS: ClassVar[dict[str, dict]] = {
         "smoke": dict(width=16, depth=1, heads=2, steps=20, batch_size=16, warmup=2,
@@ -253,6 +273,7 @@ class DistillConfig(_Preset):
 
     def __post_init__(self):
         self._require_sizes("width", "depth", "heads", "steps", "batch_size", "log_every", "ckpt_every")
+        self._require_precision()
         for name in ("lambda_s", "lambda_a", "lambda_p", "prior_temperature", "warmup"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"DistillConfig.{name} must be >= 0, got {getattr(self, name)}")

@@ -16,7 +16,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-from .nets import Transformer, prefix_causal_mask
+from .nets import Transformer, fp32_linear, prefix_causal_mask
 from .policy import ContextEncoder
 
 
@@ -48,7 +48,8 @@ class PrefixCritic(nn.Module):
                              f"got {tuple(actions.shape)}")
         tokens = torch.cat([self.encoder(obs, task), self.action_in(actions) + self.position], dim=1)
         out = self.body(tokens, self.mask)
-        return self.head(out[:, self.n_context:]).squeeze(-1)
+        # Q in float32 under bf16 autocast: targets and advantages are differences of Q values
+        return fp32_linear(self.head, out[:, self.n_context:]).squeeze(-1)
 
 
 class CriticEnsemble(nn.Module):
@@ -81,7 +82,8 @@ class ValueNet(nn.Module):
         self.outputs = outputs
 
     def forward(self, obs: Tensor, task: Tensor) -> Tensor:
-        v = self.head(self.encoder(obs, task).flatten(1))
+        hidden = self.head[:-1](self.encoder(obs, task).flatten(1))
+        v = fp32_linear(self.head[-1], hidden)  # in float32 under bf16 autocast, as Q is
         return v.squeeze(-1) if self.outputs == 1 else v
 
     def set_normalization(self, mean, std) -> None:

@@ -185,6 +185,8 @@ class Distiller(Learner):
         self.ema_decay = ema_decay(cfg.steps, cfg.ema_horizon)
         self.steps, self.batch_size = cfg.steps, cfg.batch_size
         self.log_every, self.ckpt_every = cfg.log_every, cfg.ckpt_every
+        # the student's passes; the teacher's targets (its forward pass and inverse) stay fp32
+        self.precision = cfg.precision
         self.optimizer = torch.optim.Adam(student.parameters(), lr=cfg.lr)  # no weight decay
         self.schedule = torch.optim.lr_scheduler.LambdaLR(
             self.optimizer, lambda n: lr_factor(n, cfg.warmup, cfg.steps, cfg.lr_floor))
@@ -198,8 +200,9 @@ class Distiller(Learner):
 
     def branch(self, name: str, target: Trajectory, context: Tensor) -> tuple[Tensor, dict]:
         """One branch's loss (eq. 14 form) and its logged terms under `name`/."""
-        loss, errors, act = trajectory_loss(self.student(target.z, context), target,
-                                            self.cfg.lambda_s, self.cfg.lambda_a)
+        with self.autocast():
+            out = self.student(target.z, context)
+        loss, errors, act = trajectory_loss(out, target, self.cfg.lambda_s, self.cfg.lambda_a)
         logged = {f"{name}/loss": loss.detach(), f"{name}/action": act.detach()}
         logged.update({f"{name}/u{r}": e for r, e in enumerate(errors.detach(), start=1)})
         return loss, logged

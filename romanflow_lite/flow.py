@@ -35,7 +35,7 @@ from torch import Tensor, nn
 
 from .config import FlowConfig
 from .decode import FastCache
-from .nets import KVCache, Transformer, prefix_causal_mask
+from .nets import KVCache, Transformer, fp32_linear, prefix_causal_mask
 
 DECODES = ("fast", "reference", "naive")  # how ARFlow.inverse runs each block's transformer
 
@@ -121,7 +121,8 @@ class ARBlock(nn.Module):
         return torch.cat([start, self.action_in(x[:, : n - 1])], dim=1) + self.action_pos[:n]
 
     def _affine(self, out: Tensor) -> tuple[Tensor, Tensor]:
-        mu, s = self.head(out).chunk(2, dim=-1)
+        # in float32 under bf16 autocast: s enters the log-determinant, mu and s the map
+        mu, s = fp32_linear(self.head, out).chunk(2, dim=-1)
         return mu, soft_clip(s, self.bound)
 
     # -- forward: all positions in parallel ---------------------------------------------

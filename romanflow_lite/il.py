@@ -81,6 +81,7 @@ class NLLLearner(Learner):
         self.model, self.cfg, self.val, self.val_seed = model, cfg, val, val_seed
         self.steps, self.batch_size = cfg.steps, cfg.batch_size
         self.log_every, self.ckpt_every = cfg.val_every, cfg.ckpt_every
+        self.precision = cfg.precision  # the training pass's path; validation stays fp32
         self.optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr)
         self.schedule = torch.optim.lr_scheduler.LambdaLR(
             self.optimizer, lambda s: lr_factor(s, cfg.warmup, cfg.steps, cfg.lr_floor))
@@ -93,7 +94,8 @@ class NLLLearner(Learner):
 
     def update(self, batch: dict, step: int, noise_gen: torch.Generator) -> dict:
         """Eq. 6 on one batch (with the training noise on the actions), then the lr schedule."""
-        loss = nll_per_dim(self.model, batch, True, noise_gen)
+        with self.autocast():
+            loss = nll_per_dim(self.model, batch, True, noise_gen)
         gradient_step(loss, self.optimizer, self.cfg.grad_clip, step, "the NLL loss")
         self.schedule.step()
         return {"train_nll": loss}
@@ -102,13 +104,15 @@ class NLLLearner(Learner):
         return {"val_step": step, "val_nll": self.validation_nll()}
 
     @torch.no_grad()
-    def validation_nll(self) -> float:
-        """NLL per dim on fixed validation batches with fixed noise (comparable over time)."""
+    def validation_nll(self, batch_size: int | None = None) -> float:
+        """NLL per dim on fixed validation batches with fixed noise (comparable over time);
+        batch_size (default cfg.batch_size) lets runs of other batch sizes see the same ones."""
         was_training = self.model.training
         self.model.eval()
         rng = np.random.default_rng(10_000 + self.val_seed)
         gen = torch.Generator().manual_seed(10_000 + self.val_seed)
-        batches = (self.val.sample(self.cfg.batch_size, rng) for _ in range(self.cfg.val_batches))
+        size = batch_size or self.cfg.batch_size
+        batches = (self.val.sample(size, rng) for _ in range(self.cfg.val_batches))
         values = [float(nll_per_dim(self.model, batch, True, gen)) for batch in batches]
         self.model.train(was_training)
         return float(np.mean(values))

@@ -3,6 +3,11 @@
 A pre-LN layer is x + Attn(LN x) followed by x + MLP(LN x). The stack takes an optional
 boolean attention mask (True = may attend).
 
+Under bf16 autocast (trainer.autocast) the matrix products run in bfloat16 while the weights
+stay float32. Two pieces here are for that path: `fp32_linear`, the read-out layer whose
+outputs enter a density, a loss or a target, and `written_out_attention`, which replaces
+torch's fused attention for bfloat16 inputs. In float32 both leave the computation as it was.
+
 Incremental decoding (the AR-NF's sequential inverse, `flow.ARBlock.inverse`):
 `KVCache` keeps, per layer, the keys and values of the tokens fed so far; a new token's keys
 and values are appended and it attends over all of them, so each token's work is done once.
@@ -33,6 +38,32 @@ def prefix_causal_mask(n_prefix: int, n_tokens: int, device=None) -> Tensor:
     return mask
 
 
+def fp32_linear(layer: nn.Linear, x: Tensor) -> Tensor:
+    """layer(x) at the weights' precision even inside an autocast region.
+
+    For the read-outs that become numbers with meaning (a flow's mu and s, a critic's Q, V):
+    bfloat16 keeps about 3 significant digits, so a bf16 log-scale would put rounding into the
+    log-determinant, and A = Q-bar - V, a difference of close numbers, would be mostly rounding.
+    These layers are a few hundred multiply-adds per row; the transformer before them is where
+    bfloat16 pays. Outside autocast this is layer(x), bit for bit."""
+    if not torch.is_autocast_enabled(x.device.type):
+        return layer(x)
+    with torch.autocast(x.device.type, enabled=False):
+        return layer(x.to(layer.weight.dtype))
+
+
+def written_out_attention(q: Tensor, k: Tensor, v: Tensor, mask: Tensor | None) -> Tensor:
+    """softmax(q k^T / sqrt(head_dim), masked) v as three plain operations, the softmax in
+    float32. The bfloat16 path of torch's fused CPU attention took about twice the time of
+    this at the flow's 7 tokens (fused: 20 ms, written out: 10 ms, forward and backward of
+    a lite layer at batch 256, 1 thread); in float32 the fused kernel is the faster one and
+    is kept (`SelfAttention`)."""
+    scores = (q @ k.transpose(-2, -1)) * q.shape[-1] ** -0.5
+    if mask is not None:
+        scores = scores.masked_fill(~mask, float("-inf"))
+    return scores.softmax(-1, dtype=torch.float32).to(v.dtype) @ v
+
+
 class SelfAttention(nn.Module):
     """Multi-head self-attention with an optional boolean mask."""
 
@@ -56,7 +87,10 @@ class SelfAttention(nn.Module):
             if kv:
                 k, v = torch.cat([kv[0], k], 2), torch.cat([kv[1], v], 2)
             kv[:] = k, v
-        y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
+        if q.dtype == torch.bfloat16:
+            y = written_out_attention(q, k, v, mask)
+        else:
+            y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
         return self.proj(y.transpose(1, 2).reshape(B, T, W))
 
 

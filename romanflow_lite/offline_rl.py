@@ -140,6 +140,7 @@ class NFIQL(Learner):
         self.steps, self.batch_size = cfg.warmup_steps + cfg.steps, cfg.batch_size
         self.log_every, self.ckpt_every = cfg.log_every, cfg.ckpt_every
         self.log_at = (cfg.warmup_steps,)  # no history row mixes the warm-up and the joint phase
+        self.precision = cfg.precision  # every pass of `update`; read-outs and losses stay fp32
         # with beta = 0 every weight is exp(0) = 1 whatever the critics say
         self.needs_critics = not actors or any(a.beta > 0 for a in actors.values())
 
@@ -155,7 +156,8 @@ class NFIQL(Learner):
                 "actors": {n: policy_config(a.model) for n, a in self.actors.items()}}
 
     def update(self, batch: dict, step: int, noise_gen: torch.Generator) -> dict:
-        """One step of Algorithm 1's stage II: critics, V, the target critics, then the actors."""
+        """One step of Algorithm 1's stage II: critics, V, the target critics, then the actors.
+        Each step's forward passes run under `self.autocast()`, its backward and Adam after."""
         logged = {}
         if self.needs_critics:
             logged["q_loss"] = self.critic_step(batch, step)
@@ -173,13 +175,14 @@ class NFIQL(Learner):
     def critic_step(self, batch: dict, step: int) -> torch.Tensor:
         """Eq. 7-8: every prefix critic Q_m^(j) regressed on y_j, bootstrapped from V before
         V's own step of this update."""
-        with torch.no_grad():
-            if self.cfg.hubl_alpha > 0:
-                y = self.hubl_targets(batch)
-            else:
-                y = prefix_targets(self.cfg.reward_scale * batch["rewards"], batch["dones"],
-                                   next_values(self.value, batch), self.cfg.gamma)
-        q_loss = critic_loss(self.critics(batch["obs"], batch["task"], batch["actions"]), y)
+        with self.autocast():
+            with torch.no_grad():
+                if self.cfg.hubl_alpha > 0:
+                    y = self.hubl_targets(batch)
+                else:
+                    y = prefix_targets(self.cfg.reward_scale * batch["rewards"], batch["dones"],
+                                       next_values(self.value, batch), self.cfg.gamma)
+            q_loss = critic_loss(self.critics(batch["obs"], batch["task"], batch["actions"]), y)
         gradient_step(q_loss, self.q_opt, self.cfg.grad_clip, step, "the critic loss")
         return q_loss
 
@@ -194,10 +197,11 @@ class NFIQL(Learner):
 
     def value_step(self, batch: dict, step: int):
         """Eq. 9-10: V(c) to the tau-expectile of Q-bar from the target critics; (Q-bar, V, L_V)."""
-        with torch.no_grad():
-            q_bar = chunk_q(self.target(batch["obs"], batch["task"], batch["actions"]))
-        v = self.value(batch["obs"], batch["task"])
-        v_loss = expectile_loss(q_bar - v, self.cfg.tau)
+        with self.autocast():
+            with torch.no_grad():
+                q_bar = chunk_q(self.target(batch["obs"], batch["task"], batch["actions"]))
+            v = self.value(batch["obs"], batch["task"])
+            v_loss = expectile_loss(q_bar - v, self.cfg.tau)
         gradient_step(v_loss, self.v_opt, self.cfg.grad_clip, step, "the value loss")
         return q_bar, v.detach(), v_loss
 
@@ -223,9 +227,10 @@ class NFIQL(Learner):
         actor, opt = self.actors[name], self.a_opt[name]
         B, H, d = batch["actions"].shape
         w = advantage_weights(scaled, actor.beta, actor.clip)
-        log_prob = actor.model.log_prob(batch["obs"], batch["task"], batch["actions"],
-                                        noise=True, generator=noise_gen)
-        loss = weighted_nll(log_prob, w, H * d)
+        with self.autocast():
+            log_prob = actor.model.log_prob(batch["obs"], batch["task"], batch["actions"],
+                                            noise=True, generator=noise_gen)
+            loss = weighted_nll(log_prob, w, H * d)
         for group in opt.param_groups:
             group["lr"] = self.cfg.actor_lr * lr_scale
         gradient_step(loss, opt, self.cfg.grad_clip, step, f"actor {name}'s weighted NLL")

@@ -20,6 +20,7 @@ from torch import Tensor, nn
 
 from .config import FlowConfig
 from .flow import ARFlow, diagonal_gaussian_log_prob
+from .nets import fp32_linear
 
 
 class ContextEncoder(nn.Module):
@@ -115,7 +116,9 @@ class GaussianBC(nn.Module):
             nn.GELU(), nn.Linear(hidden, 2 * chunk * action_dim))
 
     def mean_log_std(self, obs: Tensor, task: Tensor) -> tuple[Tensor, Tensor]:
-        out = self.head(self.encoder(obs, task).flatten(1))
+        hidden = self.head[:-1](self.encoder(obs, task).flatten(1))
+        # mu and log sigma are read out in fp32 even under bf16 autocast (nets.fp32_linear)
+        out = fp32_linear(self.head[-1], hidden)
         mu, log_std = out.view(-1, self.chunk, 2 * self.action_dim).chunk(2, dim=-1)
         return mu, log_std.clamp(-5.0, 2.0)
 

@@ -22,9 +22,19 @@ shape the networks, checked by the loaders and on resume) and `inputs` (what the
 as the caller identifies it: the dataset's and upstream checkpoints' sha256, tools.files.sha256_file). A checkpoint
 whose recorded inputs differ from the given ones is stale: it is moved aside to
 `<name>.stale.pt` and the run trains afresh.
+
+Precision (the configs' `precision`, config.PRECISIONS): "bf16" runs a learner's training
+passes under bf16 autocast (`Learner.autocast`): matrix products in bfloat16, weights, optimiser
+states, read-outs (nets.fp32_linear), log-determinant sums and losses in float32. "fp32" is the
+computation as it was before, bit for bit. "auto" picks bf16 where the CPU multiplies bf16
+matrices in hardware (`cpu_bf16_units`), else fp32; resuming, it keeps the checkpoint's path.
+`fit` prints the path that runs and records it in the settings that resume checks (a bf16 run
+as "precision": "bf16"; an fp32 run records no key, so its checkpoints are those of before).
+Evaluation, validation NLL and every inverse stay float32.
 """
 from __future__ import annotations
 
+import functools
 import math
 import os
 from pathlib import Path
@@ -33,10 +43,69 @@ import numpy as np
 import torch
 from torch import nn
 
+from .config import PRECISIONS
 from .tools.files import load_checkpoint, save_checkpoint
 
 LOOP_KEYS = ("rng", "noise_rng", "history", "step", "running", "settings", "seed",
              "model_config", "inputs")
+
+
+# /proc/cpuinfo flags of the units that multiply bf16 matrices in hardware (Intel AMX; the
+# AVX-512 bf16 dot products). Without them torch emulates bf16 and it is slower than fp32.
+BF16_FLAGS = ("amx_bf16", "avx512_bf16")
+
+
+@functools.cache  # the CPU does not change under a running process
+def cpu_bf16_units(cpuinfo: str | Path = "/proc/cpuinfo") -> tuple[str, ...]:
+    """The BF16_FLAGS this CPU has (none where the file is missing, as off Linux)."""
+    try:
+        text = Path(cpuinfo).read_text()
+    except OSError:
+        return ()
+    flags = set()
+    for line in text.splitlines():
+        if line.startswith("flags"):
+            flags.update(line.partition(":")[2].split())
+    return tuple(f for f in BF16_FLAGS if f in flags)
+
+
+def check_precision(precision: str) -> str:
+    if precision not in PRECISIONS:
+        raise ValueError(f"precision must be one of {', '.join(PRECISIONS)}, got {precision!r}")
+    return precision
+
+
+def resolve_precision(precision: str, resumed: str | None = None) -> str:
+    """The path a run takes: "bf16" or "fp32". "auto" keeps a resumed run's path (`resumed`),
+    else takes bf16 where the CPU has bf16 units."""
+    if check_precision(precision) != "auto":
+        return precision
+    if resumed is not None:
+        return resumed
+    return "bf16" if cpu_bf16_units() else "fp32"
+
+
+def describe_precision(precision: str) -> str:
+    """One line for the log: the path and why."""
+    units = cpu_bf16_units()
+    if precision == "bf16":
+        return ("bf16 autocast (fp32 weights, log-determinants and losses; CPU has "
+                f"{', '.join(units) if units else 'no bf16 units: emulated, slow'})")
+    return f"fp32 (CPU bf16 units: {', '.join(units) if units else 'none'})"
+
+
+def autocast(precision: str):
+    """The context of a training pass: bf16 autocast on the CPU for "bf16", nothing for "fp32"."""
+    if precision not in ("bf16", "fp32"):
+        raise ValueError(f"autocast: precision must be 'bf16' or 'fp32' (resolve 'auto' first), "
+                         f"got {precision!r}")
+    return torch.autocast("cpu", dtype=torch.bfloat16, enabled=precision == "bf16")
+
+
+def precision_setting(precision: str) -> dict:
+    """The resume settings' entry for a path: none for fp32 (runs from before bf16 existed
+    resume unchanged), {"precision": "bf16"} otherwise."""
+    return {} if precision == "fp32" else {"precision": precision}
 
 
 class NonFiniteError(RuntimeError):
@@ -51,6 +120,9 @@ class Learner:
     ckpt_every           a checkpoint every this many steps (and where the call stops)
     log_at               further steps that end a history row (a phase boundary)
     postfix              progress-bar label -> history key shown after each row
+    precision            "auto" | "bf16" | "fp32", from the stage's config; `fit` resolves
+                         "auto" to the path that runs, and `update` wraps its training passes
+                         in `with self.autocast():`
     """
 
     steps: int
@@ -59,6 +131,11 @@ class Learner:
     ckpt_every: int
     log_at: tuple = ()
     postfix: dict = {}
+    precision: str = "fp32"
+
+    def autocast(self):
+        """The context for this learner's training passes (forward; backward follows it)."""
+        return autocast(resolve_precision(self.precision))
 
     def settings(self) -> dict:
         """Plain values that shape the run; resuming a checkpoint written under others is refused."""
@@ -234,7 +311,7 @@ def fit(learner: Learner, data, ckpt_path: str | Path, seed: int = 0, desc: str 
     ckpt_path = Path(ckpt_path)
     rng = np.random.default_rng(seed)
     noise_gen = torch.Generator().manual_seed(seed)
-    settings = {**learner.settings(), "seed": seed}
+    check_precision(learner.precision)
     model_config = learner.model_config()
     history, step, running = {}, 0, {}  # running: logged scalars since the last history row
     state = load_checkpoint(ckpt_path) if ckpt_path.exists() else None
@@ -247,11 +324,18 @@ def fit(learner: Learner, data, ckpt_path: str | Path, seed: int = 0, desc: str 
             print(f"{ckpt_path}: stale ({reason}); moved to {stale_path(ckpt_path).name}, "
                   "training afresh")
             state = None
+    if state is not None and "settings" not in state:
+        raise ValueError(f"{ckpt_path}: no 'settings' key (written by an older trainer?); "
+                         "delete the checkpoint to train afresh")
+    # "auto" resumes on the checkpoint's path: results depend on it, and a run from before
+    # bf16 existed (no "precision" key) was fp32
+    resumed = None if state is None else state["settings"].get("precision", "fp32")
+    learner.precision = resolve_precision(learner.precision, resumed)
+    settings = {**learner.settings(), **precision_setting(learner.precision), "seed": seed}
     if state is not None:
-        if "settings" not in state:
-            raise ValueError(f"{ckpt_path}: no 'settings' key (written by an older trainer?); "
-                             "delete the checkpoint to train afresh")
-        check_resumable(state["settings"], settings, ckpt_path)
+        # compared with fp32 named, so a refusal reads "precision: checkpoint 'fp32', now 'bf16'"
+        check_resumable({"precision": resumed, **state["settings"]},
+                        {"precision": learner.precision, **settings}, ckpt_path)
         if "model_config" in state:  # older checkpoints record none: their weights are checked
             check_model_config(state["model_config"], model_config, ckpt_path)
         if inputs is None:
@@ -273,6 +357,9 @@ def fit(learner: Learner, data, ckpt_path: str | Path, seed: int = 0, desc: str 
 
     learner.train(True)
     end = learner.steps if stop_after is None else min(learner.steps, step + stop_after)
+    if progress and step < end:
+        print(f"{desc}: {describe_precision(learner.precision)}, "
+              f"{torch.get_num_threads()} torch threads")
     bar = tqdm(range(step, end), desc=desc, initial=step, total=learner.steps, disable=not progress)
     for _ in bar:
         logged = learner.update(data.sample(learner.batch_size, rng), step, noise_gen)

@@ -5,8 +5,21 @@ Import it as `from conftest import make_episode` (pytest puts this folder on sys
 from __future__ import annotations
 
 import numpy as np
+import pytest
+import torch
 
 from romanflow_lite.data import Episode
+
+
+@pytest.fixture(scope="module")
+def one_thread():
+    """Torch at one thread for a module (`pytestmark = pytest.mark.usefixtures("one_thread")`):
+    tiny models gain nothing from a second thread, and on a shared 2-core machine it made such
+    tests several times slower. The setting is restored afterwards."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
 
 
 def make_episode(rng: np.random.Generator, T: int, obs_dim: int = 5, action_dim: int = 4, *,

@@ -49,7 +49,7 @@ def test_config_applies_the_records_overrides_then_the_callers():
     assert ROBOSUITE.config(NFIQLConfig, "lite").clip == 20.0
     assert METAWORLD.config(NFIQLConfig, "lite").gamma == 0.995
     assert (ROBOSUITE.config(NFIQLConfig, "smoke").warmup_steps, ROBOSUITE.config(NFIQLConfig, "smoke").steps) == (5, 5)
-    assert METAWORLD.config(ILConfig, "smoke").steps == 30 and ROBOSUITE.config(ILConfig, "lite").steps == 1000
+    assert METAWORLD.config(ILConfig, "smoke").steps == 30 and (ROBOSUITE.config(ILConfig, "lite").steps, ROBOSUITE.config(ILConfig, "lite").batch_size) == (2000, 128)
     # the scale's shared preset still applies (smoke batch), and an explicit change wins
     assert ROBOSUITE.config(ILConfig, "smoke").batch_size == ILConfig.at("smoke").batch_size
     assert ROBOSUITE.config(ILConfig, "lite", steps=7).steps == 7

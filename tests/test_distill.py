@@ -370,3 +370,42 @@ def test_load_teacher_student_round_trip_and_refusals(tmp_path):
         distill.load_student(tmp_path / "05_student_x_s0.pt", teacher, DistillConfig.at("smoke", width=32, heads=2))
     with pytest.raises(KeyError, match="not a distillation checkpoint"):
         distill.load_student(ckpt, teacher, CFG)
+
+
+# ----------------------------------------------------------------------------- precision
+
+def at_precision(precision):
+    return DistillConfig.at("smoke", **{**CFG.to_dict(), "precision": precision})
+
+
+def test_bf16_runs_the_student_in_bf16_and_keeps_the_teachers_targets_float32():
+    d16, d32 = make_distiller(at_precision("bf16")), make_distiller(at_precision("fp32"))
+    assert DistillConfig.at("lite").precision == "fp32"  # measured no faster at lite (config.py)
+    batch = Batches().sample(6, np.random.default_rng(0))
+    student_dtypes, teacher_dtypes = [], []
+    d16.student.heads[0][1].register_forward_hook(
+        lambda m, i, out: student_dtypes.append(out.dtype))
+    d16.teacher.flow.blocks[0].transformer.layers[0].attn.qkv.register_forward_hook(
+        lambda m, i, out: teacher_dtypes.append(out.dtype))
+    logged16 = d16.update(batch, 0, torch.Generator().manual_seed(0))
+    logged32 = d32.update(batch, 0, torch.Generator().manual_seed(0))
+    assert set(student_dtypes) == {torch.bfloat16}  # the student's passes (both branches)
+    assert set(teacher_dtypes) == {torch.float32}  # the teacher's forward pass and its inverse
+    assert logged16["loss"].dtype == torch.float32
+    assert all(p.dtype == torch.float32 for p in d16.student.parameters())
+    assert float(logged16["loss"]) != float(logged32["loss"])  # so the closeness can fail
+    assert float(logged16["loss"]) == pytest.approx(float(logged32["loss"]), rel=0.02)
+
+
+def test_resume_through_fit_is_exact_under_bf16(tmp_path):
+    data = Batches()
+    full = make_distiller(at_precision("bf16"))
+    h_full = trainer.fit(full, data, tmp_path / "full.pt", seed=3, progress=False)
+    trainer.fit(make_distiller(at_precision("bf16")), data, tmp_path / "cut.pt", seed=3,
+                progress=False, stop_after=4)
+    resumed = make_distiller(at_precision("bf16"))
+    assert trainer.fit(resumed, data, tmp_path / "cut.pt", seed=3, progress=False) == h_full
+    for a, b in ((full.student, resumed.student), (full.ema, resumed.ema)):
+        assert all(torch.equal(p, q)
+                   for p, q in zip(a.state_dict().values(), b.state_dict().values()))
+    assert torch.load(tmp_path / "cut.pt")["settings"]["precision"] == "bf16"

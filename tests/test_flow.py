@@ -13,7 +13,10 @@ from scipy.integrate import trapezoid
 from romanflow_lite.config import FlowConfig
 from romanflow_lite.decode import FastCache
 from romanflow_lite.flow import DECODES, ARFlow, FlowOutput, InverseOutput
-from romanflow_lite.nets import KVCache, Transformer, prefix_causal_mask
+import torch.nn.functional as F
+
+from romanflow_lite.nets import (KVCache, SelfAttention, Transformer, fp32_linear,
+                                 prefix_causal_mask, written_out_attention)
 
 D64 = torch.float64
 
@@ -364,6 +367,74 @@ def test_lite_preset_builds_and_runs_in_float32():
         out = flow(a, c)
         assert out.log_prob.shape == (2,) and out.z.shape == a.shape
         assert flow.sample(c).shape == a.shape
+
+
+# -- bf16 autocast (trainer.autocast): the float32 path unchanged, the bf16 path close ----------
+BF16 = dict(device_type="cpu", dtype=torch.bfloat16)
+
+
+def test_fp32_linear_is_the_layer_outside_autocast_and_float32_inside():
+    torch.manual_seed(0)
+    layer, x = torch.nn.Linear(8, 3), torch.randn(4, 8)
+    assert torch.equal(fp32_linear(layer, x), layer(x))
+    with torch.autocast(**BF16):
+        assert layer(x).dtype == torch.bfloat16  # what autocast makes of a plain layer
+        xb = x.to(torch.bfloat16)
+        y = fp32_linear(layer, xb)
+    assert y.dtype == torch.float32 and torch.equal(y, layer(xb.float()))
+    assert fp32_linear(layer.double(), x.double()).dtype == torch.float64  # never downcast
+
+
+def test_float32_attention_is_torchs_fused_kernel_and_the_bf16_path_agrees():
+    torch.manual_seed(0)
+    attn, x, mask = SelfAttention(16, 2), torch.randn(3, 7, 16), prefix_causal_mask(2, 5)
+    q, k, v = attn.qkv(x).view(3, 7, 3, 2, 8).permute(2, 0, 3, 1, 4)
+    fused = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
+    assert torch.equal(attn(x, mask), attn.proj(fused.transpose(1, 2).reshape(3, 7, 16)))
+    # the written-out formula is the same attention (float32 rounding apart), mask included
+    scores = (q @ k.transpose(-2, -1)) / math.sqrt(8)
+    by_hand = torch.where(mask, scores.exp(), 0.0)
+    by_hand = (by_hand / by_hand.sum(-1, keepdim=True)) @ v
+    torch.testing.assert_close(written_out_attention(q, k, v, mask), by_hand, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(fused, by_hand, rtol=1e-5, atol=1e-6)
+    with torch.autocast(**BF16):
+        y = attn(x, mask)
+    assert y.dtype == torch.bfloat16
+    torch.testing.assert_close(y.float(), attn(x, mask), rtol=0, atol=0.05)
+
+
+def test_bf16_log_prob_is_close_to_float32_and_its_log_det_terms_are_float32():
+    cfg = tiny_cfg()
+    # heads of a flow's typical size: with head_std 0.3 this flow's log-probs reach -4e4, and
+    # a bf16 rounding of a conditioner feature moves them by percents
+    flow = make_flow(cfg, head_std=0.05).float()
+    a, c = (t.float() for t in inputs(cfg, 32))
+    ref = flow(a, c)
+    with torch.autocast(**BF16):
+        out = flow(a, c)
+    assert out.log_prob.dtype == out.z.dtype == torch.float32
+    assert all(s.dtype == torch.float32 for s in out.log_scales)
+    assert not torch.equal(out.log_prob, ref.log_prob)  # bf16 did run, so the next check can fail
+    torch.testing.assert_close(out.log_prob, ref.log_prob, rtol=0.02, atol=0.01)
+
+
+def test_each_block_stays_autoregressive_under_bf16():
+    """The mask holds exactly in the bf16 path too: a masked key weighs exactly 0, so the
+    Jacobian stays triangular and the log-determinant stays the sum of the log-scales."""
+    cfg = tiny_cfg(chunk=4)
+    flow = make_flow(cfg).float()
+    h, c = (t.float() for t in inputs(cfg, 2))
+    with torch.autocast(**BF16):
+        for block in flow.blocks:
+            out, s = block(h, c)
+            order = list(range(cfg.chunk))[::-1] if block.reverse else list(range(cfg.chunk))
+            for j, t in enumerate(order):
+                h2 = h.clone()
+                h2[:, t] += 0.7
+                out2, s2 = block(h2, c)
+                for p in order[:j]:
+                    assert torch.equal(out2[:, p], out[:, p]) and torch.equal(s2[:, p], s[:, p])
+                assert torch.equal(s2[:, t], s[:, t])
 
 
 # -- bad input -----------------------------------------------------------------------------------

@@ -130,3 +130,20 @@ def test_train_policy_records_its_inputs(tmp_path):
                     inputs={"dataset_sha256": "abd"})
     assert (tmp_path / "bc.stale.pt").exists()
     assert load_checkpoint(tmp_path / "bc.pt")["inputs"] == {"dataset_sha256": "abd"}
+
+
+def test_gaussian_bc_reads_mu_and_log_sigma_out_in_fp32_under_bf16_autocast():
+    from romanflow_lite.policy import GaussianBC
+
+    torch.manual_seed(0)
+    bc = GaussianBC(obs_dim=6, n_tasks=2, chunk=3, action_dim=2, context_dim=8, hidden=16)
+    obs, task = torch.randn(5, 6), torch.tensor([0, 1, 0, 1, 1])
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        mu, log_std = bc.mean_log_std(obs, task)
+        hidden = bc.head[:-1](bc.encoder(obs, task).flatten(1))
+    assert mu.dtype == log_std.dtype == torch.float32
+    # the last layer ran in fp32 on the (bf16) hidden features, not in bf16
+    out = bc.head[-1](hidden.float()).view(5, 3, 4)
+    torch.testing.assert_close(mu, out[..., :2], rtol=0, atol=0)
+    plain_mu, _ = bc.mean_log_std(obs, task)                 # and outside autocast: plain fp32
+    assert plain_mu.dtype == torch.float32

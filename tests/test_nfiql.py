@@ -19,6 +19,9 @@ from romanflow_lite.trainer import NonFiniteError
 
 from conftest import make_episode
 
+
+pytestmark = pytest.mark.usefixtures("one_thread")  # tests/conftest.py
+
 OBS_DIM, ACT_DIM, H = 5, 2, 4
 
 
@@ -426,3 +429,48 @@ def test_nfiql_records_its_inputs_and_retrains_when_the_il_checkpoint_changed(tm
     assert "stale (input il_checkpoint_sha256.flow changed)" in capsys.readouterr().out
     assert (tmp_path / "i.stale.pt").exists() and exactly_equal(again, full)
     assert load_checkpoint(tmp_path / "i.pt")["inputs"] == changed
+
+
+# ----------------------------------------------------------------------------- precision
+
+def at_precision(precision):
+    return NFIQLConfig.at("smoke", **{**CFG.to_dict(), "precision": precision})
+
+
+def test_bf16_keeps_q_v_and_the_losses_float32_and_stays_close_to_fp32(tmp_path):
+    data, critics, value, actors = build()
+    agent = offline_rl.NFIQL(critics, value, actors, at_precision("bf16"))
+    batch = data.sample(8, np.random.default_rng(0))
+    body_dtypes = []
+    critics.members[0].body.layers[0].mlp[0].register_forward_hook(
+        lambda m, i, out: body_dtypes.append(out.dtype))
+    with agent.autocast():
+        q = critics(batch["obs"], batch["task"], batch["actions"])
+        v = value(batch["obs"], batch["task"])
+    assert body_dtypes == [torch.bfloat16]  # the critic's transformer ran in bf16 ...
+    assert q.dtype == v.dtype == torch.float32  # ... its read-outs in float32 (A = Q-bar - V)
+    h16 = fit(critics, value, actors, data, at_precision("bf16"), tmp_path / "b.pt", progress=False)
+    assert all(p.dtype == torch.float32 for m in (critics, value, actors["flow"].model)
+               for p in m.parameters())
+    assert load_checkpoint(tmp_path / "b.pt")["settings"]["precision"] == "bf16"
+    data, critics, value, actors = build()
+    h32 = fit(critics, value, actors, data, at_precision("fp32"), tmp_path / "a.pt", progress=False)
+    assert "precision" not in load_checkpoint(tmp_path / "a.pt")["settings"]
+    assert not exactly_equal(h16, h32)  # bf16 did run, so the closeness below can fail
+    for key in ("q_loss", "v_loss", "v_mean", "flow/loss", "flow/nll", "gauss/nll"):
+        np.testing.assert_allclose(h16[key], h32[key], rtol=0.05, atol=0.01, err_msg=key)
+
+
+def test_resume_is_exact_under_bf16(tmp_path):
+    data, critics, value, actors = build()
+    full = fit(critics, value, actors, data, at_precision("bf16"), tmp_path / "a.pt",
+               progress=False)
+    reference = state_of(critics, value, actors["flow"].model, actors["gauss"].model)
+    data, critics, value, actors = build()
+    fit(critics, value, actors, data, at_precision("bf16"), tmp_path / "b.pt", progress=False,
+        stop_after=5)
+    data, critics, value, actors = build()
+    resumed = fit(critics, value, actors, data, at_precision("bf16"), tmp_path / "b.pt",
+                  progress=False)
+    again = state_of(critics, value, actors["flow"].model, actors["gauss"].model)
+    assert all(torch.equal(a, b) for a, b in zip(reference, again)) and exactly_equal(resumed, full)

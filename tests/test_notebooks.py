@@ -31,16 +31,35 @@ def smoke_run(tmp_path_factory):
     keep = os.environ.get("ROMANFLOW_SMOKE_ARTIFACTS")
     if keep:
         shutil.copytree(root / "run", keep, dirs_exist_ok=True)
-    return timings, error
+    return timings, error, root / "run"
 
 
 @pytest.mark.notebook
 @pytest.mark.parametrize("name", NOTEBOOKS)
 def test_notebook_runs_at_smoke_scale(smoke_run, name):
-    timings, error = smoke_run
+    timings, error, _ = smoke_run
     entry = timings["notebooks"].get(name)
     if entry is None:
         pytest.fail(f"{name} did not run; the series stopped earlier: {error}")
     assert entry["ok"], error
     assert entry["wall_s"] <= SMOKE_BUDGET_S, (
         f"{name} took {entry['wall_s']:.0f} s at smoke scale (budget {SMOKE_BUDGET_S} s)")
+
+
+@pytest.mark.notebook
+def test_report_notebook_films_every_stage_and_writes_its_report(smoke_run):
+    """Notebook 07 at smoke: each video decodes to the frame count and size it recorded, with
+    the four stages side by side; the report holds the Table 1 shape and the paired claims."""
+    from romanflow_lite.tools import video
+
+    timings, error, run_dir = smoke_run
+    if not timings["notebooks"].get("07_report", {}).get("ok"):
+        pytest.fail(f"07_report did not finish: {error}")
+    index = json.loads((run_dir / "videos" / "07_videos.json").read_text())
+    assert index["videos"], "no video written"
+    for v in index["videos"]:
+        back = video.read_video(v["path"])
+        assert back.shape == (v["frames"], v["height"], v["width"], 3), v["path"]
+        assert set(v["success"]) == {"scripted expert", "IL", "NF-IQL", "One-Step"}, v["path"]
+    text = (run_dir / "tables" / "07_report.md").read_text()
+    assert "shaped like the paper's Table 1" in text and "NF-IQL - IL" in text

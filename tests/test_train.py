@@ -18,6 +18,9 @@ from conftest import make_episode
 OBS_DIM, ACT_DIM, H = 5, 2, 3
 
 
+pytestmark = pytest.mark.usefixtures("one_thread")  # tests/conftest.py
+
+
 def toy_episodes(n=6, T=12, seed=0):
     """Actions that follow the state (so the NLL can fall), two tasks."""
     rng = np.random.default_rng(seed)
@@ -249,3 +252,181 @@ def test_file_sha256(tmp_path):
     assert sha256_file(tmp_path / "x.bin") == hashlib.sha256(b"abc" * 1000).hexdigest()
     with pytest.raises(FileNotFoundError, match="y.bin: file not found"):
         sha256_file(tmp_path / "y.bin")
+
+
+# ----------------------------------------------------------------------------- precision
+
+def at_precision(precision, cfg=CFG):
+    return ILConfig.at("smoke", **{**cfg.to_dict(), "precision": precision})
+
+
+FP32, BF16 = at_precision("fp32"), at_precision("bf16")
+
+
+def same_weights(a, b) -> bool:
+    return all(torch.equal(p, q) for p, q in zip(a.state_dict().values(), b.state_dict().values()))
+
+
+def plain_fp32_training(model, train, cfg, seed=0):
+    """The IL update as it was before precisions existed, written out: no autocast, Adam,
+    clipping, warm-up and cosine. The fp32 path must be this, bit for bit."""
+    rng, gen = np.random.default_rng(seed), torch.Generator().manual_seed(seed)
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    schedule = torch.optim.lr_scheduler.LambdaLR(
+        opt, lambda s: lr_factor(s, cfg.warmup, cfg.steps, cfg.lr_floor))
+    model.train()
+    for _ in range(cfg.steps):
+        batch = train.sample(cfg.batch_size, rng)
+        a = batch["actions"]
+        log_prob = model.log_prob(batch["obs"], batch["task"], a, noise=True, generator=gen)
+        loss = -log_prob.mean() / (a.shape[1] * a.shape[2])
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(list(model.parameters()), cfg.grad_clip)
+        opt.step()
+        schedule.step()
+
+
+@pytest.mark.parametrize("kind", ["flow", "bc"])
+def test_the_fp32_path_is_the_plain_float32_training_bit_for_bit(tmp_path, kind):
+    train, val = toy_data()
+    by_fit, by_hand = make_policy(kind), make_policy(kind)
+    fit(by_fit, train, val, FP32, tmp_path / "a.pt", progress=False)
+    plain_fp32_training(by_hand, train, FP32)
+    assert same_weights(by_fit, by_hand)
+    # an fp32 run records no precision: its settings are those of a run before bf16 existed,
+    # so such checkpoints resume unchanged
+    assert "precision" not in load_checkpoint(tmp_path / "a.pt")["settings"]
+
+
+def test_bf16_autocast_keeps_weights_log_det_and_losses_in_float32(tmp_path):
+    train, val = toy_data()
+    policy = make_policy()
+    learner = NLLLearner(policy, BF16, val)
+    product_dtypes = []
+    qkv = policy.flow.blocks[0].transformer.layers[0].attn.qkv
+    qkv.register_forward_hook(lambda m, i, out: product_dtypes.append(out.dtype))
+    batch = train.sample(8, np.random.default_rng(0))
+    with learner.autocast():
+        ctx = policy.encoder(batch["obs"], batch["task"])
+        out = policy.flow(batch["actions"], ctx, noise=True)
+        loss = trainer.nll_per_dim(policy, batch, True)
+    assert product_dtypes == [torch.bfloat16, torch.bfloat16]  # the products did run in bf16
+    assert out.z.dtype == out.log_prob.dtype == loss.dtype == torch.float32
+    assert all(s.dtype == torch.float32 for s in out.log_scales)  # the log-det terms
+    # log pi = log N(z) - sum s, summed in float32 from float32 terms
+    ref = (-0.5 * out.z.pow(2).sum((1, 2)) - 0.5 * H * ACT_DIM * math.log(2 * math.pi)
+           - sum(s.sum((1, 2)) for s in out.log_scales))
+    torch.testing.assert_close(out.log_prob, ref, rtol=0, atol=1e-5)
+    fit(policy, train, val, BF16, tmp_path / "b.pt", progress=False)
+    assert all(p.dtype == torch.float32 for p in policy.parameters())  # master weights
+    state = load_checkpoint(tmp_path / "b.pt")
+    moments = [t for s in state["optimizer"]["state"].values() for k, t in s.items() if k != "step"]
+    assert moments and all(t.dtype == torch.float32 for t in moments)
+    assert state["settings"]["precision"] == "bf16"  # recorded where resume checks it
+
+
+def test_bf16_training_stays_close_to_fp32(tmp_path):
+    train, val = toy_data()
+    h32 = fit(make_policy(), train, val, FP32, tmp_path / "a.pt", progress=False)
+    h16 = fit(make_policy(), train, val, BF16, tmp_path / "b.pt", progress=False)
+    assert h16 != h32  # another computation, so the comparison below can fail
+    for key in ("train_nll", "val_nll"):
+        np.testing.assert_allclose(h16[key], h32[key], rtol=0, atol=0.02)
+
+
+def test_resume_is_exact_under_bf16(tmp_path):
+    train, val = toy_data()
+    straight = make_policy()
+    h1 = fit(straight, train, val, BF16, tmp_path / "a.pt", progress=False)
+    fit(make_policy(), train, val, BF16, tmp_path / "b.pt", stop_after=6, progress=False)
+    resumed = make_policy()
+    h2 = fit(resumed, train, val, BF16, tmp_path / "b.pt", progress=False)
+    assert h1 == h2 and same_weights(straight, resumed)
+
+
+def test_auto_takes_bf16_only_where_the_cpu_has_bf16_units(tmp_path, monkeypatch):
+    train, val = toy_data()
+    monkeypatch.setattr(trainer, "cpu_bf16_units", lambda: ())
+    assert trainer.resolve_precision("auto") == "fp32"
+    auto, plain = make_policy(), make_policy()
+    fit(auto, train, val, at_precision("auto"), tmp_path / "a.pt", progress=False)
+    fit(plain, train, val, FP32, tmp_path / "b.pt", progress=False)
+    assert same_weights(auto, plain)
+    assert "precision" not in load_checkpoint(tmp_path / "a.pt")["settings"]
+    monkeypatch.setattr(trainer, "cpu_bf16_units", lambda: ("amx_bf16",))
+    assert trainer.resolve_precision("auto") == "bf16"
+    fit(make_policy(), train, val, at_precision("auto"), tmp_path / "c.pt", progress=False)
+    assert load_checkpoint(tmp_path / "c.pt")["settings"]["precision"] == "bf16"
+    assert [trainer.resolve_precision(p) for p in ("fp32", "bf16")] == ["fp32", "bf16"]
+
+
+def test_auto_resumes_on_the_checkpoints_path_and_an_explicit_other_path_is_refused(tmp_path,
+                                                                                    monkeypatch):
+    monkeypatch.setattr(trainer, "cpu_bf16_units", lambda: ("amx_bf16", "avx512_bf16"))
+    train, val = toy_data()
+    straight = make_policy()
+    fit(straight, train, val, FP32, tmp_path / "a.pt", progress=False)
+    fit(make_policy(), train, val, FP32, tmp_path / "b.pt", stop_after=6, progress=False)
+    resumed = make_policy()  # auto would take bf16 on this CPU, but the run began in fp32
+    fit(resumed, train, val, at_precision("auto"), tmp_path / "b.pt", progress=False)
+    assert same_weights(straight, resumed)
+    fit(make_policy(), train, val, FP32, tmp_path / "c.pt", stop_after=6, progress=False)
+    with pytest.raises(ValueError, match=r"c.pt: cannot resume.*precision: checkpoint 'fp32', "
+                                         r"now 'bf16'"):
+        fit(make_policy(), train, val, BF16, tmp_path / "c.pt", progress=False)
+
+
+def test_the_path_that_runs_is_printed_with_the_thread_count(tmp_path, capsys, monkeypatch):
+    monkeypatch.setattr(trainer, "cpu_bf16_units", lambda: ("amx_bf16",))
+    train, val = toy_data()
+    fit(make_policy(), train, val, BF16, tmp_path / "a.pt", desc="IL flow")
+    fit(make_policy(), train, val, FP32, tmp_path / "b.pt", desc="IL flow")
+    lines = capsys.readouterr().out.splitlines()
+    threads = torch.get_num_threads()
+    assert lines == [f"IL flow: bf16 autocast (fp32 weights, log-determinants and losses; CPU "
+                     f"has amx_bf16), {threads} torch threads",
+                     f"IL flow: fp32 (CPU bf16 units: amx_bf16), {threads} torch threads"]
+
+
+def test_bad_precision_names_raise_clear_errors(tmp_path):
+    from romanflow_lite.config import DistillConfig, NFIQLConfig
+    for cls in (ILConfig, NFIQLConfig, DistillConfig):
+        with pytest.raises(ValueError, match=rf"{cls.__name__}.precision must be one of auto, "
+                                             r"bf16, fp32, got 'fp16'"):
+            cls.at("smoke", precision="fp16")
+    with pytest.raises(ValueError, match="precision must be one of auto, bf16, fp32, got 'half'"):
+        trainer.resolve_precision("half")
+    with pytest.raises(ValueError, match=r"autocast: precision must be 'bf16' or 'fp32' "
+                                         r"\(resolve 'auto' first\), got 'auto'"):
+        trainer.autocast("auto")
+    train, val = toy_data()
+    learner = NLLLearner(make_policy(), CFG, val)
+    learner.precision = "float16"
+    with pytest.raises(ValueError, match="got 'float16'"):
+        trainer.fit(learner, train, tmp_path / "x.pt", progress=False)
+
+
+def test_cpu_bf16_units_reads_the_flags_lines(tmp_path):
+    info = tmp_path / "cpuinfo"
+    info.write_text("processor\t: 0\nflags\t\t: fpu avx512f avx512_bf16 amx_tile amx_bf16\n"
+                    "processor\t: 1\nflags\t\t: fpu avx512f avx512_bf16 amx_tile amx_bf16\n")
+    assert trainer.cpu_bf16_units(info) == ("amx_bf16", "avx512_bf16")
+    info.write_text("flags\t\t: fpu sse avx2 avx512f\n")  # AVX-512 without its bf16 products
+    trainer.cpu_bf16_units.cache_clear()
+    assert trainer.cpu_bf16_units(info) == ()
+    assert trainer.cpu_bf16_units(tmp_path / "missing") == ()
+
+
+def test_bench_train_runs_old_against_new_at_smoke_scale(capsys):
+    from romanflow_lite.tools import bench
+    [r] = bench.main(["train", "--scale", "smoke", "--seconds", "0.5", "--threads", "1",
+                      "--data", "synthetic", "--new-batch", "32"])
+    assert r["old_precision"] == "fp32" and r["new_precision"] == trainer.resolve_precision("auto")
+    assert r["old_batch"] == ILConfig.at("smoke").batch_size and r["new_batch"] == 32
+    assert r["threads"] == 1 and r["data"].startswith("synthetic")
+    for key in ("old_samples_per_s", "new_samples_per_s", "old_val_nll_at_budget",
+                "new_val_nll_at_budget", "speedup_samples_per_s"):
+        assert math.isfinite(r[key]), key
+    out = capsys.readouterr().out
+    assert "new_val_nll_at_budget" in out and "old_samples_per_s" in out

@@ -1,5 +1,6 @@
 """The advantage-weight explorer against brute-force weights computed here, one sample at a time."""
 import math
+import re
 
 import matplotlib
 
@@ -102,7 +103,23 @@ def check_drawn(explorer, adv, beta, clip):
     assert f"clipped {100 * frac:.1f}%" in explorer.status.value
     clip_lines = [ln.get_xdata()[0] for ln in explorer.figure.axes[0].lines]
     assert clip_lines == [pytest.approx(clip)]
+    check_status_table(explorer.status.value, w, explorer.data, adv)
     return w
+
+
+def check_status_table(status, w, data, adv):
+    """The numbers under the controls: ESS and, per operator (in the bars' order), the shares."""
+    ess = sum(w) ** 2 / sum(x * x for x in w)
+    assert f"ESS = {ess:.1f}" in status and f"n = {len(adv)} samples" in status
+    rows = re.findall(r"<tr>(.*?)</tr>", status)[1:]
+    cells = [re.findall(r">([^<>]*)</td>", r) for r in rows]
+    assert [c[0] for c in cells] == data["bar_operators"]
+    for c, name in zip(cells, data["bar_operators"]):
+        o = data["operators"][name]
+        assert int(c[1]) == o["n"]
+        assert float(c[2]) == pytest.approx(o["n"] / len(adv), abs=5e-4)
+        assert float(c[3]) == pytest.approx(o["mass_share"], abs=5e-4)
+    assert sum(float(c[3]) for c in cells) == pytest.approx(1.0, abs=2e-3)
 
 
 def test_explorer_follows_its_controls(data):
@@ -148,6 +165,7 @@ def test_explorer_reports_an_empty_selection(data):
     assert ex.image.layout.display == "none"             # no broken-image icon in the browser
     ex.operator.value = ()                               # every operator deselected
     assert ex.data["n"] == 0 and ex.image.layout.display == "none"
+    assert "no operator is selected" in ex.status.value and "<table" not in ex.status.value
     ex.operator.value = ("all",)
     assert ex.data["n"] == 60 and ex.figure.axes and ex.image.layout.display is None
 
@@ -215,3 +233,22 @@ def test_static_figure_has_one_row_per_setting(data):
         assert f"clipped {100 * frac:.1f}%" in fig.axes[4].get_title()
     finally:
         plt.close(fig)
+
+
+def test_beta_slider_spans_beta_times_std_and_sits_on_its_start(data):
+    advantages, task, operator = data
+    std = float(np.std(advantages[0.7]))
+    ex = widgets.AdvantageExplorer(advantages, task, operator, beta=0.3, tau=0.7, clip=20.0)
+    lo, hi = 10 ** ex.beta.min, 10 ** ex.beta.max
+    step = 10 ** ex.beta.step
+    # the ends are the BETA_SPAN of beta * std(A), within one step of the log grid
+    assert widgets.BETA_SPAN[0] / std <= lo < widgets.BETA_SPAN[0] / std * step
+    assert widgets.BETA_SPAN[1] / std / step < hi <= widgets.BETA_SPAN[1] / std
+    # the grid passes through the starting value: it is a whole number of steps from min
+    k = (math.log10(0.3) - ex.beta.min) / ex.beta.step
+    assert k == pytest.approx(round(k), abs=1e-6)
+    k = (math.log10(20.0) - ex.clip.min) / ex.clip.step
+    assert k == pytest.approx(round(k), abs=1e-6) and 10 ** ex.clip.min >= 1.5 / 10 ** ex.clip.step
+    # a beta outside the span widens it instead of being clamped
+    wide = widgets.AdvantageExplorer(advantages, task, operator, beta=100.0, tau=0.7)
+    assert wide.beta.value == 100.0 and 10 ** wide.beta.max == pytest.approx(100.0)

@@ -131,7 +131,11 @@ ROBOSUITE = Benchmark(
     canonical=rt.resolve_task, short=rt.short_name, miscal_slices=rt.seen_positions,
     env_args=rt.env_args, train_ids=rt.train_placement_ids, eval_ids=rt.eval_placement_ids,
     overrides={
-        ILConfig: {"smoke": dict(steps=20), "lite": dict(steps=1000), "full": dict(steps=20000)},
+        # lite: the same 256k samples as 1000 x 256 (which left Can and Square at 0), in more, smaller
+        # steps: Can 27/40 and Lift 35/40 on unseen training-range placements, one seed; Square
+        # still fails (environment.md, "robosuite at lite"). bf16 is cheaper per sample at 128.
+        ILConfig: {"smoke": dict(steps=20), "lite": dict(steps=2000, batch_size=128),
+                   "full": dict(steps=20000)},
         NFIQLConfig: {"*": dict(gamma=0.997, clip=20.0, hubl_alpha=0.15),  # the paper's RoboMimic HUBL
                       "smoke": dict(warmup_steps=5, steps=5),
                       "lite": dict(warmup_steps=500, steps=500),

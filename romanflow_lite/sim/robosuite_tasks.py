@@ -240,6 +240,12 @@ class RobosuiteTaskEnv:
     def render(self) -> np.ndarray:
         if not self.render_enabled:
             raise RuntimeError(f"{self.task}: built with render=False; use make_env(..., render=True)")
+        # robosuite draws into whichever EGL context is current without selecting its own, so
+        # after another renderer (a MetaWorld env's, say) has run or been freed, its frames
+        # would come out as noise: select ours first (mujoco.Renderer does this itself)
+        context = getattr(self._env.sim, "_render_context_offscreen", None)
+        if context is not None:
+            context.gl_ctx.make_current()
         frame = self._env.sim.render(width=self.size, height=self.size, camera_name=self.camera)
         return np.ascontiguousarray(frame[::-1])  # OpenGL rows run bottom-up; agentview is upright after a flip
 

@@ -1,4 +1,4 @@
-"""Micro-benchmarks: `python -m romanflow_lite.tools.bench flow [--scale lite] [--repeats N]`.
+"""Micro-benchmarks: `python -m romanflow_lite.tools.bench flow|latency|train [--scale lite] [--repeats N]`.
 
 A small dispatcher: BENCHES maps a sub-command name to a function(args) -> dict of figures.
 Every timing is the median over `repeats` calls after warm-up calls, with the torch thread
@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import statistics
+import sys
 import time
 from typing import Callable
 
@@ -18,6 +19,7 @@ import torch
 from tqdm.auto import tqdm
 
 from ..config import SCALES, FlowConfig
+from . import latency, train_bench
 from .files import write_json
 
 
@@ -111,20 +113,18 @@ def bench_flow(args) -> dict:
     return r
 
 
-BENCHES: dict[str, Callable] = {"flow": bench_flow}
+BENCHES: dict[str, Callable] = {"flow": bench_flow, "latency": latency.bench,
+                                "train": train_bench.bench}
+# options only one bench takes (e.g. latency's --batch): bench name -> adds them to the parser
+BENCH_OPTIONS: dict[str, Callable[[argparse.ArgumentParser], None]] = {
+    "latency": latency.add_arguments, "train": train_bench.add_arguments}
 
 
 def thread_counts(text: str | None) -> list[int]:
     """--threads "1,2" -> [1, 2]; None -> 1 and torch's default count (once if that is 1)."""
     if text is None:
         return sorted({1, torch.get_num_threads()})
-    try:
-        counts = [int(part) for part in text.split(",")]
-    except ValueError:
-        counts = []
-    if not counts or min(counts) < 1:
-        raise ValueError(f"--threads: expected thread counts >= 1 separated by commas, got {text!r}")
-    return counts
+    return latency.parse_counts(text, "--threads")
 
 
 def main(argv=None) -> list[dict]:
@@ -140,6 +140,10 @@ def main(argv=None) -> list[dict]:
                         help="torch thread counts to run at, e.g. 1,2 (default: 1 and torch's "
                              "default count)")
     parser.add_argument("--json", default=None, help="also write the figures to this file")
+    argv = sys.argv[1:] if argv is None else list(argv)
+    named = next((a for a in argv if a in BENCHES), None)  # the sub-command, before parsing
+    if named in BENCH_OPTIONS:
+        BENCH_OPTIONS[named](parser)
     args = parser.parse_args(argv)
     if args.repeats < 1:
         parser.error(f"--repeats must be >= 1, got {args.repeats}")

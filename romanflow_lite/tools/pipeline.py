@@ -101,6 +101,14 @@ OUTPUTS: dict[str, list[str]] = {
         "{run_dir}/results/distill_summary.json",
         "{run_dir}/checkpoints/05_student_*.pt",
     ],
+    "06": [
+        "{run_dir}/results/latency.json",
+        "{run_dir}/figures/06_speed_performance.png",
+    ],
+    "07": [
+        "{run_dir}/tables/07_report.md",
+        "{run_dir}/videos/07_*.mp4",
+    ],
 }
 
 # What each notebook reads that another step makes, same templates. Their sha256 goes into the
@@ -114,6 +122,15 @@ INPUTS: dict[str, list[str]] = {
     "03": DATASETS + ["{run_dir}/checkpoints/02_il_*.pt"],
     "04": DATASETS + ["{run_dir}/checkpoints/02_il_*.pt"],
     "05": DATASETS + ["{run_dir}/checkpoints/02_il_flow_*.pt", "{run_dir}/checkpoints/03_nfiql_*.pt"],
+    # 06: the timed checkpoints, and the success rates of its speed-performance figure
+    "06": ["{run_dir}/checkpoints/02_il_bc_*.pt", "{run_dir}/checkpoints/03_nfiql_*_s*.pt",
+           "{run_dir}/checkpoints/05_student_*.pt", "{run_dir}/results/il_results.json",
+           "{run_dir}/results/nfiql_results.json", "{run_dir}/results/distill_results.json"],
+    # 07: the stages' results and summaries (its tables), 06's latency, and the policies it films
+    "07": DATASETS + ["{run_dir}/results/*_results.json", "{run_dir}/results/*_summary.json",
+                      "{run_dir}/results/latency.json", "{run_dir}/figures/06_speed_performance.png",
+                      "{run_dir}/checkpoints/02_il_flow_*.pt",
+                      "{run_dir}/checkpoints/03_nfiql_*.pt", "{run_dir}/checkpoints/05_student_*.pt"],
 }
 
 VERSIONED_PACKAGES = (

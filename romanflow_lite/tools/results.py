@@ -112,27 +112,47 @@ def result_groups(results: Mapping, benchmark: str) -> dict[str, list[str]]:
     return _benchmark(benchmark).groups_of(tasks)
 
 
-def seed_difference(per_seed_a: Mapping[str, Mapping], per_seed_b: Mapping[str, Mapping],
-                    groups: Mapping[str, Sequence[str]], column: str = "Mean") -> dict:
-    """Paired difference a - b of one column's group mean over the seeds both have.
-
-    Returns the per-seed differences, their mean, sample std and a Student-t 95% interval over
-    seeds (n - 1 degrees of freedom; none for a single seed). The seed is the unit of
-    replication: with 3 seeds the interval is wide, as it should be.
-    """
+def t_interval(values: Sequence[float]) -> dict:
+    """Mean, sample std and Student-t 95% interval (n - 1 degrees of freedom) of per-seed values;
+    no interval for fewer than two. The seed is the unit of replication: with 3 seeds the
+    interval is wide, as it should be."""
     from scipy import stats
 
+    values = [float(v) for v in values]
+    mean = float(np.mean(values)) if values else math.nan
+    if len(values) < 2:
+        return dict(mean=mean, std=math.nan, ci=(math.nan, math.nan))
+    std = float(np.std(values, ddof=1))
+    half = float(stats.t.ppf(0.975, len(values) - 1)) * std / math.sqrt(len(values))
+    return dict(mean=mean, std=std, ci=(mean - half, mean + half))
+
+
+def _paired_means(per_seed_a, per_seed_b, groups, column, name):
     seeds = sorted(set(per_seed_a) & set(per_seed_b), key=str)
-    diffs = [group_summary(per_seed_a[s], groups)[column]["mean"]
-             - group_summary(per_seed_b[s], groups)[column]["mean"] for s in seeds]
-    if not diffs:
-        raise ValueError("seed_difference: the two methods share no seed")
-    mean = float(np.mean(diffs))
-    if len(diffs) < 2:
-        return dict(seeds=seeds, diffs=diffs, mean=mean, std=math.nan, ci=(math.nan, math.nan))
-    std = float(np.std(diffs, ddof=1))
-    half = float(stats.t.ppf(0.975, len(diffs) - 1)) * std / math.sqrt(len(diffs))
-    return dict(seeds=seeds, diffs=diffs, mean=mean, std=std, ci=(mean - half, mean + half))
+    if not seeds:
+        raise ValueError(f"{name}: the two methods share no seed")
+    return seeds, [(group_summary(per_seed_a[s], groups)[column]["mean"],
+                    group_summary(per_seed_b[s], groups)[column]["mean"]) for s in seeds]
+
+
+def seed_difference(per_seed_a: Mapping[str, Mapping], per_seed_b: Mapping[str, Mapping],
+                    groups: Mapping[str, Sequence[str]], column: str = "Mean") -> dict:
+    """Paired difference a - b of one column's group mean over the seeds both have: the per-seed
+    differences and their t_interval."""
+    seeds, pairs = _paired_means(per_seed_a, per_seed_b, groups, column, "seed_difference")
+    diffs = [a - b for a, b in pairs]
+    return dict(seeds=seeds, diffs=diffs, **t_interval(diffs))
+
+
+def seed_ratio(per_seed_a: Mapping, per_seed_b: Mapping, groups: Mapping[str, Sequence[str]],
+               column: str = "Mean") -> dict:
+    """Per-seed ratio a / b of one column's group mean over the seeds both have (a seed where b
+    has no success gives no ratio: listed in undefined_seeds), with the t_interval of the defined
+    ratios (One-Step / NF-IQL, the paper's retention claim)."""
+    seeds, pairs = _paired_means(per_seed_a, per_seed_b, groups, column, "seed_ratio")
+    values = [a / b for a, b in pairs if b > 0]
+    undefined = [s for s, (_, b) in zip(seeds, pairs) if not b > 0]
+    return dict(seeds=seeds, values=values, undefined_seeds=undefined, **t_interval(values))
 
 
 def markdown_table(results: Mapping, benchmark: str, groups: Mapping[str, Sequence[str]] | None = None,

@@ -34,6 +34,8 @@ HIST_BINS = 40
 # beta A, possibly 0.0) would stretch it over hundreds of decades, so they are counted in the
 # first bin, FLOOR_DECADES below the clip.
 FLOOR_DECADES = 8
+# The beta slider spans these values of beta * std(A): from nearly uniform weights to a filter.
+BETA_SPAN = (0.05, 20.0)
 
 
 def weight_summary(advantages, beta: float, clip: float, operator) -> dict:
@@ -211,6 +213,42 @@ def _scope(task_filter: str, operator_filter) -> str:
     return f"task {task_filter}, operator {'+'.join(ops) or 'none'}"
 
 
+def beta_range(advantages, beta: float) -> tuple[float, float]:
+    """The beta slider's ends: beta * std(A) from BETA_SPAN[0] to BETA_SPAN[1], and `beta`."""
+    std = float(np.std(advantages))
+    scale = 1.0 / std if std > 0 else 1.0
+    return min(BETA_SPAN[0] * scale, beta), max(BETA_SPAN[1] * scale, beta)
+
+
+def log_slider(value: float, lo: float, hi: float, step: float = 0.005, **kwargs):
+    """A base-10 log slider over about [lo, hi] whose grid of steps (in log10 units) passes
+    through `value`: the handle sits exactly on it, and an arrow key pressed and then undone
+    comes back to it, instead of to the nearest step counted from `lo`."""
+    at = math.log10(value)
+    below = math.floor((at - math.log10(lo)) / step + 1e-9)
+    above = math.floor((math.log10(hi) - at) / step + 1e-9)
+    return ipywidgets.FloatLogSlider(value=value, base=10, min=at - below * step,
+                                     max=at + above * step, step=step, readout_format=".3g",
+                                     **kwargs)
+
+
+def status_html(data: dict, adv_label: str) -> str:
+    """The numbers under the controls: n, clipped share, saturation, ESS, and per operator the
+    shares of samples and of weight mass (what the right-hand panel draws, as numbers)."""
+    td = '<td style="padding: 0 0.8em; text-align: right">'
+    head = "".join(f'<th style="padding: 0 0.8em">{h}</th>' for h in
+                   ("operator", "samples", "share of samples", "share of weight mass", "mean w"))
+    rows = "".join(
+        f"<tr>{td}{html.escape(name)}</td>{td}{s['n']}</td>{td}{s['sample_share']:.3f}</td>"
+        f"{td}{s['mass_share']:.3f}</td>{td}{s['mean_weight']:.3g}</td></tr>"
+        for name, s in ((k, data["operators"][k]) for k in data["bar_operators"]))
+    return (f"n = {data['n']} samples, clipped {100 * data['fraction_clipped']:.1f}%, "
+            f"saturates at {_format_saturation(data['saturation_point'])} "
+            f"({html.escape(adv_label)}), ESS = {data['ess']:.1f} "
+            f"(ESS/n = {data['ess_fraction']:.3f})"
+            f'<table class="weight-mass"><tr>{head}</tr>{rows}</table>')
+
+
 class AdvantageExplorer:
     """Sliders for beta, tau and clip, filters for task and operator, and the two panels.
 
@@ -236,31 +274,38 @@ class AdvantageExplorer:
 
         # continuous_update=False: each redraw renders a PNG (tenths of a second), so the events of
         # a drag would queue up behind each other.
-        self.beta = ipywidgets.FloatLogSlider(
-            value=beta, base=10, min=min(math.log10(0.05), math.log10(beta)),
-            max=max(2.0, math.log10(beta)), step=0.01, description="beta",
-            readout_format=".3g", continuous_update=False)
+        # Only beta * std(A) matters (eq. 11-12), so the beta slider spans BETA_SPAN of it on a
+        # log scale, on a long track: a pixel moves beta by about 1.3% (measured in Chromium by
+        # tests/test_browser_widget.py), not 6% as on the default 124-px track over 3.3 decades.
+        lo, hi = beta_range(self._advantages[tau], beta)
+        self.beta = log_slider(beta, lo, hi, description="beta", continuous_update=False,
+                               layout=ipywidgets.Layout(width="640px"))
         self.tau = ipywidgets.SelectionSlider(
             options=[(f"{t:g}", t) for t in taus], value=tau, description="tau",
-            continuous_update=False)
-        self.clip = ipywidgets.FloatLogSlider(
-            value=clip, base=10, min=min(math.log10(1.5), math.log10(clip)),
-            max=max(math.log10(200.0), math.log10(clip)), step=0.01, description="clip",
-            readout_format=".3g", continuous_update=False)
+            continuous_update=False, layout=ipywidgets.Layout(width="320px"))
+        self.clip = log_slider(clip, min(1.5, clip), max(200.0, clip), description="clip",
+                               continuous_update=False, layout=ipywidgets.Layout(width="420px"))
         self.task = ipywidgets.Dropdown(options=[ALL] + sorted(set(self._task.tolist())),
                                         value=ALL, description="task")
         self.operator = ipywidgets.SelectMultiple(
             options=[ALL] + self._operator_names, value=(ALL,), description="operator",
             rows=min(6, len(self._operator_names) + 1))
         self.status = ipywidgets.HTML()
+        # The kernel redraws: while other cells run (Run All) a moved control waits for them,
+        # and nothing in the browser would say so.
+        self.hint = ipywidgets.HTML(
+            "<small>Redrawn by the kernel: while other cells are running (e.g. under Run All) a "
+            "moved control takes effect only once they have finished. Ctrl+click (Cmd+click) "
+            "toggles an operator.</small>")
         self.image = ipywidgets.Image(format="png")
         # A Figure outside pyplot: the inline backend would otherwise show it again under the
         # cell, and pyplot would keep every explorer's figure alive.
         self.figure = matplotlib.figure.Figure(figsize=(12, 4.2), layout="constrained")
         self.widget = ipywidgets.VBox([
-            ipywidgets.HBox([self.beta, self.tau, self.clip]),
+            self.beta,
+            ipywidgets.HBox([self.tau, self.clip]),
             ipywidgets.HBox([self.task, self.operator]),
-            self.status, self.image])
+            self.hint, self.status, self.image])
         self.data: dict = {}
         for control in (self.beta, self.tau, self.clip, self.task, self.operator):
             control.observe(self.update, names="value")
@@ -272,6 +317,8 @@ class AdvantageExplorer:
         filters = {"tau": tau, "task_filter": self.task.value,
                    "operator_filter": tuple(self.operator.value)}
         try:
+            if not self.operator.value:
+                raise ValueError("no operator is selected: click 'all' or one operator")
             mask = selection_mask(self._task, self._operator, self.task.value, self.operator.value)
         except ValueError as err:  # e.g. a task that has no sample of the chosen operator
             self.data = {"n": 0, "error": str(err), **filters}
@@ -292,11 +339,7 @@ class AdvantageExplorer:
         buffer = io.BytesIO()
         self.figure.savefig(buffer, format="png", dpi=90)
         self.image.value = buffer.getvalue()
-        d = self.data
-        self.status.value = (f"n = {d['n']} samples, clipped {100 * d['fraction_clipped']:.1f}%, "
-                             f"saturates at {_format_saturation(d['saturation_point'])} "
-                             f"({html.escape(self.adv_label)}), ESS = {d['ess']:.1f} "
-                             f"(ESS/n = {d['ess_fraction']:.3f})")
+        self.status.value = status_html(self.data, self.adv_label)
 
     def _repr_mimebundle_(self, **kwargs):
         return self.widget._repr_mimebundle_(**kwargs)

@@ -1,0 +1,388 @@
+# ---
+# jupyter:
+#   jupytext:
+#     cell_metadata_filter: tags,-all
+#     formats: ipynb,py:percent
+#     notebook_metadata_filter: kernelspec,jupytext
+#     text_representation:
+#       extension: .py
+#       format_name: percent
+#       format_version: '1.3'
+#       jupytext_version: 1.19.8
+#   kernelspec:
+#     display_name: Python 3 (ipykernel)
+#     language: python
+#     name: python3
+# ---
+
+# %% [markdown]
+# # 07 · Results report
+#
+# The series ends where a reader wants to look: **what the policies do**, and **every stage's
+# numbers in one place**, beside the paper's. Nothing here trains or re-evaluates a table: the
+# tables come from the results files the stages wrote (`results/*_results.json` and
+# `*_summary.json`), through `romanflow_lite/tools/report.py`, the same code that writes the
+# README's Results section from the committed reference run. Only the videos run the policies
+# again, on one held-out layout each.
+#
+# **What you will learn**
+#
+# - to look before you count: the scripted expert, IL, NF-IQL and One-Step side by side on the
+#   same held-out layout of one task per MT50 difficulty group and of each robosuite task;
+# - to read a success table: pooled episodes, Wilson intervals, the unweighted mean over groups;
+# - which numbers carry a claim: the paired differences NF-IQL $-$ IL and One-Step / NF-IQL;
+# - what the paper's numbers can and cannot tell you about ours (other data, scale, observations);
+# - to check a run of your own against the reference run: which cells differ by more than noise.
+#
+# **The statistics** (all in `tools/results.py`; `report.py` only arranges them). A cell of task
+# $t$ pools $n_t$ episodes with $k_t$ successes over seeds; its rate $\hat p_t = k_t/n_t$ gets the
+# Wilson 95% interval
+# $$\frac{\hat p + \frac{z^2}{2n} \pm z\sqrt{\frac{\hat p(1-\hat p)}{n} + \frac{z^2}{4n^2}}}{1 + z^2/n},
+#   \qquad z = 1.96 .$$
+# A group's rate is the mean of its tasks' rates, and the **Mean** column (the paper's "Average")
+# is the unweighted mean over the $G$ groups, $M = \frac1G \sum_g \frac1{|g|} \sum_{t \in g} \hat p_t$,
+# with a normal interval from $\operatorname{Var} M = \frac1{G^2}\sum_g \frac1{|g|^2}\sum_{t\in g}
+# \frac{\tilde p_t(1-\tilde p_t)}{n_t+4}$, $\tilde p_t = \frac{k_t+2}{n_t+4}$ (Agresti-Coull, so a
+# task at $0/n$ still counts as uncertain). A **paired difference** compares two rows evaluated
+# on the same seeds and held-out layouts: per seed $s$, $d_s = M_a(s) - M_b(s)$, then
+# $\bar d \pm t_{0.975,\,S-1}\, \mathrm{sd}(d)/\sqrt S$ over the $S$ seeds (a ratio $M_a(s)/M_b(s)$
+# the same way). The seed is the unit of replication: one seed gives no interval.
+
+# %% tags=["parameters"]
+SCALE = "lite"
+SEED = 0
+RUN_DIR = "runs/lite"
+DATA_DIR = "data"
+BENCHMARKS = ["metaworld", "robosuite"]  # which benchmarks get videos
+VIDEO_SIZE = 224         # pixels per panel (square)
+VIDEO_FPS = 30
+TEMPERATURE = None       # AR-NF sampling temperature; None: ILConfig default (as in notebooks 02-05)
+REFERENCE_ROOT = None    # None: the committed data/reference/; a folder with <scale>/ reference runs
+TORCH_THREADS = 2
+
+# %%
+import time
+from pathlib import Path
+
+import matplotlib.pyplot as plt
+import numpy as np
+import torch
+from IPython.display import Image, Markdown, Video, display
+
+import romanflow_lite  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)
+from romanflow_lite import distill, il
+from romanflow_lite.config import DistillConfig, EvalConfig, ILConfig
+from romanflow_lite.sim import collect
+from romanflow_lite.stages import Stage
+from romanflow_lite.tools import report, video
+from romanflow_lite.tools.files import write_json, write_text
+from romanflow_lite.tools.plots import save_figure
+
+torch.set_num_threads(TORCH_THREADS)
+stage = Stage(SCALE, SEED, RUN_DIR, DATA_DIR, BENCHMARKS)
+paths = stage.paths
+temperature = ILConfig.at(SCALE).temperature if TEMPERATURE is None else TEMPERATURE
+run = report.load_run(paths.root)
+print(f"run folder {paths.root}: scale {report.run_scale(run)}; stage files "
+      f"{sorted(run['results'])} (results) and {sorted(run['summaries'])} (summaries)")
+for line in report.missing_stages(run):
+    print("missing:", line)
+
+# %% [markdown]
+# ## 1 · Videos: the stages on the same held-out layout
+#
+# One video per task: the scripted expert (the clean operator of the data), IL (notebook 02),
+# NF-IQL (notebook 03) and One-Step (notebook 05), left to right, each playing the **same
+# held-out layout** (MetaWorld goal variation 40 onwards, robosuite placement 40 onwards: never
+# a training layout) with the evaluation harness, so chunks are executed whole and success
+# counts at any step, as in every table. The flows sample at temperature $T$ with the stage
+# seed, One-Step acts at $z = 0$, as in notebook 05's main row. Each panel is titled with its
+# stage and outcome; a finished episode holds its last frame. MetaWorld gets one task per
+# difficulty group (the paper's examples, door-open, bin-picking, assembly and shelf-place, when
+# the run has them), robosuite each task. One episode is an anecdote, not a rate: the tables
+# below are the measurement. The harness batches episodes in the tables, so a video's episode
+# shares its layout with the evaluated episode but not necessarily its sampling noise.
+
+# %%
+PAPER_EXAMPLES = {"Easy": "door-open", "Medium": "bin-picking", "Hard": "assembly", "Very Hard": "shelf-place"}
+
+
+def video_tasks(name, tasks):
+    """One task per difficulty group (MetaWorld) or the dataset's task (robosuite)."""
+    record = stage.record(name)
+    if record.groups is None:
+        return list(tasks)
+    chosen = []
+    for group, ts in record.groups_of(tasks).items():
+        chosen.append(PAPER_EXAMPLES[group] if PAPER_EXAMPLES.get(group) in ts else ts[0])
+    return chosen
+
+
+def stage_policies(name, seed):
+    """{label: (policy, chunk)} of the trained stages whose checkpoints exist; [missing lines]."""
+    found, missing = {}, []
+    ckpts = {"IL": (stage.checkpoint("02_il_flow", name), "02"),
+             "NF-IQL": (stage.checkpoint("03_nfiql", name, seed), "03"),
+             "One-Step": (stage.checkpoint("05_student", name, seed), "05")}
+    for label, (path, nb) in ckpts.items():
+        if not path.exists():
+            missing.append(f"{label}: {path.resolve()} not found; run notebook {nb} first")
+    if not collect.dataset_path(stage.data_dir, SCALE, name).exists():  # never generate data here
+        return found, missing + [f"no dataset in {stage.data_dir / SCALE}; run notebook 00 first"]
+    have = {label for label, (path, _) in ckpts.items() if path.exists()}
+    if not have:
+        return found, missing
+    il_cfg = stage.config(ILConfig, name)
+    data = stage.data(name, il_cfg.val_fraction)
+    flow_cfg = stage.flow_config(name)
+    chunk = stage.record(name).chunk
+    if "IL" in have:
+        model = il.load_policy("flow", data, flow_cfg, il_cfg, ckpts["IL"][0])
+        found["IL"] = (il.policy_fn(model, temperature, seed), chunk)
+    if "NF-IQL" in have:
+        teacher = distill.load_teacher(ckpts["NF-IQL"][0], data, flow_cfg, il_cfg)
+        found["NF-IQL"] = (il.policy_fn(teacher, temperature, seed), chunk)
+        if "One-Step" in have:
+            student = distill.load_student(ckpts["One-Step"][0], teacher, stage.config(DistillConfig, name))
+            found["One-Step"] = (il.policy_fn(student, 0.0, seed), chunk)
+    elif "One-Step" in have:
+        missing.append("One-Step: needs its NF-IQL teacher's checkpoint (notebook 03) to load")
+    return found, missing
+
+
+t_videos = time.perf_counter()
+videos = []
+for name in stage.names:
+    record = stage.record(name)
+    eval_cfg = stage.config(EvalConfig, name)
+    seed = stage.seeds(name)[0]
+    policies, missing = stage_policies(name, seed)
+    for line in missing:
+        print(f"{name}: {line}")
+    if not collect.dataset_path(stage.data_dir, SCALE, name).exists():
+        continue
+    tasks = video_tasks(name, stage.dataset(name).tasks)
+    for task in tasks:
+        env = record.make_env(task, render=True, size=VIDEO_SIZE)
+        for layout in record.eval_ids(eval_cfg.video_episodes):
+            episodes = {"scripted expert": video.record_episode(
+                video.one_episode_expert(record, task, seed), task, layout, 1, env, seed, eval_cfg.max_steps)}
+            for label, (policy, chunk) in policies.items():
+                episodes[label] = video.record_episode(policy, task, layout, chunk, env, seed, eval_cfg.max_steps)
+            where = f"{record.group_of(task)}, " if record.groups is not None else ""
+            title = (f"{record.title}: {task} ({where}held-out layout {layout}), stage seed {seed}, "
+                     f"flows at T={temperature:g}, One-Step at z=0")
+            path = paths.videos / f"07_{record.name}_{record.short(task)}_layout{layout}.mp4"
+            info = video.write_comparison(path, episodes, VIDEO_FPS, title)
+            videos.append(info)
+            print(f"{path.name}: {info['frames']} frames of {info['width']}x{info['height']}; "
+                  + ", ".join(f"{k} {e.outcome()}" for k, e in episodes.items()))
+            display(Video(str(path), embed=True, html_attributes="controls loop"))
+        env.close()
+    stage.release(name)
+video_wall_s = time.perf_counter() - t_videos
+write_json(paths.videos / "07_videos.json", {"videos": videos, "wall_s": video_wall_s, "size": VIDEO_SIZE})
+print(f"{len(videos)} video(s) in {video_wall_s:.0f} s (torch {torch.get_num_threads()} thread(s))")
+
+# %% [markdown]
+# Watch for what the numbers below cannot show: *how* an episode fails (a missed grasp, an arm
+# that stops short, drift after a success), and whether the stages fail the same way. At smoke
+# scale the policies have trained for a few dozen steps, so they barely move: the videos only
+# prove the code path.
+
+# %% [markdown]
+# ## 2 · MetaWorld MT50, shaped like the paper's Table 1
+#
+# One row per stage, in the paper's order of the method: baselines (BC, filtered BC, Gaussian
+# IQL), then RoMAN-Flow's stages (IL, NF-IQL, NF-IQL + HUBL, One-Step). Cells are success in %
+# with the Wilson 95% interval of the seed-pooled episodes; the Mean is the unweighted mean over
+# the difficulty groups with its normal interval. The paper's rows follow, labelled: they come
+# from other data (LeRobot's expert demonstrations against our mixed-quality operators), at
+# another scale (1.45B parameters), from images. The notes under each table say where each row
+# comes from (which file and method name), so every number can be traced.
+
+# %%
+def show_table(benchmark):
+    table = report.success_table(run, benchmark)
+    if not table:
+        display(Markdown(f"*No {benchmark} results in this run*: run notebooks 02-05 first "
+                         f"(`python -m romanflow_lite.tools.pipeline --scale {SCALE}`)."))
+        return False
+    display(Markdown(table + "\n" + "".join(f"- {n}\n" for n in report.table_notes(run, benchmark))))
+    return True
+
+
+if show_table("metaworld"):
+    report.paper_figure(run, "metaworld")
+    fig = plt.gcf()
+    save_figure(fig, paths.figures / "07_metaworld_vs_paper.png")
+    plt.show()
+
+# %% [markdown]
+# ## 3 · robosuite Lift / Can / Square, shaped like the paper's Table 4
+#
+# The paper's Table 4 reports mean $\pm$ standard deviation over 4 training seeds (100 rollouts
+# each) on RoboMimic's human multi-operator data; our cells give the mean $\pm$ the standard
+# deviation over seeds (– with one seed) and, in brackets, the Wilson interval of the pooled
+# episodes. robosuite episodes are 500 steps, so the lite scale evaluates one seed: there the
+# spread over seeds is unknown, and the bracket is all the uncertainty we can state.
+
+# %%
+if show_table("robosuite"):
+    report.paper_figure(run, "robosuite")
+    fig = plt.gcf()
+    save_figure(fig, paths.figures / "07_robosuite_vs_paper.png")
+    plt.show()
+
+# %% [markdown]
+# ## 4 · The paired differences behind the paper's claims
+#
+# The paper claims that NF-IQL improves on IL (MT50: 72.8 to 81.1, "+8.3 points") and that the
+# one-step student keeps most of its teacher's success ("approximately 97%"). Tested here with
+# rows **from one results file** each (notebook 03 evaluates IL and NF-IQL on the same seeds and
+# layouts, notebook 05 the teacher and its student), paired by seed, per group and on the Mean.
+# The paper's value of each claim is computed from its table, on the line below ours.
+
+# %%
+for benchmark in report.benchmarks_of(run):
+    table = report.claims_table(run, benchmark)
+    if table:
+        display(Markdown(f"**{benchmark}**\n\n" + table))
+    else:
+        print(f"{benchmark}: no claim can be tested: it needs notebook 03 (NF-IQL - IL) or 05 (One-Step)")
+claims = {b: report.claims(run, b) for b in report.benchmarks_of(run)}
+for benchmark, found in claims.items():
+    for c in found:
+        d = c["columns"]["Mean"]
+        if c["kind"] == "difference":
+            sure = len(d["diffs"]) > 1 and (d["ci"][0] > 0 or d["ci"][1] < 0)
+            verdict = ("the interval excludes 0" if sure else
+                       "one seed: no interval" if len(d["diffs"]) < 2 else "not distinguishable from 0")
+            print(f"{benchmark}: {c['label']} on the Mean: {100 * d['mean']:+.1f} points over "
+                  f"{len(d['diffs'])} seed(s), {verdict}")
+
+# %% [markdown]
+# ## 5 · Speed against performance (notebook 06)
+#
+# The paper's deployment claim is about latency: the student replaces $H \cdot L$ sequential
+# transformer steps by one pass. Notebook 06 measures it on this machine and draws success
+# against the time per chunk; it is shown here when it has run.
+
+# %%
+speed_png = paths.figures / "06_speed_performance.png"
+if speed_png.exists():
+    display(Image(str(speed_png)))
+else:
+    print(f"{speed_png}: not found; run notebook 06 (latency) first")
+latency_md = report.latency_table(run["latency"])
+if latency_md:
+    display(Markdown(latency_md))
+elif run["latency"] is not None:
+    print(f"{paths.results / 'latency.json'}: no timing rows in it; rerun notebook 06")
+else:
+    print(f"{paths.results / 'latency.json'}: not found; run notebook 06 first")
+
+# %% [markdown]
+# ## 6 · What each notebook cost
+#
+# Wall time and peak resident memory of every notebook's kernel, as the pipeline runner records
+# them in `timings.json` (a notebook skipped in the last run keeps its previous numbers; this
+# notebook is still running while it reads the file).
+
+# %%
+timings_md = report.timings_table(run["timings"])
+if timings_md:
+    display(Markdown(report.timings_note(run["timings"]) + "\n\n" + timings_md))
+else:
+    print(report.timings_note(run["timings"]))
+
+# %% [markdown]
+# ## 7 · This run against the reference run
+#
+# The project commits the small JSON files of one complete run per scale (`data/reference/`).
+# Each table cell of this run is set against the reference's: two independent runs, so the
+# difference $\Delta$ is compared with $1.96\sqrt{se_\text{ours}^2 + se_\text{ref}^2}$, where each
+# $se$ is the larger of the binomial standard error of the pooled episodes and the spread over
+# seeds $/\sqrt S$ (which also holds training noise). A flagged cell differs by more than that
+# noise explains; with dozens of cells, about one in twenty is flagged by chance alone. A run
+# of the same scale, code and seeds on another machine differs through floating point in
+# training, so "within" is what to expect, not bit-identical numbers.
+
+# %%
+reference_root = report.REFERENCE_ROOT if REFERENCE_ROOT is None else Path(REFERENCE_ROOT)
+comparison = None
+if SCALE in report.reference_scales(reference_root):
+    reference = report.load_run(report.reference_dir(SCALE, reference_root))
+    print(report.provenance_line(reference["provenance"]))
+    comparison = report.compare_runs(run, reference)
+    table = report.comparison_table(comparison)
+    display(Markdown(table or "*no cells in common with the reference*"))
+    for note in comparison["notes"]:
+        print("note:", note)
+    flagged = [r for r in comparison["rows"] if r["outside"]]
+    print(f"{len(flagged)} of {len(comparison['rows'])} cells outside their 95% interval")
+else:
+    print(f"no {SCALE} reference run under {reference_root}: nothing to compare with (references are "
+          f"complete lite or full runs; the README's Results section says which are committed)")
+
+# %% [markdown]
+# ## 8 · The report file, and checks
+#
+# Everything above goes to `tables/07_report.md`. The checks: every table row's Mean is the number
+# its stage recorded in its summary (the report recomputes from the counts, and must agree);
+# the paired differences agree with the ones notebooks 03 and 05 printed; each written video
+# decodes to its frame count and size.
+
+# %%
+text = [f"# Results report, scale {SCALE}\n", f"Run folder `{paths.root}`.\n", report.run_report(run)]
+if videos:
+    text.append("### Videos\n\n" + "".join(
+        f"- `{Path(v['path']).name}`: {v['task']}, layout {v['layout']}: "
+        + ", ".join(f"{k} {'success' if ok else 'no success'} ({v['steps'][k]} steps)" for k, ok in v["success"].items())
+        + "\n" for v in videos))
+if comparison is not None:
+    text.append("### Against the reference run\n\n" + (report.comparison_table(comparison) or "no cells in common\n"))
+write_text(paths.tables / "07_report.md", "\n".join(text))
+print(f"wrote {paths.tables / '07_report.md'}")
+
+for benchmark in report.benchmarks_of(run):
+    for r in report.table_rows(run, benchmark):
+        recorded = run["summaries"].get(r["file"], {}).get("benchmarks", {}).get(benchmark, {}).get(r["method"])
+        if recorded is not None:
+            assert np.isclose(recorded["Mean"]["mean"], r["summary"]["Mean"]["mean"]), (benchmark, r["label"])
+    for c in claims.get(benchmark, []):
+        entry = run["summaries"].get(c["file"], {}).get("benchmarks", {}).get(benchmark, {})
+        recorded = {"NF-IQL - IL": entry.get("nfiql_minus_il"),
+                    "One-Step / NF-IQL": entry.get("one_step_over_teacher"),
+                    "One-Step - NF-IQL": entry.get("one_step_minus_teacher")}.get(c["label"])
+        if recorded is not None:
+            assert np.isclose(recorded["mean"], c["columns"]["Mean"]["mean"], equal_nan=True), (benchmark, c["label"])
+for v in videos[:1]:
+    back = video.read_video(v["path"])
+    assert back.shape == (v["frames"], v["height"], v["width"], 3), (v["path"], back.shape)
+    assert back.std() > 5, f"{v['path']}: a blank video"
+print(f"checks passed: {sum(len(report.table_rows(run, b)) for b in report.benchmarks_of(run))} rows, "
+      f"{sum(len(c) for c in claims.values())} claims, {len(videos)} videos")
+
+# %% [markdown]
+# ## Summary
+#
+# - The videos put the stages on one held-out layout per task; the tables, not the videos,
+#   measure them.
+# - Every number of the tables is recomputed from the counts in the stages' results files,
+#   with the intervals of `tools/results.py`, and checked against what each stage recorded.
+# - A claim is a paired difference between two rows of **one** file (same seeds, same layouts),
+#   with an interval over seeds; with one seed there is no interval, and no claim can be made.
+# - The paper's numbers sit beside ours for direction and size of the gaps, not as targets: its
+#   data, model scale and observations differ from this CPU-sized reproduction.
+# - A run of your own is compared cell by cell with the committed reference of its scale; flags
+#   mark differences beyond sampling and seed noise.
+#
+# **Exercises**
+#
+# 1. Set `VIDEO_SIZE = 96` and compare the video cell's wall time: how much of it is rendering
+#    and how much simulation and policy? (Hint: the smoke scale caps episodes at 60 steps.)
+# 2. Pick the task where NF-IQL and IL differ most in notebook 03's per-task rates
+#    (`res.pool_seeds`) and film it with `eval_ids(5)`: do the failures look alike?
+# 3. Why does `report.ROWS` take IL's row from notebook 03's file rather than 02's? (Hint:
+#    `EvalConfig.il_seeds`, and what a paired difference needs.)

@@ -1,0 +1,300 @@
+"""The results report (tools/report.py) on hand-built results: rows and their sources, tables,
+paired claims, the paper's numbers, run against reference, the reference folder and the README."""
+import json
+import math
+import re
+
+import numpy as np
+import pytest
+from scipy import stats
+
+import romanflow_lite  # noqa: F401
+from romanflow_lite.tools import report
+from romanflow_lite.tools import results as res
+
+Z = 1.959963984540054
+MW_TASKS = {"reach": "Easy", "door-open": "Easy", "pick-place": "Hard"}
+
+
+def counts(rates, n):
+    """{task: counts} with round(rate * n) successes of n episodes."""
+    return {t: {"successes": int(round(r * n)), "episodes": n} for t, r in rates.items()}
+
+
+def mw(per_seed_rates, n=10):
+    return {str(s): counts(dict(zip(MW_TASKS, r)), n) for s, r in per_seed_rates.items()}
+
+
+IL = {0: (0.5, 0.3, 0.1), 1: (0.6, 0.3, 0.0), 2: (0.4, 0.2, 0.2)}
+NFIQL = {0: (0.7, 0.4, 0.2), 1: (0.6, 0.5, 0.3), 2: (0.6, 0.3, 0.2)}
+STUDENT = {0: (0.6, 0.4, 0.1), 1: (0.6, 0.4, 0.2), 2: (0.5, 0.3, 0.2)}
+
+
+def mw_mean(rates):
+    """Unweighted mean over groups, by hand: Easy = mean(reach, door-open), Hard = pick-place."""
+    return ((rates[0] + rates[1]) / 2 + rates[2]) / 2
+
+
+def rs(rates_by_seed, n=10):
+    return {str(s): counts(r, n) for s, r in rates_by_seed.items()}
+
+
+def hand_run(tmp_path, scale="lite"):
+    """A run folder with all four stage files, as the notebooks write them."""
+    robo = {0: {"Lift": 0.8, "PickPlaceCan": 0.3}, 1: {"Lift": 0.6, "PickPlaceCan": 0.5}}
+    results = {
+        "il": {"metaworld": {"RoMAN-Flow IL": mw({0: IL[0]}), "BC (Gaussian MLP)": mw({0: (0.2, 0.1, 0.0)})},
+               "robosuite": {"RoMAN-Flow IL": rs({0: robo[0]})}},
+        "nfiql": {"metaworld": {"RoMAN-Flow IL": mw(IL), "RoMAN-Flow NF-IQL": mw(NFIQL),
+                                "IQL (Gaussian MLP)": mw({0: (0.3, 0.1, 0.0)}),
+                                "filtered BC (Gaussian MLP)": mw({0: (0.5, 0.5, 0.5)})},
+                  "robosuite": {"RoMAN-Flow IL": rs(robo), "RoMAN-Flow NF-IQL": rs(robo)}},
+        "hubl": {"metaworld": {"RoMAN-Flow NF-IQL + HUBL, alpha 0.2": mw(NFIQL),
+                               "RoMAN-Flow NF-IQL + HUBL, alpha 0.5": mw(IL),
+                               "RoMAN-Flow IL": mw(IL),
+                               "filtered BC (Gaussian MLP)": mw({0: (0.4, 0.4, 0.4), 1: (0.4, 0.4, 0.4)})}},
+        "distill": {"metaworld": {"RoMAN-Flow NF-IQL": mw(NFIQL), "RoMAN-Flow One-Step": mw(STUDENT)}},
+    }
+    folder = tmp_path / "run"
+    for key, r in results.items():
+        res.save_results(folder / "results" / f"{key}_results.json", r)
+        summary = {"scale": scale, "benchmarks": {}}
+        if key == "hubl":
+            summary["main_alpha"] = {"metaworld": 0.2, "robosuite/lift": 0.15}
+        (folder / "results" / f"{key}_summary.json").write_text(json.dumps(summary))
+    timings = {"scale": scale, "torch_threads": 2, "cpu_count": 2, "versions": {"torch": "2.13.0+cpu"},
+               "notebooks": {n: {"status": "ok", "ok": True, "wall_s": 60.0 * (i + 1), "peak_rss_mb": 1024.0}
+                             for i, n in enumerate(["00_offline_data", "01_arnf_likelihood"])}}
+    (folder / "timings.json").write_text(json.dumps(timings))
+    return folder
+
+
+# ----------------------------------------------------------------------------- the paper's numbers
+
+def test_paper_tables_are_transcribed_consistently():
+    # Table 1 prints its Average; it must be the mean of the four groups (to its rounding)
+    for row, cols in report.PAPER_TABLE1.items():
+        groups = [cols[g] for g in ("Easy", "Medium", "Hard", "Very Hard")]
+        assert abs(np.mean(groups) - cols["Mean"]) <= 0.05 + 1e-9, row
+    # Table 4 has no mean: ours is over the tasks asked for, under the canonical names
+    rows = report.paper_rows("robosuite")
+    assert rows["NF-IQL"]["NutAssemblySquare"] == (85.0, 3.0)
+    assert rows["NF-IQL"]["Mean"][0] == pytest.approx((100 + 96 + 85) / 3)
+    assert report.paper_rows("robosuite", ["lift", "can"])["IL"]["Mean"][0] == pytest.approx((100 + 97) / 2)
+    # the claims' paper values, from the tables: +8.3 points; 78.5 / 81.1 ("approximately 97%")
+    diff, ratio = report.CLAIMS[0], report.CLAIMS[3]
+    assert report.paper_claim(diff, "metaworld")["Mean"] == pytest.approx(81.1 - 72.8)
+    assert report.paper_claim(ratio, "metaworld")["Mean"] == pytest.approx(78.5 / 81.1)
+    assert report.paper_claim(report.CLAIMS[1], "metaworld") == {}
+
+
+# ----------------------------------------------------------------------------- rows and tables
+
+def test_rows_come_from_the_file_that_evaluated_them_on_every_seed(tmp_path):
+    run = report.load_run(hand_run(tmp_path))
+    rows = {r["label"]: r for r in report.table_rows(run, "metaworld")}
+    assert list(rows) == ["BC", "filtered BC", "Gaussian IQL", "IL", "NF-IQL", "NF-IQL + HUBL", "One-Step"]
+    assert (rows["IL"]["file"], rows["IL"]["summary"]["Mean"]["seeds"]) == ("nfiql", 3)    # not 02's one seed
+    assert (rows["filtered BC"]["file"], rows["filtered BC"]["summary"]["Mean"]["seeds"]) == ("hubl", 2)
+    assert rows["NF-IQL + HUBL"]["method"] == "RoMAN-Flow NF-IQL + HUBL, alpha 0.2"      # the main alpha
+    assert rows["BC"]["file"] == "il"
+    # the IL row's Mean, by hand: the mean over groups of the seed-pooled task rates
+    pooled = [np.mean([IL[s][k] for s in IL]) for k in range(3)]
+    assert rows["IL"]["summary"]["Mean"]["mean"] == pytest.approx(mw_mean(pooled))
+    assert report.absent_rows(run, "metaworld") == []
+    assert [a.split(" (")[0] for a in report.absent_rows(run, "robosuite")] == [
+        "BC", "filtered BC", "Gaussian IQL", "NF-IQL + HUBL", "One-Step"]
+
+
+def test_success_tables_have_the_papers_shapes_and_rows(tmp_path):
+    run = report.load_run(hand_run(tmp_path))
+    t1 = report.success_table(run, "metaworld")
+    header = t1.splitlines()[0]
+    assert header == "| method | Easy | Hard | Mean | episodes | seeds |"
+    il = next(line for line in t1.splitlines() if line.startswith("| IL (ours)"))
+    pooled = [np.mean([IL[s][k] for s in IL]) for k in range(3)]
+    s_easy, n_easy = sum(round(10 * IL[s][k]) for s in IL for k in (0, 1)), 60
+    lo, hi = res.wilson_interval(int(s_easy), n_easy)
+    assert f"| {100 * (pooled[0] + pooled[1]) / 2:.1f} [{100 * lo:.1f}, {100 * hi:.1f}] |" in il
+    assert il.endswith("| 90 (10/task/seed) | 3 |")
+    assert "| paper Table 1: RoMAN-Flow (NF-IQL) | 80.0 | 90.0 | 81.1 | 500 (10/task) | not stated |" in t1
+    notes = report.table_notes(run, "metaworld")
+    assert any("3 of 50 tasks (2 of 4 groups)" in n for n in notes)
+    assert any(n.startswith("IL: 'RoMAN-Flow IL' from results/nfiql_results.json") for n in notes)
+    # Table 4 shape: mean ± sd over seeds (two seeds here), then the pooled Wilson interval
+    t4 = report.success_table(run, "robosuite")
+    assert t4.splitlines()[0] == "| method | Lift | Can | Mean | episodes | seeds |"
+    nf = next(line for line in t4.splitlines() if line.startswith("| NF-IQL (ours)"))
+    sd = np.std([0.8, 0.6], ddof=1)
+    assert f"| 70.0 ± {100 * sd:.1f} [" in nf
+    paper = next(line for line in t4.splitlines() if line.startswith("| paper Table 4: RoMAN-Flow (NF-IQL)"))
+    assert "| 100 ± 0 | 96 ± 3 | 98.0 |" in paper      # the paper's Mean over the run's two tasks
+    assert report.success_table(report.load_run(tmp_path / "empty"), "metaworld") == ""
+
+
+def test_column_se_is_the_larger_of_binomial_and_seed_noise():
+    groups = {"Easy": ["reach", "door-open"], "Hard": ["pick-place"]}
+    per_seed = mw({0: (0.5, 0.5, 0.5), 1: (0.5, 0.5, 0.5)}, n=20)
+    s = res.method_summary(per_seed, groups)
+    ac = lambda k, n: (k + 2) / (n + 4) * (1 - (k + 2) / (n + 4)) / (n + 4)  # noqa: E731
+    by_hand = math.sqrt(((ac(20, 40) + ac(20, 40)) / 4 + ac(20, 40)) / 4)
+    assert report.column_se(per_seed, groups, "Mean", s["Mean"]["seed_std"]) == pytest.approx(by_hand)
+    assert report.column_se(per_seed, groups, "Hard", 0.0) == pytest.approx(math.sqrt(ac(20, 40)))
+    # a large spread over seeds dominates: std / sqrt(seeds)
+    assert report.column_se(per_seed, groups, "Mean", 0.4) == pytest.approx(0.4 / math.sqrt(2))
+
+
+# ----------------------------------------------------------------------------- claims
+
+def t_interval(values):
+    m, sd, k = np.mean(values), np.std(values, ddof=1), len(values)
+    half = stats.t.ppf(0.975, k - 1) * sd / math.sqrt(k)
+    return m, (m - half, m + half)
+
+
+def test_claims_pair_rows_of_one_file_by_seed(tmp_path):
+    run = report.load_run(hand_run(tmp_path))
+    found = {c["label"]: c for c in report.claims(run, "metaworld")}
+    assert set(found) == {"NF-IQL - IL", "NF-IQL + HUBL - IL", "One-Step - NF-IQL", "One-Step / NF-IQL"}
+    d = found["NF-IQL - IL"]["columns"]["Mean"]
+    m, ci = t_interval([mw_mean(NFIQL[s]) - mw_mean(IL[s]) for s in range(3)])
+    assert d["mean"] == pytest.approx(m) and d["ci"] == pytest.approx(ci)
+    r = found["One-Step / NF-IQL"]["columns"]["Mean"]
+    m, ci = t_interval([mw_mean(STUDENT[s]) / mw_mean(NFIQL[s]) for s in range(3)])
+    assert r["mean"] == pytest.approx(m) and r["ci"] == pytest.approx(ci)
+    assert found["NF-IQL - IL"]["paper"]["Mean"] == pytest.approx(8.3)
+    table = report.claims_table(run, "metaworld")
+    assert f"| {100 * found['NF-IQL - IL']['columns']['Hard']['mean']:+.1f} [" in table
+    assert "| NF-IQL - IL (paper, Table 1) | -0.4 | +15.0 | +8.3 |" in table
+    # robosuite has only IL and NF-IQL, identical: a difference of 0 over 2 seeds, no ratio claim
+    (rc,) = report.claims(run, "robosuite")
+    assert rc["label"] == "NF-IQL - IL" and rc["columns"]["Mean"]["mean"] == 0.0
+
+
+def test_seed_ratio_skips_seeds_without_denominator_success():
+    groups = {"Easy": ["reach", "door-open"], "Hard": ["pick-place"]}
+    a = mw({0: (0.5, 0.5, 0.5), 1: (0.2, 0.2, 0.2)})
+    b = mw({0: (1.0, 1.0, 1.0), 1: (0.0, 0.0, 0.0)})
+    r = res.seed_ratio(a, b, groups)
+    assert r["values"] == [pytest.approx(0.5)] and r["undefined_seeds"] == ["1"]
+    assert math.isnan(r["ci"][0])                           # one defined seed: no interval
+    with pytest.raises(ValueError, match="share no seed"):
+        res.seed_ratio(a, mw({7: (0.1, 0.1, 0.1)}), groups)
+
+
+# ----------------------------------------------------------------------------- run against reference
+
+def test_compare_flags_only_differences_beyond_noise(tmp_path):
+    ref = report.load_run(hand_run(tmp_path / "ref"))
+    same = report.compare_runs(report.load_run(hand_run(tmp_path / "same")), ref)
+    assert same["rows"] and not any(r["outside"] for r in same["rows"])
+    assert all(r["difference"] == 0 for r in same["rows"])
+    moved = hand_run(tmp_path / "moved")
+    path = moved / "results" / "nfiql_results.json"
+    r = json.loads(path.read_text())
+    for per_task in r["metaworld"]["RoMAN-Flow NF-IQL"].values():
+        per_task["pick-place"] = {"successes": 10, "episodes": 10}             # Hard: 0.23 -> 1.0
+    path.write_text(json.dumps(r))
+    cmp = report.compare_runs(report.load_run(moved), ref)
+    flagged = {(x["row"], x["column"]) for x in cmp["rows"] if x["outside"]}
+    assert flagged == {("NF-IQL", "Hard"), ("NF-IQL", "Mean")}
+    hard = next(x for x in cmp["rows"] if (x["row"], x["column"]) == ("NF-IQL", "Hard"))
+    assert hard["difference"] == pytest.approx(1.0 - np.mean([NFIQL[s][2] for s in range(3)]))
+    table = report.comparison_table(cmp, only_flagged=True)
+    assert table.count("**outside**") == 2
+    other = report.compare_runs(report.load_run(hand_run(tmp_path / "full", scale="full")), ref)
+    assert other["rows"] == [] and "scale full" in other["notes"][0]
+
+
+def test_missing_stage_files_say_which_notebook_to_run(tmp_path):
+    run = report.load_run(tmp_path)
+    lines = report.missing_stages(run)
+    assert any("results/nfiql_results.json" in line and "run notebook 03_nfiql first" in line for line in lines)
+    assert any("results/latency.json" in line and "notebook 06" in line for line in lines)
+    assert report.benchmarks_of(run) == [] and report.claims(run, "metaworld") == []
+    assert "Missing:" in report.run_report(run)
+
+
+# ----------------------------------------------------------------------------- the reference folder
+
+def test_save_reference_copies_a_complete_run_with_provenance(tmp_path, monkeypatch):
+    folder = hand_run(tmp_path)
+    root = tmp_path / "reference"
+    with pytest.raises(ValueError, match="not ok: 02_imitation_learning \\(never ran\\)"):
+        report.save_reference(folder, root, notebooks=["00_offline_data", "02_imitation_learning"])
+    (root / "lite").mkdir(parents=True)
+    (root / "lite" / "stale.json").write_text("{}")              # an older reference's leftover
+    target = report.save_reference(folder, root, notebooks=["00_offline_data", "01_arnf_likelihood"])
+    assert target == root / "lite" and not (target / "stale.json").exists()
+    prov = json.loads((target / "provenance.json").read_text())
+    assert prov["scale"] == "lite" and prov["versions"] == {"torch": "2.13.0+cpu"}
+    assert set(prov["files"]) == {f"results/{k}_{kind}.json" for k in report.STAGE_FILES
+                                  for kind in ("results", "summary")} | {"timings.json"}
+    from romanflow_lite.tools.files import sha256_file
+    assert all(sha256_file(target / f) == h for f, h in prov["files"].items())
+    assert report.reference_scales(root) == ["lite"]
+    section = report.readme_section(root)
+    assert section.startswith("### The `lite` reference run")
+    assert report.success_table(report.load_run(folder), "metaworld") in section
+    # smoke numbers are never a reference in the project's own folder
+    smoke = hand_run(tmp_path / "s", scale="smoke")
+    with pytest.raises(ValueError, match="smoke run only tests code paths"):
+        report.save_reference(smoke, report.REFERENCE_ROOT, notebooks=[])
+
+
+def test_empty_reference_gives_the_honest_section(tmp_path):
+    text = report.readme_section(tmp_path)
+    assert text == report.empty_section()
+    assert text.startswith("No reference run committed yet: run the lite pipeline")
+    assert "python -m romanflow_lite.tools.report reference --run-dir runs/lite" in text
+
+
+def test_readme_results_section_is_what_the_committed_reference_gives():
+    text = report.README.read_text()
+    between = re.search(re.escape(report.BEGIN) + r"\n(.*?)" + re.escape(report.END), text, re.S)
+    assert between, "README.md has no Results markers"
+    assert between.group(1).rstrip() == report.readme_section().rstrip(), (
+        "README's Results section is stale: run python -m romanflow_lite.tools.report readme")
+    if not report.reference_scales():
+        assert between.group(1).startswith("No reference run committed yet")
+    assert report.main(["readme", "--check"]) == 0
+
+
+def test_update_readme_rewrites_only_between_the_markers(tmp_path):
+    readme = tmp_path / "README.md"
+    readme.write_text(f"# x\n\nbefore\n{report.BEGIN}\nold numbers\n{report.END}\nafter\n")
+    assert report.update_readme(readme, tmp_path, check=True)          # stale, but not written
+    assert "old numbers" in readme.read_text()
+    assert report.main(["readme", "--check", "--readme", str(readme), "--root", str(tmp_path)]) == 1
+    assert report.update_readme(readme, tmp_path)
+    assert readme.read_text() == (f"# x\n\nbefore\n{report.BEGIN}\n{report.empty_section().rstrip()}\n"
+                                  f"{report.END}\nafter\n")
+    assert not report.update_readme(readme, tmp_path)
+    readme.write_text("no markers\n")
+    with pytest.raises(ValueError, match="expected one"):
+        report.update_readme(readme, tmp_path)
+
+
+def test_latency_table_reads_notebook_06s_rows():
+    row = lambda p, ms, B=1: {"policy": p, "threads": 1, "batch": B, "median_ms": ms,  # noqa: E731
+                              "q1_ms": ms - 1, "q3_ms": ms + 1}
+    latency = {"datasets": {"metaworld": {"rows": [row("teacher_naive", 40.0), row("teacher_cached", 20.0),
+                                                   row("student", 4.0), row("bc", 1.0), row("student", 9.0, 64)]}},
+               "paper": {"teacher_ms": 697, "student_ms": 81.5, "speedup": 8.55, "H": 16,
+                         "benchmark": "LIBERO-Long", "hardware": "not stated"}}
+    table = report.latency_table(latency)
+    assert "| metaworld | 1 | 1 | 40.0 [39.0, 41.0] | 20.0 [19.0, 21.0] | 4.0 [3.0, 5.0] | 1.0 [0.0, 2.0] | 5.00x |" in table
+    assert "| metaworld | 1 | 64 | – | – | 9.0 [8.0, 10.0] | – | – |" in table
+    assert "697 ms -> 81.5 ms per chunk (8.55x)" in table
+    assert report.latency_table(None) == "" and report.latency_table({"rows": []}) == ""
+
+
+def test_notes_say_which_hubl_alpha_notebook_03_trained_with(tmp_path):
+    folder = hand_run(tmp_path)
+    path = folder / "results" / "nfiql_summary.json"
+    summary = json.loads(path.read_text())
+    summary["nfiql_config"] = {"metaworld": {"hubl_alpha": 0.0}, "robosuite/lift": {"hubl_alpha": 0.15}}
+    path.write_text(json.dumps(summary))
+    run = report.load_run(folder)
+    assert any("HUBL alpha 0.15" in n for n in report.table_notes(run, "robosuite"))
+    assert any("HUBL alpha 0 " in n for n in report.table_notes(run, "metaworld"))
