@@ -72,7 +72,9 @@ setup() {
     fi
     echo "run.sh: installing pinned requirements into $VENV (first run only)" >&2
     "$VENV/bin/python" -m pip install --quiet --upgrade "pip>=24" 2>&1 | grep -v '^WARNING: Location' >&2 || true
-    "$VENV/bin/python" -m pip install --quiet -r requirements.txt
+    # pip warns once per package about this machine's missing local index folders: noise
+    "$VENV/bin/python" -m pip install --quiet -r requirements.txt 2>&1 |
+        { grep -v '^WARNING: Location' >&2 || true; }
     "$VENV/bin/python" -m pip install --quiet --no-deps --no-build-isolation -e .
     echo "$want" >"$stamp"
 }
