@@ -114,6 +114,7 @@ class RunOptions:
     baselines: bool = True              # train and evaluate the baselines (off in a parallel run)
     skip_evaluated: bool = False        # keep rows already in the results file (resume a run)
     tasks: tuple | None = None          # per-task benchmarks: these tasks only; None: all with data
+    benchmarks: tuple | None = None     # these of a notebook's BENCHMARKS only; None: all of them
 
     @classmethod
     def from_env(cls) -> "RunOptions":
@@ -146,8 +147,12 @@ class Stage:
         self.data_dir = project_path(data_dir)  # relative: from the project root, in Lab too
         self.options = RunOptions.from_env() if options is None else options
         self.benchmarks = [benchmark(b) for b in (benchmarks or list(BENCHMARKS))]
+        if self.options.benchmarks is not None:  # e.g. a MetaWorld-only run of the whole series
+            keep = {benchmark(b).name for b in self.options.benchmarks}
+            self.benchmarks = [b for b in self.benchmarks if b.name in keep]
         if not self.benchmarks:
-            raise ValueError("Stage: no benchmark selected")
+            raise ValueError(f"Stage: no benchmark selected (notebook: {list(benchmarks or BENCHMARKS)}, "
+                             f"run option benchmarks: {self.options.benchmarks})")
         self.names = [n for b in self.benchmarks for n in self._dataset_names(b)]
         self.results: dict = {}
         self.eval_log: list[dict] = []

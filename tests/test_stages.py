@@ -56,6 +56,12 @@ def test_names_seeds_configs_and_checkpoints(tmp_path):
     assert lite.names == ["metaworld", "robosuite/can"] and lite.seeds("metaworld") == [0, 1, 2]
     assert stages.Stage("lite", 0, tmp_path / "r", tmp_path / "d", ["metaworld"],
                         stages.RunOptions(seeds=(2,))).seeds("metaworld") == [2]
+    only_mw = stages.Stage("lite", 0, tmp_path / "r", tmp_path / "d",
+                           options=stages.RunOptions(benchmarks=("metaworld",)))
+    assert only_mw.names == ["metaworld"]                          # the run option narrows BENCHMARKS
+    with pytest.raises(ValueError, match=r"no benchmark selected .*\['robosuite'\]"):
+        stages.Stage("lite", 0, tmp_path / "r", tmp_path / "d", ["robosuite"],
+                     stages.RunOptions(benchmarks=("metaworld",)))
     flow = stage.flow_config("robosuite/lift")
     assert (flow.chunk, flow.action_dim) == (10, 7)
     assert stage.checkpoint("03_nfiql", "robosuite/lift", seed=1, tag="_b2").name == "03_nfiql_robosuite_lift_s1_b2.pt"

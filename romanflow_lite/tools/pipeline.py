@@ -812,7 +812,8 @@ def main(argv: list[str] | None = None) -> int:
                         help="delete the selected notebooks' checkpoints first, then re-execute them")
     parser.add_argument("--option", action="append", metavar="NAME=VALUE",
                         help="a stage run option (romanflow_lite.stages.RunOptions), e.g. "
-                             "seeds=[1,2], baselines=false, skip_evaluated=true, tasks=[\"lift\"]")
+                             "seeds=[1,2], baselines=false, skip_evaluated=true, tasks=[\"lift\"], "
+                             "benchmarks=[\"metaworld\"]")
     args = parser.parse_args(argv)
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, _interrupt)
