@@ -425,11 +425,12 @@ def _alive(pid: int) -> bool:
     return state not in ("Z", "X")  # a zombie waiting for a parent to reap it is gone
 
 
-@pytest.mark.parametrize("to", ["runner", "process group"])  # kill -INT <pid>, or a terminal's Ctrl-C
-def test_ctrl_c_stops_the_kernel_records_and_exits_130(series, tmp_path, to):
+@pytest.mark.parametrize("to,jobs", [("runner", 1), ("process group", 1),  # kill -INT, a terminal's Ctrl-C
+                                     ("process group", 2)])                # ... in a --jobs run
+def test_ctrl_c_stops_the_kernel_records_and_exits_130(series, tmp_path, to, jobs):
     (tmp_path / "driver.py").write_text(DRIVER)
     args = [sys.executable, str(tmp_path / "driver.py"), str(series), "--scale", "smoke",
-            "--run-dir", str(tmp_path / "run"), "--data-dir", str(tmp_path / "data")]
+            "--run-dir", str(tmp_path / "run"), "--data-dir", str(tmp_path / "data"), "--jobs", str(jobs)]
     assert subprocess.run(args, capture_output=True).returncode == 0
     write_notebook(series, "01_second", SLEEPER)  # the previous run's 01 was ok
     proc = subprocess.Popen(args, stderr=subprocess.PIPE, text=True, start_new_session=True)
@@ -527,3 +528,76 @@ def test_the_stamp_ignores_outputs_lab_saves_into_the_notebook(tmp_path):
     data["cells"][0]["source"] = 'SCALE = "smoke"'
     path.write_text(json.dumps(data))
     assert pipeline.source_sha256(path) != before        # an edited cell: stale
+
+
+# ----------------------------------------------------------------------------- --jobs
+
+TIMED = '''# %% tags=["parameters"]
+SCALE = "lite"
+SEED = 0
+RUN_DIR = "runs/lite"
+DATA_DIR = "data"
+TORCH_THREADS = 9
+
+# %%
+import json, pathlib, time
+start = time.time()
+time.sleep({sleep})
+assert {ok}, "deliberate failure"
+out = pathlib.Path(RUN_DIR) / "tables"
+out.mkdir(parents=True, exist_ok=True)
+(out / "{name}.json").write_text(json.dumps(dict(start=start, end=time.time(), threads=TORCH_THREADS)))
+'''
+
+
+@pytest.fixture
+def parallel(tmp_path, monkeypatch):
+    """00 and 01 read nothing; 02 reads 00's output; 03 reads nothing but times code."""
+    nbdir = tmp_path / "notebooks"
+    nbdir.mkdir()
+    for name in ("00_a", "01_b", "02_c", "03_d"):
+        write_notebook(nbdir, name, TIMED.format(name=name[3:], sleep=3, ok=True))
+    monkeypatch.setattr(pipeline, "OUTPUTS", {k: [f"{{run_dir}}/tables/{n}.json"]
+                                              for k, n in {"00": "a", "01": "b", "02": "c", "03": "d"}.items()})
+    monkeypatch.setattr(pipeline, "INPUTS", {"00": [], "01": [], "02": ["{run_dir}/tables/a.json"], "03": []})
+    monkeypatch.setattr(pipeline, "TIMES_CODE", {"03"})
+    monkeypatch.setattr(os, "cpu_count", lambda: 4)
+    return nbdir
+
+
+def spans(tmp_path) -> dict:
+    return {p.stem: json.loads(p.read_text()) for p in (tmp_path / "run" / "tables").glob("*.json")}
+
+
+def test_prerequisites_of_the_series_let_04_and_05_run_together():
+    needs = pipeline.prerequisites(pipeline.discover())
+    assert "03_nfiql" in needs["04_hubl"] and "03_nfiql" in needs["05_distillation"]
+    assert "04_hubl" not in needs["05_distillation"]            # independent: --jobs 2 runs both
+    assert "05_distillation" in needs["06_latency"] and needs["01_arnf_likelihood"] == []
+    assert set(needs["07_report"]) == {nb.name for nb in pipeline.discover()[:7]} - {"01_arnf_likelihood"}
+
+
+def test_jobs_run_independent_notebooks_together_and_dependents_after(parallel, tmp_path):
+    record = run(parallel, tmp_path, jobs=2)
+    s = spans(tmp_path)
+    assert s["a"]["start"] < s["b"]["end"] and s["b"]["start"] < s["a"]["end"]  # 00 and 01 overlapped
+    assert s["c"]["start"] >= s["a"]["end"]                                     # 02 waited for 00
+    others = [s[k] for k in "abc"]
+    assert all(o["end"] <= s["d"]["start"] or o["start"] >= s["d"]["end"] for o in others)  # 03 alone
+    assert s["a"]["threads"] == s["b"]["threads"] == 2       # shared: cpu_count 4 // 2 jobs
+    assert s["d"]["threads"] == 9                             # alone: the notebook's own default
+    assert record["jobs"] == 2 and all(e["ok"] for e in record["notebooks"].values())
+    assert record["notebooks"]["00_a"]["torch_threads"] == 2
+    again = run(parallel, tmp_path, jobs=2)                   # a second run skips them all
+    assert all(e["skipped_last_run"] for e in again["notebooks"].values())
+
+
+def test_a_failure_in_a_parallel_run_stops_what_depends_on_it(parallel, tmp_path):
+    write_notebook(parallel, "00_a", TIMED.format(name="a", sleep=1, ok=False))
+    with pytest.raises(pipeline.PipelineError, match=r"00_a.*deliberate failure") as err:
+        run(parallel, tmp_path, jobs=2)
+    assert err.value.code == pipeline.EXIT_NOTEBOOK
+    s = spans(tmp_path)
+    assert "b" in s and "c" not in s          # 01 ran beside it; 02 (reads 00) never started
+    with pytest.raises(pipeline.PipelineError, match="--jobs must be a whole number"):
+        run(parallel, tmp_path, jobs=0)

@@ -2,7 +2,7 @@
 
     python -m romanflow_lite.tools.pipeline --scale smoke|lite|full [--only 00,01] [--run-dir DIR]
                                             [--data-dir DIR] [--seed N] [--force | --fresh]
-                                            [--option NAME=VALUE ...]
+                                            [--jobs N] [--option NAME=VALUE ...]
 
 Notebooks run in order (00, 01, ...), each with the parameters SCALE, SEED, RUN_DIR and
 DATA_DIR injected by papermill and the repository root as working directory. The executed copy
@@ -18,6 +18,11 @@ those; unrelated notebooks stay skipped. `--force` re-executes the selected note
 training is resumable and deterministic, so the stage layer still reuses finished checkpoints
 whose recorded inputs match. `--fresh` also deletes the selected notebooks' checkpoints
 (RUN_DIR/checkpoints/<NN>_*) first, so everything retrains.
+
+`--jobs N` runs up to N notebooks at once, each as soon as the notebooks it reads from are done
+(INPUTS against OUTPUTS and checkpoint prefixes: `prerequisites`), e.g. 04 and 05 together after
+03; notebooks that time code (TIMES_CODE: 01, 06) run alone. A notebook sharing the CPU gets
+TORCH_THREADS = cpu_count // N when its parameters cell declares it.
 
 `--option` sets the stage layer's run options (`stages.RunOptions`: which seeds, baselines on or
 off, keep already evaluated rows), the operations knobs that are not notebook parameters.
@@ -49,8 +54,11 @@ import signal
 import subprocess
 import sys
 import tempfile
+import threading
 import time
+from concurrent import futures
 from dataclasses import dataclass
+from fnmatch import fnmatch
 from importlib import metadata
 from pathlib import Path
 
@@ -120,7 +128,7 @@ INPUTS: dict[str, list[str]] = {
     "01": [],
     "02": DATASETS,
     "03": DATASETS + ["{run_dir}/checkpoints/02_il_*.pt"],
-    "04": DATASETS + ["{run_dir}/checkpoints/02_il_*.pt"],
+    "04": DATASETS + ["{run_dir}/checkpoints/02_il_*.pt", "{run_dir}/checkpoints/03_filtered_bc_*.pt"],
     "05": DATASETS + ["{run_dir}/checkpoints/02_il_flow_*.pt", "{run_dir}/checkpoints/03_nfiql_*.pt"],
     # 06: the timed checkpoints, and the success rates of its speed-performance figure
     "06": ["{run_dir}/checkpoints/02_il_bc_*.pt", "{run_dir}/checkpoints/03_nfiql_*_s*.pt",
@@ -132,6 +140,10 @@ INPUTS: dict[str, list[str]] = {
                       "{run_dir}/checkpoints/02_il_flow_*.pt",
                       "{run_dir}/checkpoints/03_nfiql_*.pt", "{run_dir}/checkpoints/05_student_*.pt"],
 }
+
+# Notebooks whose tables are wall-clock measurements: with --jobs they run alone, so that no other
+# notebook's training shares their cores (01 times the inverse, 06 the policies' latency).
+TIMES_CODE = {"01", "06"}
 
 VERSIONED_PACKAGES = (
     "torch", "numpy", "metaworld", "mujoco", "robosuite", "gymnasium", "h5py", "matplotlib",
@@ -414,6 +426,21 @@ def _signal_name(returncode: int | None) -> str:
     return f"killed by {name}" + (" (out of memory?)" if -returncode == signal.SIGKILL else "")
 
 
+# Worker processes now running (a --jobs run has several), each mapped to the reason it was told
+# to stop (None while it runs normally).
+_LIVE: dict = {}
+_LIVE_LOCK = threading.Lock()
+
+
+def stop_live_workers(reason: str) -> None:
+    """SIGTERM every running worker (each stops its kernel and reports the cell it was in)."""
+    with _LIVE_LOCK:
+        for proc in _LIVE:
+            _LIVE[proc] = reason
+            if proc.poll() is None:
+                proc.terminate()
+
+
 def run_one(nb_path: Path, out_path: Path, parameters: dict, cwd: Path, options: dict | None = None) -> dict:
     """Execute one notebook in a worker process; return its status, wall time, peak memory and
     any error with the cell at fault.
@@ -428,8 +455,11 @@ def run_one(nb_path: Path, out_path: Path, parameters: dict, cwd: Path, options:
     proc = subprocess.Popen([sys.executable, "-m", "romanflow_lite.tools.pipeline", "--_worker", spec],
                             stdout=subprocess.PIPE, text=True, env=env)  # stderr: papermill's cell bar
     interrupted = None
+    with _LIVE_LOCK:
+        _LIVE[proc] = None
     try:
         stdout, _ = proc.communicate()
+        interrupted = _LIVE.get(proc)  # set by stop_live_workers (a parallel run's Ctrl-C)
     except KeyboardInterrupt as e:
         interrupted = str(e) or "SIGINT"
         proc.terminate()
@@ -438,6 +468,9 @@ def run_one(nb_path: Path, out_path: Path, parameters: dict, cwd: Path, options:
         except (KeyboardInterrupt, subprocess.TimeoutExpired):  # a second Ctrl-C, or a stuck worker
             proc.kill()  # its kernel follows: ipykernel exits when its parent is gone
             stdout, _ = proc.communicate()
+    finally:
+        with _LIVE_LOCK:
+            _LIVE.pop(proc, None)
     wall = time.perf_counter() - start
     result = None
     for line in reversed((stdout or "").splitlines()):
@@ -623,18 +656,21 @@ def _keep_executed(tmp: Path, out_path: Path, failed_path: Path, ok: bool) -> st
 def run_pipeline(scale: str = "lite", only: str | None = None, run_dir: str | Path | None = None,
                  data_dir: str | Path = "data", seed: int = 0, force: bool = False,
                  notebooks_dir: Path | None = None, cwd: Path = REPO_ROOT,
-                 options: dict | None = None, fresh: bool = False) -> dict:
+                 options: dict | None = None, fresh: bool = False, jobs: int = 1) -> dict:
     """Run (part of) the series; return the timings record. Raises PipelineError on failure
     (its `code` is the exit status).
 
     options: run options of the stage layer (`stages.RunOptions`: seeds, baselines, ...), the
     operations knobs that are not notebook parameters; they are part of the stamp.
     force: re-execute the selected notebooks even if done. fresh: also delete their checkpoints
-    first (implies force)."""
+    first (implies force). jobs: notebooks run at once, each once those it reads from are done
+    (`prerequisites`; 1: one after another)."""
     from tqdm.auto import tqdm
 
     started = time.time()
     check_scale(scale)
+    if not (isinstance(jobs, int) and jobs >= 1):
+        raise PipelineError(f"--jobs must be a whole number >= 1, got {jobs!r}")
     run_dir = Path(run_dir if run_dir is not None else Path("runs") / scale)
     run_dir = (cwd / run_dir) if not run_dir.is_absolute() else run_dir
     data_dir = Path(data_dir)
@@ -660,12 +696,12 @@ def run_pipeline(scale: str = "lite", only: str | None = None, run_dir: str | Pa
                 for path in sorted(paths.checkpoints.glob(f"{nb.number}_*")):
                     path.unlink()
                     tqdm.write(f"fresh: removed checkpoint {path}", file=sys.stderr)
-        return _run_series(notebooks, scale, seed, run_dir, data_dir, paths, force, cwd, options)
+        return _run_series(notebooks, scale, seed, run_dir, data_dir, paths, force, cwd, options, jobs)
     finally:
         lock.close()
 
 
-def _run_series(notebooks, scale, seed, run_dir, data_dir, paths, force, cwd, options) -> dict:
+def _run_series(notebooks, scale, seed, run_dir, data_dir, paths, force, cwd, options, jobs=1) -> dict:
     from tqdm.auto import tqdm
 
     timings_path = run_dir / "timings.json"
@@ -674,34 +710,146 @@ def _run_series(notebooks, scale, seed, run_dir, data_dir, paths, force, cwd, op
     except ValueError:  # damaged: start a new record rather than refuse to run
         record = {}
     record.update({"scale": scale, "seed": seed, "versions": package_versions(),
-                   "torch_threads": _torch_threads(), "cpu_count": os.cpu_count()})
+                   "torch_threads": _torch_threads(), "cpu_count": os.cpu_count(), "jobs": jobs})
     record.setdefault("notebooks", {})
 
     bar = tqdm(notebooks, desc=f"pipeline ({scale})", unit="notebook")
-    for nb in bar:
+    run = lambda nb, threads=None: _run_notebook(nb, record, scale, seed, run_dir, data_dir, paths,
+                                                 force, cwd, options, threads)
+    if jobs > 1:
+        try:
+            _run_parallel(notebooks, run, jobs, bar)
+        finally:
+            bar.close()  # before the error line, so that it is the last line on the terminal
+    for nb in (bar if jobs == 1 else ()):
         bar.set_postfix_str(nb.name)
         try:
-            _run_notebook(nb, record, scale, seed, run_dir, data_dir, paths, force, cwd, options)
+            run(nb)
         except KeyboardInterrupt as e:  # outside the worker (hashing inputs, saving): record it
-            entry = record["notebooks"].get(nb.name, {})
-            if entry.get("status") == "running":
-                entry.update({"status": "interrupted", "ok": False})
-                try:
-                    write_json(timings_path, record)
-                except OSError:
-                    pass  # the interruption is the news
+            _record_interrupted(record, nb, timings_path)
             raise PipelineError(f"interrupted by the user ({e or 'SIGINT'}) at notebook "
                                 f"{nb.path.name}, outside its cells", EXIT_INTERRUPTED) from None
     save_json(timings_path, record, "at the end of the run")
     return record
 
 
-def _run_notebook(nb, record, scale, seed, run_dir, data_dir, paths, force, cwd, options) -> None:
-    """Skip `nb` if done, else run it and record the outcome; raise PipelineError on a fault."""
+def _record_interrupted(record: dict, nb, timings_path: Path) -> None:
+    entry = record["notebooks"].get(nb.name, {})
+    if entry.get("status") == "running":
+        entry.update({"status": "interrupted", "ok": False})
+        try:
+            write_json(timings_path, record)
+        except OSError:
+            pass  # the interruption is the news
+
+
+def depends_on(later: Notebook, earlier: Notebook) -> bool:
+    """`later` reads what `earlier` makes: a checkpoint named by `earlier`'s number
+    (checkpoints/NN_*), or a file one of `earlier`'s declared outputs names."""
+    for wanted in INPUTS.get(later.number, []):
+        if f"/checkpoints/{earlier.number}_" in wanted:
+            return True
+        if any(fnmatch(made, wanted) or fnmatch(wanted, made) for made in OUTPUTS.get(earlier.number, [])):
+            return True
+    return False
+
+
+def prerequisites(notebooks: list[Notebook]) -> dict[str, list[str]]:
+    """For each selected notebook, the earlier selected notebooks it must wait for (one not
+    selected is taken as done, as in a sequential run)."""
+    return {b.name: [a.name for a in notebooks if a.number < b.number and depends_on(b, a)]
+            for b in notebooks}
+
+
+def _run_parallel(notebooks, run, jobs: int, bar) -> None:
+    """Run up to `jobs` notebooks at once, each as soon as the notebooks it reads from are done
+    (`prerequisites`), in series order otherwise; a TIMES_CODE notebook runs alone. A notebook
+    that shares the CPU with others gets an equal share of its threads (TORCH_THREADS). After a
+    failure nothing new starts; the running ones finish, and the first failure is raised."""
+    needs = prerequisites(notebooks)
+    pending, running, finished, failure = list(notebooks), {}, set(), None
+    share = max(1, (os.cpu_count() or 1) // jobs)
+
+    def startable(nb, busy):
+        if any(d not in finished for d in needs[nb.name]):
+            return False
+        return not busy or (nb.number not in TIMES_CODE and
+                            not any(r.number in TIMES_CODE for r in busy))
+
+    with futures.ThreadPoolExecutor(max_workers=jobs) as pool:
+        try:
+            while pending or running:
+                if failure is None:
+                    for nb in list(pending):
+                        busy = list(running.values())
+                        if len(busy) >= jobs or not startable(nb, busy):
+                            continue
+                        # alone now and nothing could join it: all threads; else its share
+                        others = [o for o in pending if o is not nb and startable(o, busy + [nb])]
+                        alone = not busy and (nb.number in TIMES_CODE or not others)
+                        pending.remove(nb)
+                        running[pool.submit(run, nb, None if alone else share)] = nb
+                        bar.set_postfix_str(", ".join(n.name for n in running.values()))
+                if not running:  # a failure, or nothing can start (cannot happen: deps are earlier)
+                    break
+                done, _ = futures.wait(running, return_when=futures.FIRST_COMPLETED)
+                for fut in done:
+                    nb = running.pop(fut)
+                    try:
+                        fut.result()
+                        finished.add(nb.name)
+                        bar.update(1)
+                    except PipelineError as e:
+                        failure = failure or e
+        except KeyboardInterrupt as e:
+            reason = f"interrupted by the user ({e or 'SIGINT'})"
+            stop_live_workers(reason)
+            stopped = []  # each running notebook's own report: the cell it was stopped in
+            for fut in running:
+                try:
+                    fut.result()
+                except PipelineError as err:
+                    stopped.append(err)
+            raise (stopped[0] if stopped else PipelineError(
+                f"{reason} while running " + ", ".join(nb.path.name for nb in running.values()),
+                EXIT_INTERRUPTED)) from None
+    if failure is not None:
+        raise failure
+
+
+def _run_notebook(nb, record, scale, seed, run_dir, data_dir, paths, force, cwd, options,
+                  threads: int | None = None) -> None:
+    """Skip `nb` if done, else run it and record the outcome; raise PipelineError on a fault.
+    threads: TORCH_THREADS for a notebook that declares it (a parallel run's share of the CPU)."""
+    with _RECORD_LOCK:  # a --jobs run records several notebooks in one timings.json
+        ready = _prepare_notebook(nb, record, scale, seed, run_dir, data_dir, paths, force, options)
+    if ready is None:
+        return
+    stamp, stamp_path, tmp, out_path, failed_path = ready
+    parameters = {"SCALE": scale, "SEED": seed, "RUN_DIR": str(run_dir), "DATA_DIR": str(data_dir)}
+    if threads is not None and declares(nb.path, "TORCH_THREADS"):
+        parameters["TORCH_THREADS"] = threads
+    result = run_one(nb.path, tmp, parameters, cwd, options)
+    with _RECORD_LOCK:
+        _finish_notebook(nb, record, result, stamp, stamp_path, tmp, out_path, failed_path,
+                         run_dir, data_dir, scale, threads)
+
+
+_RECORD_LOCK = threading.RLock()
+
+
+def declares(nb_path: Path, name: str) -> bool:
+    """Whether the notebook's parameters cell defines `name`."""
+    code = [c for c in json.loads(Path(nb_path).read_text()).get("cells", []) if c.get("cell_type") == "code"]
+    return bool(code) and re.search(rf"^{name}\s*=", "".join(code[0].get("source", "")), re.M) is not None
+
+
+def _prepare_notebook(nb, record, scale, seed, run_dir, data_dir, paths, force, options):
+    """The stamp check, then the record's `running` entry and the executed copy's temporary;
+    None when `nb` is done and skipped."""
     from tqdm.auto import tqdm
 
     timings_path = run_dir / "timings.json"
-    parameters = {"SCALE": scale, "SEED": seed, "RUN_DIR": str(run_dir), "DATA_DIR": str(data_dir)}
     # Inputs are read now, after the notebooks before this one ran: their new outputs count.
     outputs = declared_outputs(nb, run_dir, data_dir, scale)
     inputs = identities(declared_inputs(nb, run_dir, data_dir, scale))
@@ -726,8 +874,16 @@ def _run_notebook(nb, record, scale, seed, run_dir, data_dir, paths, force, cwd,
         os.close(fd)
     except OSError as e:
         raise write_failure(out_path, e, f"the executed copy of {nb.path.name}") from None
-    tmp = Path(tmp)
-    result = run_one(nb.path, tmp, parameters, cwd, options)
+    return stamp, stamp_path, Path(tmp), out_path, failed_path
+
+
+def _finish_notebook(nb, record, result, stamp, stamp_path, tmp, out_path, failed_path,
+                     run_dir, data_dir, scale, threads) -> None:
+    """Record a run's outcome, keep its executed copy and write its stamp."""
+    from tqdm.auto import tqdm
+
+    timings_path = run_dir / "timings.json"
+    entry = record["notebooks"][nb.name]
     status = result["status"]
     outputs = declared_outputs(nb, run_dir, data_dir, scale)  # again: a glob names what was written
     if status == "ok" and missing_files(outputs):
@@ -737,6 +893,8 @@ def _run_notebook(nb, record, scale, seed, run_dir, data_dir, paths, force, cwd,
     entry.update({"status": status, "ok": status == "ok", "wall_s": result["wall_s"],
                   "peak_rss_mb": result.get("peak_rss_mb"),
                   "finished": time.strftime("%Y-%m-%dT%H:%M:%S")})
+    if threads is not None:
+        entry["torch_threads"] = threads  # its share in a --jobs run
     if status != "ok":
         entry.update({k: result[k] for k in ("cell_index", "cell_first_line", "error") if k in result})
     message = _failure_message(nb, result) if status != "ok" else ""
@@ -810,6 +968,10 @@ def main(argv: list[str] | None = None) -> int:
                         help="re-execute the selected notebooks even if done (checkpoints are reused)")
     parser.add_argument("--fresh", action="store_true",
                         help="delete the selected notebooks' checkpoints first, then re-execute them")
+    parser.add_argument("--jobs", type=int, default=1,
+                        help="notebooks run at once, each once the notebooks it reads from are done "
+                             "(e.g. 04 and 05 together after 03; 01 and 06 time code and run alone); "
+                             "each then gets its share of the CPU as TORCH_THREADS (default 1)")
     parser.add_argument("--option", action="append", metavar="NAME=VALUE",
                         help="a stage run option (romanflow_lite.stages.RunOptions), e.g. "
                              "seeds=[1,2], baselines=false, skip_evaluated=true, tasks=[\"lift\"], "
@@ -821,7 +983,7 @@ def main(argv: list[str] | None = None) -> int:
         check_scale(args.scale)
         run_pipeline(scale=args.scale, only=args.only, run_dir=args.run_dir,
                      data_dir=args.data_dir, seed=args.seed, force=args.force, fresh=args.fresh,
-                     options=parse_options(args.option))
+                     options=parse_options(args.option), jobs=args.jobs)
     except PipelineError as e:
         print("pipeline: error: " + " ".join(str(e).split("\n")), file=sys.stderr)
         return e.code
