@@ -236,6 +236,14 @@ def test_save_reference_copies_a_complete_run_with_provenance(tmp_path, monkeypa
     section = report.readme_section(root)
     assert section.startswith("### The `lite` reference run")
     assert report.success_table(report.load_run(folder), "metaworld") in section
+    assert "narrowed run" not in section and prov["run_options"] == {}
+    # a run narrowed with pipeline --option says so in its provenance and in the README section
+    (folder / "notebooks").mkdir(exist_ok=True)
+    (folder / "notebooks" / "03_nfiql.done.json").write_text(json.dumps(
+        {"scale": "lite", "options": {"benchmarks": ["metaworld"], "seeds": [0]}}))
+    prov = json.loads((report.save_reference(folder, root, notebooks=[]) / "provenance.json").read_text())
+    assert prov["run_options"] == {"03_nfiql": {"benchmarks": ["metaworld"], "seeds": [0]}}
+    assert 'A narrowed run** (pipeline `--option` benchmarks=["metaworld"], seeds=[0])' in report.readme_section(root)
     # smoke numbers are never a reference in the project's own folder
     smoke = hand_run(tmp_path / "s", scale="smoke")
     with pytest.raises(ValueError, match="smoke run only tests code paths"):

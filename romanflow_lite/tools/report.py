@@ -22,6 +22,7 @@ says what `readme_section()` makes of the committed files.
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import os
 import platform
@@ -473,17 +474,21 @@ def paper_figure(run: Mapping, benchmark: str, ax=None):
 # ----------------------------------------------------------------------------- costs
 
 def timings_table(timings: Mapping | None) -> str:
-    """Markdown: per notebook, its status, wall time and peak memory as timings.json records
-    them (the pipeline runner writes it), and whether the last run skipped it."""
+    """Markdown: per notebook, its status, wall time, peak memory and torch threads as
+    timings.json records them (the pipeline runner writes it), and whether the last run skipped
+    it. Threads: a `--jobs` run's share ("1, beside others"), else the notebook's own setting."""
     if not timings or not timings.get("notebooks"):
         return ""
     lines = []
     for name, e in sorted(timings["notebooks"].items()):
         wall = e.get("wall_s")
         mem = e.get("peak_rss_mb")
+        threads = "its TORCH_THREADS" if e.get("torch_threads") is None else f"{e['torch_threads']}, beside others"
         lines.append([name, e.get("status", "?"), "–" if wall is None else f"{wall:.0f} ({wall / 60:.1f} min)",
-                      "–" if mem is None else f"{mem / 1024:.2f}", "yes" if e.get("skipped_last_run") else "no"])
-    return _md_table(["notebook", "status", "wall time (s)", "peak memory (GB)", "skipped in the last run"], lines)
+                      "–" if mem is None else f"{mem / 1024:.2f}", threads,
+                      "yes" if e.get("skipped_last_run") else "no"])
+    return _md_table(["notebook", "status", "wall time (s)", "peak memory (GB)", "torch threads",
+                      "skipped in the last run"], lines)
 
 
 def timings_note(timings: Mapping | None) -> str:
@@ -662,8 +667,30 @@ def save_reference(run_dir: str | os.PathLike, root: str | os.PathLike = REFEREN
         "scale": scale, "copied": time.strftime("%Y-%m-%d"), "run_dir": run_dir.name,
         "versions": timings.get("versions", {}), "torch_threads": timings.get("torch_threads"),
         "run_cpu_count": timings.get("cpu_count"), "machine": machine(), "git": git_state(),
-        "files": copied})
+        "run_options": run_options(run_dir), "files": copied})
     return target
+
+
+def run_options(run_dir: Path) -> dict:
+    """The pipeline's --option values each notebook last ran with (from its stamp), so that a
+    narrowed run (one benchmark, fewer seeds) says so wherever its numbers are shown."""
+    found = {}
+    for stamp in sorted((Path(run_dir) / "notebooks").glob("*.done.json")):
+        options = read_json(stamp).get("options") or {}
+        if options:
+            found[stamp.name[: -len(".done.json")]] = options
+    return found
+
+
+def options_line(p: Mapping) -> str:
+    """'Run options: ...' for a reference made by a narrowed run; '' for a run of the presets."""
+    distinct = {json.dumps(o, sort_keys=True) for o in (p.get("run_options") or {}).values()}
+    if not distinct:
+        return ""
+    text = "; ".join(", ".join(f"{k}={json.dumps(v)}" for k, v in sorted(json.loads(d).items()))
+                     for d in sorted(distinct))
+    return (f" **A narrowed run** (pipeline `--option` {text}): only those benchmarks and stage seeds, "
+            "not the scale's full preset.")
 
 
 def reference_scales(root: str | os.PathLike = REFERENCE_ROOT) -> list[str]:
@@ -723,7 +750,8 @@ def readme_section(root: str | os.PathLike = REFERENCE_ROOT) -> str:
     for scale in scales:
         folder = reference_dir(scale, root)
         run = load_run(folder)
-        parts.append(f"### The `{scale}` reference run\n\n{provenance_line(run['provenance'])} "
+        parts.append(f"### The `{scale}` reference run\n\n{provenance_line(run['provenance'])}"
+                     f"{options_line(run['provenance'])} "
                      f"Files: `data/reference/{scale}/`.\n\n" + run_report(run, heading="####"))
     return "\n".join(parts)
 
