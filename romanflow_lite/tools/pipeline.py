@@ -213,8 +213,8 @@ def select(notebooks: list[Notebook], only: str | None) -> list[Notebook]:
     return [nb for nb in notebooks if nb.number in set(wanted)]
 
 
-def check_parameters_cell(path: Path) -> None:
-    """The first code cell must be tagged `parameters` and define SCALE, SEED and RUN_DIR."""
+def parameters_source(path: Path) -> str:
+    """The source of the notebook's first code cell, which must be tagged `parameters`."""
     try:
         doc = json.loads(Path(path).read_text())
     except (OSError, json.JSONDecodeError) as e:
@@ -224,7 +224,12 @@ def check_parameters_cell(path: Path) -> None:
         raise PipelineError(
             f"{path}: the first code cell is not tagged 'parameters'; papermill could not inject "
             "SCALE, SEED and RUN_DIR (tag it with `# %% tags=[\"parameters\"]` in the .py file)")
-    source = "".join(code[0].get("source", ""))
+    return "".join(code[0].get("source", ""))
+
+
+def check_parameters_cell(path: Path) -> None:
+    """The first code cell must be tagged `parameters` and define SCALE, SEED and RUN_DIR."""
+    source = parameters_source(path)
     missing = [name for name in ("SCALE", "SEED", "RUN_DIR")
                if not re.search(rf"^{name}\s*=", source, re.M)]
     if missing:
@@ -721,14 +726,15 @@ def _run_series(notebooks, scale, seed, run_dir, data_dir, paths, force, cwd, op
             _run_parallel(notebooks, run, jobs, bar)
         finally:
             bar.close()  # before the error line, so that it is the last line on the terminal
-    for nb in (bar if jobs == 1 else ()):
-        bar.set_postfix_str(nb.name)
-        try:
-            run(nb)
-        except KeyboardInterrupt as e:  # outside the worker (hashing inputs, saving): record it
-            _record_interrupted(record, nb, timings_path)
-            raise PipelineError(f"interrupted by the user ({e or 'SIGINT'}) at notebook "
-                                f"{nb.path.name}, outside its cells", EXIT_INTERRUPTED) from None
+    else:
+        for nb in bar:
+            bar.set_postfix_str(nb.name)
+            try:
+                run(nb)
+            except KeyboardInterrupt as e:  # outside the worker (hashing inputs, saving): record it
+                _record_interrupted(record, nb, timings_path)
+                raise PipelineError(f"interrupted by the user ({e or 'SIGINT'}) at notebook "
+                                    f"{nb.path.name}, outside its cells", EXIT_INTERRUPTED) from None
     save_json(timings_path, record, "at the end of the run")
     return record
 
@@ -840,8 +846,7 @@ _RECORD_LOCK = threading.RLock()
 
 def declares(nb_path: Path, name: str) -> bool:
     """Whether the notebook's parameters cell defines `name`."""
-    code = [c for c in json.loads(Path(nb_path).read_text()).get("cells", []) if c.get("cell_type") == "code"]
-    return bool(code) and re.search(rf"^{name}\s*=", "".join(code[0].get("source", "")), re.M) is not None
+    return re.search(rf"^{name}\s*=", parameters_source(nb_path), re.M) is not None
 
 
 def _prepare_notebook(nb, record, scale, seed, run_dir, data_dir, paths, force, options):
