@@ -100,7 +100,7 @@ from romanflow_lite.config import ILConfig, NFIQLConfig
 from romanflow_lite.nfiql import prefix_targets
 from romanflow_lite.stages import Stage
 from romanflow_lite.tools import plots, results as res
-from romanflow_lite.tools.files import read_json, write_json
+from romanflow_lite.tools.files import load_checkpoint, read_json, write_json
 from romanflow_lite.tools.plots import save_figure
 
 torch.set_num_threads(TORCH_THREADS)
@@ -114,7 +114,7 @@ temperature = ILConfig.at(SCALE).temperature if TEMPERATURE is None else TEMPERA
 
 # The ablation's strengths. "record": the benchmark's own HUBL alpha (robosuite 0.15, the
 # paper's RoboMimic value); MetaWorld's record trains without HUBL (alpha 0), so it takes the
-# paper's LIBERO value 0.2 instead. alpha 0 (plain eq. 7, the NF-IQL row) is always trained.
+# paper's LIBERO value 0.2 instead. alpha 0 (plain eq. 7, the NF-IQL row) is always in the table.
 LIBERO_ALPHA = 0.2
 DEFAULT_ALPHAS = {"smoke": (0.0, "record", 0.5), "lite": (0.0, "record", 0.5),
                   "full": (0.0, 0.05, "record", 0.3, 0.5)}
@@ -289,22 +289,49 @@ plt.show()
 # seed draw the same batches and the same training noise, so two $\alpha$ of one seed differ
 # only in the critic's targets: their difference is paired. Checkpoints resume; a finished run
 # is loaded instead of retrained.
+#
+# At the benchmark's own strength (MetaWorld's record: $\alpha$ = 0; robosuite's: 0.15) this
+# run *is* notebook 03's NF-IQL run: the same config, seed, batches and noise (03 trains a
+# Gaussian actor beside the flow, but a Gaussian's log-prob draws no noise and actors do not
+# touch the critics). So that row loads 03's finished checkpoint instead of training it again
+# (it is read, never rewritten), which saves one NF-IQL run per seed.
 
 # %%
+def nfiql_of_03(name, seed, critics, value, flow, cfg):
+    """Notebook 03's finished NF-IQL run of (name, seed), loaded into these modules (with the
+    Gaussian actor 03 trained beside the flow); (agent, history). Never trains or rewrites it."""
+    ckpt = stage.upstream(stage.checkpoint("03_nfiql", name, seed), "03")
+    gauss = il.load_policy("bc", data_of[name], stage.flow_config(name), il_cfg[name], il_checkpoint("bc", name))
+    actors = {"flow": offline_rl.Actor(flow, cfg.beta, cfg.clip), "gauss": offline_rl.Actor(gauss, cfg.beta, cfg.clip)}
+    agent = offline_rl.NFIQL(critics, value, actors, cfg)
+    done = load_checkpoint(ckpt)["step"]
+    if done < agent.steps:
+        raise RuntimeError(f"{ckpt.resolve()}: notebook 03's run stopped at step {done} of {agent.steps}; "
+                           "run notebook 03 to the end first")
+    # finished, so fit only loads it; inputs=None: 03's own staleness check already ran there
+    return agent, trainer.fit(agent, data_of[name].train, ckpt, seed=seed, progress=False)
+
+
 runs = {}
 for name, data in data_of.items():
     record = stage.record(name)
     upstream = dict(il_flow=il_checkpoint("flow", name))
     for alpha in alphas_for(name):
         cfg = stage.config(NFIQLConfig, name, hubl_alpha=alpha)
+        in_03 = cfg == rl_cfg[name] and cfg.beta == NFIQLConfig.at(SCALE).beta  # 03's settings exactly
         for seed in stage.seeds(name):
             critics, value = offline_rl.build_critics(data.obs_dim, data.n_tasks, record.chunk,
                                                       record.action_dim, cfg, data.stats, seed=seed)
             flow = il.load_policy("flow", data, stage.flow_config(name), il_cfg[name], upstream["il_flow"])
-            agent = offline_rl.NFIQL(critics, value, {"flow": offline_rl.Actor(flow, cfg.beta, cfg.clip)}, cfg)
-            ckpt = stage.checkpoint("04_nfiql_hubl", name, seed, tag=f"_a{alpha:g}")
-            h = trainer.fit(agent, data.train, ckpt, seed=seed, desc=f"NF-IQL {name} alpha {alpha:g} s{seed}",
-                            inputs=stage.inputs(name, **upstream))
+            if in_03:
+                agent, h = nfiql_of_03(name, seed, critics, value, flow, cfg)
+                ckpt = stage.checkpoint("03_nfiql", name, seed)
+                print(f"{name} alpha {alpha:g} seed {seed}: notebook 03's NF-IQL run ({ckpt.name})")
+            else:
+                agent = offline_rl.NFIQL(critics, value, {"flow": offline_rl.Actor(flow, cfg.beta, cfg.clip)}, cfg)
+                ckpt = stage.checkpoint("04_nfiql_hubl", name, seed, tag=f"_a{alpha:g}")
+                h = trainer.fit(agent, data.train, ckpt, seed=seed, desc=f"NF-IQL {name} alpha {alpha:g} s{seed}",
+                                inputs=stage.inputs(name, **upstream))
             target = offline_rl.load_nfiql(ckpt, critics, value, {"flow": flow})
             runs[(name, alpha, seed)] = dict(target=target, value=value, flow=flow, history=h,
                                              adv_std=math.sqrt(agent.adv_var), cfg=cfg)

@@ -244,6 +244,14 @@ def test_save_reference_copies_a_complete_run_with_provenance(tmp_path, monkeypa
     prov = json.loads((report.save_reference(folder, root, notebooks=[]) / "provenance.json").read_text())
     assert prov["run_options"] == {"03_nfiql": {"benchmarks": ["metaworld"], "seeds": [0]}}
     assert 'A narrowed run** (pipeline `--option` benchmarks=["metaworld"], seeds=[0])' in report.readme_section(root)
+    # a run resumed with more seeds for some notebooks names which notebooks ran with what
+    (folder / "notebooks" / "04_hubl.done.json").write_text(json.dumps(
+        {"scale": "lite", "options": {"benchmarks": ["metaworld"], "seeds": [0, 1, 2]}}))
+    (folder / "notebooks" / "05_distillation.done.json").write_text(json.dumps(
+        {"scale": "lite", "options": {"benchmarks": ["metaworld"], "seeds": [0, 1, 2]}}))
+    report.save_reference(folder, root, notebooks=[])
+    assert ('`--option` notebooks 03: benchmarks=["metaworld"], seeds=[0]; '
+            'notebooks 04, 05: benchmarks=["metaworld"], seeds=[0, 1, 2])') in report.readme_section(root)
     # smoke numbers are never a reference in the project's own folder
     smoke = hand_run(tmp_path / "s", scale="smoke")
     with pytest.raises(ValueError, match="smoke run only tests code paths"):

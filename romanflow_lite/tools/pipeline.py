@@ -128,7 +128,9 @@ INPUTS: dict[str, list[str]] = {
     "01": [],
     "02": DATASETS,
     "03": DATASETS + ["{run_dir}/checkpoints/02_il_*.pt"],
-    "04": DATASETS + ["{run_dir}/checkpoints/02_il_*.pt", "{run_dir}/checkpoints/03_filtered_bc_*.pt"],
+    # 04: its row at the benchmark's own HUBL strength is 03's NF-IQL run, loaded
+    "04": DATASETS + ["{run_dir}/checkpoints/02_il_*.pt", "{run_dir}/checkpoints/03_filtered_bc_*.pt",
+                      "{run_dir}/checkpoints/03_nfiql_*.pt"],
     "05": DATASETS + ["{run_dir}/checkpoints/02_il_flow_*.pt", "{run_dir}/checkpoints/03_nfiql_*.pt"],
     # 06: the timed checkpoints, and the success rates of its speed-performance figure
     "06": ["{run_dir}/checkpoints/02_il_bc_*.pt", "{run_dir}/checkpoints/03_nfiql_*_s*.pt",

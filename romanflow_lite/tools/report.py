@@ -683,13 +683,25 @@ def run_options(run_dir: Path) -> dict:
 
 
 def options_line(p: Mapping) -> str:
-    """'Run options: ...' for a reference made by a narrowed run; '' for a run of the presets."""
-    distinct = {json.dumps(o, sort_keys=True) for o in (p.get("run_options") or {}).values()}
-    if not distinct:
+    """'A narrowed run ...' for a reference made by a narrowed run; '' for a run of the presets.
+    Notebooks resumed with other options (more seeds for the stages that take them) are named
+    beside their options."""
+    by_options: dict[str, list[str]] = {}
+    for notebook, options in sorted((p.get("run_options") or {}).items()):
+        by_options.setdefault(json.dumps(options, sort_keys=True), []).append(notebook[:2])
+    if not by_options:
         return ""
-    text = "; ".join(", ".join(f"{k}={json.dumps(v)}" for k, v in sorted(json.loads(d).items()))
-                     for d in sorted(distinct))
-    return (f" **A narrowed run** (pipeline `--option` {text}): only those benchmarks and stage seeds, "
+
+    def text(options: str) -> str:
+        return ", ".join(f"{k}={json.dumps(v)}" for k, v in sorted(json.loads(options).items()))
+
+    if len(by_options) == 1:
+        (options,) = by_options
+        said = text(options)
+    else:
+        said = "; ".join(f"notebooks {', '.join(nbs)}: {text(o)}"
+                         for o, nbs in sorted(by_options.items(), key=lambda kv: kv[1]))
+    return (f" **A narrowed run** (pipeline `--option` {said}): only those benchmarks and stage seeds, "
             "not the scale's full preset.")
 
 
