@@ -28,6 +28,7 @@ def mw(per_seed_rates, n=10):
 IL = {0: (0.5, 0.3, 0.1), 1: (0.6, 0.3, 0.0), 2: (0.4, 0.2, 0.2)}
 NFIQL = {0: (0.7, 0.4, 0.2), 1: (0.6, 0.5, 0.3), 2: (0.6, 0.3, 0.2)}
 STUDENT = {0: (0.6, 0.4, 0.1), 1: (0.6, 0.4, 0.2), 2: (0.5, 0.3, 0.2)}
+STUDENT_T = {0: (0.7, 0.3, 0.2), 1: (0.6, 0.5, 0.2), 2: (0.6, 0.2, 0.2)}  # sampled at T = 0.5
 
 
 def mw_mean(rates):
@@ -53,7 +54,8 @@ def hand_run(tmp_path, scale="lite"):
                                "RoMAN-Flow NF-IQL + HUBL, alpha 0.5": mw(IL),
                                "RoMAN-Flow IL": mw(IL),
                                "filtered BC (Gaussian MLP)": mw({0: (0.4, 0.4, 0.4), 1: (0.4, 0.4, 0.4)})}},
-        "distill": {"metaworld": {"RoMAN-Flow NF-IQL": mw(NFIQL), "RoMAN-Flow One-Step": mw(STUDENT)}},
+        "distill": {"metaworld": {"RoMAN-Flow NF-IQL": mw(NFIQL), "RoMAN-Flow One-Step": mw(STUDENT),
+                                  "One-Step, T=0.5": mw(STUDENT_T)}},
     }
     folder = tmp_path / "run"
     for key, r in results.items():
@@ -155,13 +157,22 @@ def t_interval(values):
 def test_claims_pair_rows_of_one_file_by_seed(tmp_path):
     run = report.load_run(hand_run(tmp_path))
     found = {c["label"]: c for c in report.claims(run, "metaworld")}
-    assert set(found) == {"NF-IQL - IL", "NF-IQL + HUBL - IL", "One-Step - NF-IQL", "One-Step / NF-IQL"}
+    assert set(found) == {"NF-IQL - IL", "NF-IQL + HUBL - IL", "One-Step - NF-IQL", "One-Step / NF-IQL",
+                          "NF-IQL + HUBL - filtered BC", "One-Step (z ~ N(0, T^2 I)) / NF-IQL"}
     d = found["NF-IQL - IL"]["columns"]["Mean"]
     m, ci = t_interval([mw_mean(NFIQL[s]) - mw_mean(IL[s]) for s in range(3)])
     assert d["mean"] == pytest.approx(m) and d["ci"] == pytest.approx(ci)
     r = found["One-Step / NF-IQL"]["columns"]["Mean"]
     m, ci = t_interval([mw_mean(STUDENT[s]) / mw_mean(NFIQL[s]) for s in range(3)])
     assert r["mean"] == pytest.approx(m) and r["ci"] == pytest.approx(ci)
+    # beyond the paper: HUBL's main alpha (0.2, here NFIQL's rates) against filtered BC on the seeds
+    # both have (0 and 1), and the student sampled at the teacher's temperature (its row is found
+    # by its name's prefix, whatever T was)
+    d = found["NF-IQL + HUBL - filtered BC"]["columns"]["Mean"]
+    assert d["seeds"] == ["0", "1"] and d["diffs"] == pytest.approx([mw_mean(NFIQL[s]) - 0.4 for s in (0, 1)])
+    r = found["One-Step (z ~ N(0, T^2 I)) / NF-IQL"]["columns"]["Mean"]
+    assert r["values"] == pytest.approx([mw_mean(STUDENT_T[s]) / mw_mean(NFIQL[s]) for s in range(3)])
+    assert found["One-Step (z ~ N(0, T^2 I)) / NF-IQL"]["a"] == "One-Step, T=0.5"
     assert found["NF-IQL - IL"]["paper"]["Mean"] == pytest.approx(8.3)
     table = report.claims_table(run, "metaworld")
     assert f"| {100 * found['NF-IQL - IL']['columns']['Hard']['mean']:+.1f} [" in table

@@ -48,6 +48,8 @@ from .files import PROJECT_ROOT, read_json, sha256_file, write_json, write_text
 STAGE_FILES = {"il": "02_imitation_learning", "nfiql": "03_nfiql", "hubl": "04_hubl",
                "distill": "05_distillation"}
 HUBL_MAIN = "<NF-IQL + HUBL at notebook 04's main alpha>"  # resolved per benchmark from hubl_summary
+# notebook 05's student sampled like its teacher (z ~ N(0, T^2 I)); its row is named after T
+ONE_STEP_AT_T = "<One-Step at the teacher's sampling temperature>"
 
 
 @dataclass(frozen=True)
@@ -93,6 +95,10 @@ CLAIMS = (
           ("One-Step", "NF-IQL")),
     Claim("One-Step / NF-IQL", "distill", "RoMAN-Flow One-Step", "RoMAN-Flow NF-IQL", "ratio",
           ("One-Step", "NF-IQL")),
+    # beyond the paper: how far HUBL leaves NF-IQL from filtered BC (notebook 04's question), and
+    # the student sampled at its teacher's temperature instead of its default z = 0
+    Claim("NF-IQL + HUBL - filtered BC", "hubl", HUBL_MAIN, "filtered BC (Gaussian MLP)", "difference", None),
+    Claim("One-Step (z ~ N(0, T^2 I)) / NF-IQL", "distill", ONE_STEP_AT_T, "RoMAN-Flow NF-IQL", "ratio", None),
 )
 
 # ----------------------------------------------------------------------------- the paper's numbers
@@ -216,6 +222,9 @@ def hubl_main_method(run: Mapping, benchmark: str) -> str | None:
 
 
 def _method(run: Mapping, benchmark: str, method: str) -> str | None:
+    if method == ONE_STEP_AT_T:
+        rows = run["results"].get("distill", {}).get(benchmark, {})
+        return next((m for m in sorted(rows) if m.startswith("One-Step, T=")), None)
     return hubl_main_method(run, benchmark) if method == HUBL_MAIN else method
 
 
