@@ -663,6 +663,7 @@ def save_reference(run_dir: str | os.PathLike, root: str | os.PathLike = REFEREN
             raise ValueError(f"{run_dir}/results/{key}_summary.json: scale {summary.get('scale')}, but "
                              f"timings.json says {scale}")
     files = sorted({p for pattern in REFERENCE_GLOBS for p in run_dir.glob(pattern)})
+    git = git_state()  # before the copy: replacing a tracked reference is no local change of the code
     target = reference_dir(scale, root)
     if target.exists():
         shutil.rmtree(target)  # a reference is one run: nothing of an older one may stay
@@ -675,7 +676,7 @@ def save_reference(run_dir: str | os.PathLike, root: str | os.PathLike = REFEREN
     write_json(target / "provenance.json", {
         "scale": scale, "copied": time.strftime("%Y-%m-%d"), "run_dir": run_dir.name,
         "versions": timings.get("versions", {}), "torch_threads": timings.get("torch_threads"),
-        "run_cpu_count": timings.get("cpu_count"), "machine": machine(), "git": git_state(),
+        "run_cpu_count": timings.get("cpu_count"), "machine": machine(), "git": git,
         "run_options": run_options(run_dir), "files": copied})
     return target
 
