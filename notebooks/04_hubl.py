@@ -100,7 +100,7 @@ from romanflow_lite.config import ILConfig, NFIQLConfig
 from romanflow_lite.nfiql import prefix_targets
 from romanflow_lite.stages import Stage
 from romanflow_lite.tools import plots, results as res
-from romanflow_lite.tools.files import load_checkpoint, read_json, write_json
+from romanflow_lite.tools.files import read_json, write_json
 from romanflow_lite.tools.plots import save_figure
 
 torch.set_num_threads(TORCH_THREADS)
@@ -304,12 +304,13 @@ def nfiql_of_03(name, seed, critics, value, flow, cfg):
     gauss = il.load_policy("bc", data_of[name], stage.flow_config(name), il_cfg[name], il_checkpoint("bc", name))
     actors = {"flow": offline_rl.Actor(flow, cfg.beta, cfg.clip), "gauss": offline_rl.Actor(gauss, cfg.beta, cfg.clip)}
     agent = offline_rl.NFIQL(critics, value, actors, cfg)
-    done = load_checkpoint(ckpt)["step"]
+    # stop_after=0: fit loads the run and takes no step; inputs=None: 03 checked its own staleness
+    h = trainer.fit(agent, data_of[name].train, ckpt, seed=seed, stop_after=0, progress=False)
+    done = h["step"][-1] if h.get("step") else 0
     if done < agent.steps:
         raise RuntimeError(f"{ckpt.resolve()}: notebook 03's run stopped at step {done} of {agent.steps}; "
                            "run notebook 03 to the end first")
-    # finished, so fit only loads it; inputs=None: 03's own staleness check already ran there
-    return agent, trainer.fit(agent, data_of[name].train, ckpt, seed=seed, progress=False)
+    return agent, h
 
 
 runs = {}
