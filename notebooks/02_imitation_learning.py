@@ -223,7 +223,7 @@ for name in stage.names:
     for seed in seeds[name]:
         for kind, temp in (("flow", temperature), ("bc", 0.0)):
             stage.evaluate(name, il.METHODS[kind], il.policy_fn(trained[(name, kind)]["model"], temp, seed),
-                           seed, temperature=temp)
+                           seed, temperature=temp, source=(stage.checkpoint(f"02_il_{kind}", name), "policy"))
     record = stage.record(name)
     if record.expert_policy is not None:  # memoryless experts (MetaWorld) run as a policy
         stage.evaluate(name, "scripted expert", record.expert_policy(stage.dataset(name).tasks),

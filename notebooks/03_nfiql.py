@@ -400,23 +400,26 @@ METHOD = {"bc": il.METHODS["bc"], "filtered": "filtered BC (Gaussian MLP)",
 stage.load_earlier("nfiql_results.json")  # rows kept under the skip_evaluated run option
 
 
-def run_eval(name, method, model, temp, seed):
-    stage.evaluate(name, METHOD[method], il.policy_fn(model, temp, seed), seed, temperature=temp)
+def run_eval(name, method, model, temp, seed, source=None):
+    # source (checkpoint, policy in it): notebooks 04 and 05 reuse these counts for the same policy
+    stage.evaluate(name, METHOD[method], il.policy_fn(model, temp, seed), seed, temperature=temp, source=source)
 
 
 for name, data in data_of.items():
     seeds = stage.seeds(name)
     il_policies = actors_for(name, data)  # fresh copies of the IL policies (the runs moved theirs)
     for seed in seeds:
-        run_eval(name, "il", il_policies["flow"].model, temperature, seed)
-        run_eval(name, "flow", runs[(name, seed)]["actors"]["flow"].model, temperature, seed)
-        run_eval(name, "gauss", runs[(name, seed)]["actors"]["gauss"].model, 0.0, seed)
+        nfiql_ckpt = stage.checkpoint("03_nfiql", name, seed, tag)
+        run_eval(name, "il", il_policies["flow"].model, temperature, seed, (il_checkpoint("flow", name), "policy"))
+        run_eval(name, "flow", runs[(name, seed)]["actors"]["flow"].model, temperature, seed, (nfiql_ckpt, "flow"))
+        run_eval(name, "gauss", runs[(name, seed)]["actors"]["gauss"].model, 0.0, seed, (nfiql_ckpt, "gauss"))
         if "control" in runs[(name, seed)]["actors"]:
             run_eval(name, "control", runs[(name, seed)]["actors"]["control"].model, temperature, seed)
     if stage.options.baselines:  # deterministic policies trained once: one evaluation seed
-        run_eval(name, "bc", il_policies["gauss"].model, 0.0, seeds[0])
+        run_eval(name, "bc", il_policies["gauss"].model, 0.0, seeds[0], (il_checkpoint("bc", name), "policy"))
         if name in filtered:
-            run_eval(name, "filtered", filtered[name], 0.0, seeds[0])
+            run_eval(name, "filtered", filtered[name], 0.0, seeds[0],
+                     (stage.checkpoint("03_filtered_bc", name), "policy"))
     stage.release(name)
 results = stage.save_results("nfiql_results.json")  # merged with other runs' rows (other seeds)
 

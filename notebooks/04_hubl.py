@@ -335,7 +335,7 @@ for name, data in data_of.items():
                                 inputs=stage.inputs(name, **upstream))
             target = offline_rl.load_nfiql(ckpt, critics, value, {"flow": flow})
             runs[(name, alpha, seed)] = dict(target=target, value=value, flow=flow, history=h,
-                                             adv_std=math.sqrt(agent.adv_var), cfg=cfg)
+                                             adv_std=math.sqrt(agent.adv_var), cfg=cfg, checkpoint=ckpt)
             print(f"{name} alpha {alpha:g} seed {seed}: critic loss {h['q_loss'][-1]:.2e}, V mean "
                   f"{h['v_mean'][-1]:.3f}, std(A) {h['adv_std'][-1]:.4f}, ESS/n {h['flow/ess'][-1]:.2f}")
             assert all(np.isfinite(h[k][-1]) for k in ("q_loss", "v_loss", "flow/loss")), (name, alpha, seed)
@@ -527,12 +527,16 @@ stage.load_earlier("hubl_results.json")  # rows kept under the skip_evaluated ru
 for name, data in data_of.items():
     il_flow = il.load_policy("flow", data, stage.flow_config(name), il_cfg[name], il_checkpoint("flow", name))
     for seed in stage.seeds(name):
-        stage.evaluate(name, IL_ROW, il.policy_fn(il_flow, temperature, seed), seed, temperature=temperature)
+        # source: the checkpoint a row's policy is; rows notebook 03 evaluated already are reused
+        stage.evaluate(name, IL_ROW, il.policy_fn(il_flow, temperature, seed), seed, temperature=temperature,
+                       source=(il_checkpoint("flow", name), "policy"))
         for alpha in alphas_for(name):
             stage.evaluate(name, row_of(alpha), il.policy_fn(runs[(name, alpha, seed)]["flow"], temperature, seed),
-                           seed, temperature=temperature, hubl_alpha=alpha)
+                           seed, temperature=temperature, hubl_alpha=alpha,
+                           source=(runs[(name, alpha, seed)]["checkpoint"], "flow"))
         if name in filtered:
-            stage.evaluate(name, FILTERED_ROW, il.policy_fn(filtered[name], 0.0, seed), seed, temperature=0.0)
+            stage.evaluate(name, FILTERED_ROW, il.policy_fn(filtered[name], 0.0, seed), seed, temperature=0.0,
+                           source=(stage.checkpoint("03_filtered_bc", name), "policy"))
     stage.release(name)
 results = stage.save_results("hubl_results.json")  # merged with other runs' rows (other seeds)
 

@@ -398,15 +398,17 @@ stage.load_earlier("distill_results.json")  # rows kept under the skip_evaluated
 T_ROW = f"One-Step, T={temperature:g}"
 
 
-def run_eval(name, method, model, temp, seed):
-    stage.evaluate(name, method, il.policy_fn(model, temp, seed), seed, temperature=temp)
+def run_eval(name, method, model, temp, seed, source=None):
+    stage.evaluate(name, method, il.policy_fn(model, temp, seed), seed, temperature=temp, source=source)
 
 
 for name, data in data_of.items():
     il_flow = il.load_policy("flow", data, stage.flow_config(name), il_cfg[name], il_checkpoint(name))
     for seed in stage.seeds(name):
-        run_eval(name, il.METHODS["flow"], il_flow, temperature, seed)
-        run_eval(name, "RoMAN-Flow NF-IQL", teachers[(name, seed)], temperature, seed)
+        # IL and the teacher are notebook 03's checkpoints: 03's evaluations of them are reused
+        run_eval(name, il.METHODS["flow"], il_flow, temperature, seed, (il_checkpoint(name), "policy"))
+        run_eval(name, "RoMAN-Flow NF-IQL", teachers[(name, seed)], temperature, seed,
+                 (teacher_checkpoint(name, seed), "flow"))
         run_eval(name, VARIANTS["main"][3], runs[(name, seed, "main")]["policy"], 0.0, seed)
         run_eval(name, T_ROW, runs[(name, seed, "main")]["policy"], temperature, seed)
         for variant, (_, _, _, method) in VARIANTS.items():

@@ -23,6 +23,7 @@ the notebooks' parameters cells keep only what a student would change.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import os
 import time
@@ -265,31 +266,79 @@ class Stage:
 
     # -- evaluation ----------------------------------------------------------------------------
     def evaluate(self, name: str, method: str, policy: rollout.Policy, seed: int,
-                 chunk: int | None = None, **log) -> dict:
+                 chunk: int | None = None, source: tuple | None = None, **log) -> dict:
         """Roll `policy` out on dataset `name`'s tasks, on held-out layouts; add the counts to
         `self.results` under (benchmark, method, seed) and return them. With
-        options.skip_evaluated, counts already in `self.earlier` are kept instead."""
+        options.skip_evaluated, counts already in `self.earlier` are kept instead.
+
+        source: (checkpoint file, which policy in it) when `policy` is exactly that file's
+        policy. The evaluation is then keyed (`policy_key`) and, if an earlier notebook of this
+        run already evaluated the same key (same file bytes, policy, temperature, seed, layouts),
+        its counts are reused instead of rolling out again: notebooks 04 and 05 show IL and
+        notebook 03's NF-IQL beside their own rows, and 03 evaluated those already."""
         record = self.record(name)
         tasks = self.dataset(name).tasks
+        chunk = record.chunk if chunk is None else chunk
+        key = None if source is None else self.policy_key(name, source, seed, chunk, log.get("temperature"))
         earlier = getattr(self, "earlier", {}).get(record.name, {}).get(method, {}).get(str(seed), {})
+        reused = None if key is None else self.reusable(name, key)
         if self.options.skip_evaluated and set(tasks) <= set(earlier):
             counts = {t: earlier[t] for t in tasks}
             print(f"{name} {method} seed {seed}: kept from an earlier run (skip_evaluated)")
+        elif reused is not None:
+            counts, origin = reused
+            s, n = (sum(c[k] for c in counts.values()) for k in ("successes", "episodes"))
+            self.eval_log.append(dict(dataset=name, method=method, seed=seed, successes=s, episodes=n,
+                                      env_steps=0, wall_s=0.0, policy_key=key, reused_from=origin, **log))
+            print(f"{name} {method} seed {seed}: {s}/{n}, the same policy's evaluation in {origin} "
+                  "(same checkpoint, temperature, seed and layouts), reused")
         else:
             cfg = self.config(EvalConfig, name)
             if name not in self._pools:
                 self._pools[name] = rollout.make_env_pool(tasks, cfg.episodes_per_task, cfg.max_envs)
-            run = rollout.evaluate(policy, tasks, cfg.episodes_per_task, seed=seed,
-                                   chunk=record.chunk if chunk is None else chunk,
+            run = rollout.evaluate(policy, tasks, cfg.episodes_per_task, seed=seed, chunk=chunk,
                                    max_envs=cfg.max_envs, envs=self._pools[name],
                                    max_steps=cfg.max_steps)
             counts = run.counts
             s, n = (sum(c[k] for c in counts.values()) for k in ("successes", "episodes"))
+            keyed = {} if key is None else {"policy_key": key}
             self.eval_log.append(dict(dataset=name, method=method, seed=seed, successes=s, episodes=n,
-                                      env_steps=run.env_steps, wall_s=run.wall_s, **log))
+                                      env_steps=run.env_steps, wall_s=run.wall_s, **keyed, **log))
             print(f"{name} {method} seed {seed}: {s}/{n} in {run.wall_s:.0f} s")
         res.add_result(self.results, record.name, method, seed, counts)
         return counts
+
+    def policy_key(self, name: str, source: tuple, seed: int, chunk: int, temperature) -> str:
+        """What fixes an evaluation's counts, hashed: the checkpoint's bytes and which policy in it
+        (source = (path, part)), the sampling temperature and seed, and the dataset's layouts."""
+        path, part = source
+        cfg = self.config(EvalConfig, name)
+        what = dict(file_sha256=sha256_file(path), part=str(part), dataset=name, scale=self.scale,
+                    seed=int(seed), chunk=int(chunk), temperature=temperature,
+                    episodes_per_task=cfg.episodes_per_task, max_steps=cfg.max_steps)
+        return hashlib.sha256(json.dumps(what, sort_keys=True).encode()).hexdigest()[:20]
+
+    def reusable(self, name: str, key: str) -> tuple[dict, str] | None:
+        """(counts, results file) of an evaluation with policy key `key` in this run's results
+        folder, or None. Only a row whose latest evaluation has that key counts: a row evaluated
+        again later (another checkpoint, same method and seed) holds other counts."""
+        tasks = self.dataset(name).tasks
+        found = []  # (a reuse itself?, log file, its entries, the hit): first rollouts sort first
+        for log_path in sorted(self.paths.results.glob("*_eval_log.json")):
+            entries = [e for e in read_json(log_path) if e.get("dataset") == name]
+            hits = [e for e in entries if e.get("policy_key") == key]
+            if hits:
+                found.append(("reused_from" in hits[-1], log_path, entries, hits[-1]))
+        for _, log_path, entries, hit in sorted(found, key=lambda f: f[0]):
+            latest = [e for e in entries if (e.get("method"), e.get("seed")) == (hit["method"], hit["seed"])][-1]
+            results_path = log_path.with_name(log_path.name.replace("_eval_log.json", "_results.json"))
+            if latest is not hit or not results_path.exists():
+                continue
+            row = res.load_results(results_path).get(self.record(name).name, {}).get(
+                hit["method"], {}).get(str(hit["seed"]), {})
+            if set(tasks) <= set(row):
+                return {t: dict(row[t]) for t in tasks}, results_path.name
+        return None
 
     def release(self, name: str) -> None:
         """Close dataset `name`'s evaluation envs (robosuite envs hold a simulator each)."""

@@ -93,6 +93,43 @@ def test_evaluate_on_held_out_layouts_and_merge_results(tmp_path):
     assert "| zero |" in tables["metaworld"] and (tmp_path / "run" / "tables" / "09_x_metaworld.md").exists()
 
 
+def test_an_evaluation_of_the_same_checkpoint_is_reused_by_later_notebooks(tmp_path):
+    """IL and 03's NF-IQL appear again in 04 and 05: same checkpoint bytes, policy, temperature,
+    seed and layouts -> the counts of the first evaluation, without a rollout."""
+    run, data = tmp_path / "run", tmp_path / "data"
+    write_dataset(data / "smoke" / METAWORLD.dataset_file(), fake_episodes(), {"env": "metaworld"}, progress=False)
+    ckpt = run / "checkpoints" / "02_il_flow_metaworld.pt"
+    ckpt.parent.mkdir(parents=True)
+    ckpt.write_bytes(b"weights")
+    first = stages.Stage("smoke", 0, run, data, ["metaworld"], stages.RunOptions())
+    counts = first.evaluate("metaworld", "IL", zero_policy(4, 5), 0, temperature=0.5, source=(ckpt, "policy"))
+    first.save_results("il_results.json")
+    key = json.loads((run / "results" / "il_eval_log.json").read_text())[0]["policy_key"]
+
+    later = stages.Stage("smoke", 0, run, data, ["metaworld"], stages.RunOptions())
+    assert later.evaluate("metaworld", "IL row of 04", None, 0, temperature=0.5, source=(ckpt, "policy")) == counts
+    assert later.eval_log[-1]["reused_from"] == "il_results.json" and later.eval_log[-1]["policy_key"] == key
+    assert later.eval_log[-1]["env_steps"] == 0
+    # anything that changes the counts is a new key: temperature, seed, the policy in the file, its bytes
+    for changed in (dict(temperature=0.3), dict(seed=1), dict(part="other")):
+        called = []
+        policy = zero_policy(4, 5)
+        later.evaluate("metaworld", "again", lambda o, t: called.append(1) or policy(o, t),
+                       changed.get("seed", 0), temperature=changed.get("temperature", 0.5),
+                       source=(ckpt, changed.get("part", "policy")))
+        assert called, changed
+    ckpt.write_bytes(b"retrained")
+    assert later.reusable("metaworld", later.policy_key("metaworld", (ckpt, "policy"), 0, 5, 0.5)) is None
+    # a row evaluated again later under its method and seed holds other counts: never reused
+    ckpt.write_bytes(b"weights")
+    other = run / "checkpoints" / "other.pt"
+    other.write_bytes(b"other weights")
+    redo = stages.Stage("smoke", 0, run, data, ["metaworld"], stages.RunOptions())
+    redo.evaluate("metaworld", "IL", zero_policy(4, 5), 0, temperature=0.5, source=(other, "policy"))
+    redo.save_results("il_results.json")
+    assert redo.reusable("metaworld", key) is None
+
+
 def test_inputs_identify_the_dataset_and_upstream_files_by_sha256(tmp_path):
     import hashlib
     stage = stages.Stage("smoke", 0, tmp_path / "run", tmp_path / "data", ["metaworld"], stages.RunOptions())
