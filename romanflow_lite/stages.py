@@ -279,32 +279,32 @@ class Stage:
         record = self.record(name)
         tasks = self.dataset(name).tasks
         chunk = record.chunk if chunk is None else chunk
-        key = None if source is None else self.policy_key(name, source, seed, chunk, log.get("temperature"))
         earlier = getattr(self, "earlier", {}).get(record.name, {}).get(method, {}).get(str(seed), {})
-        reused = None if key is None else self.reusable(name, key)
         if self.options.skip_evaluated and set(tasks) <= set(earlier):
             counts = {t: earlier[t] for t in tasks}
             print(f"{name} {method} seed {seed}: kept from an earlier run (skip_evaluated)")
-        elif reused is not None:
-            counts, origin = reused
-            s, n = (sum(c[k] for c in counts.values()) for k in ("successes", "episodes"))
-            self.eval_log.append(dict(dataset=name, method=method, seed=seed, successes=s, episodes=n,
-                                      env_steps=0, wall_s=0.0, policy_key=key, reused_from=origin, **log))
-            print(f"{name} {method} seed {seed}: {s}/{n}, the same policy's evaluation in {origin} "
-                  "(same checkpoint, temperature, seed and layouts), reused")
-        else:
-            cfg = self.config(EvalConfig, name)
-            if name not in self._pools:
-                self._pools[name] = rollout.make_env_pool(tasks, cfg.episodes_per_task, cfg.max_envs)
-            run = rollout.evaluate(policy, tasks, cfg.episodes_per_task, seed=seed, chunk=chunk,
-                                   max_envs=cfg.max_envs, envs=self._pools[name],
-                                   max_steps=cfg.max_steps)
-            counts = run.counts
+        else:  # the checkpoint is hashed only when the row is not kept
+            key = None if source is None else self.policy_key(name, source, seed, chunk, log.get("temperature"))
+            reused = None if key is None else self.reusable(name, key)
+            if reused is not None:
+                counts, origin = reused
+                cost = dict(env_steps=0, wall_s=0.0, reused_from=origin)
+                how = (f"the same policy's evaluation in {origin} (same checkpoint, temperature, seed "
+                       "and layouts), reused")
+            else:
+                cfg = self.config(EvalConfig, name)
+                if name not in self._pools:
+                    self._pools[name] = rollout.make_env_pool(tasks, cfg.episodes_per_task, cfg.max_envs)
+                run = rollout.evaluate(policy, tasks, cfg.episodes_per_task, seed=seed, chunk=chunk,
+                                       max_envs=cfg.max_envs, envs=self._pools[name],
+                                       max_steps=cfg.max_steps)
+                counts, how = run.counts, f"in {run.wall_s:.0f} s"
+                cost = dict(env_steps=run.env_steps, wall_s=run.wall_s)
             s, n = (sum(c[k] for c in counts.values()) for k in ("successes", "episodes"))
             keyed = {} if key is None else {"policy_key": key}
             self.eval_log.append(dict(dataset=name, method=method, seed=seed, successes=s, episodes=n,
-                                      env_steps=run.env_steps, wall_s=run.wall_s, **keyed, **log))
-            print(f"{name} {method} seed {seed}: {s}/{n} in {run.wall_s:.0f} s")
+                                      **cost, **keyed, **log))
+            print(f"{name} {method} seed {seed}: {s}/{n} {how}")
         res.add_result(self.results, record.name, method, seed, counts)
         return counts
 
