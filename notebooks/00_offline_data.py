@@ -152,7 +152,8 @@ print(f"{mw_path}: {len(mw.episodes)} episodes, {mw.num_steps} steps, obs keys {
 # %% [markdown]
 # The robosuite stand-ins for RoboMimic MH (Lift, Can, Square) use the same operators and
 # calibration; each robosuite step costs about ten MetaWorld steps, so the smoke scale plays
-# only two Lift episodes.
+# only two Lift episodes. At lite, Square gets 600 episodes and Lift and Can 60 each: Square's
+# policies need ten times the placements to learn where its handle is (see `environment.md`).
 
 # %%
 robo_cfg = cfg[ROBOSUITE.name]
@@ -161,7 +162,9 @@ robo = {}
 for name in ROBOSUITE.dataset_names(robo_cfg.tasks):  # "robosuite/lift", ...: one file per task
     path = collect.dataset_path(DATA_DIR, SCALE, name)
     robo[name] = load_dataset(path)
-    assert len(robo[name].episodes) == robo_cfg.episodes_per_task
+    # a task may have its own count (lite: Square 600, the others 60)
+    task = robo[name].tasks[0]
+    assert len(robo[name].episodes) == ROBOSUITE.for_task(robo_cfg, SCALE, task).episodes_per_task
     print(f"{path}: {len(robo[name].episodes)} episodes, {robo[name].num_steps} steps")
 robo_episodes = [ep for ds in robo.values() for ep in ds.episodes]
 

@@ -177,8 +177,10 @@ class Stage:
         return of_dataset(name)[0]
 
     def config(self, cls: type, name: str, **changes):
-        """`cls` at this scale with the record's overrides for dataset `name` applied."""
-        return self.record(name).config(cls, self.scale, **changes)
+        """`cls` at this scale with the record's overrides for dataset `name` (and its task, for
+        a per-task benchmark) applied."""
+        record, task = of_dataset(name)
+        return record.config(cls, self.scale, task=task, **changes)
 
     def flow_config(self, name: str, **changes) -> FlowConfig:
         """The scale's AR-NF with the benchmark's chunk length H and action size d."""

@@ -62,6 +62,26 @@ def test_config_applies_the_records_overrides_then_the_callers():
         METAWORLD.config(ILConfig, "huge")
 
 
+def test_a_task_of_a_per_task_benchmark_gets_its_own_overrides_unless_the_caller_chose():
+    # lite Square: 600 episodes and 12000 IL steps; Lift keeps the benchmark's 60 and 2000
+    assert ROBOSUITE.config(CollectConfig, "lite", task="square").episodes_per_task == 600
+    assert ROBOSUITE.config(CollectConfig, "lite", task="NutAssemblySquare").cal_iters == 3   # shared part kept
+    assert ROBOSUITE.config(CollectConfig, "lite", task="lift").episodes_per_task == 60
+    assert ROBOSUITE.config(ILConfig, "lite", task="square").steps == 12000
+    assert ROBOSUITE.config(ILConfig, "lite", task="can").steps == 2000
+    assert ROBOSUITE.config(ILConfig, "smoke", task="square").steps == 20   # another scale's entry never leaks
+    assert ROBOSUITE.config(ILConfig, "lite", task="square", steps=5).steps == 5
+    with pytest.raises(ValueError, match="unknown robosuite task 'stack'"):
+        ROBOSUITE.config(ILConfig, "lite", task="stack")
+    # for_task: the task's value where the caller left the scale's, the caller's value otherwise
+    scale_cfg = ROBOSUITE.config(CollectConfig, "lite")
+    assert ROBOSUITE.for_task(scale_cfg, "lite", "square").episodes_per_task == 600
+    assert ROBOSUITE.for_task(scale_cfg, "lite", "lift") == scale_cfg
+    chosen = ROBOSUITE.config(CollectConfig, "lite", episodes_per_task=10, workers=1)
+    assert ROBOSUITE.for_task(chosen, "lite", "square") == chosen
+    assert METAWORLD.for_task(METAWORLD.config(ILConfig, "lite"), "lite", "reach").steps == 8000
+
+
 def test_names_files_and_lookups():
     assert METAWORLD.dataset_names() == ["metaworld"]
     assert ROBOSUITE.dataset_names(["can"]) == ["robosuite/can"]

@@ -370,6 +370,32 @@ def test_existing_dataset_with_other_settings_is_refused(tmp_path):
         collect.check_existing(out, METAWORLD, ["reach", "push"], 5, 2)
 
 
+def test_a_dataset_with_an_older_observation_layout_is_refused_before_a_stage_uses_it(tmp_path):
+    """Square's state gained its grasp geometry (14 -> 21 object numbers): a file generated before
+    must be regenerated, and a stage asking for it hears so, naming the file and both layouts."""
+    import json
+    from romanflow_lite.data import DataError
+    from romanflow_lite.sim.benchmarks import ROBOSUITE
+    folder = tmp_path / "lite"
+    folder.mkdir()
+    out = folder / "robosuite_square.hdf5"
+    out.write_bytes(b"")
+    old = {"robot0_eef_pos": 3, "robot0_eef_quat": 4, "robot0_gripper_qpos": 2, "object": 14}
+    manifest = {"attrs": {"env": "robosuite", "seed": 0, "generator_version": collect.GENERATOR_VERSION},
+                "per_task": {"NutAssemblySquare": {"episodes": 3}}, "obs_keys": old}
+    mpath = folder / "robosuite_square.hdf5.manifest.json"
+    mpath.write_text(json.dumps(manifest))
+    assert ROBOSUITE.obs_shapes("square")["object"] == 21
+    for call in (lambda: collect.ensure_dataset(tmp_path, "lite", "robosuite/square"),
+                 lambda: collect.check_existing(out, ROBOSUITE, ["square"], 3, 0)):
+        with pytest.raises(DataError, match=r"robosuite_square.hdf5: observation .*'object': 14.*now give"
+                                            r" .*'object': 21.*regenerate it with --force"):
+            call()
+    manifest["obs_keys"] = ROBOSUITE.obs_shapes("square")   # today's layout: accepted as it is
+    mpath.write_text(json.dumps(manifest))
+    assert collect.ensure_dataset(tmp_path, "lite", "robosuite/square") == out
+
+
 # ----------------------------------------------------------------------------- inputs and the CLI
 
 def test_counts_are_errors_not_presets(tmp_path):

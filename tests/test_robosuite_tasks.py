@@ -27,7 +27,7 @@ def test_short_names_resolve_and_unknown_names_are_refused():
         rt.resolve_task("stack")
 
 
-@pytest.mark.parametrize("task, dim", [("lift", 19), ("can", 23), ("square", 23)])
+@pytest.mark.parametrize("task, dim", [("lift", 19), ("can", 23), ("square", 30)])
 def test_split_join_round_trip(task, dim):
     obs = np.random.default_rng(0).normal(size=(6, dim)).astype(np.float32)
     parts = rt.split_obs(task, obs)
@@ -80,9 +80,11 @@ def test_env_protocol_and_obs_dict_match_robosuite(envs, task):
     for key in rt.OBS_KEYS[:3]:
         np.testing.assert_allclose(parts[key], raw[key], rtol=1e-6, atol=1e-6)
     named = np.concatenate([raw[name] for name, _ in rt.OBJECT_LAYOUT[task]])
-    np.testing.assert_allclose(parts["object"], named, rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(parts["object"][:len(named)], named, rtol=1e-6, atol=1e-6)
     # the same numbers as robosuite's object-state, only in RoboMimic's order
-    np.testing.assert_allclose(np.sort(parts["object"]), np.sort(raw["object-state"]), atol=1e-6)
+    np.testing.assert_allclose(np.sort(parts["object"][:len(named)]), np.sort(raw["object-state"]), atol=1e-6)
+    extra = sum(w for _, w in rt.GRASP_LAYOUT.get(task, ()))
+    assert len(parts["object"]) == len(named) + extra
     np.testing.assert_array_equal(rt.join_obs(task, parts), obs2)
 
 
@@ -99,6 +101,41 @@ def test_first_frame_relative_pose_is_filled(envs, task):
     expected = R_eef.T @ (obj[f"{name}_pos"] - parts["robot0_eef_pos"])  # object in the eef frame
     np.testing.assert_allclose(obj[f"{name}_to_robot0_eef_pos"], expected, atol=1e-4)
     assert np.linalg.norm(expected) > 0.05
+
+
+def test_square_grasp_geometry_matches_the_simulated_handle_site(envs):
+    """The derived eef -> handle vector against MuJoCo's own handle_site position, and the doubled
+    yaws against the experts' yaw functions, along a few random steps of two placements."""
+    env = envs["NutAssemblySquare"]
+    sim = env._env.sim
+    site = sim.model.site_name2id("SquareNut_handle_site")
+    body = sim.model.body_name2id("SquareNut_main")
+    rng = np.random.default_rng(3)
+    for goal_id in (2, 5):
+        obs = env.reset(goal_id)
+        parts = env.obs_dict(obs)
+        np.testing.assert_allclose(parts["robot0_eef_pos"] + parts["object"][-7:-4], sim.data.site_xpos[site], atol=1e-5)
+        for _ in range(3):
+            parts = env.obs_dict(obs)
+            grasp = parts["object"][-7:]
+            # after a step robosuite's observation lags the sim by a substep (the nut settles by
+            # about 1 mm), so compare the handle's offset from the nut, not its world position
+            offset = parts["robot0_eef_pos"] + grasp[:3] - parts["object"][:3]
+            np.testing.assert_allclose(offset, sim.data.site_xpos[site] - sim.data.body_xpos[body], atol=1e-4)
+            nut_yaw = rt.object_yaw(rt.quat_to_matrix(parts["object"][3:7]))
+            eef_yaw = rt.gripper_yaw(rt.quat_to_matrix(parts["robot0_eef_quat"]))
+            np.testing.assert_allclose(grasp[3:], [np.cos(2 * nut_yaw), np.sin(2 * nut_yaw),
+                                                   np.cos(2 * eef_yaw), np.sin(2 * eef_yaw)], atol=1e-5)
+            obs, _, _ = env.step(rng.uniform(-1, 1, 7))
+    # batched and single calls agree, and a pi turn of the gripper leaves its features unchanged
+    q = Rotation.from_matrix(rt.rot_z(0.4) @ rt.DOWN).as_quat()
+    q_turned = Rotation.from_matrix(rt.rot_z(0.4 + np.pi) @ rt.DOWN).as_quat()
+    one = rt.square_grasp_geometry(np.zeros(3), q, np.ones(3), [0, 0, 0, 1])
+    both = rt.square_grasp_geometry(np.zeros((2, 3)), np.stack([q, q_turned]), np.ones((2, 3)), np.tile([0, 0, 0, 1], (2, 1)))
+    assert one.shape == (7,) and both.shape == (2, 7)
+    np.testing.assert_allclose(both[0], one, atol=1e-6)
+    np.testing.assert_allclose(both[1], one, atol=1e-6)
+    np.testing.assert_allclose(one[:3], [1.054, 1.0, 1.0], atol=1e-6)   # handle 5.4 cm along the nut's x
 
 
 @pytest.mark.parametrize("task", TASKS)

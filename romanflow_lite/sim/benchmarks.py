@@ -13,7 +13,7 @@ A task's id, the integer a multitask policy is conditioned on, is its index in `
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields, replace
 from typing import Callable, Mapping, Sequence
 
 from ..config import CollectConfig, EvalConfig, ILConfig, NFIQLConfig, check_scale
@@ -33,6 +33,7 @@ class Benchmark:
     chunk: int                      # H, actions per chunk
     action_dim: int                 # d
     obs_label: str                  # what the observation is, in words
+    obs_shapes: Callable[[str], dict]  # task -> {observation key: width}, as a dataset stores them
     horizon: int                    # steps per episode (a failure when reached)
     per_task: bool                  # one dataset file and one network per task
     make_env: Callable              # (task, render=False, size=224) -> TaskEnv
@@ -71,11 +72,20 @@ class Benchmark:
             return task
         return next(g for g, ts in self.groups.items() if task in ts)
 
-    def config(self, cls: type, scale: str, **changes):
-        """`cls.at(scale)` with this benchmark's overrides, then `changes`, applied."""
+    def config(self, cls: type, scale: str, task: str | None = None, **changes):
+        """`cls.at(scale)` with this benchmark's overrides ("*", the scale's, then with `task` the
+        "<scale>/<short task name>" entry of a per-task benchmark), then `changes`, applied."""
         check_scale(scale)
         table = self.overrides.get(cls, {})
-        return cls.at(scale, **{**table.get("*", {}), **table.get(scale, {}), **changes})
+        own = table.get(f"{scale}/{self.short(self.canonical(task))}", {}) if task is not None else {}
+        return cls.at(scale, **{**table.get("*", {}), **table.get(scale, {}), **own, **changes})
+
+    def for_task(self, cfg, scale: str, task: str):
+        """`cfg` with `task`'s own overrides applied to every field the caller left at the
+        scale's value (a value the caller chose, e.g. `--episodes 10`, wins for every task)."""
+        base, own = self.config(type(cfg), scale), self.config(type(cfg), scale, task=task)
+        return replace(cfg, **{f.name: getattr(own, f.name) for f in fields(cfg)
+                               if getattr(cfg, f.name) == getattr(base, f.name)})
 
     def dataset_names(self, tasks: Sequence[str] | None = None) -> list[str]:
         """The dataset keys of `tasks` (default: all): "metaworld", or "robosuite/lift" per task."""
@@ -99,7 +109,8 @@ def _identity(task: str) -> str:
 
 METAWORLD = Benchmark(
     name="metaworld", title="MetaWorld MT50", code=0, tasks=tuple(mt50.MT50_TASKS),
-    groups=mt50.GROUPS, chunk=5, action_dim=4, obs_label="39-dim state", horizon=mt50.HORIZON,
+    groups=mt50.GROUPS, chunk=5, action_dim=4, obs_label="39-dim state",
+    obs_shapes=lambda task: {"state": mt50.OBS_DIM}, horizon=mt50.HORIZON,
     per_task=False, make_env=mt50.make_env, make_expert=mt50.ScriptedExpert,
     expert_policy=mt50.expert_policy,
     canonical=mt50.check_task, short=_identity,
@@ -125,26 +136,30 @@ METAWORLD = Benchmark(
 # are 500 steps long, so one evaluation seed.
 ROBOSUITE = Benchmark(
     name="robosuite", title="robosuite Lift/Can/Square", code=1, tasks=tuple(rt.ROBOSUITE_TASKS),
-    groups=None, chunk=10, action_dim=rt.ACTION_DIM, obs_label="low-dim state (robomimic keys)",
+    groups=None, chunk=10, action_dim=rt.ACTION_DIM, obs_label="low-dim state (robomimic keys; Square adds its grasp geometry)",
+    obs_shapes=rt.obs_shapes,
     horizon=rt.HORIZON, per_task=True, make_env=rt.make_env, make_expert=rt.scripted_expert,
     expert_policy=None,
     canonical=rt.resolve_task, short=rt.short_name, miscal_slices=rt.seen_positions,
     env_args=rt.env_args, train_ids=rt.train_placement_ids, eval_ids=rt.eval_placement_ids,
     overrides={
         # lite: the same 256k samples as 1000 x 256 (which left Can and Square at 0), in more, smaller
-        # steps: Can 27/40 and Lift 35/40 on unseen training-range placements, one seed; Square
-        # still fails (environment.md, "robosuite at lite"). bf16 is cheaper per sample at 128.
+        # steps: Can 27/40 and Lift 35/40 on unseen training-range placements, one seed
+        # (environment.md, "robosuite at lite"). bf16 is cheaper per sample at 128. Square learns
+        # only from 600 episodes with its grasp geometry in the state, and its validation NLL still
+        # fell at 6000 steps (19/40 there): 12000 ("Square: the grasp geometry in the state").
         ILConfig: {"smoke": dict(steps=20), "lite": dict(steps=2000, batch_size=128),
-                   "full": dict(steps=20000)},
+                   "lite/square": dict(steps=12000), "full": dict(steps=20000)},
         NFIQLConfig: {"*": dict(gamma=0.997, clip=20.0, hubl_alpha=0.15),  # the paper's RoboMimic HUBL
                       "smoke": dict(warmup_steps=5, steps=5),
                       "lite": dict(warmup_steps=500, steps=500),
                       "full": dict(warmup_steps=5000, steps=20000)},
         EvalConfig: {"*": dict(seeds=(0,)), "smoke": dict(episodes_per_task=1),
-                     "lite": dict(episodes_per_task=20), "full": dict(episodes_per_task=50)},
+                     "lite": dict(episodes_per_task=50), "full": dict(episodes_per_task=50)},
         CollectConfig: {"*": dict(cal_episodes=6),
                         "smoke": dict(tasks=("lift",), episodes_per_task=2, cal_iters=0),
                         "lite": dict(episodes_per_task=60, cal_iters=3),
+                        "lite/square": dict(episodes_per_task=600),   # 200 left IL at 6/40 (see ILConfig)
                         "full": dict(episodes_per_task=200, cal_episodes=10, cal_iters=4)},
     },
 )

@@ -55,6 +55,7 @@ CAMERA = "corner"
 # object positions from 4:7 and 11:14 and the goal from 36:39: what a mis-calibrated operator
 # (sim/collect.py) sees shifted.
 SEEN_POSITIONS = (slice(4, 7), slice(11, 14), slice(36, 39))
+OBS_DIM = 39
 
 # metaworld's policies warn on every call whose raw action exceeds [-1, 1]; they are clipped.
 warnings.filterwarnings("ignore", message=r"Constant\(s\) may be too high", category=UserWarning)
@@ -224,7 +225,7 @@ class MetaWorldEnv:
     render_enabled: bool = False
     size: int = 224
     horizon: int = HORIZON
-    obs_dim: int = 39
+    obs_dim: int = OBS_DIM
     action_dim: int = 4
     t: int = field(default=0, init=False)  # steps taken in the current episode
     goal_id: int | None = field(default=None, init=False)

@@ -8,8 +8,13 @@ experts below are closed-loop waypoint machines written here; their measured suc
 
 Observation. A flat float32 vector, the robomimic low-dim keys concatenated in `OBS_KEYS` order:
 robot0_eef_pos (3), robot0_eef_quat (4, xyzw), robot0_gripper_qpos (2), object (Lift 10, Can 14,
-Square 14). `obs_dict` splits it back into those keys; `OBJECT_LAYOUT` names the parts of
-"object" (object pos, quat, then relative to the eef, as in RoboMimic's files).
+Square 14 + 7). `obs_dict` splits it back into those keys; `OBJECT_LAYOUT` names the parts of
+"object" (object pos, quat, then relative to the eef, as in RoboMimic's files). Square's object
+key ends with 7 numbers RoboMimic's files do not have (`GRASP_LAYOUT`): the vector from the eef
+to the nut's handle, and the handle's and the gripper's yaw as (cos 2y, sin 2y). They are a pure
+function of the other parts (`square_grasp_geometry`), so they add no information, only the
+geometry a small network failed to learn from 600 episodes: lite IL on Square went from 2 to 19
+successes of 40 with them (environment.md, "Square: the grasp geometry in the state").
 
 Action. 7-D in [-1, 1]: [dx, dy, dz, drx, dry, drz, gripper]. Position and rotation are deltas
 in the robot base frame (identity rotation, so world axes), scaled by 0.05 m and 0.5 rad to give
@@ -54,6 +59,9 @@ OBJECT_LAYOUT = {
                           ("SquareNut_to_robot0_eef_pos", 3), ("SquareNut_to_robot0_eef_quat", 4)),
 }
 OBJECT_NAME = {"Lift": "cube", "PickPlaceCan": "Can", "NutAssemblySquare": "SquareNut"}
+# Parts appended to "object" that are computed from the observation itself (see the docstring).
+GRASP_LAYOUT = {"NutAssemblySquare": (("eef_to_handle_pos", 3), ("handle_yaw2", 2), ("gripper_yaw2", 2))}
+NUT_HANDLE = np.array([0.054, 0.0, 0.0])  # handle_site in the nut's frame (robosuite's square-nut.xml)
 
 # Scene constants the experts need (not in the observation; see the module docstring).
 PEG_XY = np.array([0.23, 0.10])       # square peg (peg1) centre
@@ -113,7 +121,22 @@ def obs_shapes(task: str) -> dict[str, int]:
     """Width of each observation key for `task`."""
     task = resolve_task(task)
     return {"robot0_eef_pos": 3, "robot0_eef_quat": 4, "robot0_gripper_qpos": 2,
-            "object": sum(n for _, n in OBJECT_LAYOUT[task])}
+            "object": sum(n for _, n in OBJECT_LAYOUT[task] + GRASP_LAYOUT.get(task, ()))}
+
+
+def square_grasp_geometry(eef_pos, eef_quat, nut_pos, nut_quat) -> np.ndarray:
+    """(..., 7): eef -> handle vector (world frame, m), then (cos 2y, sin 2y) of the handle's yaw
+    and of the gripper's. The fingers close across the handle, so a gripper turned by pi grasps
+    the same way: doubled angles make both yaws continuous under that symmetry."""
+    R_nut = Rotation.from_quat(np.reshape(nut_quat, (-1, 4))).as_matrix()
+    R_eef = Rotation.from_quat(np.reshape(eef_quat, (-1, 4))).as_matrix() @ DOWN
+    handle = np.reshape(nut_pos, (-1, 3)) + R_nut @ NUT_HANDLE
+    yaw_nut = np.arctan2(R_nut[:, 1, 0], R_nut[:, 0, 0])
+    yaw_eef = np.arctan2(R_eef[:, 1, 0], R_eef[:, 0, 0])   # as `gripper_yaw`
+    out = np.concatenate([handle - np.reshape(eef_pos, (-1, 3)),
+                          np.stack([np.cos(2 * yaw_nut), np.sin(2 * yaw_nut),
+                                    np.cos(2 * yaw_eef), np.sin(2 * yaw_eef)], axis=-1)], axis=-1)
+    return out.reshape(np.shape(eef_pos)[:-1] + (7,)).astype(np.float32)
 
 
 def split_obs(task: str, obs: np.ndarray) -> dict[str, np.ndarray]:
@@ -255,7 +278,11 @@ class RobosuiteTaskEnv:
     # -- helpers -------------------------------------------------------------------------------
     def _flat(self, raw: dict) -> np.ndarray:
         parts = {k: raw[k] for k in OBS_KEYS[:3]}
-        parts["object"] = np.concatenate([raw[name] for name, _ in OBJECT_LAYOUT[self.task]])
+        named = [raw[name] for name, _ in OBJECT_LAYOUT[self.task]]
+        if self.task in GRASP_LAYOUT:
+            named.append(square_grasp_geometry(raw["robot0_eef_pos"], raw["robot0_eef_quat"],
+                                               raw["SquareNut_pos"], raw["SquareNut_quat"]))
+        parts["object"] = np.concatenate(named)
         return join_obs(self.task, parts)
 
     def object_layout_matches(self) -> bool:
@@ -592,7 +619,7 @@ class SquareExpert(ScriptedExpert):
     PHASES = (("above", 100), ("descend", 150), ("grasp", 100), ("lift", 60), ("rotate", 60),
               ("transport", 200), ("lower", 100), ("release", 15), ("retreat", 10**9))
     RAISED_Z, LIFT_Z, LOWER_Z, RELEASE_STEPS = 0.95, 1.05, 0.88, 15
-    HANDLE = 0.054  # handle_site offset along the nut's x axis (square-nut.xml)
+    HANDLE = float(NUT_HANDLE[0])  # handle_site offset along the nut's x axis
     # Nut yaws that put the nut centre on the peg within the arm's reach; 0 (handle toward +x)
     # would need the eef at x of about 0.284, beyond where the arm stalls (about 0.26).
     PLACE_YAWS = (np.pi / 2, np.pi, -np.pi / 2)
