@@ -13,8 +13,9 @@ Square 14 + 7). `obs_dict` splits it back into those keys; `OBJECT_LAYOUT` names
 key ends with 7 numbers RoboMimic's files do not have (`GRASP_LAYOUT`): the vector from the eef
 to the nut's handle, and the handle's and the gripper's yaw as (cos 2y, sin 2y). They are a pure
 function of the other parts (`square_grasp_geometry`), so they add no information, only the
-geometry a small network failed to learn from 600 episodes: lite IL on Square went from 2 to 19
-successes of 40 with them (environment.md, "Square: the grasp geometry in the state").
+geometry a small network failed to learn from 600 episodes: lite IL on Square went from 2 to 15
+successes of 40 with them at temperature 0.3, 19 at 0.5 (environment.md, "Square: the grasp
+geometry in the state").
 
 Action. 7-D in [-1, 1]: [dx, dy, dz, drx, dry, drz, gripper]. Position and rotation are deltas
 in the robot base frame (identity rotation, so world axes), scaled by 0.05 m and 0.5 rad to give
