@@ -129,11 +129,10 @@ def square_grasp_geometry(eef_pos, eef_quat, nut_pos, nut_quat) -> np.ndarray:
     """(..., 7): eef -> handle vector (world frame, m), then (cos 2y, sin 2y) of the handle's yaw
     and of the gripper's. The fingers close across the handle, so a gripper turned by pi grasps
     the same way: doubled angles make both yaws continuous under that symmetry."""
-    R_nut = Rotation.from_quat(np.reshape(nut_quat, (-1, 4))).as_matrix()
-    R_eef = Rotation.from_quat(np.reshape(eef_quat, (-1, 4))).as_matrix() @ DOWN
+    R_nut = quat_to_matrix(np.reshape(nut_quat, (-1, 4)))
     handle = np.reshape(nut_pos, (-1, 3)) + R_nut @ NUT_HANDLE
-    yaw_nut = np.arctan2(R_nut[:, 1, 0], R_nut[:, 0, 0])
-    yaw_eef = np.arctan2(R_eef[:, 1, 0], R_eef[:, 0, 0])   # as `gripper_yaw`
+    yaw_nut = object_yaw(R_nut)
+    yaw_eef = gripper_yaw(quat_to_matrix(np.reshape(eef_quat, (-1, 4))))
     out = np.concatenate([handle - np.reshape(eef_pos, (-1, 3)),
                           np.stack([np.cos(2 * yaw_nut), np.sin(2 * yaw_nut),
                                     np.cos(2 * yaw_eef), np.sin(2 * yaw_eef)], axis=-1)], axis=-1)
@@ -342,13 +341,14 @@ def rot_z(yaw: float) -> np.ndarray:
 
 
 def gripper_yaw(R: np.ndarray) -> float:
-    """Yaw of a downward gripper: R = Rz(yaw) @ DOWN, so R @ DOWN = Rz(yaw) (DOWN is its own inverse)."""
+    """Yaw of a downward gripper: R = Rz(yaw) @ DOWN, so R @ DOWN = Rz(yaw) (DOWN is its own inverse).
+    R may be a stack (..., 3, 3); one matrix gives one float."""
     M = R @ DOWN
-    return float(np.arctan2(M[1, 0], M[0, 0]))
+    return np.arctan2(M[..., 1, 0], M[..., 0, 0])[()]
 
 
 def object_yaw(R: np.ndarray) -> float:
-    return float(np.arctan2(R[1, 0], R[0, 0]))
+    return np.arctan2(R[..., 1, 0], R[..., 0, 0])[()]
 
 
 def wrap(angle: float, period: float = 2 * np.pi) -> float:
