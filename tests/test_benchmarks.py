@@ -63,12 +63,13 @@ def test_config_applies_the_records_overrides_then_the_callers():
 
 
 def test_a_task_of_a_per_task_benchmark_gets_its_own_overrides_unless_the_caller_chose():
-    # lite Square: 600 episodes and 12000 IL steps; Lift keeps the benchmark's 60 and 2000
+    # lite Square: 600 episodes and 12000 IL steps, Can 150 and 4000; Lift keeps the benchmark's 60 and 2000
     assert ROBOSUITE.config(CollectConfig, "lite", task="square").episodes_per_task == 600
     assert ROBOSUITE.config(CollectConfig, "lite", task="NutAssemblySquare").cal_iters == 3   # shared part kept
     assert ROBOSUITE.config(CollectConfig, "lite", task="lift").episodes_per_task == 60
     assert ROBOSUITE.config(ILConfig, "lite", task="square").steps == 12000
-    assert ROBOSUITE.config(ILConfig, "lite", task="can").steps == 2000
+    assert ROBOSUITE.config(ILConfig, "lite", task="lift").steps == 2000
+    assert ROBOSUITE.config(ILConfig, "lite", task="can").steps == 4000
     assert ROBOSUITE.config(ILConfig, "smoke", task="square").steps == 20   # another scale's entry never leaks
     assert ROBOSUITE.config(ILConfig, "lite", task="square", steps=5).steps == 5
     with pytest.raises(ValueError, match="unknown robosuite task 'stack'"):

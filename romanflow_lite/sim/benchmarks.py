@@ -148,17 +148,23 @@ ROBOSUITE = Benchmark(
         # (environment.md, "robosuite at lite"). bf16 is cheaper per sample at 128. Square learns
         # only from 600 episodes with its grasp geometry in the state, and its validation NLL still
         # fell at 6000 steps (19/40 there): 12000 ("Square: the grasp geometry in the state").
+        # Can: 150 episodes cured the overfitting of 60 and reached 17/20 at 4000 steps against
+        # 27/40 from 60 at 2000, and 60 stayed at 35/50 on the held-out placements.
         ILConfig: {"smoke": dict(steps=20), "lite": dict(steps=2000, batch_size=128),
-                   "lite/square": dict(steps=12000), "full": dict(steps=20000)},
+                   "lite/can": dict(steps=4000), "lite/square": dict(steps=12000), "full": dict(steps=20000)},
         NFIQLConfig: {"*": dict(gamma=0.997, clip=20.0, hubl_alpha=0.15),  # the paper's RoboMimic HUBL
                       "smoke": dict(warmup_steps=5, steps=5),
-                      "lite": dict(warmup_steps=500, steps=500),
+                      # Square, from the 12000-step IL (33/40 on training-range placements):
+                      # 2000 + 3000 kept 33/40 at beta 0.5 (ESS/n 0.81) and gave 31/40 at beta 2
+                      # (ESS/n 0.20). It was 500 + 500, 1/24 of the IL's steps
+                      "lite": dict(warmup_steps=2000, steps=3000),
                       "full": dict(warmup_steps=5000, steps=20000)},
         EvalConfig: {"*": dict(seeds=(0,)), "smoke": dict(episodes_per_task=1),
                      "lite": dict(episodes_per_task=50), "full": dict(episodes_per_task=50)},
         CollectConfig: {"*": dict(cal_episodes=6),
                         "smoke": dict(tasks=("lift",), episodes_per_task=2, cal_iters=0),
                         "lite": dict(episodes_per_task=60, cal_iters=3),
+                        "lite/can": dict(episodes_per_task=150),      # 60: 27/40, 150: 17/20 (see ILConfig)
                         "lite/square": dict(episodes_per_task=600),   # 200 left IL at 6/40 (see ILConfig)
                         "full": dict(episodes_per_task=200, cal_episodes=10, cal_iters=4)},
     },
