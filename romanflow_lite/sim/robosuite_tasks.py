@@ -340,14 +340,15 @@ def rot_z(yaw: float) -> np.ndarray:
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
-def gripper_yaw(R: np.ndarray) -> float:
+def gripper_yaw(R: np.ndarray) -> float | np.ndarray:
     """Yaw of a downward gripper: R = Rz(yaw) @ DOWN, so R @ DOWN = Rz(yaw) (DOWN is its own inverse).
     R may be a stack (..., 3, 3); one matrix gives one float."""
     M = R @ DOWN
     return np.arctan2(M[..., 1, 0], M[..., 0, 0])[()]
 
 
-def object_yaw(R: np.ndarray) -> float:
+def object_yaw(R: np.ndarray) -> float | np.ndarray:
+    """Yaw of an object frame R (..., 3, 3); one matrix gives one float."""
     return np.arctan2(R[..., 1, 0], R[..., 0, 0])[()]
 
 
