@@ -76,6 +76,30 @@ def test_seeds_pool_and_spread_and_table(tmp_path):
         ev.load_results(tmp_path / "bad.json")
 
 
+def test_seeds_run_on_some_tasks_count_only_in_their_columns():
+    # robosuite: seed 0 on three tasks, seeds 1 and 2 on Square only (a task-subset resume)
+    def c(k):
+        return {"successes": k, "episodes": 10}
+    per_seed = {"0": {"Lift": c(9), "PickPlaceCan": c(8), "NutAssemblySquare": c(6)},
+                "1": {"NutAssemblySquare": c(8)}, "2": {"NutAssemblySquare": c(7)}}
+    groups = {"Lift": ["Lift"], "PickPlaceCan": ["PickPlaceCan"], "NutAssemblySquare": ["NutAssemblySquare"]}
+    s = ev.method_summary(per_seed, groups)
+    assert s["NutAssemblySquare"]["episodes"] == 30 and s["NutAssemblySquare"]["mean"] == pytest.approx(0.7)
+    assert s["NutAssemblySquare"]["seeds"] == 3
+    assert s["NutAssemblySquare"]["seed_std"] == pytest.approx(np.std([0.6, 0.8, 0.7], ddof=1))
+    assert s["Lift"]["seeds"] == 1 and s["Lift"]["seed_std"] == 0.0
+    assert s["Mean"]["seeds"] == 1 and s["Mean"]["mean"] == pytest.approx((0.9 + 0.8 + 0.7) / 3)
+    table = ev.markdown_table({"robosuite": {"il": per_seed}}, "robosuite", groups)
+    assert "| 50 | 1-3 |" in table
+    # pairing: only seeds with every task of the column
+    other = {"0": {"Lift": c(8), "PickPlaceCan": c(8), "NutAssemblySquare": c(5)}, "1": {"NutAssemblySquare": c(8)}}
+    assert ev.seed_difference(per_seed, other, groups)["seeds"] == ["0"]
+    sq = ev.seed_difference(per_seed, other, groups, column="NutAssemblySquare")
+    assert sq["seeds"] == ["0", "1"] and sq["diffs"] == pytest.approx([0.1, 0.0])
+    with pytest.raises(ValueError, match="share no seed with every task of column 'Mean'"):
+        ev.seed_difference({"1": per_seed["1"]}, other, groups)
+
+
 def test_add_result_accumulates_tasks_of_one_row():
     results = {}
     ev.add_result(results, "robosuite", "il", 0, {"Lift": {"successes": 18, "episodes": 20}})

@@ -251,7 +251,7 @@ def column_se(per_seed: Mapping, groups: Mapping[str, Sequence[str]], column: st
         binomial = sum(group_var(ts) for ts in groups.values()) / len(groups) ** 2
     else:
         binomial = group_var(groups[column])
-    seeds = len(per_seed)
+    seeds = len(res.complete_seeds(per_seed, groups, column))
     seed_part = seed_std / math.sqrt(seeds) if seeds > 1 and np.isfinite(seed_std) else 0.0
     return max(math.sqrt(binomial), seed_part)
 
@@ -270,7 +270,8 @@ def table_rows(run: Mapping, benchmark: str) -> list[dict]:
         groups = _benchmark(benchmark).groups_of(tasks)
         summary = res.method_summary(per_seed, groups)
         rows.append(dict(label=row.label, file=key, method=method, notebook=STAGE_FILES[key], groups=groups,
-                         summary=summary, se={c: column_se(per_seed, groups, c, summary[c]["seed_std"])
+                         summary=summary, evaluations=sum(len(c) for c in per_seed.values()),
+                         se={c: column_se(per_seed, groups, c, summary[c]["seed_std"])
                                               for c in summary}))
     return rows
 
@@ -337,9 +338,9 @@ def success_table(run: Mapping, benchmark: str, with_paper: bool = True) -> str:
                 cells.append(f"{pct(s[c]['mean'])} ± {spread} {_interval(s[c]['ci'])}")
             else:
                 cells.append(f"{pct(s[c]['mean'])} {_interval(s[c]['ci'])}")
-        per = s["Mean"]["episodes"] // max(1, s["Mean"]["tasks"] * s["Mean"]["seeds"])
+        per = s["Mean"]["episodes"] // max(1, r["evaluations"])  # per (task, seed) evaluated
         lines.append([f"{r['label']} (ours)"] + cells + [f"{s['Mean']['episodes']} ({per}/task/seed)",
-                                                        str(s["Mean"]["seeds"])])
+                                                        res.seeds_cell(s, [c for c in cols if c in s])])
     if with_paper:
         table = "Table 1" if not per_task else "Table 4"
         tasks = [t for r in rows for ts in r["groups"].values() for t in ts]

@@ -96,13 +96,36 @@ def pool_seeds(per_seed: Mapping[str, Mapping]) -> dict:
     return pooled
 
 
+def column_tasks(groups: Mapping[str, Sequence[str]], column: str) -> list[str]:
+    """The tasks a column's mean is over: one group's, or every group's for "Mean"."""
+    return [t for ts in groups.values() for t in ts] if column == "Mean" else list(groups[column])
+
+
+def complete_seeds(per_seed: Mapping[str, Mapping], groups: Mapping[str, Sequence[str]], column: str) -> list[str]:
+    """The seeds that have every task of `column`: only they have that column's per-seed mean
+    (a run of some tasks at extra seeds, e.g. robosuite Square only, leaves the others out)."""
+    ts = column_tasks(groups, column)
+    return [s for s, counts in per_seed.items() if all(t in counts for t in ts)]
+
+
+def column_mean(counts: Mapping[str, Mapping], groups: Mapping[str, Sequence[str]], column: str) -> float:
+    """One seed's mean for one column (a group, or "Mean" over all groups)."""
+    sub = groups if column == "Mean" else {column: groups[column]}
+    return group_summary(counts, sub)[column]["mean"]
+
+
 def method_summary(per_seed: Mapping[str, Mapping], groups: Mapping[str, Sequence[str]]) -> dict:
-    """Group summary of the seed-pooled counts, plus the seed-to-seed spread of each group mean."""
+    """Group summary of the seed-pooled counts, plus the seed-to-seed spread of each group mean.
+
+    Each task pools the seeds that evaluated it. A column's `seeds` and `seed_std` count only the
+    seeds with all of that column's tasks, so a seed run on a subset of the tasks adds episodes
+    to its tasks without breaking the other columns."""
     out = group_summary(pool_seeds(per_seed), groups)
-    per = [group_summary(c, groups) for c in per_seed.values()]
     for g in out:
-        out[g]["seed_std"] = float(np.std([p[g]["mean"] for p in per], ddof=1)) if len(per) > 1 else 0.0
-        out[g]["seeds"] = len(per)
+        seeds = complete_seeds(per_seed, groups, g)
+        means = [column_mean(per_seed[s], groups, g) for s in seeds]
+        out[g]["seed_std"] = float(np.std(means, ddof=1)) if len(means) > 1 else 0.0
+        out[g]["seeds"] = len(means)
     return out
 
 
@@ -128,17 +151,18 @@ def t_interval(values: Sequence[float]) -> dict:
 
 
 def _paired_means(per_seed_a, per_seed_b, groups, column, name):
-    seeds = sorted(set(per_seed_a) & set(per_seed_b), key=str)
+    seeds = sorted(set(complete_seeds(per_seed_a, groups, column)) & set(complete_seeds(per_seed_b, groups, column)),
+                   key=str)
     if not seeds:
-        raise ValueError(f"{name}: the two methods share no seed")
-    return seeds, [(group_summary(per_seed_a[s], groups)[column]["mean"],
-                    group_summary(per_seed_b[s], groups)[column]["mean"]) for s in seeds]
+        raise ValueError(f"{name}: the two methods share no seed with every task of column {column!r}")
+    return seeds, [(column_mean(per_seed_a[s], groups, column), column_mean(per_seed_b[s], groups, column))
+                   for s in seeds]
 
 
 def seed_difference(per_seed_a: Mapping[str, Mapping], per_seed_b: Mapping[str, Mapping],
                     groups: Mapping[str, Sequence[str]], column: str = "Mean") -> dict:
-    """Paired difference a - b of one column's group mean over the seeds both have: the per-seed
-    differences and their t_interval."""
+    """Paired difference a - b of one column's group mean over the seeds both have with all of the
+    column's tasks: the per-seed differences and their t_interval."""
     seeds, pairs = _paired_means(per_seed_a, per_seed_b, groups, column, "seed_difference")
     diffs = [a - b for a, b in pairs]
     return dict(seeds=seeds, diffs=diffs, **t_interval(diffs))
@@ -153,6 +177,13 @@ def seed_ratio(per_seed_a: Mapping, per_seed_b: Mapping, groups: Mapping[str, Se
     values = [a / b for a, b in pairs if b > 0]
     undefined = [s for s, (_, b) in zip(seeds, pairs) if not b > 0]
     return dict(seeds=seeds, values=values, undefined_seeds=undefined, **t_interval(values))
+
+
+def seeds_cell(summary: Mapping, cols: Sequence[str]) -> str:
+    """A table's seeds cell: the seed count, or "lo-hi" when columns have different counts
+    (some tasks were run at more seeds than others)."""
+    counts = [summary[c]["seeds"] for c in cols if c != "Mean"] or [summary["Mean"]["seeds"]]
+    return str(counts[0]) if min(counts) == max(counts) else f"{min(counts)}-{max(counts)}"
 
 
 def markdown_table(results: Mapping, benchmark: str, groups: Mapping[str, Sequence[str]] | None = None,
@@ -170,7 +201,7 @@ def markdown_table(results: Mapping, benchmark: str, groups: Mapping[str, Sequen
     for m in methods:
         s = method_summary(table[m], groups)
         cells = [f"{s[c]['mean']:.3f} [{s[c]['ci'][0]:.2f}, {s[c]['ci'][1]:.2f}]" for c in cols]
-        lines.append(f"| {m} | " + " | ".join(cells) + f" | {s['Mean']['episodes']} | {s['Mean']['seeds']} |")
+        lines.append(f"| {m} | " + " | ".join(cells) + f" | {s['Mean']['episodes']} | {seeds_cell(s, cols)} |")
     return "\n".join(lines) + "\n"
 
 
