@@ -263,12 +263,18 @@ VARIANTS = {  # key: (checkpoint stem, DistillConfig changes, denoise, row name)
     "no_prior": ("05_noprior", dict(lambda_p=0.0), True, "One-Step, no prior branch (lambda_p 0)"),
     "no_denoise": ("05_nodenoise", {}, False, "One-Step, no denoising (a-hat -> h^0)"),
 }
+
+
+def ablated(benchmark):  # run option ablation_benchmarks: None trains the ablations everywhere
+    return stage.options.ablation_benchmarks is None or benchmark in stage.options.ablation_benchmarks
+
+
 runs = {}
 for name, data in data_of.items():
     for k, seed in enumerate(stage.seeds(name)):
         teacher, t_ckpt = teachers[(name, seed)], teacher_checkpoint(name, seed)
         for variant, (stem, changes, denoise, _) in VARIANTS.items():
-            if variant != "main" and k >= ABLATION_SEEDS:
+            if variant != "main" and (k >= ABLATION_SEEDS or not ablated(stage.record(name).name)):
                 continue
             cfg = stage.config(DistillConfig, name, **changes)
             learner = distill.Distiller(teacher, distill.build_student(teacher, cfg, seed), cfg, denoise=denoise)
@@ -433,7 +439,8 @@ order = [il.METHODS["flow"], TEACHER, STUDENT, T_ROW] + [VARIANTS[v][3] for v in
 stage.write_tables(results, "05_distill", lambda b: (
     f"One-step distillation, {b.title}, scale {SCALE}: flows sample at temperature {temperature}, the "
     f"one-step students act at z = 0 (row 'T=...': at that temperature); student {d_cfg[stage.names[0]].steps} "
-    f"steps, ablations on the first {ABLATION_SEEDS} seed(s)"), order)
+    f"steps, " + (f"ablations on the first {ABLATION_SEEDS} seed(s)" if ablated(b.name)
+                  else "no ablations (run option ablation_benchmarks)")), order)
 
 
 summary = {"scale": SCALE, "seed": SEED, "seeds": {name: stage.seeds(name) for name in stage.names},

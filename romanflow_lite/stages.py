@@ -112,6 +112,7 @@ class RunOptions:
     seeds: tuple | None = None          # stage seeds to run; None: EvalConfig's (per benchmark)
     control_benchmarks: tuple = ("metaworld",)  # notebook 03: benchmarks with a plain-NLL control
     control_seeds: tuple | None = None  # ... and its seeds; None: all
+    ablation_benchmarks: tuple | None = None  # notebook 05: benchmarks with the 3 ablation students; None: all
     baselines: bool = True              # train and evaluate the baselines (off in a parallel run)
     skip_evaluated: bool = False        # keep rows already in the results file (resume a run)
     tasks: tuple | None = None          # per-task benchmarks: these tasks only; None: all with data

@@ -40,6 +40,8 @@ def test_run_options_come_from_the_environment_and_unknown_ones_are_refused(monk
     monkeypatch.setenv(stages.OPTIONS_ENV, json.dumps({"seeds": [1, 2], "baselines": False}))
     opts = stages.RunOptions.from_env()
     assert opts.seeds == (1, 2) and opts.baselines is False and opts.skip_evaluated is False
+    assert opts.ablation_benchmarks is None
+    assert stages.RunOptions.make(ablation_benchmarks=["metaworld"]).ablation_benchmarks == ("metaworld",)
     with pytest.raises(ValueError, match=r"unknown run option\(s\) \['seed'\]"):
         stages.RunOptions.make(seed=3)
     monkeypatch.setenv(stages.OPTIONS_ENV, "{not json")
