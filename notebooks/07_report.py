@@ -57,7 +57,7 @@ BENCHMARKS = ["metaworld", "robosuite"]  # which benchmarks get videos
 VIDEO_SIZE = 224         # pixels per panel (square)
 VIDEO_FPS = 30
 TEMPERATURE = None       # AR-NF sampling temperature; None: ILConfig default (as in notebooks 02-05)
-REFERENCE_ROOT = None    # None: the committed data/reference/; a folder with <scale>/ reference runs
+REFERENCE_ROOT = None    # None: the committed data/reference/; a folder with <scale>/<benchmarks>/ runs
 TORCH_THREADS = 2
 
 # %%
@@ -299,7 +299,8 @@ else:
 # %% [markdown]
 # ## 7 · This run against the reference run
 #
-# The project commits the small JSON files of one complete run per scale (`data/reference/`).
+# The project commits the small JSON files of one complete run per scale and benchmark
+# (`data/reference/<scale>/<benchmarks>/`).
 # Each table cell of this run is set against the reference's: two independent runs, so the
 # difference $\Delta$ is compared with $1.96\sqrt{se_\text{ours}^2 + se_\text{ref}^2}$, where each
 # $se$ is the larger of the binomial standard error of the pooled episodes and the spread over
@@ -312,9 +313,10 @@ else:
 reference_root = report.REFERENCE_ROOT if REFERENCE_ROOT is None else Path(REFERENCE_ROOT)
 comparison = None
 if SCALE in report.reference_scales(reference_root):
-    reference = report.load_run(report.reference_dir(SCALE, reference_root))
-    print(report.provenance_line(reference["provenance"]))
-    comparison = report.compare_runs(run, reference)
+    reference = report.load_reference(SCALE, reference_root)   # one run per part (benchmark)
+    for part in reference:
+        print(", ".join(report.benchmarks_of(part)) + ":", report.provenance_line(part["provenance"]))
+    comparison = report.compare_reference(run, reference)
     table = report.comparison_table(comparison)
     display(Markdown(table or "*no cells in common with the reference*"))
     for note in comparison["notes"]:

@@ -233,19 +233,20 @@ def test_save_reference_copies_a_complete_run_with_provenance(tmp_path, monkeypa
     root = tmp_path / "reference"
     with pytest.raises(ValueError, match="not ok: 02_imitation_learning \\(never ran\\)"):
         report.save_reference(folder, root, notebooks=["00_offline_data", "02_imitation_learning"])
-    (root / "lite").mkdir(parents=True)
-    (root / "lite" / "stale.json").write_text("{}")              # an older reference's leftover
+    (root / "lite" / "metaworld-robosuite").mkdir(parents=True)
+    (root / "lite" / "metaworld-robosuite" / "stale.json").write_text("{}")   # an older reference's leftover
     target = report.save_reference(folder, root, notebooks=["00_offline_data", "01_arnf_likelihood"])
-    assert target == root / "lite" and not (target / "stale.json").exists()
+    assert target == root / "lite" / "metaworld-robosuite" and not (target / "stale.json").exists()
     prov = json.loads((target / "provenance.json").read_text())
     assert prov["scale"] == "lite" and prov["versions"] == {"torch": "2.13.0+cpu"}
+    assert prov["benchmarks"] == ["metaworld", "robosuite"]
     assert set(prov["files"]) == {f"results/{k}_{kind}.json" for k in report.STAGE_FILES
                                   for kind in ("results", "summary")} | {"timings.json"}
     from romanflow_lite.tools.files import sha256_file
     assert all(sha256_file(target / f) == h for f, h in prov["files"].items())
     assert report.reference_scales(root) == ["lite"]
     section = report.readme_section(root)
-    assert section.startswith("### The `lite` reference run")
+    assert section.startswith("### The `lite` reference run: MetaWorld")
     assert report.success_table(report.load_run(folder), "metaworld") in section
     assert "narrowed run" not in section and prov["run_options"] == {}
     # a run narrowed with pipeline --option says so in its provenance and in the README section
@@ -267,6 +268,55 @@ def test_save_reference_copies_a_complete_run_with_provenance(tmp_path, monkeypa
     smoke = hand_run(tmp_path / "s", scale="smoke")
     with pytest.raises(ValueError, match="smoke run only tests code paths"):
         report.save_reference(smoke, report.REFERENCE_ROOT, notebooks=[])
+
+
+def only(folder, benchmark):
+    """`folder`'s stage results with `benchmark`'s rows only (a run narrowed to one benchmark)."""
+    for path in (folder / "results").glob("*_results.json"):
+        r = {b: v for b, v in json.loads(path.read_text()).items() if b == benchmark}
+        if r:
+            path.write_text(json.dumps(r))
+        else:
+            path.unlink()
+    return folder
+
+
+def test_a_reference_of_two_runs_one_per_benchmark(tmp_path):
+    root, nbs = tmp_path / "reference", ["00_offline_data"]
+    mw_run = only(hand_run(tmp_path / "mw"), "metaworld")
+    rs_run = only(hand_run(tmp_path / "rs"), "robosuite")
+    report.save_reference(mw_run, root, notebooks=nbs)
+    report.save_reference(rs_run, root, notebooks=nbs)
+    parts = report.reference_parts("lite", root)
+    assert [p.name for p in parts] == ["metaworld", "robosuite"]
+    reference = report.load_reference("lite", root)
+    assert [report.benchmarks_of(r) for r in reference] == [["metaworld"], ["robosuite"]]
+    # the README section: one block per part, each with its own tables, files and costs
+    section = report.readme_section(root)
+    assert section.startswith("The `lite` reference is 2 runs, one per benchmark (`metaworld`, `robosuite`)")
+    assert "### The `lite` reference run: MetaWorld" in section and "Files: `data/reference/lite/robosuite/`" in section
+    assert report.success_table(report.load_run(rs_run), "robosuite") in section
+    assert section.count("Cost per notebook") == 2
+    # a run of both benchmarks is compared against both parts, cell by cell, as one comparison
+    both = report.load_run(hand_run(tmp_path / "both"))
+    cmp = report.compare_reference(both, reference)
+    assert {r["benchmark"] for r in cmp["rows"]} == {"metaworld", "robosuite"} and cmp["notes"] == []
+    assert not any(r["outside"] for r in cmp["rows"])
+    separately = [report.compare_runs(both, r)["rows"] for r in reference]
+    assert cmp["rows"] == separately[0] + separately[1]
+    # against the MetaWorld part alone robosuite has no reference: a note, no "only in this run" rows
+    alone = report.compare_reference(both, reference[:1])
+    assert alone["notes"] == ["robosuite: not in the reference"]
+    # a new run with both benchmarks replaces both parts; one with MetaWorld again replaces that part only
+    report.save_reference(hand_run(tmp_path / "both2"), root, notebooks=nbs)
+    assert [p.name for p in report.reference_parts("lite", root)] == ["metaworld-robosuite"]
+    report.save_reference(mw_run, root, notebooks=nbs)
+    assert [p.name for p in report.reference_parts("lite", root)] == ["metaworld"]
+    empty = hand_run(tmp_path / "empty")
+    for path in (empty / "results").glob("*_results.json"):
+        path.unlink()
+    with pytest.raises(ValueError, match="no stage results for any benchmark"):
+        report.save_reference(empty, root, notebooks=nbs)
 
 
 def test_empty_reference_gives_the_honest_section(tmp_path):

@@ -5,7 +5,7 @@ differences behind its claims, per-notebook costs, and a run compared with the r
     print(success_table(run, "metaworld"))      # the paper's Table 1 shape, the paper's rows beside
     print(success_table(run, "robosuite"))      # Table 4 shape: mean and spread over seeds
     print(claims_table(run, "metaworld"))       # NF-IQL - IL, One-Step / NF-IQL, paired by seed
-    print(comparison_table(compare_runs(run, load_run(reference_dir("lite")))))
+    print(comparison_table(compare_reference(run, load_reference("lite"))))
 
 Everything here is a function of the files the stages wrote (nothing is re-evaluated), so notebook
 07 and the README's Results section (`python -m romanflow_lite.tools.report readme`) print the
@@ -13,11 +13,14 @@ same numbers from the same files. The statistics are those of `tools/results.py`
 seeds' episodes with Wilson 95% intervals (the mean over groups: a normal interval), differences
 are paired by seed (same held-out layouts, same sampling seed) with a Student-t interval.
 
-The reference run. `data/reference/<scale>/` holds the small JSON files of one complete run (the
-results and summaries, notebook 06's latency.json, timings.json) and provenance.json (versions,
-machine, commit). `python -m romanflow_lite.tools.report reference --run-dir runs/lite` copies a
-finished run there and regenerates the README section; a test checks that the committed README
-says what `readme_section()` makes of the committed files.
+The reference. `data/reference/<scale>/<benchmarks>/` holds the small JSON files of one complete
+run (the results and summaries, notebook 06's latency.json, timings.json) and provenance.json
+(versions, machine, commit). A scale's reference is one run, or several whose benchmarks do not
+overlap (a MetaWorld run and a robosuite run, each its own folder: on 2 cores the two do not fit
+one session). `python -m romanflow_lite.tools.report reference --run-dir runs/lite` copies a
+finished run there, replacing the parts that share a benchmark with it, and regenerates the README
+section; a test checks that the committed README says what `readme_section()` makes of the
+committed files.
 """
 from __future__ import annotations
 
@@ -552,13 +555,17 @@ def compare_runs(run: Mapping, reference: Mapping) -> dict:
     """Every table cell both runs have, ours against the reference: the difference and its 95%
     half-width 1.96 sqrt(se_ours^2 + se_ref^2) (two independent runs; se from `column_se`),
     flagged "outside" when the difference exceeds it. With many cells about 1 in 20 is flagged
-    by chance alone. Runs of different scales are not compared (a note says so)."""
+    by chance alone. Only the reference's benchmarks are compared; runs of different scales are
+    not compared at all (a note says so)."""
     out = {"rows": [], "notes": [], "scale": run_scale(run), "reference_scale": run_scale(reference)}
     if out["scale"] != out["reference_scale"]:
         out["notes"].append(f"not compared: this run is at scale {out['scale']}, the reference at "
                             f"{out['reference_scale']}")
         return out
+    theirs = benchmarks_of(reference)
     for benchmark in BENCHMARKS:
+        if benchmark not in theirs:
+            continue
         ours = {r["label"]: r for r in table_rows(run, benchmark)}
         ref = {r["label"]: r for r in table_rows(reference, benchmark)}
         for label in [r.label for r in ROWS]:
@@ -575,6 +582,20 @@ def compare_runs(run: Mapping, reference: Mapping) -> dict:
                                         difference=d, half_width=half, outside=abs(d) > half,
                                         same_tasks=a["groups"].get(col) == b["groups"].get(col)
                                         if col != "Mean" else a["groups"] == b["groups"]))
+    return out
+
+
+def compare_reference(run: Mapping, parts: Sequence[Mapping]) -> dict:
+    """`compare_runs` against each part of a scale's reference (`load_reference`), in one
+    comparison; a benchmark of the run that no part holds gets a note."""
+    out = {"rows": [], "notes": [], "scale": run_scale(run),
+           "reference_scale": run_scale(parts[0]) if parts else None}
+    for part in parts:
+        one = compare_runs(run, part)
+        out["rows"] += one["rows"]
+        out["notes"] += one["notes"]
+    held = {b for part in parts for b in benchmarks_of(part)}
+    out["notes"] += [f"{b}: not in the reference" for b in benchmarks_of(run) if b not in held]
     return out
 
 
@@ -601,7 +622,24 @@ REFERENCE_GLOBS = ("results/*_results.json", "results/*_summary.json", "results/
 
 
 def reference_dir(scale: str, root: str | os.PathLike = REFERENCE_ROOT) -> Path:
+    """The folder of a scale's reference: one subfolder per part (`reference_parts`)."""
     return Path(root) / check_scale(scale)
+
+
+def part_name(benchmarks: Sequence[str]) -> str:
+    """A reference part's folder name: the benchmarks its run has results for."""
+    return "-".join(benchmarks)
+
+
+def reference_parts(scale: str, root: str | os.PathLike = REFERENCE_ROOT) -> list[Path]:
+    """The runs a scale's reference is made of: its subfolders holding provenance.json, by name."""
+    folder = reference_dir(scale, root)
+    return sorted(p.parent for p in folder.glob("*/provenance.json")) if folder.is_dir() else []
+
+
+def load_reference(scale: str, root: str | os.PathLike = REFERENCE_ROOT) -> list[dict]:
+    """`load_run` of each part of a scale's reference ([] if none is committed)."""
+    return [load_run(p) for p in reference_parts(scale, root)]
 
 
 def machine() -> dict:
@@ -644,10 +682,11 @@ def check_complete(run_dir: Path, timings: Mapping, notebooks: Sequence[str]) ->
 
 def save_reference(run_dir: str | os.PathLike, root: str | os.PathLike = REFERENCE_ROOT,
                    notebooks: Sequence[str] | None = None) -> Path:
-    """Copy the small JSON files of a finished run into root/<scale>/ (replacing what was there)
-    with provenance.json: the versions timings.json recorded, this machine, the commit, and the
-    sha256 of every copied file. `notebooks`: the series that must all be ok (default: every
-    notebook in notebooks/). Returns the reference folder."""
+    """Copy the small JSON files of a finished run into root/<scale>/<its benchmarks>/, removing
+    the parts of the scale's reference that share a benchmark with it, with provenance.json:
+    the versions timings.json recorded, this machine, the commit, and the sha256 of every
+    copied file. `notebooks`: the series that must all be ok (default: every notebook in
+    notebooks/). Returns the part's folder."""
     from .pipeline import discover
 
     run_dir = Path(run_dir)
@@ -663,11 +702,17 @@ def save_reference(run_dir: str | os.PathLike, root: str | os.PathLike = REFEREN
         if summary.get("scale") not in (None, scale):
             raise ValueError(f"{run_dir}/results/{key}_summary.json: scale {summary.get('scale')}, but "
                              f"timings.json says {scale}")
+    benchmarks = benchmarks_of(load_run(run_dir))
+    if not benchmarks:
+        raise ValueError(f"{run_dir}/results: no stage results for any benchmark; nothing to make a reference of")
     files = sorted({p for pattern in REFERENCE_GLOBS for p in run_dir.glob(pattern)})
     git = git_state()  # before the copy: replacing a tracked reference is no local change of the code
-    target = reference_dir(scale, root)
-    if target.exists():
-        shutil.rmtree(target)  # a reference is one run: nothing of an older one may stay
+    target = reference_dir(scale, root) / part_name(benchmarks)
+    for old in reference_parts(scale, root) + [target]:
+        # a benchmark's reference is one run: a part sharing a benchmark with this run goes,
+        # with everything in it
+        if old.exists() and (old == target or set(benchmarks) & set(benchmarks_of(load_run(old)))):
+            shutil.rmtree(old)
     copied = {}
     for src in files:
         rel = src.relative_to(run_dir)
@@ -675,7 +720,7 @@ def save_reference(run_dir: str | os.PathLike, root: str | os.PathLike = REFEREN
         write_text(dest, src.read_text())
         copied[str(rel)] = sha256_file(dest)
     write_json(target / "provenance.json", {
-        "scale": scale, "copied": time.strftime("%Y-%m-%d"), "run_dir": run_dir.name,
+        "scale": scale, "benchmarks": benchmarks, "copied": time.strftime("%Y-%m-%d"), "run_dir": run_dir.name,
         "versions": timings.get("versions", {}), "torch_threads": timings.get("torch_threads"),
         "run_cpu_count": timings.get("cpu_count"), "machine": machine(), "git": git,
         "run_options": run_options(run_dir), "files": copied})
@@ -717,16 +762,15 @@ def options_line(p: Mapping) -> str:
 
 
 def reference_scales(root: str | os.PathLike = REFERENCE_ROOT) -> list[str]:
-    """Scales with a committed reference run (a folder holding provenance.json), in SCALES order."""
-    root = Path(root)
-    return [s for s in SCALES if (root / s / "provenance.json").exists()]
+    """Scales with a committed reference (at least one part), in SCALES order."""
+    return [s for s in SCALES if reference_parts(s, root)]
 
 
 def empty_section() -> str:
     return ("No reference run committed yet: run the lite pipeline (`./run.sh pipeline`, several hours on "
             "a 2-core CPU), then `python -m romanflow_lite.tools.report reference --run-dir runs/lite` "
-            "(copies its results, summaries and timings to `data/reference/lite/` and regenerates this "
-            "section), and commit `data/reference/lite/` with `README.md`. Until then every number in this "
+            "(copies its results, summaries and timings to `data/reference/lite/<benchmarks>/` and regenerates "
+            "this section), and commit `data/reference/lite/` with `README.md`. Until then every number in this "
             "project comes from your own run: notebook 07 (`runs/<scale>/tables/07_report.md`).\n")
 
 
@@ -771,11 +815,16 @@ def readme_section(root: str | os.PathLike = REFERENCE_ROOT) -> str:
         return empty_section()
     parts = []
     for scale in scales:
-        folder = reference_dir(scale, root)
-        run = load_run(folder)
-        parts.append(f"### The `{scale}` reference run\n\n{provenance_line(run['provenance'])}"
-                     f"{options_line(run['provenance'])} "
-                     f"Files: `data/reference/{scale}/`.\n\n" + run_report(run, heading="####"))
+        folders = reference_parts(scale, root)
+        if len(folders) > 1:
+            parts.append(f"The `{scale}` reference is {len(folders)} runs, one per benchmark "
+                         f"({', '.join(f'`{f.name}`' for f in folders)}): each ran on its own.\n")
+        for folder in folders:
+            run = load_run(folder)
+            titles = ", ".join(_benchmark(b).title for b in benchmarks_of(run))
+            parts.append(f"### The `{scale}` reference run: {titles}\n\n{provenance_line(run['provenance'])}"
+                         f"{options_line(run['provenance'])} "
+                         f"Files: `data/reference/{scale}/{folder.name}/`.\n\n" + run_report(run, heading="####"))
     return "\n".join(parts)
 
 
@@ -805,7 +854,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m romanflow_lite.tools.report",
                                  description="Results report, reference run and README section.")
     sub = ap.add_subparsers(dest="cmd", required=True)
-    r = sub.add_parser("reference", help="copy a finished run's results into data/reference/<scale>/, "
+    r = sub.add_parser("reference", help="copy a finished run's results into data/reference/<scale>/<benchmarks>/, "
                                          "then regenerate the README's Results section")
     r.add_argument("--run-dir", required=True)
     r.add_argument("--root", default=str(REFERENCE_ROOT))
@@ -839,7 +888,7 @@ def main(argv=None) -> int:
             if scale is None or scale not in reference_scales(args.root):
                 print(f"no reference run for scale {scale} under {args.root}")
                 return 1
-            comparison = compare_runs(run, load_run(reference_dir(scale, args.root)))
+            comparison = compare_reference(run, load_reference(scale, args.root))
             print(comparison_table(comparison) or "no cells in common")
             print("".join(f"- {n}\n" for n in comparison["notes"]), end="")
             flagged = sum(r["outside"] for r in comparison["rows"])
