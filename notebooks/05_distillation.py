@@ -391,6 +391,38 @@ for key, v in agreement.items():
     print(f"{key}: mean squared {v['mse']:.5f}, mean absolute {v['mae']:.4f} per entry")
 
 # %% [markdown]
+# **Does the student use $z$?** A small action error can hide a student that ignores the latent:
+# the MSE is dominated by how actions change with the context, and the part that changes with
+# $z$ is a small share of it. So give each of 64 held-out contexts the same $K = 16$ latents
+# $z \sim \mathcal N(0, T^2 I)$ for both models, take each model's deviation from its own mean
+# over the $K$ latents (its $z$-dependent part), and regress the student's on the teacher's per
+# action dimension (`distill.z_response`). Slope 1: the student moves with $z$ as the teacher
+# does; slope 0: it acts like the teacher's mean over $z$ at every $z$, which on a task where
+# the teacher needs its sampling (robosuite Can: the teacher at $z = 0$ fails) cannot work.
+
+# %%
+K_LATENTS, N_CONTEXTS = 16, 64
+z_resp = {}
+for name in stage.names:
+    seed = stage.seeds(name)[0]
+    if (name, seed, "main") not in runs:
+        continue
+    teacher, f = teachers[(name, seed)], teachers[(name, seed)].flow_cfg
+    vb = data_of[name].val.sample(min(len(data_of[name].val), N_CONTEXTS), np.random.default_rng(SEED + 2))
+    g = torch.Generator().manual_seed(SEED + 2)
+    with torch.no_grad():
+        ctx = teacher.encoder(vb["obs"], vb["task"]).repeat_interleave(K_LATENTS, 0)
+        z = temperature * torch.randn(len(ctx), f.chunk, f.action_dim, generator=g)
+        shape = (-1, K_LATENTS, f.chunk, f.action_dim)
+        out = distill.z_response(teacher.flow.inverse(z, ctx).actions.reshape(shape),
+                                 runs[(name, seed, "main")]["policy"].student(z, ctx).actions.reshape(shape))
+    z_resp[f"{name}/s{seed}"] = {k: [round(float(x), 4) for x in v] for k, v in out.items()}
+    print(f"{name} s{seed}, z ~ N(0, {temperature}² I), per action dim:")
+    for k, v in z_resp[f"{name}/s{seed}"].items():
+        print(f"  {k:15s} " + " ".join(f"{x:+.3f}" for x in v))
+    assert all(np.isfinite(v).all() for v in z_resp[f"{name}/s{seed}"].values()), name
+
+# %% [markdown]
 # ## 7 · Evaluation on held-out goal variations
 #
 # The same protocol, layouts and seeds as notebooks 02-03: the IL flow (notebook 02) and the
@@ -447,7 +479,8 @@ summary = {"scale": SCALE, "seed": SEED, "seeds": {name: stage.seeds(name) for n
            "temperature": temperature, "ablation_seeds": ABLATION_SEEDS,
            "distill_config": {name: cfg.to_dict() for name, cfg in d_cfg.items()},
            "parameter_counts": counts_of, "timing": timing, "branches": {name0: branch_stats},
-           "agreement": agreement, "benchmarks": stage.summaries(results), "inputs": stage.consumed}
+           "agreement": agreement, "z_response": z_resp, "benchmarks": stage.summaries(results),
+           "inputs": stage.consumed}
 for benchmark, entry in summary["benchmarks"].items():
     if not {TEACHER, STUDENT} <= set(results[benchmark]):
         continue
@@ -470,8 +503,9 @@ plt.show()
 #
 # - **speed**: section 2's time per chunk of the teacher's inverse and of one student pass, and
 #   the sequential step counts ($H L$ against $L + 1$ stages);
-# - **fidelity**: the per-stage alignment errors (section 5) and the teacher-student action
-#   difference on held-out contexts at $z = 0$ and at $T$ (section 6);
+# - **fidelity**: the per-stage alignment errors (section 5), the teacher-student action
+#   difference on held-out contexts at $z = 0$ and at $T$, and how much of the teacher's
+#   response to $z$ the student keeps (section 6);
 # - **behaviour**: success of IL, the teacher, the student at $z = 0$ and at $T$, and the
 #   ablations, on the same held-out layouts and seeds; the student/teacher ratio per seed.
 #
@@ -481,7 +515,9 @@ plt.show()
 
 # %%
 summary["stage_wall_s"] = stage.wall_s
-summary["eval_wall_s"] = {f"{e['dataset']}/{e['method']}/s{e['seed']}": e["wall_s"] for e in eval_log}
+# None: an evaluation reused from an earlier stage's file (its eval log says which), not timed here
+summary["eval_wall_s"] = {f"{e['dataset']}/{e['method']}/s{e['seed']}": None if "reused_from" in e else e["wall_s"]
+                          for e in eval_log}
 summary["train"] = {f"{n}/s{s}/{v}": {k: r["history"][k][-1] for k in r["history"] if k != "step"}
                     for (n, s, v), r in runs.items()}
 summary["checkpoints"] = {f"{n}/s{s}": str(stage.checkpoint("05_student", n, s).name)
@@ -489,7 +525,7 @@ summary["checkpoints"] = {f"{n}/s{s}": str(stage.checkpoint("05_student", n, s).
 summary_path = paths.results / "distill_summary.json"
 if summary_path.exists():  # keep what a parallel run (other seeds) recorded
     old = read_json(summary_path)
-    for key in ("train", "agreement", "eval_wall_s"):
+    for key in ("train", "agreement", "z_response", "eval_wall_s"):
         summary[key] = {**old.get(key, {}), **summary[key]}
 write_json(summary_path, summary)
 print(f"stage wall time {summary['stage_wall_s'] / 60:.1f} min")
@@ -511,6 +547,10 @@ assert all(stage.checkpoint("05_student", n, s).exists() for n in stage.names fo
 # - The data branch supervises the student on latents of real behaviour, which sit at an RMS
 #   near 1; the prior branch supervises it near $z = 0$ and at the temperature, where it is
 #   deployed (section 3). The ablation without it shows what that region is worth.
+# - A small action error is not enough: the student must also move with $z$ as the teacher
+#   does (section 6's slope). A student that keeps only part of that response acts like a
+#   teacher sampled at a lower temperature, which costs success wherever the teacher needs
+#   its sampling.
 # - The last data target is the clean chunk, so the student learns to remove the training
 #   noise; whether that (or acting at $z = 0$ instead of sampling) changes success is what the
 #   no-denoising row and the "T=..." row of section 7 measure.

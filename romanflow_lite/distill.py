@@ -8,6 +8,7 @@ the student g_psi (student.py), as short pure functions and a learner for `train
     trajectory_loss   lambda_s / L sum_r ||u^(r) - h^(L-r)||^2 + lambda_a ||a-hat - a||^2  eq. 14
     distill_objective L = L_data + lambda_p L_prior                                       eq. 16
     ema_update        psi_ema <- decay psi_ema + (1 - decay) psi, decay = ema_decay(steps, horizon)
+    z_response        a diagnostic: how much of the teacher's dependence on z the student keeps
 
 The student itself is eq. 13. ||.||^2 is the mean over the batch and the chunk's entries (the
 paper's squared norm divided by H d), so lambda_s and lambda_a mean the same at every chunk
@@ -115,6 +116,32 @@ def trajectory_loss(out: StudentOutput, target: Trajectory, lambda_s: float,
 def distill_objective(data_loss: Tensor, prior_loss: Tensor | float, lambda_p: float) -> Tensor:
     """Eq. 16: L_distill = L_data + lambda_p L_prior."""
     return data_loss + lambda_p * prior_loss
+
+
+def z_response(teacher_actions: Tensor, student_actions: Tensor) -> dict[str, Tensor]:
+    """How much of the teacher's dependence on z the student reproduces (a diagnostic, not a
+    loss). Both (C, K, H, d): C contexts, each with the same K latents for both models. The
+    z-dependent part of a model's actions is their deviation from its own mean over the K
+    latents of a context. Per action dimension (d,):
+
+        teacher_spread, student_spread   that part's standard deviation
+        slope      <dev_s, dev_t> / <dev_t, dev_t>: 1 if the student moves with z as the teacher
+                   does, 0 if it ignores z (acting like the teacher's mean over z at every z)
+        explained  1 - ||dev_s - dev_t||^2 / ||dev_t||^2: the share of the teacher's
+                   z-variation the student gets right (1 at best; <= 0 is no better than ignoring z)
+    """
+    if teacher_actions.shape != student_actions.shape or teacher_actions.ndim != 4:
+        raise ValueError(f"z_response: expected two (contexts, latents, H, d) tensors of one shape, got "
+                         f"{tuple(teacher_actions.shape)} and {tuple(student_actions.shape)}")
+    if teacher_actions.shape[1] < 2:
+        raise ValueError(f"z_response: needs at least 2 latents per context, got {teacher_actions.shape[1]}")
+    dev_t = teacher_actions - teacher_actions.mean(1, keepdim=True)
+    dev_s = student_actions - student_actions.mean(1, keepdim=True)
+    dims = (0, 1, 2)
+    scale = dev_t.pow(2).sum(dims)
+    return {"teacher_spread": dev_t.pow(2).mean(dims).sqrt(), "student_spread": dev_s.pow(2).mean(dims).sqrt(),
+            "slope": (dev_s * dev_t).sum(dims) / scale,
+            "explained": 1 - (dev_s - dev_t).pow(2).sum(dims) / scale}
 
 
 def ema_decay(steps: int, horizon: float) -> float:

@@ -220,6 +220,37 @@ def test_ema_by_hand():
         distill.ema_decay(10, 0.0)
 
 
+def test_z_response_by_a_brute_force_loop():
+    g = torch.Generator().manual_seed(0)
+    C, K, H, d = 4, 6, 3, 2
+    teacher = torch.randn(C, K, H, d, generator=g)
+    offset = torch.randn(C, 1, H, d, generator=g)  # a per-context shift is not a response to z
+    student = offset + 0.5 * teacher
+    out = distill.z_response(teacher, student)
+    # by hand per dimension: deviations from each context's mean over the K latents
+    for k in range(d):
+        dt = [[[float(teacher[c, j, h, k] - teacher[c, :, h, k].mean()) for h in range(H)] for j in range(K)]
+              for c in range(C)]
+        ds = [[[float(student[c, j, h, k] - student[c, :, h, k].mean()) for h in range(H)] for j in range(K)]
+              for c in range(C)]
+        flat_t = [x for c in dt for j in c for x in j]
+        flat_s = [x for c in ds for j in c for x in j]
+        ss = sum(x * x for x in flat_t)
+        assert float(out["slope"][k]) == pytest.approx(sum(a * b for a, b in zip(flat_s, flat_t)) / ss, rel=1e-5)
+        assert float(out["explained"][k]) == pytest.approx(1 - sum((a - b) ** 2 for a, b in zip(flat_s, flat_t)) / ss,
+                                                           rel=1e-5)
+        assert float(out["teacher_spread"][k]) == pytest.approx(math.sqrt(ss / len(flat_t)), rel=1e-5)
+    assert torch.allclose(out["slope"], torch.full((d,), 0.5)) and torch.allclose(out["explained"], torch.full((d,), 0.75))
+    assert torch.allclose(out["student_spread"], 0.5 * out["teacher_spread"])
+    ignores = distill.z_response(teacher, offset.expand(C, K, H, d))  # the same chunk at every z
+    assert torch.allclose(ignores["slope"], torch.zeros(d), atol=1e-6)
+    assert torch.allclose(ignores["explained"], torch.zeros(d), atol=1e-6)
+    with pytest.raises(ValueError, match="of one shape"):
+        distill.z_response(teacher, student[:, :2])
+    with pytest.raises(ValueError, match="at least 2 latents"):
+        distill.z_response(teacher[:, :1], student[:, :1])
+
+
 # -- the learner --------------------------------------------------------------------------------
 def make_distiller(cfg=CFG, seed=0, **kw):
     teacher = make_teacher(seed)
