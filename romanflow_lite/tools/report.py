@@ -758,7 +758,8 @@ def options_line(p: Mapping) -> str:
         said = "; ".join(f"notebooks {', '.join(nbs)}: {text(o)}"
                          for o, nbs in sorted(by_options.items(), key=lambda kv: kv[1]))
     return (f" **A narrowed run** (pipeline `--option` {said}): only those benchmarks and stage seeds, "
-            "not the scale's full preset.")
+            "not the scale's full preset. A notebook's options are those of its last invocation; its "
+            "results file also keeps the rows its earlier invocations in the same run folder wrote.")
 
 
 def reference_scales(root: str | os.PathLike = REFERENCE_ROOT) -> list[str]:
