@@ -466,8 +466,10 @@ summary["train"] = {f"{n}/s{s}": dict(adv_std=r["adv_std"], **{k: r["history"][k
                         "q_loss", "v_mean", "flow/ess", "flow/clipped", "flow/nll")})
                     for (n, s), r in runs.items()}
 summary_path = paths.results / "nfiql_summary.json"
-if summary_path.exists():  # keep what a parallel run (other seeds) recorded
-    summary["train"] = {**read_json(summary_path).get("train", {}), **summary["train"]}
+if summary_path.exists():  # keep what a parallel run (other seeds or tasks) recorded
+    old = read_json(summary_path)
+    for key in ("train", "nfiql_config", "seeds"):
+        summary[key] = {**old.get(key, {}), **summary[key]}
 write_json(summary_path, summary)
 print(f"stage wall time {summary['stage_wall_s'] / 60:.1f} min")
 for benchmark, methods in results.items():

@@ -20,6 +20,9 @@ def test_wilson_interval_matches_scipy_and_hand_values():
     assert ev.wilson_interval(0, 10)[0] == 0.0
     assert math.isclose(ev.wilson_interval(0, 10)[1], z2 / (10 + z2), rel_tol=1e-12)
     assert ev.wilson_interval(0, 0) == (0.0, 1.0)
+    # the interval holds its own rate exactly at 0 and n successes (0/150 once rounded to 1.7e-18)
+    for n in range(1, 400):
+        assert ev.wilson_interval(0, n)[0] == 0.0 and ev.wilson_interval(n, n)[1] == 1.0
     with pytest.raises(ValueError, match="11/10"):
         ev.wilson_interval(11, 10)
 

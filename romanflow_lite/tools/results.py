@@ -34,7 +34,11 @@ def wilson_interval(successes: int, episodes: int, z: float = Z95) -> tuple[floa
     p, n = successes / episodes, episodes
     centre = (p + z * z / (2 * n)) / (1 + z * z / n)
     half = z / (1 + z * z / n) * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n))
-    return max(0.0, centre - half), min(1.0, centre + half)
+    # at 0 or n successes the bound is exactly 0 or 1; computed, centre - half rounds to 1.7e-18
+    # at 0/150, an interval that misses its own rate (and a negative error bar)
+    lo = 0.0 if successes == 0 else max(0.0, centre - half)
+    hi = 1.0 if successes == episodes else min(1.0, centre + half)
+    return lo, hi
 
 
 def agresti_coull_var(successes: int, episodes: int) -> float:
