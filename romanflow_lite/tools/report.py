@@ -509,7 +509,9 @@ def timings_note(timings: Mapping | None) -> str:
         return "no timings.json (the pipeline runner writes it: python -m romanflow_lite.tools.pipeline)"
     v = timings.get("versions", {})
     return (f"scale {timings.get('scale')}, torch {v.get('torch', '?')} at {timings.get('torch_threads', '?')} "
-            f"thread(s), {timings.get('cpu_count', '?')} CPU(s); wall time of a skipped notebook is its last run's")
+            f"thread(s), {timings.get('cpu_count', '?')} CPU(s); wall time of each notebook's last run (a skipped "
+            f"notebook's is its last run's; a resumed run reuses checkpoints and evaluations, so it can be far "
+            f"shorter than the work behind the results)")
 
 
 LATENCY_POLICIES = {"teacher_naive": "NF-IQL, naive inverse", "teacher_cached": "NF-IQL, cached inverse",
