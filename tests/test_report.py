@@ -307,6 +307,10 @@ def test_a_reference_of_two_runs_one_per_benchmark(tmp_path):
     # against the MetaWorld part alone robosuite has no reference: a note, no "only in this run" rows
     alone = report.compare_reference(both, reference[:1])
     assert alone["notes"] == ["robosuite: not in the reference"]
+    # a run of one benchmark against both parts: that benchmark's cells, one note for the other
+    one = report.compare_reference(report.load_run(rs_run), reference)
+    assert {r["benchmark"] for r in one["rows"]} == {"robosuite"} and one["rows"]
+    assert one["notes"] == ["metaworld: in the reference, not in this run"]
     # a new run with both benchmarks replaces both parts; one with MetaWorld again replaces that part only
     report.save_reference(hand_run(tmp_path / "both2"), root, notebooks=nbs)
     assert [p.name for p in report.reference_parts("lite", root)] == ["metaworld-robosuite"]

@@ -557,16 +557,16 @@ def compare_runs(run: Mapping, reference: Mapping) -> dict:
     """Every table cell both runs have, ours against the reference: the difference and its 95%
     half-width 1.96 sqrt(se_ours^2 + se_ref^2) (two independent runs; se from `column_se`),
     flagged "outside" when the difference exceeds it. With many cells about 1 in 20 is flagged
-    by chance alone. Only the reference's benchmarks are compared; runs of different scales are
+    by chance alone. Only benchmarks both runs have are compared; runs of different scales are
     not compared at all (a note says so)."""
     out = {"rows": [], "notes": [], "scale": run_scale(run), "reference_scale": run_scale(reference)}
     if out["scale"] != out["reference_scale"]:
         out["notes"].append(f"not compared: this run is at scale {out['scale']}, the reference at "
                             f"{out['reference_scale']}")
         return out
-    theirs = benchmarks_of(reference)
+    both = set(benchmarks_of(run)) & set(benchmarks_of(reference))
     for benchmark in BENCHMARKS:
-        if benchmark not in theirs:
+        if benchmark not in both:
             continue
         ours = {r["label"]: r for r in table_rows(run, benchmark)}
         ref = {r["label"]: r for r in table_rows(reference, benchmark)}
@@ -596,8 +596,10 @@ def compare_reference(run: Mapping, parts: Sequence[Mapping]) -> dict:
         one = compare_runs(run, part)
         out["rows"] += one["rows"]
         out["notes"] += one["notes"]
-    held = {b for part in parts for b in benchmarks_of(part)}
-    out["notes"] += [f"{b}: not in the reference" for b in benchmarks_of(run) if b not in held]
+    held = [b for part in parts for b in benchmarks_of(part)]
+    ours = benchmarks_of(run)
+    out["notes"] += [f"{b}: not in the reference" for b in ours if b not in held]
+    out["notes"] += [f"{b}: in the reference, not in this run" for b in held if b not in ours]
     return out
 
 
