@@ -589,7 +589,7 @@ def compare_runs(run: Mapping, reference: Mapping) -> dict:
 
 def compare_reference(run: Mapping, parts: Sequence[Mapping]) -> dict:
     """`compare_runs` against each part of a scale's reference (`load_reference`), in one
-    comparison; a benchmark of the run that no part holds gets a note."""
+    comparison; a benchmark that only the run, or only the reference, has gets one note."""
     out = {"rows": [], "notes": [], "scale": run_scale(run),
            "reference_scale": run_scale(parts[0]) if parts else None}
     for part in parts:
