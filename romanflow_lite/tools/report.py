@@ -702,11 +702,12 @@ def save_reference(run_dir: str | os.PathLike, root: str | os.PathLike = REFEREN
     if scale == "smoke" and Path(root).resolve() == REFERENCE_ROOT.resolve():
         raise ValueError(f"{run_dir}: a smoke run only tests code paths; its numbers are no reference")
     check_complete(run_dir, timings, [nb.name for nb in discover()] if notebooks is None else notebooks)
-    for key, summary in load_run(run_dir)["summaries"].items():
+    loaded = load_run(run_dir)
+    for key, summary in loaded["summaries"].items():
         if summary.get("scale") not in (None, scale):
             raise ValueError(f"{run_dir}/results/{key}_summary.json: scale {summary.get('scale')}, but "
                              f"timings.json says {scale}")
-    benchmarks = benchmarks_of(load_run(run_dir))
+    benchmarks = benchmarks_of(loaded)
     if not benchmarks:
         raise ValueError(f"{run_dir}/results: no stage results for any benchmark; nothing to make a reference of")
     files = sorted({p for pattern in REFERENCE_GLOBS for p in run_dir.glob(pattern)})
