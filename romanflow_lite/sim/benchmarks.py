@@ -149,7 +149,8 @@ ROBOSUITE = Benchmark(
         # only from 600 episodes with its grasp geometry in the state, and its validation NLL still
         # fell at 6000 steps (19/40 there): 12000 ("Square: the grasp geometry in the state").
         # Can: 150 episodes cured the overfitting of 60 and reached 17/20 at 4000 steps against
-        # 27/40 from 60 at 2000 (training-range placements).
+        # 27/40 from 60 at 2000 (training-range placements); 300 episodes did worse than 150 at two
+        # training seeds, 94/160 against 133/160 ("Can IL: more data and other temperatures").
         ILConfig: {"smoke": dict(steps=20), "lite": dict(steps=2000, batch_size=128),
                    "lite/can": dict(steps=4000), "lite/square": dict(steps=12000), "full": dict(steps=20000)},
         NFIQLConfig: {"*": dict(gamma=0.997, clip=20.0, hubl_alpha=0.15),  # the paper's RoboMimic HUBL
