@@ -313,12 +313,14 @@ class Stage:
 
     def policy_key(self, name: str, source: tuple, seed: int, chunk: int, temperature) -> str:
         """What fixes an evaluation's counts, hashed: the checkpoint's bytes and which policy in it
-        (source = (path, part)), the sampling temperature and seed, and the dataset's layouts."""
+        (source = (path, part)), the sampling temperature and seed, the dataset's layouts and the
+        envs stepped together."""
         path, part = source
         cfg = self.config(EvalConfig, name)
         what = dict(file_sha256=sha256_file(path), part=str(part), dataset=name, scale=self.scale,
                     seed=int(seed), chunk=int(chunk), temperature=temperature,
-                    episodes_per_task=cfg.episodes_per_task, max_steps=cfg.max_steps)
+                    episodes_per_task=cfg.episodes_per_task, max_steps=cfg.max_steps,
+                    max_envs=cfg.max_envs)  # the pool size decides which noise draw meets which episode
         return hashlib.sha256(json.dumps(what, sort_keys=True).encode()).hexdigest()[:20]
 
     def reusable(self, name: str, key: str) -> tuple[dict, str] | None:

@@ -1,11 +1,13 @@
 """The stage layer: data for a stage, names, seeds, run options, evaluation and merged results."""
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
 
 import romanflow_lite  # noqa: F401
 from romanflow_lite import stages
+from romanflow_lite.config import EvalConfig
 from romanflow_lite.data import Dataset, write_dataset
 from romanflow_lite.sim.benchmarks import METAWORLD
 from romanflow_lite.sim.rollout import zero_policy
@@ -120,6 +122,12 @@ def test_an_evaluation_of_the_same_checkpoint_is_reused_by_later_notebooks(tmp_p
                        changed.get("seed", 0), temperature=changed.get("temperature", 0.5),
                        source=(ckpt, changed.get("part", "policy")))
         assert called, changed
+    # so is the pool size: the policy's noise draws go to other episodes
+    key_now = later.policy_key("metaworld", (ckpt, "policy"), 0, 5, 0.5)
+    smaller = stages.Stage("smoke", 0, run, data, ["metaworld"], stages.RunOptions())
+    smaller.config = lambda cls, name, **c: replace(stages.Stage.config(smaller, cls, name, **c), max_envs=7) \
+        if cls is EvalConfig else stages.Stage.config(smaller, cls, name, **c)
+    assert key_now == key and smaller.policy_key("metaworld", (ckpt, "policy"), 0, 5, 0.5) != key
     ckpt.write_bytes(b"retrained")
     assert later.reusable("metaworld", later.policy_key("metaworld", (ckpt, "policy"), 0, 5, 0.5)) is None
     # a row evaluated again later under its method and seed holds other counts: never reused

@@ -160,7 +160,11 @@ ROBOSUITE = Benchmark(
                       # (ESS/n 0.20). It was 500 + 500, 1/24 of the IL's steps
                       "lite": dict(warmup_steps=2000, steps=3000),
                       "full": dict(warmup_steps=5000, steps=20000)},
-        EvalConfig: {"*": dict(seeds=(0,)), "smoke": dict(episodes_per_task=1),
+        # 10 envs at a time: a robosuite env holds about 135 MB, and the loop is simulation-bound, so
+        # a larger batch only costs memory and start-up. 50 Can episodes at 1 thread: 50 envs 7.0 GB
+        # peak and 190 s (53 s of it building the envs), 25 envs 3.9 GB and 153 s, 10 envs 2.1 GB
+        # and 140 s (environment.md, "robosuite facts")
+        EvalConfig: {"*": dict(seeds=(0,), max_envs=10), "smoke": dict(episodes_per_task=1),
                      "lite": dict(episodes_per_task=50), "full": dict(episodes_per_task=50)},
         CollectConfig: {"*": dict(cal_episodes=6),
                         "smoke": dict(tasks=("lift",), episodes_per_task=2, cal_iters=0),
