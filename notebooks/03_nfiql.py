@@ -82,7 +82,6 @@ from romanflow_lite.config import ILConfig, NFIQLConfig
 from romanflow_lite.nfiql import prefix_targets
 from romanflow_lite.stages import Stage
 from romanflow_lite.tools import plots, results as res, widgets
-from romanflow_lite.tools.files import read_json, write_json
 from romanflow_lite.tools.plots import save_figure
 
 torch.set_num_threads(TORCH_THREADS)
@@ -465,12 +464,8 @@ summary["stage_wall_s"] = stage.wall_s
 summary["train"] = {f"{n}/s{s}": dict(adv_std=r["adv_std"], **{k: r["history"][k][-1] for k in (
                         "q_loss", "v_mean", "flow/ess", "flow/clipped", "flow/nll")})
                     for (n, s), r in runs.items()}
-summary_path = paths.results / "nfiql_summary.json"
-if summary_path.exists():  # keep what a parallel run (other seeds or tasks) recorded
-    old = read_json(summary_path)
-    for key in ("train", "nfiql_config", "seeds"):
-        summary[key] = {**old.get(key, {}), **summary[key]}
-write_json(summary_path, summary)
+# keep what a parallel run (other seeds or tasks) recorded
+summary = stage.save_summary("nfiql_summary.json", summary, keep=("train", "nfiql_config", "seeds"))
 print(f"stage wall time {summary['stage_wall_s'] / 60:.1f} min")
 for benchmark, methods in results.items():
     for m, per_seed in methods.items():

@@ -100,7 +100,6 @@ from romanflow_lite.config import ILConfig, NFIQLConfig
 from romanflow_lite.nfiql import prefix_targets
 from romanflow_lite.stages import Stage
 from romanflow_lite.tools import plots, results as res
-from romanflow_lite.tools.files import read_json, write_json
 from romanflow_lite.tools.plots import save_figure
 
 torch.set_num_threads(TORCH_THREADS)
@@ -655,12 +654,8 @@ summary = {"scale": SCALE, "seed": SEED, "seeds": {n: stage.seeds(n) for n in st
                      for (n, a, s), r in runs.items()},
            "benchmarks": stage.summaries(results), "differences": differences, "answer": answer,
            "inputs": stage.consumed, "stage_wall_s": stage.wall_s}
-summary_path = paths.results / "hubl_summary.json"
-if summary_path.exists():  # keep what a parallel run (other seeds) recorded
-    earlier = read_json(summary_path)
-    for key in ("critic_quality", "train"):
-        summary[key] = {**earlier.get(key, {}), **summary[key]}
-write_json(summary_path, summary)
+# keep what a parallel run (other seeds) recorded
+summary = stage.save_summary("hubl_summary.json", summary, keep=("critic_quality", "train"))
 print(f"stage wall time {summary['stage_wall_s'] / 60:.1f} min")
 for benchmark, methods in results.items():
     for m, per_seed in methods.items():

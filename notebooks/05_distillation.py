@@ -86,7 +86,6 @@ from romanflow_lite.config import DistillConfig, ILConfig
 from romanflow_lite.stages import Stage
 from romanflow_lite.student import parameter_counts
 from romanflow_lite.tools import plots, results as res
-from romanflow_lite.tools.files import read_json, write_json
 from romanflow_lite.tools.plots import save_figure
 
 torch.set_num_threads(TORCH_THREADS)
@@ -522,12 +521,9 @@ summary["train"] = {f"{n}/s{s}/{v}": {k: r["history"][k][-1] for k in r["history
                     for (n, s, v), r in runs.items()}
 summary["checkpoints"] = {f"{n}/s{s}": str(stage.checkpoint("05_student", n, s).name)
                           for (n, s, v) in runs if v == "main"}
-summary_path = paths.results / "distill_summary.json"
-if summary_path.exists():  # keep what a parallel run (other seeds) recorded
-    old = read_json(summary_path)
-    for key in ("train", "agreement", "z_response", "eval_wall_s"):
-        summary[key] = {**old.get(key, {}), **summary[key]}
-write_json(summary_path, summary)
+# keep what a parallel run (other seeds) recorded
+summary = stage.save_summary("distill_summary.json", summary,
+                             keep=("train", "agreement", "z_response", "eval_wall_s"))
 print(f"stage wall time {summary['stage_wall_s'] / 60:.1f} min")
 for key, t in teachers.items():
     assert state_sha256(t) == teacher_hash[key], f"{key}: the teacher changed"

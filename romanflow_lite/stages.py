@@ -373,6 +373,16 @@ class Stage:
         self.eval_log = []
         return merged
 
+    def save_summary(self, filename: str, summary: dict, keep: Sequence[str] = ()) -> dict:
+        """Write `summary` to results/<filename>; each entry of the dicts under `keep` that an
+        earlier run of the notebook recorded there (other seeds or tasks) stays unless this run
+        has it too. Returns what was written."""
+        path = self.paths.results / filename
+        earlier = read_json(path) if path.exists() else {}
+        summary = {**summary, **{k: {**earlier.get(k, {}), **summary[k]} for k in keep}}
+        write_json(path, summary)
+        return summary
+
     def write_tables(self, results: dict, prefix: str, header: Callable[[Benchmark], str],
                      order: Sequence[str]) -> dict[str, str]:
         """One markdown table per benchmark in `results` (rows in `order`, then any others),

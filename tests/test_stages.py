@@ -170,3 +170,13 @@ def test_filtered_bc_needs_successes_in_both_parts_of_the_split(tmp_path, capsys
     assert stage.filtered_bc("metaworld", data, ILConfig.at("smoke")) is None   # no success at all
     assert "filtered BC skipped" in capsys.readouterr().out
     assert not (tmp_path / "run" / "checkpoints" / "03_filtered_bc_metaworld.pt").exists()
+
+
+def test_a_summary_keeps_what_an_earlier_run_of_other_seeds_recorded(tmp_path):
+    stage = stages.Stage("smoke", 0, tmp_path / "run", tmp_path / "data", ["metaworld"], stages.RunOptions())
+    stage.save_summary("x_summary.json", {"train": {"a/s0": 1, "a/s1": 2}, "wall": 5.0, "seeds": {"a": [0, 1]}},
+                       keep=("train",))
+    out = stage.save_summary("x_summary.json", {"train": {"a/s1": 3, "a/s2": 4}, "wall": 7.0, "seeds": {"a": [2]}},
+                             keep=("train",))
+    assert out == {"train": {"a/s0": 1, "a/s1": 3, "a/s2": 4}, "wall": 7.0, "seeds": {"a": [2]}}
+    assert json.loads((tmp_path / "run" / "results" / "x_summary.json").read_text()) == out
