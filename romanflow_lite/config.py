@@ -12,6 +12,8 @@ benchmark shares, and the dataclass defaults are MetaWorld MT50's at `lite`.
 from __future__ import annotations
 
 import dataclasses
+import math
+import numbers
 from dataclasses import dataclass
 from typing import ClassVar
 
@@ -51,13 +53,21 @@ class _Preset:
             raise ValueError(f"{type(self).__name__}.precision must be one of "
                              f"{', '.join(PRECISIONS)}, got {self.precision!r}")
 
+    def _require_finite(self) -> None:
+        """No NaN or infinity in a number field: NaN fails every comparison, so a range check
+        alone would let it through into the losses."""
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            if isinstance(v, numbers.Real) and not math.isfinite(v):
+                raise ValueError(f"{type(self).__name__}.{f.name} must be finite, got {v!r}")
+
     def _require_sizes(self, *names: str) -> None:
         """Each of `names` an integer >= 1, and `heads` dividing `width` (the attention split)."""
         for name in names:
             value = getattr(self, name)
             if not (isinstance(value, int) and value >= 1):
                 raise ValueError(f"{type(self).__name__}.{name} must be an integer >= 1, got {value!r}")
-        if self.width % self.heads:
+        if hasattr(self, "width") and self.width % self.heads:
             raise ValueError(f"{type(self).__name__}.width {self.width} is not divisible by "
                              f"{type(self).__name__}.heads {self.heads}")
 
@@ -220,7 +230,26 @@ class NFIQLConfig(_Preset):
 
     def __post_init__(self):
         self._require_precision()
-
+        self._require_finite()
+        self._require_sizes("n_critics", "critic_width", "critic_depth", "critic_heads",
+                            "value_hidden", "value_width", "steps", "batch_size", "log_every",
+                            "ckpt_every")
+        # (low, high, closed at low, closed at high): the ranges the equations need
+        ranges = {"gamma": (0, 1, False, True), "tau": (0, 1, False, False),
+                  "hubl_alpha": (0, 1, True, True), "polyak": (0, 1, False, True),
+                  "adv_norm_decay": (0, 1, True, False), "beta": (0, None, True, None),
+                  "clip": (0, None, False, None), "reward_scale": (0, None, False, None),
+                  "critic_lr": (0, None, False, None), "actor_lr": (0, None, True, None),
+                  "grad_clip": (0, None, False, None), "actor_warmup": (0, None, True, None),
+                  "warmup_steps": (0, None, True, None)}
+        for name, (low, high, low_in, high_in) in ranges.items():
+            v = getattr(self, name)
+            ok = (v >= low if low_in else v > low) and (
+                high is None or (v <= high if high_in else v < high))
+            if not ok:
+                where = (("[" if low_in else "(") + f"{low}, " + (f"{high}" if high is not None else "inf")
+                         + ("]" if high_in else ")"))
+                raise ValueError(f"NFIQLConfig.{name} must lie in {where}, got {v!r}")
 
 @dataclass(frozen=True)
 class DistillConfig(_Preset):

@@ -37,6 +37,8 @@ windows of H steps; see `ChunkDataset` for the padding and masking rules.
 """
 from __future__ import annotations
 
+import hashlib
+import io
 import json
 import os
 import warnings
@@ -49,7 +51,7 @@ import torch
 from tqdm.auto import tqdm
 
 from . import __version__
-from .tools.files import atomic_path, read_json, sha256_file, write_json
+from .tools.files import read_json, sha256_file, write_bytes, write_json
 
 FORMAT_VERSION = 1
 ACTION_TOL = 1e-4  # actions may exceed [-1, 1] by float rounding only; they are clipped after
@@ -268,22 +270,26 @@ def write_dataset(path: str | os.PathLike, episodes: list[Episode], attrs: dict,
     file_attrs.update(format_version=FORMAT_VERSION, obs_keys=list(episodes[0].obs),
                       total=int(sum(len(ep) for ep in episodes)))
 
-    with atomic_path(path) as tmp:
-        with h5py.File(tmp, "w") as f:
-            data = f.create_group("data")
-            _write_attrs(data.attrs, file_attrs, f"{path}: data")
-            for i, ep in enumerate(tqdm(episodes, desc=f"write {path.name}", disable=not progress, leave=False)):
-                demo = data.create_group(f"demo_{i}")
-                _write_attrs(demo.attrs, {**ep.attrs, "num_samples": len(ep)}, f"{path}: data/demo_{i}")
-                # fletcher32: a checksum per chunk, so damage is caught on read even when the
-                # manifest (and its sha256) did not travel with the file
-                arrays = {**{f"obs/{k}": v for k, v in ep.obs.items()},
-                          **{f"next_obs/{k}": v for k, v in ep.next_obs.items()},
-                          **{k: getattr(ep, k) for k in ("actions", "rewards", "dones", "success", "dense_rewards")}}
-                for key, arr in arrays.items():
-                    demo.create_dataset(key, data=arr, compression=compression, fletcher32=True)
-        digest = sha256_file(tmp)
-        size = tmp.stat().st_size
+    # Built in memory, then written with one plain write: on a full disk h5py's own writer
+    # raises ENOSPC and then crashes the process when the file is closed; write_bytes raises
+    # an OSError(ENOSPC) naming the file and removes its temporary.
+    buf = io.BytesIO()
+    with h5py.File(buf, "w") as f:
+        data = f.create_group("data")
+        _write_attrs(data.attrs, file_attrs, f"{path}: data")
+        for i, ep in enumerate(tqdm(episodes, desc=f"write {path.name}", disable=not progress, leave=False)):
+            demo = data.create_group(f"demo_{i}")
+            _write_attrs(demo.attrs, {**ep.attrs, "num_samples": len(ep)}, f"{path}: data/demo_{i}")
+            # fletcher32: a checksum per chunk, so damage is caught on read even when the
+            # manifest (and its sha256) did not travel with the file
+            arrays = {**{f"obs/{k}": v for k, v in ep.obs.items()},
+                      **{f"next_obs/{k}": v for k, v in ep.next_obs.items()},
+                      **{k: getattr(ep, k) for k in ("actions", "rewards", "dones", "success", "dense_rewards")}}
+            for key, arr in arrays.items():
+                demo.create_dataset(key, data=arr, compression=compression, fletcher32=True)
+    image = buf.getbuffer()
+    write_bytes(path, image)
+    digest, size = hashlib.sha256(image).hexdigest(), len(image)
     manifest = {"file": path.name, "sha256": digest, "bytes": size, **summarize(episodes),
                 "attrs": {k: v for k, v in file_attrs.items() if k != "obs_keys"}}
     write_json(manifest_path(path), manifest)
@@ -539,6 +545,10 @@ def mc_returns(rewards, dones, gamma: float) -> np.ndarray:
         raise ValueError(f"mc_returns: rewards {r.shape} and dones {d.shape} must be equal 1-D shapes")
     if not 0.0 < gamma <= 1.0:
         raise ValueError(f"mc_returns: gamma must be in (0, 1], got {gamma}")
+    bad = np.flatnonzero(~np.isfinite(r) | ~np.isfinite(d))
+    if len(bad):  # one NaN reward would make every earlier return NaN
+        raise ValueError(f"mc_returns: rewards or dones are not finite at step(s) {bad[:5].tolist()} "
+                         f"(reward {r[bad[0]]}, done {d[bad[0]]})")
     G = np.zeros_like(r)
     g = 0.0
     for t in range(len(r) - 1, -1, -1):
@@ -650,6 +660,9 @@ class ChunkDataset(torch.utils.data.Dataset):
         if len(set(widths)) != 1:
             i = next(i for i, w in enumerate(widths) if w != widths[0])
             raise ValueError(f"{where[i]}: actions have width {widths[i]}, episode 0 has {widths[0]}")
+        for ep, w in zip(episodes, where):  # HUBL's returns and ranks need finite rewards
+            _check_finite(np.asarray(ep.rewards, dtype=np.float64), f"{w}: rewards")
+            _check_finite(np.asarray(ep.dones, dtype=np.float64), f"{w}: dones")
         self.obs = np.concatenate([flat_obs(ep.obs, obs_keys, w) for ep, w in zip(episodes, where)])
         self.next_obs = np.concatenate([flat_obs(ep.next_obs, obs_keys, w) for ep, w in zip(episodes, where)])
         self.actions = np.concatenate([ep.actions for ep in episodes]).astype(np.float32)

@@ -68,6 +68,10 @@ def rank_lambdas(scores, alpha: float) -> np.ndarray:
         raise ValueError(f"rank_lambdas: scores must be a non-empty (N,) array, got shape {s.shape}")
     if not 0.0 <= alpha <= 1.0:
         raise ValueError(f"rank_lambdas: alpha must lie in [0, 1], got {alpha}")
+    if not np.all(np.isfinite(s)):  # a NaN sorts last and would get the top lambda, alpha
+        bad = np.flatnonzero(~np.isfinite(s))
+        raise ValueError(f"rank_lambdas: scores of trajectories {bad[:5].tolist()} are not finite "
+                         f"({s[bad[0]]}); their rewards hold a NaN or infinity")
     # side="right" counts every m with s_m <= s_n, the ties included
     at_or_below = np.searchsorted(np.sort(s), s, side="right")
     return alpha * at_or_below / len(s)

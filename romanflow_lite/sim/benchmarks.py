@@ -16,7 +16,7 @@ from __future__ import annotations
 from dataclasses import dataclass, fields, replace
 from typing import Callable, Mapping, Sequence
 
-from ..config import CollectConfig, EvalConfig, ILConfig, NFIQLConfig, check_scale
+from ..config import CollectConfig, DistillConfig, EvalConfig, FlowConfig, ILConfig, NFIQLConfig, check_scale
 from . import mt50
 from . import robosuite_tasks as rt
 
@@ -198,6 +198,22 @@ def of_task(task: str) -> Benchmark:
     raise ValueError(f"unknown task {task!r}: not a task of {', '.join(BENCHMARKS)} "
                      f"(MetaWorld: {', '.join(METAWORLD.tasks[:3])}, ...; robosuite: "
                      f"{', '.join(ROBOSUITE.tasks)} or {', '.join(map(ROBOSUITE.short, ROBOSUITE.tasks))})")
+
+
+PRESET_CLASSES = (CollectConfig, FlowConfig, EvalConfig, ILConfig, NFIQLConfig, DistillConfig)
+
+
+def resolved_configs(scale: str) -> dict:
+    """Every config the series runs with at `scale`: {dataset name: {config class: its fields}}
+    (a per-task benchmark's tasks each with their own overrides). The pipeline's stamp holds
+    it, so an edit of a preset here or in config.py reruns what it changes."""
+    out = {}
+    for record in BENCHMARKS.values():
+        for name in record.dataset_names():
+            task = of_dataset(name)[1]
+            out[name] = {cls.__name__: record.config(cls, scale, task=task).to_dict()
+                         for cls in PRESET_CLASSES}
+    return out
 
 
 def of_dataset(name: str) -> tuple[Benchmark, str | None]:

@@ -6,6 +6,7 @@ crash or Ctrl-C leaves either the old file or the new one, never a truncated mix
 from __future__ import annotations
 
 import hashlib
+import io
 import json
 import os
 import re
@@ -15,7 +16,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterator
 
-import torch
+# torch is imported where a checkpoint is saved or loaded: the pipeline's command line imports
+# this module before it can handle Ctrl-C, and importing torch takes seconds
 
 
 @contextmanager
@@ -79,19 +81,32 @@ def sha256_file(path: str | os.PathLike) -> str:
     return digest.hexdigest()
 
 
-def write_text(path: str | os.PathLike, text: str) -> Path:
+def write_bytes(path: str | os.PathLike, data: bytes) -> Path:
+    """Write `data` to `path` atomically with one plain write.
+
+    Serialising in memory first and writing here means that a full disk is an OSError(ENOSPC)
+    naming `path`, raised by this write (not a crash inside a library's own writer), and the
+    temporary is removed at once."""
+    path = Path(path)
     with atomic_path(path) as tmp:
-        tmp.write_text(text)
-    return Path(path)
+        try:
+            with open(tmp, "wb") as f:
+                f.write(data)
+        except OSError as e:
+            raise OSError(e.errno, e.strerror or str(e), str(path)) from None
+    return path
+
+
+def write_text(path: str | os.PathLike, text: str) -> Path:
+    return write_bytes(path, text.encode())
 
 
 def write_csv(path: str | os.PathLike, rows: list[dict]) -> Path:
     """Write dict rows as CSV atomically (columns from the first row)."""
     import csv
-    import io as _stdio
     if not rows:
         raise ValueError(f"{path}: no rows to write")
-    buf = _stdio.StringIO()
+    buf = io.StringIO()
     writer = csv.DictWriter(buf, fieldnames=list(rows[0]), lineterminator="\n")
     writer.writeheader()
     writer.writerows(rows)
@@ -120,15 +135,26 @@ def _jsonable(x):
     raise TypeError(f"cannot write {type(x).__name__} to JSON")
 
 
+def checkpoint_bytes(obj: dict) -> bytes:
+    """`obj` as torch.save writes it, serialised in memory. torch.save names the zip members
+    after the file it writes to; into a buffer they are always "archive/...", so identical
+    weights give identical bytes (and one sha256) whatever the temporary file was called."""
+    import torch
+
+    buf = io.BytesIO()
+    torch.save(obj, buf)
+    return buf.getvalue()
+
+
 def save_checkpoint(obj: dict, path: str | os.PathLike) -> Path:
     """Save a dict of state dicts, tensors and plain values (loadable with weights_only=True)."""
-    with atomic_path(path) as tmp:
-        torch.save(obj, tmp)
-    return Path(path)
+    return write_bytes(path, checkpoint_bytes(obj))
 
 
 def load_checkpoint(path: str | os.PathLike, map_location: str = "cpu") -> dict:
     """Load a checkpoint without unpickling arbitrary objects (weights_only=True)."""
+    import torch
+
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"{path}: checkpoint not found")

@@ -41,18 +41,36 @@ reaped, instead of being sampled; the worker also learns how the kernel ended (i
 """
 from __future__ import annotations
 
+import os
+import signal
+import sys
+
+if __name__ == "__main__":
+    # Ctrl-C before the run has started (the imports below, torch's when options are checked)
+    # has nothing to stop: one line and exit 130, not a traceback from inside an import.
+    def _interrupted_early(signum, frame):
+        sys.stderr.write(f"pipeline: error: interrupted by the user ({signal.Signals(signum).name}) "
+                         "before any notebook started\n")
+        sys.stderr.flush()
+        os._exit(130)
+
+    if "--_worker" in sys.argv[1:2]:  # a worker: the runner decides about Ctrl-C and reports
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        signal.signal(signal.SIGTERM, lambda *_: os._exit(130))
+    else:
+        for _sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(_sig, _interrupted_early)
+
 import argparse
 import errno
 import fcntl
+import functools
 import glob
 import hashlib
 import json
-import os
 import platform
 import re
-import signal
 import subprocess
-import sys
 import tempfile
 import threading
 import time
@@ -280,13 +298,30 @@ def lock_run_dir(run_dir: Path):
         handle.seek(0)
         owner = handle.read().strip() or "unknown"
         handle.close()
+        if owner.isdigit() and not Path(f"/proc/{owner}").exists():  # its worker is still stopping
+            raise PipelineError(f"another pipeline (pid {owner}) is running in {run_dir}: it has "
+                                "ended and a notebook it started is still stopping; try again in a "
+                                "few seconds") from None
         raise PipelineError(f"another pipeline (pid {owner}) is running in {run_dir}; "
                             f"wait for it or use another --run-dir") from None
     handle.seek(0)
     handle.truncate()
     handle.write(str(os.getpid()))
     handle.flush()
+    _HELD_LOCKS.add(handle.fileno())
     return handle
+
+
+def release_run_dir(handle) -> None:
+    _HELD_LOCKS.discard(handle.fileno())
+    handle.close()
+
+
+# The lock file descriptors this runner holds. Each worker inherits them (Popen's pass_fds):
+# flock belongs to the open file, so a folder stays locked until the runner and every worker
+# it started have exited. A runner killed outright (SIGKILL) leaves no worker working beside a
+# new runner: the orphan is told to stop (PR_SET_PDEATHSIG) and holds the lock until it has.
+_HELD_LOCKS: set = set()
 
 
 def _expand(templates: list[str], run_dir: Path, data_dir: Path, scale: str) -> dict[str, list[Path]]:
@@ -366,10 +401,17 @@ def source_sha256(path: Path) -> str:
 
 
 def stamp_for(nb: Notebook, scale: str, seed: int, data_dir: Path, options: dict | None = None,
-              inputs: dict | None = None) -> dict:
-    """What a finished run of `nb` depended on; a different stamp means its outputs are stale."""
+              inputs: dict | None = None, configs: dict | None = None) -> dict:
+    """What a finished run of `nb` depended on; a different stamp means its outputs are stale.
+
+    configs: the package's presets resolved at `scale` (`preset_configs`), so an edit of
+    config.py or sim/benchmarks.py that changes a value reruns the notebooks; every notebook's
+    stamp holds all of them (a rerun reuses its checkpoints and evaluations where their own
+    recorded settings still match, so this costs little and is never stale)."""
     stamp = {"scale": scale, "seed": seed, "data_dir": str(data_dir),
              "notebook_sha256": source_sha256(nb.path), "inputs": inputs or {}}
+    if configs is not None:
+        stamp["configs"] = configs
     if options:
         stamp["options"] = options
     return stamp
@@ -386,13 +428,42 @@ def parse_options(items: list[str] | None) -> dict:
             options[name] = json.loads(text)
         except json.JSONDecodeError:
             options[name] = text
+    check_options(options)
+    return options
+
+
+def check_options(options: dict | None) -> None:
+    """Each option's name and JSON type (stages.RunOptions.make), before any notebook runs:
+    a mistyped value is a request error (exit 2) that names the option, its value and an example."""
     if options:
         from ..stages import RunOptions
         try:
             RunOptions.make(**options)
         except (TypeError, ValueError) as e:
             raise PipelineError(f"--option: {e}") from None
-    return options
+
+
+def check_data_dir(data_dir: Path, scale: str) -> None:
+    """The data folder, and its <scale> folder, must be folders where they exist (or the
+    nearest existing path above them must be), not files."""
+    for path in (data_dir / scale, data_dir, *data_dir.parents):
+        if path.exists():
+            if not path.is_dir():
+                raise PipelineError(f"data folder {data_dir}: {path} is a file, not a folder; "
+                                    "pass another --data-dir or move that file")
+            return
+
+
+@functools.lru_cache(maxsize=None)
+def _preset_configs_json(scale: str) -> str:
+    from ..sim.benchmarks import resolved_configs
+    return json.dumps(resolved_configs(scale), sort_keys=True)
+
+
+def preset_configs(scale: str) -> dict:
+    """Every config the series runs with at `scale`, per dataset, as JSON values
+    (`sim.benchmarks.resolved_configs`), read once per process."""
+    return json.loads(_preset_configs_json(scale))
 
 
 def is_done(outputs: dict[str, list[Path]], stamp: dict, stamp_path: Path) -> bool:
@@ -456,11 +527,12 @@ def run_one(nb_path: Path, out_path: Path, parameters: dict, cwd: Path, options:
     as the JSON of $ROMANFLOW_OPTIONS. On Ctrl-C (KeyboardInterrupt here) the worker is told to
     stop its kernel with SIGTERM and still reports the cell it was in."""
     spec = json.dumps({"input": str(nb_path), "output": str(out_path),
-                       "parameters": parameters, "cwd": str(cwd)})
+                       "parameters": parameters, "cwd": str(cwd), "runner_pid": os.getpid()})
     env = {**os.environ, "ROMANFLOW_OPTIONS": json.dumps(options or {})}
     start = time.perf_counter()
     proc = subprocess.Popen([sys.executable, "-m", "romanflow_lite.tools.pipeline", "--_worker", spec],
-                            stdout=subprocess.PIPE, text=True, env=env)  # stderr: papermill's cell bar
+                            stdout=subprocess.PIPE, text=True, env=env,  # stderr: papermill's cell bar
+                            pass_fds=tuple(sorted(_HELD_LOCKS)))
     interrupted = None
     with _LIVE_LOCK:
         _LIVE[proc] = None
@@ -549,6 +621,19 @@ def _stop_kernels() -> None:
         process.wait()
 
 
+def _stop_with_runner(runner_pid: int | None) -> None:
+    """Have the kernel send this worker SIGTERM (the runner's own stop, `_on_stop`) when the
+    runner dies, however it dies: Linux's PR_SET_PDEATHSIG. A runner already gone stops it now."""
+    try:
+        import ctypes
+        PR_SET_PDEATHSIG = 1
+        ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, int(signal.SIGTERM), 0, 0, 0)
+    except (OSError, AttributeError):  # not Linux: the lock still passes to this worker
+        pass
+    if runner_pid is not None and os.getppid() != runner_pid:
+        os._exit(EXIT_INTERRUPTED)
+
+
 def _cell_at(notebook_path: str) -> dict:
     """The cell that was running, from the partial notebook papermill wrote: the last cell it
     started (papermill sets start_time when a cell starts). {} if it cannot be read."""
@@ -582,10 +667,11 @@ def _worker(spec_json: str) -> None:
     # the runner's SIGTERM stops it, so the stop happens once, here (_on_stop).
     signal.signal(signal.SIGINT, lambda *_: None)
     signal.signal(signal.SIGTERM, _on_stop)
+    spec = json.loads(spec_json)
+    _stop_with_runner(spec.get("runner_pid"))
     # The output is a temporary `.<name>.*.tmp` (renamed by the runner); papermill would warn.
     warnings.filterwarnings("ignore", message=r"The specified file .* does not end in one of")
 
-    spec = json.loads(spec_json)
     result: dict = {"status": "ok"}
     try:
         pm.execute_notebook(spec["input"], spec["output"], parameters=spec["parameters"],
@@ -683,6 +769,8 @@ def run_pipeline(scale: str = "lite", only: str | None = None, run_dir: str | Pa
     data_dir = Path(data_dir)
     data_dir = (cwd / data_dir) if not data_dir.is_absolute() else data_dir
     notebooks = select(discover(notebooks_dir), only)
+    check_options(options)
+    check_data_dir(data_dir, scale)
     for nb in notebooks:  # check every request before spending time on any notebook
         check_parameters_cell(nb.path)
         declared_outputs(nb, run_dir, data_dir, scale)
@@ -705,7 +793,7 @@ def run_pipeline(scale: str = "lite", only: str | None = None, run_dir: str | Pa
                     tqdm.write(f"fresh: removed checkpoint {path}", file=sys.stderr)
         return _run_series(notebooks, scale, seed, run_dir, data_dir, paths, force, cwd, options, jobs)
     finally:
-        lock.close()
+        release_run_dir(lock)
 
 
 def _run_series(notebooks, scale, seed, run_dir, data_dir, paths, force, cwd, options, jobs=1) -> dict:
@@ -860,7 +948,7 @@ def _prepare_notebook(nb, record, scale, seed, run_dir, data_dir, paths, force, 
     # Inputs are read now, after the notebooks before this one ran: their new outputs count.
     outputs = declared_outputs(nb, run_dir, data_dir, scale)
     inputs = identities(declared_inputs(nb, run_dir, data_dir, scale))
-    stamp = stamp_for(nb, scale, seed, data_dir, options, inputs)
+    stamp = stamp_for(nb, scale, seed, data_dir, options, inputs, preset_configs(scale))
     stamp_path = paths.notebooks / f"{nb.name}.done.json"
     if not force and is_done(outputs, stamp, stamp_path):
         tqdm.write(f"skip {nb.name}: done with these settings and inputs (use --force to rerun)",
@@ -984,13 +1072,14 @@ def main(argv: list[str] | None = None) -> int:
                              "seeds=[1,2], baselines=false, skip_evaluated=true, tasks=[\"lift\"], "
                              "benchmarks=[\"metaworld\"]")
     args = parser.parse_args(argv)
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, _interrupt)
     try:
         check_scale(args.scale)
+        options = parse_options(args.option)  # imports torch: still under the early handler
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, _interrupt)
         run_pipeline(scale=args.scale, only=args.only, run_dir=args.run_dir,
                      data_dir=args.data_dir, seed=args.seed, force=args.force, fresh=args.fresh,
-                     options=parse_options(args.option), jobs=args.jobs)
+                     options=options, jobs=args.jobs)
     except PipelineError as e:
         print("pipeline: error: " + " ".join(str(e).split("\n")), file=sys.stderr)
         return e.code
