@@ -232,8 +232,7 @@ class NFIQLConfig(_Preset):
         self._require_precision()
         self._require_finite()
         self._require_sizes("n_critics", "critic_width", "critic_depth", "critic_heads",
-                            "value_hidden", "value_width", "steps", "batch_size", "log_every",
-                            "ckpt_every")
+                            "value_hidden", "value_width", "batch_size", "log_every", "ckpt_every")
         # (low, high, closed at low, closed at high): the ranges the equations need
         ranges = {"gamma": (0, 1, False, True), "tau": (0, 1, False, False),
                   "hubl_alpha": (0, 1, True, True), "polyak": (0, 1, False, True),
@@ -241,7 +240,7 @@ class NFIQLConfig(_Preset):
                   "clip": (0, None, False, None), "reward_scale": (0, None, False, None),
                   "critic_lr": (0, None, False, None), "actor_lr": (0, None, True, None),
                   "grad_clip": (0, None, False, None), "actor_warmup": (0, None, True, None),
-                  "warmup_steps": (0, None, True, None)}
+                  "warmup_steps": (0, None, True, None), "steps": (0, None, True, None)}
         for name, (low, high, low_in, high_in) in ranges.items():
             v = getattr(self, name)
             ok = (v >= low if low_in else v > low) and (

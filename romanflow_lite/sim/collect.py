@@ -49,6 +49,7 @@ This module knows the simulators (through the benchmark records) and the dataset
 from __future__ import annotations
 
 import argparse
+import errno
 import json
 import math
 import multiprocessing as mp
@@ -67,6 +68,7 @@ from ..config import CollectConfig, check_scale
 from .benchmarks import BENCHMARKS, METAWORLD, Benchmark, benchmark, of_dataset
 
 GENERATOR_VERSION = "romanflow-collect-1"
+EXIT_DISK_FULL = 3  # as the pipeline's
 
 OPERATOR_MIX: dict[str, float] = {"clean": 0.10, "gauss": 0.15, "eps": 0.20, "sloppy": 0.40, "miscal": 0.15}
 OPERATORS: tuple[str, ...] = tuple(OPERATOR_MIX)
@@ -726,8 +728,8 @@ def _parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """The CLI. Bad arguments exit with status 2 (argparse), other errors in the input (a
-    ValueError or DataError, or a file that cannot be read or written) with status 1; both
-    print one `...: error: ...` line, no traceback."""
+    ValueError or DataError, or a file that cannot be read or written) with status 1, a full
+    disk with status 3 (EXIT_DISK_FULL); each prints one `...: error: ...` line, no traceback."""
     args = _parser().parse_args(argv)
     try:
         if args.cmd == "bench":
@@ -743,7 +745,13 @@ def main(argv: Sequence[str] | None = None) -> int:
             cfg = sim.config(CollectConfig, scale, **over)
             collect_benchmark(sim.name, cfg, args.data_dir, scale, force=args.force,
                               recalibrate=args.recalibrate, out=args.out)
-    except (ValueError, OSError) as e:
+    except OSError as e:
+        if e.errno in (errno.ENOSPC, errno.EDQUOT):  # the pipeline's status for a full disk, too
+            print(f"collect: error: disk full: cannot write {e.filename or 'the dataset'} ({e.strerror})",
+                  file=sys.stderr)
+            raise SystemExit(EXIT_DISK_FULL) from None
+        raise SystemExit(f"collect: error: {e}") from None
+    except ValueError as e:
         raise SystemExit(f"collect: error: {e}") from None
     return 0
 

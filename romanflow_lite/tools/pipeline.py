@@ -11,7 +11,8 @@ a failed run's partial copy is kept as <name>.failed.ipynb).
 
 Skipping. A notebook is skipped when its declared outputs (OUTPUTS below) all exist and its
 stamp RUN_DIR/notebooks/<name>.done.json says it last finished without error under the same
-scale, seed, data folder, run options, notebook source and inputs (INPUTS below: the datasets
+scale, seed, data folder, run options, notebook source, presets (every config of config.py and
+sim/benchmarks.py resolved at the scale: `preset_configs`) and inputs (INPUTS below: the datasets
 and checkpoints it reads, by sha256), and its outputs are still the files it wrote. A changed
 input reruns the notebooks that read it, and through their changed outputs the ones that read
 those; unrelated notebooks stay skipped. `--force` re-executes the selected notebooks anyway;
@@ -25,13 +26,16 @@ whose recorded inputs match. `--fresh` also deletes the selected notebooks' chec
 TORCH_THREADS = cpu_count // N when its parameters cell declares it.
 
 `--option` sets the stage layer's run options (`stages.RunOptions`: which seeds, baselines on or
-off, keep already evaluated rows), the operations knobs that are not notebook parameters.
+off, keep already evaluated rows), the operations knobs that are not notebook parameters. Each
+value is JSON of the option's kind (true/false, a list of seeds or names), checked with the
+data folder before any notebook runs: a mistyped one is a request error (exit 2).
 
 Faults end in one line `pipeline: error: ...` naming the notebook, the cell (when known) and the
 cause, with an exit status a script can test (EXIT_* below). RUN_DIR/timings.json records each
 notebook's status (ok, failed, interrupted, kernel_died, disk_full; `running` while it runs, so a
 runner killed outright never leaves the previous run's `ok`), wall time, peak memory, and the
-package versions used. The runner holds RUN_DIR/.pipeline.lock while it runs, so a second
+package versions used. A worker stops when its runner dies, however it dies, and holds the run
+folder's lock until it has (`_HELD_LOCKS`). The runner holds RUN_DIR/.pipeline.lock while it runs, so a second
 runner on the same folder is refused and the temporaries a killed process left (atomic writes'
 `.<name>.*.tmp`) in the run folder and DATA_DIR/<scale> can be removed at the start of a run.
 
@@ -1022,7 +1026,8 @@ def _torch_threads() -> int | None:
 
 EPILOG = """\
 skipping: a notebook is skipped when its outputs exist and its stamp matches: scale, seed, data
-  folder, --option values, notebook source, and the sha256 of what it reads (INPUTS in
+  folder, --option values, notebook source, the presets resolved at the scale (config.py and
+  sim/benchmarks.py), and the sha256 of what it reads (INPUTS in
   romanflow_lite/tools/pipeline.py: the datasets, 02's checkpoints for 03). New data reruns the
   notebooks that read it, and what reads their new outputs; unrelated notebooks stay skipped.
 --force   re-executes the selected notebooks; training is resumable and deterministic, so finished
