@@ -58,12 +58,13 @@ import romanflow_lite  # noqa: F401  (sets MUJOCO_GL=egl before mujoco is import
 from matplotlib.patches import Patch
 
 from romanflow_lite.config import CollectConfig, check_scale
-from romanflow_lite.data import load_dataset, mc_returns
+from romanflow_lite.datasets import load_dataset
+from romanflow_lite.hubl import mc_returns
 from romanflow_lite.sim import collect
 from romanflow_lite.sim.benchmarks import METAWORLD, ROBOSUITE, benchmark
-from romanflow_lite.tools.files import run_paths, write_csv
+from romanflow_lite.base.files import run_paths, write_csv
 from romanflow_lite.tools.plots import save_figure
-from romanflow_lite.tools.results import wilson_interval
+from romanflow_lite.base.results import wilson_interval
 
 check_scale(SCALE)
 # each benchmark record holds its own episode counts and calibration budget at every scale
@@ -152,8 +153,9 @@ print(f"{mw_path}: {len(mw.episodes)} episodes, {mw.num_steps} steps, obs keys {
 # %% [markdown]
 # The robosuite stand-ins for RoboMimic MH (Lift, Can, Square) use the same operators and
 # calibration; each robosuite step costs about ten MetaWorld steps, so the smoke scale plays
-# only two Lift episodes. At lite, Square gets 600 episodes and Lift and Can 60 each: Square's
-# policies need ten times the placements to learn where its handle is (see `environment.md`).
+# only two Lift episodes. At lite, Square gets 600 episodes, Can 150 and Lift 60: Square's
+# policies need ten times the placements to learn where its handle is (see `data/findings.md`,
+# "Square: where the learned policies fail").
 
 # %%
 robo_cfg = cfg[ROBOSUITE.name]

@@ -67,11 +67,11 @@ from torch.distributions import Normal
 from tqdm.auto import tqdm
 
 import romanflow_lite  # noqa: F401  (sets MUJOCO_GL before anything else could import mujoco)
-from romanflow_lite import toy
-from romanflow_lite.tools.bench import median_seconds_interleaved
+from romanflow_lite import series, toy
+from romanflow_lite.base.files import load_checkpoint, run_paths, save_checkpoint, write_csv
+from romanflow_lite.base.timer import time_calls
 from romanflow_lite.config import FlowConfig, check_scale
 from romanflow_lite.flow import ARFlow
-from romanflow_lite.tools.files import load_checkpoint, run_paths, save_checkpoint, write_csv
 from romanflow_lite.tools.plots import save_figure
 
 check_scale(SCALE)
@@ -313,7 +313,7 @@ def gauss_loss(step):
 # `train_noise`; held-out chunks are scored as they are.
 
 # %%
-ckpt_path = paths.checkpoints / "01_toy_flow.pt"
+ckpt_path = paths.checkpoints / f"{series.TOY_FLOW}.pt"
 steps = TRAIN_STEPS[SCALE]
 if ckpt_path.exists():
     ckpt = load_checkpoint(ckpt_path)
@@ -659,12 +659,10 @@ for H, L in tqdm(cells, desc="timing (H, L) cells"):
         z = torch.randn(1, H, cfg.action_dim, generator=timing_gen)
         a_c, a_n = f.inverse(z, ctx, "fast").actions, f.inverse(z, ctx, "naive").actions
         assert (a_c - a_n).abs().max() < 1e-4, f"cached and naive inverse disagree at H={H}, L={L}"
-        t = median_seconds_interleaved({"forward": lambda: f(a_c, ctx),
-                                        "cached": lambda: f.inverse(z, ctx, "fast"),
-                                        "naive": lambda: f.inverse(z, ctx, "naive")},
-                                       repeats)
-    rows.append(dict(chunk=H, n_blocks=L, sequential_steps=H * L, forward_ms=1e3 * t["forward"],
-                     inverse_cached_ms=1e3 * t["cached"], inverse_naive_ms=1e3 * t["naive"],
+        t = time_calls({"forward": lambda: f(a_c, ctx), "cached": lambda: f.inverse(z, ctx, "fast"),
+                        "naive": lambda: f.inverse(z, ctx, "naive")}, repeats)
+    rows.append(dict(chunk=H, n_blocks=L, sequential_steps=H * L, forward_ms=t["forward"]["median_ms"],
+                     inverse_cached_ms=t["cached"]["median_ms"], inverse_naive_ms=t["naive"]["median_ms"],
                      batch=1, threads=threads, repeats=repeats, width=cfg.width,
                      depth=cfg.depth, action_dim=cfg.action_dim))
 

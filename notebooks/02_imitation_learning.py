@@ -58,23 +58,23 @@ import numpy as np
 import torch
 
 import romanflow_lite  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)
-from romanflow_lite import il
+from romanflow_lite import il, series
 from romanflow_lite.config import EvalConfig, ILConfig
+from romanflow_lite.evaluator import Evaluator
 from romanflow_lite.flow import standard_normal_log_prob
-from romanflow_lite.stages import Stage
+from romanflow_lite.run_folder import RunFolder
 from romanflow_lite.tools import plots
 from romanflow_lite.tools.plots import save_figure
-from romanflow_lite.tools.files import write_json
 from romanflow_lite.trainer import nll_per_dim
 
-torch.set_num_threads(TORCH_THREADS)
-stage = Stage(SCALE, SEED, RUN_DIR, DATA_DIR, BENCHMARKS)
-paths = stage.paths
-il_cfg = {name: stage.config(ILConfig, name) for name in stage.names}  # steps differ per benchmark
-temperature = ILConfig.at(SCALE).temperature if TEMPERATURE is None else TEMPERATURE
-eval_cfg = {name: stage.config(EvalConfig, name) for name in stage.names}
-seeds = {name: stage.seeds(name)[: eval_cfg[name].il_seeds] for name in stage.names}
-for name in stage.names:
+folder = RunFolder("02", SCALE, SEED, RUN_DIR, DATA_DIR, BENCHMARKS, threads=TORCH_THREADS)
+evaluator = Evaluator(folder)
+paths = folder.paths
+il_cfg = {name: folder.config(ILConfig, name) for name in folder.names}  # steps differ per benchmark
+temperature = folder.temperature(TEMPERATURE)
+eval_cfg = {name: folder.config(EvalConfig, name) for name in folder.names}
+seeds = {name: folder.seeds(name)[: eval_cfg[name].il_seeds] for name in folder.names}
+for name in folder.names:
     print(f"{name}: {il_cfg[name].steps} steps at batch {il_cfg[name].batch_size}, evaluation seeds "
           f"{seeds[name]}, {eval_cfg[name].episodes_per_task} episodes per task")
 print(f"scale {SCALE}: evaluation temperature {temperature}, torch threads {torch.get_num_threads()}")
@@ -87,8 +87,8 @@ print(f"scale {SCALE}: evaluation temperature {temperature}, torch threads {torc
 # $H$ steps never cross episodes; validation NLL uses whole episodes held out per task.
 
 # %%
-for name in stage.names:
-    ds = stage.dataset(name)
+for name in folder.names:
+    ds = folder.dataset(name)
     ok = sum(ep.succeeded for ep in ds.episodes)
     print(f"{name}: {len(ds.episodes)} episodes, {ds.num_steps} steps, {len(ds.tasks)} task(s), "
           f"success {ok / len(ds.episodes):.2f}")
@@ -101,9 +101,9 @@ for name in stage.names:
 # Rebuild it from the flow's latent and log-scales and compare.
 
 # %%
-first = stage.names[0]
-check_data = stage.data(first, il_cfg[first].val_fraction)
-check_cfg = stage.flow_config(first)
+first = folder.names[0]
+check_data = folder.data(first, il_cfg[first].val_fraction)
+check_cfg = folder.flow_config(first)
 policy = il.build_policy("flow", check_data, check_cfg, il_cfg[first], SEED).double()
 for p in policy.flow.parameters():  # leave the identity init, so the check is not trivial
     p.data.add_(0.05 * torch.randn_like(p))
@@ -128,24 +128,24 @@ del policy
 
 # %%
 trained = {}
-for name in stage.names:
-    data = stage.data(name, il_cfg[name].val_fraction)
-    for kind in il.METHODS:
+for name in folder.names:
+    data = folder.data(name, il_cfg[name].val_fraction)
+    for kind in il.KINDS:
         # inputs: what the run consumes; a checkpoint made from other data is trained afresh
-        model, history = il.train_policy(kind, data, stage.flow_config(name), il_cfg[name],
-                                         stage.checkpoint(f"02_il_{kind}", name), SEED,
-                                         inputs=stage.inputs(name))
+        model, history = il.train_policy(kind, data, folder.flow_config(name), il_cfg[name],
+                                         folder.checkpoint(series.IL_STEMS[kind], name), SEED,
+                                         inputs=folder.inputs(name))
         trained[(name, kind)] = dict(model=model, history=history, data=data)
         print(f"{name} {kind}: final val NLL {history['val_nll'][-1]:.3f} nats/dim")
         assert np.isfinite(history["val_nll"]).all()
 
 # %%
-fig, axes = plt.subplots(1, len(stage.names), figsize=(5.5 * len(stage.names), 4), squeeze=False)
-for ax, name in zip(axes[0], stage.names):
+fig, axes = plt.subplots(1, len(folder.names), figsize=(5.5 * len(folder.names), 4), squeeze=False)
+for ax, name in zip(axes[0], folder.names):
     for kind, colour in (("flow", "C0"), ("bc", "C1")):
         h = trained[(name, kind)]["history"]
-        ax.plot(h["step"], h["train_nll"], color=colour, alpha=0.5, label=f"{il.METHODS[kind]} train")
-        ax.plot(h["val_step"], h["val_nll"], color=colour, ls="--", label=f"{il.METHODS[kind]} val")
+        ax.plot(h["step"], h["train_nll"], color=colour, alpha=0.5, label=f"{series.IL_ROWS[kind]} train")
+        ax.plot(h["val_step"], h["val_nll"], color=colour, ls="--", label=f"{series.IL_ROWS[kind]} val")
     ax.set(title=f"{name}: NLL of action chunks", xlabel="gradient step",
            ylabel="NLL (nats per action dimension)")
     ax.legend(fontsize=8)
@@ -166,7 +166,7 @@ plt.show()
 # ellipse in the middle.
 
 # %%
-mw_name = next((n for n in stage.names if not stage.record(n).per_task), first)  # multitask, if run
+mw_name = next((n for n in folder.names if not folder.record(n).per_task), first)  # multitask, if run
 data = trained[(mw_name, "flow")]["data"]
 episodes = data.train_episodes  # ChunkDataset.episode indexes the training episodes
 operators = np.array([episodes[e].attrs.get("operator", "?") for e in data.train.episode])
@@ -198,7 +198,7 @@ for ax, i in zip(axes[0], anchors):
     for kind, marker in (("flow", "."), ("bc", "x")):
         a = trained[(mw_name, kind)]["model"].act(obs, task, temperature=1.0, generator=gen)
         ax.scatter(a[:, 0, 0], a[:, 0, 1], s=6, marker=marker, alpha=0.35,
-                   label=f"{il.METHODS[kind]} samples (T=1)")
+                   label=f"{series.IL_ROWS[kind]} samples (T=1)")
     task_name = [t for t, k in data.task_index.items() if k == data.train.task[i]][0]
     ax.set(title=f"{task_name}: first action of the chunk", xlabel="action dim 0 (dx, scaled)",
            ylabel="action dim 1 (dy, scaled)", xlim=(-1.1, 1.1), ylim=(-1.1, 1.1))
@@ -219,17 +219,17 @@ plt.show()
 # The scripted expert is a sanity row: it is what the clean operator of the data does.
 
 # %%
-for name in stage.names:
+for name in folder.names:
     for seed in seeds[name]:
         for kind, temp in (("flow", temperature), ("bc", 0.0)):
-            stage.evaluate(name, il.METHODS[kind], il.policy_fn(trained[(name, kind)]["model"], temp, seed),
-                           seed, temperature=temp, source=(stage.checkpoint(f"02_il_{kind}", name), "policy"))
-    record = stage.record(name)
+            evaluator.evaluate_model(name, series.IL_ROWS[kind], trained[(name, kind)]["model"], temp, seed,
+                                     source=(folder.checkpoint(series.IL_STEMS[kind], name), "policy"))
+    record = folder.record(name)
     if record.expert_policy is not None:  # memoryless experts (MetaWorld) run as a policy
-        stage.evaluate(name, "scripted expert", record.expert_policy(stage.dataset(name).tasks),
-                       seeds[name][0], chunk=1)
-    stage.release(name)
-results = stage.save_results("il_results.json")
+        evaluator.evaluate(name, series.EXPERT, record.expert_policy(folder.dataset(name).tasks),
+                           seeds[name][0], chunk=1)
+    evaluator.release(name)
+results = evaluator.save_results()
 
 # %% [markdown]
 # ## 6 · The tables
@@ -240,8 +240,8 @@ results = stage.save_results("il_results.json")
 # group means); `episodes` is the total behind the row.
 
 # %%
-order = ["scripted expert", il.METHODS["bc"], il.METHODS["flow"]]
-tables = stage.write_tables(results, "02_il", lambda b: f"IL results, {b.title}, scale {SCALE}, "
+order = [series.EXPERT, series.BC, series.IL]
+tables = folder.write_tables(results, lambda b: f"IL results, {b.title}, scale {SCALE}, "
                             f"AR-NF temperature {temperature}", order)
 
 # %%
@@ -256,14 +256,14 @@ plt.show()
 # success per group) for the report of notebook 07.
 
 # %%
-summary = {"scale": SCALE, "seed": SEED, "temperature": temperature, "stage_wall_s": stage.wall_s,
+summary = {"scale": SCALE, "seed": SEED, "temperature": temperature, "stage_wall_s": folder.wall_s,
            "torch_threads": torch.get_num_threads(),
            "il_config": {name: cfg.to_dict() for name, cfg in il_cfg.items()},
            "train": {f"{name}/{kind}": dict(final_val_nll=t["history"]["val_nll"][-1],
                                             final_train_nll=t["history"]["train_nll"][-1])
                      for (name, kind), t in trained.items()},
-           "groups": stage.summaries(results), "inputs": stage.consumed}
-write_json(paths.results / "il_summary.json", summary)
+           "groups": folder.summaries(results), "inputs": folder.consumed}
+summary = folder.save_summary(summary)
 print(json.dumps(summary["train"], indent=1))
 print(f"stage wall time {summary['stage_wall_s'] / 60:.1f} min")
 
@@ -273,8 +273,8 @@ for benchmark in results:
             assert all(c["episodes"] > 0 for c in counts.values()), (benchmark, method)
 if SCALE != "smoke" and "metaworld" in results:
     s = summary["groups"]["metaworld"]
-    flow_mean = s[il.METHODS["flow"]]["Mean"]["mean"]
-    expert_mean = s["scripted expert"]["Mean"]["mean"]
+    flow_mean = s[series.IL]["Mean"]["mean"]
+    expert_mean = s[series.EXPERT]["Mean"]["mean"]
     print(f"MetaWorld mean success: AR-NF IL {flow_mean:.3f}, expert {expert_mean:.3f}")
     # A trained policy must be far above random (0.00-0.02 on MT50) and no better than the expert.
     assert 0.05 < flow_mean <= expert_mean + 0.05

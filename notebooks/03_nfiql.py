@@ -77,27 +77,30 @@ import torch
 from IPython.display import display
 
 import romanflow_lite  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)
-from romanflow_lite import il, offline_rl, trainer
+from romanflow_lite import il, offline_rl, series, trainer
+from romanflow_lite.base import results as res
 from romanflow_lite.config import ILConfig, NFIQLConfig
-from romanflow_lite.nfiql import prefix_targets
-from romanflow_lite.stages import Stage
-from romanflow_lite.tools import plots, results as res, widgets
+from romanflow_lite.evaluator import Evaluator
+from romanflow_lite.nfiql import prefix_targets, weight_summary
+from romanflow_lite.run_folder import RunFolder
+from romanflow_lite.sim.benchmarks import result_groups
+from romanflow_lite.tools import plots, widgets
 from romanflow_lite.tools.plots import save_figure
 
-torch.set_num_threads(TORCH_THREADS)
 # Operations knobs (which seeds, baselines on or off, keep rows already evaluated) are run
-# options of the stage layer, set with `pipeline --option`; see romanflow_lite/stages.py.
-stage = Stage(SCALE, SEED, RUN_DIR, DATA_DIR, BENCHMARKS)
-paths = stage.paths
-rl_cfg = {name: stage.config(NFIQLConfig, name) for name in stage.names}  # gamma, clip, steps per benchmark
-il_cfg = {name: stage.config(ILConfig, name) for name in stage.names}
-temperature = ILConfig.at(SCALE).temperature if TEMPERATURE is None else TEMPERATURE
+# options, set with `pipeline --option`; see romanflow_lite/run_options.py.
+folder = RunFolder("03", SCALE, SEED, RUN_DIR, DATA_DIR, BENCHMARKS, threads=TORCH_THREADS)
+evaluator = Evaluator(folder)
+paths = folder.paths
+rl_cfg = {name: folder.config(NFIQLConfig, name) for name in folder.names}  # gamma, clip, steps per benchmark
+il_cfg = {name: folder.config(ILConfig, name) for name in folder.names}
+temperature = folder.temperature(TEMPERATURE)
 beta = NFIQLConfig.at(SCALE).beta if BETA is None else float(BETA)
 tag = "" if BETA is None else f"_b{beta:g}"  # checkpoint and row suffix of an ablation
 for name, cfg in rl_cfg.items():
     print(f"{name}: warm-up {cfg.warmup_steps} + joint {cfg.steps} steps, batch {cfg.batch_size}, "
           f"gamma {cfg.gamma}, clip {cfg.clip}, tau {cfg.tau}, HUBL alpha {cfg.hubl_alpha}; "
-          f"seeds {stage.seeds(name)}")
+          f"seeds {folder.seeds(name)}")
 print(f"scale {SCALE}: beta {beta} ({'on A / std(A)' if NFIQLConfig.at(SCALE).adv_norm else 'on raw A'}), "
       f"AR-NF temperature {temperature}; threads {torch.get_num_threads()}")
 
@@ -110,19 +113,15 @@ print(f"scale {SCALE}: beta {beta} ({'on A / std(A)' if NFIQLConfig.at(SCALE).ad
 # by a success stay (the terminal's value is known: the episode is over).
 
 # %%
-def il_checkpoint(kind, name):
-    return stage.upstream(stage.checkpoint(f"02_il_{kind}", name), "02")
-
-
-for name in stage.names:  # notebook 02's checkpoints first: a wrong RUN_DIR fails here, at once
-    il_checkpoint("flow", name), il_checkpoint("bc", name)
-data_of = {name: stage.data(name, il_cfg[name].val_fraction, gamma=rl_cfg[name].gamma,
-                            drop_truncated=True) for name in stage.names}
+for name in folder.names:  # notebook 02's checkpoints first: a wrong RUN_DIR fails here, at once
+    folder.upstream(series.IL_FLOW, name), folder.upstream(series.IL_BC, name)
+data_of = {name: folder.data(name, il_cfg[name].val_fraction, gamma=rl_cfg[name].gamma,
+                            drop_truncated=True) for name in folder.names}
 for name, data in data_of.items():
-    ds = stage.dataset(name)
+    ds = folder.dataset(name)
     ok = sum(ep.succeeded for ep in ds.episodes)
     print(f"{name}: {len(data.train)} training windows, {len(ds.episodes)} episodes, {ok} successful; "
-          f"IL checkpoints {il_checkpoint('flow', name).name}, {il_checkpoint('bc', name).name}")
+          f"IL checkpoints {folder.upstream(series.IL_FLOW, name).name}, {folder.upstream(series.IL_BC, name).name}")
 
 # %% [markdown]
 # ## 2 · Eq. 7 on a real window, by hand
@@ -132,7 +131,7 @@ for name, data in data_of.items():
 # The package's vectorised `prefix_targets` must give the same numbers.
 
 # %%
-first = stage.names[0]
+first = folder.names[0]
 d0 = data_of[first].train
 term = np.flatnonzero(d0.dones[d0.starts] == 0)  # windows that start before a terminal...
 cut = [w for w in term[:5000] if d0.window(w)["dones"][:-1].any()]  # ...and contain one
@@ -188,24 +187,24 @@ assert np.allclose(by_hand, package, atol=1e-9)
 # %%
 def actors_for(name, data):
     """Fresh copies of notebook 02's IL policies, as the actors of one NF-IQL run."""
-    flow_cfg, clip = stage.flow_config(name), rl_cfg[name].clip
-    flow = il.load_policy("flow", data, flow_cfg, il_cfg[name], il_checkpoint("flow", name))
-    gauss = il.load_policy("bc", data, flow_cfg, il_cfg[name], il_checkpoint("bc", name))
+    flow_cfg, clip = folder.flow_config(name), rl_cfg[name].clip
+    flow = il.load_policy("flow", data, flow_cfg, il_cfg[name], folder.upstream(series.IL_FLOW, name))
+    gauss = il.load_policy("bc", data, flow_cfg, il_cfg[name], folder.upstream(series.IL_BC, name))
     return {"flow": offline_rl.Actor(flow, beta, clip), "gauss": offline_rl.Actor(gauss, beta, clip)}
 
 
 runs = {}
 for name, data in data_of.items():
-    record, cfg = stage.record(name), rl_cfg[name]
-    for seed in stage.seeds(name):
+    record, cfg = folder.record(name), rl_cfg[name]
+    for seed in folder.seeds(name):
         critics, value = offline_rl.build_critics(data.obs_dim, data.n_tasks, record.chunk, record.action_dim,
                                                   cfg, data.stats, seed=seed)
         actors = actors_for(name, data)
         agent = offline_rl.NFIQL(critics, value, actors, cfg)
-        ckpt = stage.checkpoint("03_nfiql", name, seed, tag)
-        upstream = dict(il_flow=il_checkpoint("flow", name), il_bc=il_checkpoint("bc", name))
+        ckpt = folder.checkpoint(series.NFIQL, name, seed, tag)
+        upstream = dict(il_flow=folder.upstream(series.IL_FLOW, name), il_bc=folder.upstream(series.IL_BC, name))
         h = trainer.fit(agent, data.train, ckpt, seed=seed, desc=f"NF-IQL {name} s{seed}",
-                        inputs=stage.inputs(name, **upstream))
+                        inputs=folder.inputs(name, **upstream))
         target = offline_rl.load_nfiql(ckpt, critics, value, {k: a.model for k, a in actors.items()})
         runs[(name, seed)] = dict(target=target, value=value, actors=actors, history=h,
                                   adv_std=math.sqrt(agent.adv_var))
@@ -213,14 +212,14 @@ for name, data in data_of.items():
               f"std(A) {h['adv_std'][-1]:.4f}, flow weighted NLL {h['flow/loss'][-1]:.3f}, "
               f"ESS/n {h['flow/ess'][-1]:.2f}, clipped {h['flow/clipped'][-1]:.3f}")
         assert all(np.isfinite(h[k][-1]) for k in ("q_loss", "v_loss", "flow/loss", "gauss/loss"))
-        if record.name in stage.options.control_benchmarks and (
-                stage.options.control_seeds is None or seed in stage.options.control_seeds):
+        if record.name in folder.options.control_benchmarks and (
+                folder.options.control_seeds is None or seed in folder.options.control_seeds):
             # beta 0 skips the critics but draws the same batches and noise as the run above
             control = {"control": offline_rl.Actor(actors_for(name, data)["flow"].model, 0.0, cfg.clip)}
             c_hist = trainer.fit(offline_rl.NFIQL(critics, value, control, cfg), data.train,
-                                 stage.checkpoint("03_control", name, seed), seed=seed,
+                                 folder.checkpoint(series.CONTROL, name, seed), seed=seed,
                                  desc=f"control {name} s{seed}",
-                                 inputs=stage.inputs(name, il_flow=upstream["il_flow"]))
+                                 inputs=folder.inputs(name, il_flow=upstream["il_flow"]))
             runs[(name, seed)]["actors"]["control"] = control["control"]
             print(f"  control (beta 0): plain NLL {c_hist['control/nll'][-1]:.3f} nats/dim")
 
@@ -234,8 +233,8 @@ for name, data in data_of.items():
 # $(\sum w)^2/\sum w^2$ as a fraction of the batch.
 
 # %%
-fig, axes = plt.subplots(len(stage.names), 4, figsize=(19, 3.6 * len(stage.names)), squeeze=False)
-for row, name in zip(axes, stage.names):
+fig, axes = plt.subplots(len(folder.names), 4, figsize=(19, 3.6 * len(folder.names)), squeeze=False)
+for row, name in zip(axes, folder.names):
     for (n, seed), r in runs.items():
         if n != name:
             continue
@@ -272,9 +271,9 @@ plt.show()
 # failed. We compute $A$ with the trained critics on a sample of training windows.
 
 # %%
-name0 = next((n for n in stage.names if not stage.record(n).per_task), first)  # multitask, if run
+name0 = next((n for n in folder.names if not folder.record(n).per_task), first)  # multitask, if run
 data0 = data_of[name0]
-run0 = runs[(name0, stage.seeds(name0)[0])]
+run0 = runs[(name0, folder.seeds(name0)[0])]
 rng = np.random.default_rng(SEED)
 n_sample = min(len(data0.train), {"smoke": 2000, "lite": 30000, "full": 60000}[SCALE])
 idx = rng.choice(len(data0.train), size=n_sample, replace=False)
@@ -287,7 +286,7 @@ task_names = {v: k for k, v in data0.task_index.items()}
 task = np.array([task_names[int(t)] for t in data0.train.task[data0.train.starts[idx]]])
 a_norm = adv["adv"] / run0["adv_std"]  # the scale the weights were computed on in training
 clip0 = run0["actors"]["flow"].clip
-summary0 = widgets.weight_summary(a_norm, beta, clip0, operator)  # eq. 11 and where its mass goes
+summary0 = weight_summary(a_norm, beta, clip0, operator)  # eq. 11 and where its mass goes
 w = summary0["weights"]
 ops = sorted(summary0["operators"])
 per_op = {op: dict(share=s["sample_share"], mean_adv=float(a_norm[operator == op].mean()),
@@ -377,10 +376,12 @@ plt.show()
 # do better than this to justify its critics. Same Gaussian MLP, same steps as BC.
 
 # %%
-filtered = {}  # IL's split, successful episodes only (stages.restrict); tiny data: no row
-if stage.options.baselines:
+filtered = {}  # IL's split, successful episodes only (prepare.restrict); tiny data: no row
+if folder.options.baselines:
     for name, data in data_of.items():
-        model = stage.filtered_bc(name, data, il_cfg[name])
+        print(f"{name}:", end=" ")
+        model = il.train_filtered_bc(data, folder.flow_config(name), il_cfg[name],
+                                     folder.checkpoint(series.FILTERED_BC, name), SEED, inputs=folder.inputs(name))
         if model is not None:
             filtered[name] = model
 
@@ -392,35 +393,30 @@ if stage.options.baselines:
 # and NF-IQL are evaluated with the same seeds, so each seed gives a paired difference.
 
 # %%
-METHOD = {"bc": il.METHODS["bc"], "filtered": "filtered BC (Gaussian MLP)",
-          "gauss": "IQL (Gaussian MLP)" + tag.replace("_b", ", beta "),
-          "il": il.METHODS["flow"], "flow": "RoMAN-Flow NF-IQL" + tag.replace("_b", ", beta "),
-          "control": "AR-NF plain NLL, same extra steps (control)"}
-stage.load_earlier("nfiql_results.json")  # rows kept under the skip_evaluated run option
-
-
-def run_eval(name, method, model, temp, seed, source=None):
-    # source (checkpoint, policy in it): notebooks 04 and 05 reuse these counts for the same policy
-    stage.evaluate(name, METHOD[method], il.policy_fn(model, temp, seed), seed, temperature=temp, source=source)
+METHOD = {"bc": series.BC, "filtered": series.FILTERED,
+          "gauss": series.GAUSSIAN_IQL + tag.replace("_b", ", beta "),
+          "il": series.IL, "flow": series.NF_IQL + tag.replace("_b", ", beta "),
+          "control": series.CONTROL_ROW}
+# source (checkpoint, policy in it): notebooks 04 and 05 reuse these counts for the same policy
 
 
 for name, data in data_of.items():
-    seeds = stage.seeds(name)
+    seeds = folder.seeds(name)
     il_policies = actors_for(name, data)  # fresh copies of the IL policies (the runs moved theirs)
     for seed in seeds:
-        nfiql_ckpt = stage.checkpoint("03_nfiql", name, seed, tag)
-        run_eval(name, "il", il_policies["flow"].model, temperature, seed, (il_checkpoint("flow", name), "policy"))
-        run_eval(name, "flow", runs[(name, seed)]["actors"]["flow"].model, temperature, seed, (nfiql_ckpt, "flow"))
-        run_eval(name, "gauss", runs[(name, seed)]["actors"]["gauss"].model, 0.0, seed, (nfiql_ckpt, "gauss"))
+        nfiql_ckpt = folder.checkpoint(series.NFIQL, name, seed, tag)
+        evaluator.evaluate_model(name, METHOD["il"], il_policies["flow"].model, temperature, seed, (folder.upstream(series.IL_FLOW, name), "policy"))
+        evaluator.evaluate_model(name, METHOD["flow"], runs[(name, seed)]["actors"]["flow"].model, temperature, seed, (nfiql_ckpt, "flow"))
+        evaluator.evaluate_model(name, METHOD["gauss"], runs[(name, seed)]["actors"]["gauss"].model, 0.0, seed, (nfiql_ckpt, "gauss"))
         if "control" in runs[(name, seed)]["actors"]:
-            run_eval(name, "control", runs[(name, seed)]["actors"]["control"].model, temperature, seed)
-    if stage.options.baselines:  # deterministic policies trained once: one evaluation seed
-        run_eval(name, "bc", il_policies["gauss"].model, 0.0, seeds[0], (il_checkpoint("bc", name), "policy"))
+            evaluator.evaluate_model(name, METHOD["control"], runs[(name, seed)]["actors"]["control"].model, temperature, seed)
+    if folder.options.baselines:  # deterministic policies trained once: one evaluation seed
+        evaluator.evaluate_model(name, METHOD["bc"], il_policies["gauss"].model, 0.0, seeds[0], (folder.upstream(series.IL_BC, name), "policy"))
         if name in filtered:
-            run_eval(name, "filtered", filtered[name], 0.0, seeds[0],
-                     (stage.checkpoint("03_filtered_bc", name), "policy"))
-    stage.release(name)
-results = stage.save_results("nfiql_results.json")  # merged with other runs' rows (other seeds)
+            evaluator.evaluate_model(name, METHOD["filtered"], filtered[name], 0.0, seeds[0],
+                     (folder.checkpoint(series.FILTERED_BC, name), "policy"))
+    evaluator.release(name)
+results = evaluator.save_results()  # merged with other runs' rows (other seeds)
 
 # %% [markdown]
 # ## 9 · Tables and the paired difference
@@ -432,21 +428,21 @@ results = stage.save_results("nfiql_results.json")  # merged with other runs' ro
 
 # %%
 order = [METHOD[m] for m in ("bc", "filtered", "gauss", "il", "control", "flow")]
-main_flow = "RoMAN-Flow NF-IQL"
-stage.write_tables(results, "03_nfiql", lambda b: (
+main_flow = series.NF_IQL
+folder.write_tables(results, lambda b: (
     f"NF-IQL results, {b.title}, scale {SCALE}, AR-NF temperature {temperature}, beta "
     f"{NFIQLConfig.at(SCALE).beta} on A/std(A) (rows marked 'beta X': that beta), clip "
     f"{b.config(NFIQLConfig, SCALE).clip}, HUBL alpha {b.config(NFIQLConfig, SCALE).hubl_alpha} "
     f"(the paper's per-benchmark value; 0: plain eq. 7 targets)"), order)
-summary = {"scale": SCALE, "seed": SEED, "seeds": {name: stage.seeds(name) for name in stage.names},
+summary = {"scale": SCALE, "seed": SEED, "seeds": {name: folder.seeds(name) for name in folder.names},
            "temperature": temperature, "nfiql_config": {name: cfg.to_dict() for name, cfg in rl_cfg.items()},
-           "benchmarks": stage.summaries(results), "operators": {name0: per_op},
-           "weight_checks": weight_checks, "inputs": stage.consumed}
+           "benchmarks": folder.summaries(results), "operators": {name0: per_op},
+           "weight_checks": weight_checks, "inputs": folder.consumed}
 for benchmark, entry in summary["benchmarks"].items():
     if METHOD["il"] in results[benchmark] and main_flow in results[benchmark]:
         diff = res.seed_difference(results[benchmark][main_flow], results[benchmark][METHOD["il"]],
-                                   res.result_groups(results, benchmark))
-        entry["nfiql_minus_il"] = diff
+                                   result_groups(results, benchmark))
+        entry[series.CLAIM["NF-IQL - IL"].summary] = diff
         print(f"{benchmark}: NF-IQL - IL on the mean over groups, per seed "
               f"{[round(d, 3) for d in diff['diffs']]}: mean {diff['mean']:+.3f}, "
               f"95% t-interval [{diff['ci'][0]:+.3f}, {diff['ci'][1]:+.3f}] over {len(diff['diffs'])} seed(s)")
@@ -460,17 +456,17 @@ plt.show()
 # ## 10 · What we measured, and checks
 
 # %%
-summary["stage_wall_s"] = stage.wall_s
+summary["stage_wall_s"] = folder.wall_s
 summary["train"] = {f"{n}/s{s}": dict(adv_std=r["adv_std"], **{k: r["history"][k][-1] for k in (
                         "q_loss", "v_mean", "flow/ess", "flow/clipped", "flow/nll")})
                     for (n, s), r in runs.items()}
 # keep what a parallel run (other seeds or tasks) recorded
-summary = stage.save_summary("nfiql_summary.json", summary, keep=("train", "nfiql_config", "seeds"))
+summary = folder.save_summary(summary, keep=("train", "nfiql_config", "seeds"))
 print(f"stage wall time {summary['stage_wall_s'] / 60:.1f} min")
 for benchmark, methods in results.items():
     for m, per_seed in methods.items():
         assert all(c["episodes"] > 0 for counts in per_seed.values() for c in counts.values()), m
-if SCALE != "smoke" and not stage.record(name0).per_task:
+if SCALE != "smoke" and not folder.record(name0).per_task:
     assert all(weight_checks.values()), weight_checks
 
 # %% [markdown]

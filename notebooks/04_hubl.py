@@ -95,21 +95,24 @@ import numpy as np
 import torch
 
 import romanflow_lite  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)
-from romanflow_lite import hubl, il, offline_rl, trainer
+from romanflow_lite import hubl, il, offline_rl, policies, series, trainer
+from romanflow_lite.base import results as res
 from romanflow_lite.config import ILConfig, NFIQLConfig
+from romanflow_lite.evaluator import Evaluator
 from romanflow_lite.nfiql import prefix_targets
-from romanflow_lite.stages import Stage
-from romanflow_lite.tools import plots, results as res
+from romanflow_lite.run_folder import RunFolder
+from romanflow_lite.sim.benchmarks import result_groups
+from romanflow_lite.tools import plots
 from romanflow_lite.tools.plots import save_figure
 
-torch.set_num_threads(TORCH_THREADS)
 # Operations knobs (which seeds, baselines on or off, keep rows already evaluated) are run
-# options of the stage layer, set with `pipeline --option`; see romanflow_lite/stages.py.
-stage = Stage(SCALE, SEED, RUN_DIR, DATA_DIR, BENCHMARKS)
-paths = stage.paths
-rl_cfg = {name: stage.config(NFIQLConfig, name) for name in stage.names}  # the record's settings
-il_cfg = {name: stage.config(ILConfig, name) for name in stage.names}
-temperature = ILConfig.at(SCALE).temperature if TEMPERATURE is None else TEMPERATURE
+# options, set with `pipeline --option`; see romanflow_lite/run_options.py.
+folder = RunFolder("04", SCALE, SEED, RUN_DIR, DATA_DIR, BENCHMARKS, threads=TORCH_THREADS)
+evaluator = Evaluator(folder)
+paths = folder.paths
+rl_cfg = {name: folder.config(NFIQLConfig, name) for name in folder.names}  # the record's settings
+il_cfg = {name: folder.config(ILConfig, name) for name in folder.names}
+temperature = folder.temperature(TEMPERATURE)
 
 # The ablation's strengths. "record": the benchmark's own HUBL alpha (robosuite 0.15, the
 # paper's RoboMimic value); MetaWorld's record trains without HUBL (alpha 0), so it takes the
@@ -138,9 +141,9 @@ def main_alpha(name):
 for name, cfg in rl_cfg.items():
     print(f"{name}: warm-up {cfg.warmup_steps} + joint {cfg.steps} steps, batch {cfg.batch_size}, "
           f"gamma {cfg.gamma}, beta {cfg.beta}, clip {cfg.clip}; alphas {alphas_for(name)} "
-          f"(main {main_alpha(name)}); seeds {stage.seeds(name)}")
+          f"(main {main_alpha(name)}); seeds {folder.seeds(name)}")
 print(f"scale {SCALE}: AR-NF temperature {temperature}; threads {torch.get_num_threads()}")
-assert all(0 <= a <= 1 for n in stage.names for a in alphas_for(n))
+assert all(0 <= a <= 1 for n in folder.names for a in alphas_for(n))
 
 # %% [markdown]
 # ## 1 · Data and the IL checkpoints
@@ -151,14 +154,10 @@ assert all(0 <= a <= 1 for n in stage.names for a in alphas_for(n))
 # the **training** episodes only: validation episodes never influence a training target.
 
 # %%
-def il_checkpoint(kind, name):
-    return stage.upstream(stage.checkpoint(f"02_il_{kind}", name), "02")
-
-
-for name in stage.names:  # notebook 02's checkpoints first: a wrong RUN_DIR fails here, at once
-    il_checkpoint("flow", name)
-data_of = {name: stage.data(name, il_cfg[name].val_fraction, gamma=rl_cfg[name].gamma,
-                            drop_truncated=True) for name in stage.names}
+for name in folder.names:  # notebook 02's checkpoints first: a wrong RUN_DIR fails here, at once
+    folder.upstream(series.IL_FLOW, name)
+data_of = {name: folder.data(name, il_cfg[name].val_fraction, gamma=rl_cfg[name].gamma,
+                            drop_truncated=True) for name in folder.names}
 for name, data in data_of.items():
     eps = data.train_episodes
     ok = sum(ep.succeeded for ep in eps)
@@ -175,7 +174,7 @@ for name, data in data_of.items():
 # `hubl.relabel`, `hubl.hubl_prefix_targets`) must give the same numbers.
 
 # %%
-first = stage.names[0]
+first = folder.names[0]
 d0, eps0 = data_of[first].train, data_of[first].train_episodes
 gamma, alpha0 = rl_cfg[first].gamma, main_alpha(first) or LIBERO_ALPHA
 H = d0.H
@@ -246,8 +245,8 @@ assert math.isclose(lam, hand_check["lam_package"], rel_tol=1e-5)
 
 # %%
 lambda_rows = {}
-fig, axes = plt.subplots(len(stage.names), 2, figsize=(12, 3.6 * len(stage.names)), squeeze=False)
-for (ax_s, ax_l), name in zip(axes, stage.names):
+fig, axes = plt.subplots(len(folder.names), 2, figsize=(12, 3.6 * len(folder.names)), squeeze=False)
+for (ax_s, ax_l), name in zip(axes, folder.names):
     data = data_of[name]
     G_eps = [hubl.mc_returns(e.rewards, e.dones, rl_cfg[name].gamma) for e in data.train_episodes]
     s = hubl.trajectory_scores(G_eps)
@@ -299,8 +298,8 @@ plt.show()
 def nfiql_of_03(name, seed, critics, value, flow, cfg):
     """Notebook 03's finished NF-IQL run of (name, seed), loaded into these modules (with the
     Gaussian actor 03 trained beside the flow); (agent, history). Never trains or rewrites it."""
-    ckpt = stage.upstream(stage.checkpoint("03_nfiql", name, seed), "03")
-    gauss = il.load_policy("bc", data_of[name], stage.flow_config(name), il_cfg[name], il_checkpoint("bc", name))
+    ckpt = folder.upstream(series.NFIQL, name, seed)
+    gauss = il.load_policy("bc", data_of[name], folder.flow_config(name), il_cfg[name], folder.upstream(series.IL_BC, name))
     actors = {"flow": offline_rl.Actor(flow, cfg.beta, cfg.clip), "gauss": offline_rl.Actor(gauss, cfg.beta, cfg.clip)}
     agent = offline_rl.NFIQL(critics, value, actors, cfg)
     # stop_after=0: fit loads the run and takes no step; inputs=None: 03 checked its own staleness
@@ -314,24 +313,24 @@ def nfiql_of_03(name, seed, critics, value, flow, cfg):
 
 runs = {}
 for name, data in data_of.items():
-    record = stage.record(name)
-    upstream = dict(il_flow=il_checkpoint("flow", name))
+    record = folder.record(name)
+    upstream = dict(il_flow=folder.upstream(series.IL_FLOW, name))
     for alpha in alphas_for(name):
-        cfg = stage.config(NFIQLConfig, name, hubl_alpha=alpha)
+        cfg = folder.config(NFIQLConfig, name, hubl_alpha=alpha)
         in_03 = cfg == rl_cfg[name] and cfg.beta == NFIQLConfig.at(SCALE).beta  # 03's settings exactly
-        for seed in stage.seeds(name):
+        for seed in folder.seeds(name):
             critics, value = offline_rl.build_critics(data.obs_dim, data.n_tasks, record.chunk,
                                                       record.action_dim, cfg, data.stats, seed=seed)
-            flow = il.load_policy("flow", data, stage.flow_config(name), il_cfg[name], upstream["il_flow"])
+            flow = il.load_policy("flow", data, folder.flow_config(name), il_cfg[name], upstream["il_flow"])
             if in_03:
                 agent, h = nfiql_of_03(name, seed, critics, value, flow, cfg)
-                ckpt = stage.checkpoint("03_nfiql", name, seed)
+                ckpt = folder.checkpoint(series.NFIQL, name, seed)
                 print(f"{name} alpha {alpha:g} seed {seed}: notebook 03's NF-IQL run ({ckpt.name})")
             else:
                 agent = offline_rl.NFIQL(critics, value, {"flow": offline_rl.Actor(flow, cfg.beta, cfg.clip)}, cfg)
-                ckpt = stage.checkpoint("04_nfiql_hubl", name, seed, tag=f"_a{alpha:g}")
+                ckpt = folder.checkpoint(series.NFIQL_HUBL, name, seed, tag=f"_a{alpha:g}")
                 h = trainer.fit(agent, data.train, ckpt, seed=seed, desc=f"NF-IQL {name} alpha {alpha:g} s{seed}",
-                                inputs=stage.inputs(name, **upstream))
+                                inputs=folder.inputs(name, **upstream))
             target = offline_rl.load_nfiql(ckpt, critics, value, {"flow": flow})
             runs[(name, alpha, seed)] = dict(target=target, value=value, flow=flow, history=h,
                                              adv_std=math.sqrt(agent.adv_var), cfg=cfg, checkpoint=ckpt)
@@ -339,8 +338,8 @@ for name, data in data_of.items():
                   f"{h['v_mean'][-1]:.3f}, std(A) {h['adv_std'][-1]:.4f}, ESS/n {h['flow/ess'][-1]:.2f}")
             assert all(np.isfinite(h[k][-1]) for k in ("q_loss", "v_loss", "flow/loss")), (name, alpha, seed)
 
-fig, axes = plt.subplots(len(stage.names), 2, figsize=(12, 3.6 * len(stage.names)), squeeze=False)
-for (ax_q, ax_v), name in zip(axes, stage.names):
+fig, axes = plt.subplots(len(folder.names), 2, figsize=(12, 3.6 * len(folder.names)), squeeze=False)
+for (ax_q, ax_v), name in zip(axes, folder.names):
     for (n_, alpha, seed), r in runs.items():
         if n_ == name:
             h = r["history"]
@@ -372,7 +371,7 @@ plt.show()
 name_e = first
 data_e = data_of[name_e].train
 eps_e = data_of[name_e].train_episodes
-run_e = runs[(name_e, 0.0, stage.seeds(name_e)[0])]
+run_e = runs[(name_e, 0.0, folder.seeds(name_e)[0])]
 win_ep = data_e.episode[data_e.starts]
 ok_e = [i for i, e in enumerate(eps_e) if e.succeeded]
 clean_ok = [i for i in ok_e if eps_e[i].attrs.get("operator") == "clean"]
@@ -444,7 +443,7 @@ for name, data in data_of.items():
     samples = {"train": (data.train, sample_of(data.train, data.train_episodes)),
                "val": (data.val, sample_of(data.val, data.val_episodes))}
     for alpha in alphas_for(name):
-        for seed in stage.seeds(name):
+        for seed in folder.seeds(name):
             r = runs[(name, alpha, seed)]
             q = {}
             for split, (ds, smp) in samples.items():
@@ -472,13 +471,13 @@ metrics = [("rank corr of Q-bar with G", "Spearman correlation",
            ("weights (training windows)", "fraction",
             lambda q: [q["train"]["ess_fraction"], q["train"]["operators"].get("clean", {}).get("mass_share", np.nan)],
             ["ESS / n", "weight mass on clean"])]
-fig, axes = plt.subplots(len(stage.names), len(metrics), figsize=(5 * len(metrics), 3.6 * len(stage.names)),
+fig, axes = plt.subplots(len(folder.names), len(metrics), figsize=(5 * len(metrics), 3.6 * len(folder.names)),
                          squeeze=False)
-for row, name in zip(axes, stage.names):
+for row, name in zip(axes, folder.names):
     alphas = alphas_for(name)
     for ax, (title, ylabel, get, labels) in zip(row, metrics):
         for k, label in enumerate(labels):
-            per_alpha = [[get(quality[(name, a, s)])[k] for s in stage.seeds(name)] for a in alphas]
+            per_alpha = [[get(quality[(name, a, s)])[k] for s in folder.seeds(name)] for a in alphas]
             line, = ax.plot(alphas, [np.nanmean(v) if np.isfinite(v).any() else np.nan for v in per_alpha],
                             marker="o", label=label)
             for a, v in zip(alphas, per_alpha):
@@ -499,9 +498,11 @@ plt.show()
 
 # %%
 filtered = {}  # notebook 03's filtered BC, trained here only if 03 has not run
-if stage.options.baselines:
+if folder.options.baselines:
     for name, data in data_of.items():
-        model = stage.filtered_bc(name, data, il_cfg[name])
+        print(f"{name}:", end=" ")
+        model = il.train_filtered_bc(data, folder.flow_config(name), il_cfg[name],
+                                     folder.checkpoint(series.FILTERED_BC, name), SEED, inputs=folder.inputs(name))
         if model is not None:
             filtered[name] = model
 
@@ -515,29 +516,24 @@ if stage.options.baselines:
 # filtered BC (same evaluation layouts; IL and filtered BC were trained once).
 
 # %%
-IL_ROW, FILTERED_ROW = il.METHODS["flow"], "filtered BC (Gaussian MLP)"
+IL_ROW, FILTERED_ROW = series.IL, series.FILTERED
+row_of = series.hubl_row  # alpha 0: notebook 03's plain targets
 
 
-def row_of(alpha):
-    return "RoMAN-Flow NF-IQL (no HUBL)" if alpha == 0 else f"RoMAN-Flow NF-IQL + HUBL, alpha {alpha:g}"
-
-
-stage.load_earlier("hubl_results.json")  # rows kept under the skip_evaluated run option
 for name, data in data_of.items():
-    il_flow = il.load_policy("flow", data, stage.flow_config(name), il_cfg[name], il_checkpoint("flow", name))
-    for seed in stage.seeds(name):
+    il_flow = policies.load(folder, series.IL_FLOW, name)
+    for seed in folder.seeds(name):
         # source: the checkpoint a row's policy is; rows notebook 03 evaluated already are reused
-        stage.evaluate(name, IL_ROW, il.policy_fn(il_flow, temperature, seed), seed, temperature=temperature,
-                       source=(il_checkpoint("flow", name), "policy"))
+        evaluator.evaluate_model(name, IL_ROW, il_flow, temperature, seed,
+                                 source=(folder.upstream(series.IL_FLOW, name), "policy"))
         for alpha in alphas_for(name):
-            stage.evaluate(name, row_of(alpha), il.policy_fn(runs[(name, alpha, seed)]["flow"], temperature, seed),
-                           seed, temperature=temperature, hubl_alpha=alpha,
-                           source=(runs[(name, alpha, seed)]["checkpoint"], "flow"))
+            evaluator.evaluate_model(name, row_of(alpha), runs[(name, alpha, seed)]["flow"], temperature, seed,
+                                     source=(runs[(name, alpha, seed)]["checkpoint"], "flow"), hubl_alpha=alpha)
         if name in filtered:
-            stage.evaluate(name, FILTERED_ROW, il.policy_fn(filtered[name], 0.0, seed), seed, temperature=0.0,
-                           source=(stage.checkpoint("03_filtered_bc", name), "policy"))
-    stage.release(name)
-results = stage.save_results("hubl_results.json")  # merged with other runs' rows (other seeds)
+            evaluator.evaluate_model(name, FILTERED_ROW, filtered[name], 0.0, seed,
+                                     source=(folder.checkpoint(series.FILTERED_BC, name), "policy"))
+    evaluator.release(name)
+results = evaluator.save_results()  # merged with other runs' rows (other seeds)
 
 # %% [markdown]
 # ## 9 · Tables and paired differences
@@ -550,11 +546,11 @@ results = stage.save_results("hubl_results.json")  # merged with other runs' row
 
 # %%
 alphas_of_benchmark = {}
-for name in stage.names:
-    alphas_of_benchmark.setdefault(stage.record(name).name, set()).update(alphas_for(name))
-main_of_benchmark = {stage.record(n).name: main_alpha(n) for n in stage.names}
+for name in folder.names:
+    alphas_of_benchmark.setdefault(folder.record(name).name, set()).update(alphas_for(name))
+main_of_benchmark = {folder.record(n).name: main_alpha(n) for n in folder.names}
 order = [IL_ROW, FILTERED_ROW] + [row_of(a) for a in sorted(set().union(*alphas_of_benchmark.values()))]
-stage.write_tables(results, "04_hubl", lambda b: (
+folder.write_tables(results, lambda b: (
     f"HUBL ablation, {b.title}, scale {SCALE}, AR-NF temperature {temperature}, NF-IQL beta "
     f"{b.config(NFIQLConfig, SCALE).beta} on A/std(A), clip {b.config(NFIQLConfig, SCALE).clip}; "
     f"HUBL alpha per row (0: eq. 7's targets); the record's alpha {b.config(NFIQLConfig, SCALE).hubl_alpha}"
@@ -564,7 +560,7 @@ stage.write_tables(results, "04_hubl", lambda b: (
 def paired(benchmark, a, b_):
     if a not in results[benchmark] or b_ not in results[benchmark]:
         return None
-    return res.seed_difference(results[benchmark][a], results[benchmark][b_], res.result_groups(results, benchmark))
+    return res.seed_difference(results[benchmark][a], results[benchmark][b_], result_groups(results, benchmark))
 
 
 def show(d):
@@ -603,7 +599,7 @@ plt.show()
 
 # %%
 def mean_over_seeds(name, alpha, get):
-    v = [get(quality[(name, alpha, s)]) for s in stage.seeds(name)]
+    v = [get(quality[(name, alpha, s)]) for s in folder.seeds(name)]
     return float(np.nanmean(v)) if np.isfinite(v).any() else float("nan")
 
 
@@ -615,7 +611,7 @@ def direction(x, eps=1e-9):
 
 answer = {"critic": {}, "success": {}}
 print(f"(scale {SCALE}{': smoke numbers only test the code, they answer nothing' if SCALE == 'smoke' else ''})")
-for name in stage.names:
+for name in folder.names:
     a = main_alpha(name)
     rho = {al: mean_over_seeds(name, al, lambda q: q["val"]["rank_corr_q_return"]) for al in (0.0, a)}
     gap = {al: mean_over_seeds(name, al, lambda q: q["train"]["reference_gap"]) for al in (0.0, a)}
@@ -643,19 +639,19 @@ for benchmark, diffs in differences.items():
 # ## 11 · What we measured, and checks
 
 # %%
-summary = {"scale": SCALE, "seed": SEED, "seeds": {n: stage.seeds(n) for n in stage.names},
-           "temperature": temperature, "alphas": {n: alphas_for(n) for n in stage.names},
-           "main_alpha": {n: main_alpha(n) for n in stage.names},
+summary = {"scale": SCALE, "seed": SEED, "seeds": {n: folder.seeds(n) for n in folder.names},
+           "temperature": temperature, "alphas": {n: alphas_for(n) for n in folder.names},
+           "main_alpha": {n: main_alpha(n) for n in folder.names},
            "nfiql_config": {n: cfg.to_dict() for n, cfg in rl_cfg.items()},
            "hand_check": hand_check, "lambdas": lambda_rows, "targets_vs_return": target_rows,
            "critic_quality": {f"{n}/a{a:g}/s{s}": q for (n, a, s), q in quality.items()},
            "train": {f"{n}/a{a:g}/s{s}": dict(adv_std=r["adv_std"], **{k: float(r["history"][k][-1]) for k in (
                          "q_loss", "v_mean", "flow/ess", "flow/clipped", "flow/nll")})
                      for (n, a, s), r in runs.items()},
-           "benchmarks": stage.summaries(results), "differences": differences, "answer": answer,
-           "inputs": stage.consumed, "stage_wall_s": stage.wall_s}
+           "benchmarks": folder.summaries(results), "differences": differences, "answer": answer,
+           "inputs": folder.consumed, "stage_wall_s": folder.wall_s}
 # keep what a parallel run (other seeds) recorded
-summary = stage.save_summary("hubl_summary.json", summary, keep=("critic_quality", "train"))
+summary = folder.save_summary(summary, keep=("critic_quality", "train"))
 print(f"stage wall time {summary['stage_wall_s'] / 60:.1f} min")
 for benchmark, methods in results.items():
     for m, per_seed in methods.items():

@@ -74,34 +74,37 @@ TORCH_THREADS = 2
 
 # %%
 import hashlib
-import time
 
 import matplotlib.pyplot as plt
 import numpy as np
 import torch
 
 import romanflow_lite  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)
-from romanflow_lite import distill, il, trainer
+from romanflow_lite import distill, il, policies, series, trainer
+from romanflow_lite.base import results as res
+from romanflow_lite.base.timer import time_calls
 from romanflow_lite.config import DistillConfig, ILConfig
-from romanflow_lite.stages import Stage
+from romanflow_lite.evaluator import Evaluator
+from romanflow_lite.run_folder import RunFolder
+from romanflow_lite.sim.benchmarks import result_groups
 from romanflow_lite.student import parameter_counts
-from romanflow_lite.tools import plots, results as res
+from romanflow_lite.tools import plots
 from romanflow_lite.tools.plots import save_figure
 
-torch.set_num_threads(TORCH_THREADS)
 # Operations knobs (which seeds, keep rows already evaluated) are run options of the stage
 # layer, set with `pipeline --option`; see romanflow_lite/stages.py.
-stage = Stage(SCALE, SEED, RUN_DIR, DATA_DIR, BENCHMARKS)
-paths = stage.paths
-d_cfg = {name: stage.config(DistillConfig, name) for name in stage.names}
-il_cfg = {name: stage.config(ILConfig, name) for name in stage.names}
-temperature = ILConfig.at(SCALE).temperature if TEMPERATURE is None else TEMPERATURE
+folder = RunFolder("05", SCALE, SEED, RUN_DIR, DATA_DIR, BENCHMARKS, threads=TORCH_THREADS)
+evaluator = Evaluator(folder)
+paths = folder.paths
+d_cfg = {name: folder.config(DistillConfig, name) for name in folder.names}
+il_cfg = {name: folder.config(ILConfig, name) for name in folder.names}
+temperature = folder.temperature(TEMPERATURE)
 ABLATION_SEEDS = 1  # the ablations train on the first seeds of each dataset only (cost: 3 more students each)
 for name, cfg in d_cfg.items():
     print(f"{name}: {cfg.steps} steps, batch {cfg.batch_size}, lr {cfg.lr}, student width {cfg.width} x "
           f"{cfg.depth} layer(s) per stage, lambda_s {cfg.lambda_s}, lambda_a {cfg.lambda_a}, "
           f"lambda_p {cfg.lambda_p}, prior T {cfg.prior_temperature}, EMA decay "
-          f"{distill.ema_decay(cfg.steps, cfg.ema_horizon):.4f}; seeds {stage.seeds(name)}")
+          f"{distill.ema_decay(cfg.steps, cfg.ema_horizon):.4f}; seeds {folder.seeds(name)}")
 print(f"scale {SCALE}: teacher sampling temperature {temperature}; threads {torch.get_num_threads()}")
 
 # %% [markdown]
@@ -113,22 +116,13 @@ print(f"scale {SCALE}: teacher sampling temperature {temperature}; threads {torc
 # give held-out contexts for section 6.
 
 # %%
-def teacher_checkpoint(name, seed):
-    return stage.upstream(stage.checkpoint("03_nfiql", name, seed), "03")
-
-
-def il_checkpoint(name):
-    return stage.upstream(stage.checkpoint("02_il_flow", name), "02")
-
-
-for name in stage.names:  # the upstream checkpoints first: a wrong RUN_DIR fails here, at once
-    il_checkpoint(name)
-    for seed in stage.seeds(name):
-        teacher_checkpoint(name, seed)
-data_of = {name: stage.data(name, il_cfg[name].val_fraction) for name in stage.names}
-teachers = {(name, seed): distill.load_teacher(teacher_checkpoint(name, seed), data_of[name],
-                                                stage.flow_config(name), il_cfg[name])
-            for name in stage.names for seed in stage.seeds(name)}
+for name in folder.names:  # the upstream checkpoints first: a wrong RUN_DIR fails here, at once
+    folder.upstream(series.IL_FLOW, name)
+    for seed in folder.seeds(name):
+        folder.upstream(series.NFIQL, name, seed)
+data_of = {name: folder.data(name, il_cfg[name].val_fraction) for name in folder.names}
+teachers = {(name, seed): policies.load(folder, series.NFIQL, name, seed)
+            for name in folder.names for seed in folder.seeds(name)}
 
 
 def state_sha256(module):
@@ -143,7 +137,7 @@ def state_sha256(module):
 teacher_hash = {key: state_sha256(t) for key, t in teachers.items()}
 counts_of = {}
 for name, data in data_of.items():
-    teacher = teachers[(name, stage.seeds(name)[0])]
+    teacher = teachers[(name, folder.seeds(name)[0])]
     counts_of[name] = parameter_counts(teacher, distill.build_student(teacher, d_cfg[name]))
     c, f = counts_of[name], teacher.flow_cfg
     print(f"{name}: {len(data.train)} training and {len(data.val)} validation windows; teacher L={f.n_blocks} "
@@ -161,27 +155,18 @@ for name, data in data_of.items():
 # point: it grows with the chunk length for the teacher and not for the student.
 
 # %%
-def median_time(fn, repeats):
-    fn()  # warm-up
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return float(np.median(times))
-
-
 timing = {}
 repeats = {"smoke": 3, "lite": 10, "full": 10}[SCALE]
 for name, data in data_of.items():
-    teacher = teachers[(name, stage.seeds(name)[0])]
+    teacher = teachers[(name, folder.seeds(name)[0])]
     student = distill.build_student(teacher, d_cfg[name])
     batch = data.val.sample(64, np.random.default_rng(SEED))
     with torch.no_grad():
         ctx = teacher.encoder(batch["obs"], batch["task"])
         z = torch.zeros(len(ctx), teacher.flow_cfg.chunk, teacher.flow_cfg.action_dim)
-        t_teacher = median_time(lambda: teacher.flow.inverse(z, ctx), repeats)
-        t_student = median_time(lambda: student(z, ctx), repeats)
+        t = time_calls({"teacher": lambda: teacher.flow.inverse(z, ctx), "student": lambda: student(z, ctx)},
+                       repeats, warmup=1)
+        t_teacher, t_student = t["teacher"]["median_ms"] / 1e3, t["student"]["median_ms"] / 1e3
     f = teacher.flow_cfg
     timing[name] = dict(batch=len(ctx), teacher_ms=1e3 * t_teacher, student_ms=1e3 * t_student,
                         speedup=t_teacher / t_student, teacher_steps=f.chunk * f.n_blocks,
@@ -203,8 +188,8 @@ for name, data in data_of.items():
 # visits. The prior branch is what supervises the student there.
 
 # %%
-name0 = next((n for n in stage.names if not stage.record(n).per_task), stage.names[0])  # multitask, if run
-data0, seed0 = data_of[name0], stage.seeds(name0)[0]
+name0 = next((n for n in folder.names if not folder.record(n).per_task), folder.names[0])  # multitask, if run
+data0, seed0 = data_of[name0], folder.seeds(name0)[0]
 teacher0, cfg0 = teachers[(name0, seed0)], d_cfg[name0]
 n_z = min(len(data0.train), {"smoke": 512, "lite": 4000, "full": 4000}[SCALE])
 b0 = data0.train.sample(n_z, np.random.default_rng(SEED))
@@ -257,29 +242,29 @@ plt.show()
 
 # %%
 VARIANTS = {  # key: (checkpoint stem, DistillConfig changes, denoise, row name)
-    "main": ("05_student", {}, True, "RoMAN-Flow One-Step"),
-    "no_state": ("05_nostate", dict(lambda_s=0.0), True, "One-Step, no state alignment (lambda_s 0)"),
-    "no_prior": ("05_noprior", dict(lambda_p=0.0), True, "One-Step, no prior branch (lambda_p 0)"),
-    "no_denoise": ("05_nodenoise", {}, False, "One-Step, no denoising (a-hat -> h^0)"),
+    "main": (series.STUDENT, {}, True, series.ONE_STEP),
+    "no_state": (series.STUDENT_NO_STATE, dict(lambda_s=0.0), True, series.ONE_STEP_NO_STATE),
+    "no_prior": (series.STUDENT_NO_PRIOR, dict(lambda_p=0.0), True, series.ONE_STEP_NO_PRIOR),
+    "no_denoise": (series.STUDENT_NO_DENOISE, {}, False, series.ONE_STEP_NO_DENOISE),
 }
 
 
 def ablated(benchmark):  # run option ablation_benchmarks: None trains the ablations everywhere
-    return stage.options.ablation_benchmarks is None or benchmark in stage.options.ablation_benchmarks
+    return folder.options.ablation_benchmarks is None or benchmark in folder.options.ablation_benchmarks
 
 
 runs = {}
 for name, data in data_of.items():
-    for k, seed in enumerate(stage.seeds(name)):
-        teacher, t_ckpt = teachers[(name, seed)], teacher_checkpoint(name, seed)
+    for k, seed in enumerate(folder.seeds(name)):
+        teacher, t_ckpt = teachers[(name, seed)], folder.upstream(series.NFIQL, name, seed)
         for variant, (stem, changes, denoise, _) in VARIANTS.items():
-            if variant != "main" and (k >= ABLATION_SEEDS or not ablated(stage.record(name).name)):
+            if variant != "main" and (k >= ABLATION_SEEDS or not ablated(folder.record(name).name)):
                 continue
-            cfg = stage.config(DistillConfig, name, **changes)
+            cfg = folder.config(DistillConfig, name, **changes)
             learner = distill.Distiller(teacher, distill.build_student(teacher, cfg, seed), cfg, denoise=denoise)
-            ckpt = stage.checkpoint(stem, name, seed)
+            ckpt = folder.checkpoint(stem, name, seed)
             h = trainer.fit(learner, data.train, ckpt, seed=seed, desc=f"distill {variant} {name} s{seed}",
-                            inputs=stage.inputs(name, teacher=t_ckpt))
+                            inputs=folder.inputs(name, teacher=t_ckpt))
             policy = distill.load_student(ckpt, teacher, cfg)
             assert all(torch.equal(p, q) for p, q in zip(policy.student.parameters(), learner.ema.parameters()))
             runs[(name, seed, variant)] = dict(history=h, policy=policy, cfg=cfg)
@@ -303,9 +288,9 @@ print("every teacher is bit for bit what notebook 03 saved")
 # only of end point.
 
 # %%
-fig, axes = plt.subplots(len(stage.names), 3, figsize=(18, 3.8 * len(stage.names)), squeeze=False)
-for row, name in zip(axes, stage.names):
-    seed = stage.seeds(name)[0]
+fig, axes = plt.subplots(len(folder.names), 3, figsize=(18, 3.8 * len(folder.names)), squeeze=False)
+for row, name in zip(axes, folder.names):
+    seed = folder.seeds(name)[0]
     L = teachers[(name, seed)].flow_cfg.n_blocks
     h = runs[(name, seed, "main")]["history"]
     for ax, branch in zip(row[:2], ("data", "prior")):
@@ -342,10 +327,10 @@ plt.show()
 
 # %%
 agreement = {}
-max_d = max(teachers[(n, stage.seeds(n)[0])].flow_cfg.action_dim for n in stage.names)
-fig, axes = plt.subplots(len(stage.names), max_d, figsize=(3.2 * max_d, 3.4 * len(stage.names)), squeeze=False)
-for row, name in zip(axes, stage.names):
-    data, seed = data_of[name], stage.seeds(name)[0]
+max_d = max(teachers[(n, folder.seeds(n)[0])].flow_cfg.action_dim for n in folder.names)
+fig, axes = plt.subplots(len(folder.names), max_d, figsize=(3.2 * max_d, 3.4 * len(folder.names)), squeeze=False)
+for row, name in zip(axes, folder.names):
+    data, seed = data_of[name], folder.seeds(name)[0]
     teacher = teachers[(name, seed)]
     f = teacher.flow_cfg
     vb = data.val.sample(min(len(data.val), 512), np.random.default_rng(SEED + 1))
@@ -402,8 +387,8 @@ for key, v in agreement.items():
 # %%
 K_LATENTS, N_CONTEXTS = 16, 64
 z_resp = {}
-for name in stage.names:
-    seed = stage.seeds(name)[0]
+for name in folder.names:
+    seed = folder.seeds(name)[0]
     if (name, seed, "main") not in runs:
         continue
     teacher, f = teachers[(name, seed)], teachers[(name, seed)].flow_cfg
@@ -431,29 +416,24 @@ for name in stage.names:
 # (most of it is the simulator, the same for every policy).
 
 # %%
-stage.load_earlier("distill_results.json")  # rows kept under the skip_evaluated run option
-T_ROW = f"One-Step, T={temperature:g}"
-
-
-def run_eval(name, method, model, temp, seed, source=None):
-    stage.evaluate(name, method, il.policy_fn(model, temp, seed), seed, temperature=temp, source=source)
+T_ROW = series.one_step_at(temperature)
 
 
 for name, data in data_of.items():
-    il_flow = il.load_policy("flow", data, stage.flow_config(name), il_cfg[name], il_checkpoint(name))
-    for seed in stage.seeds(name):
+    il_flow = policies.load(folder, series.IL_FLOW, name)
+    for seed in folder.seeds(name):
         # IL and the teacher are notebook 03's checkpoints: 03's evaluations of them are reused
-        run_eval(name, il.METHODS["flow"], il_flow, temperature, seed, (il_checkpoint(name), "policy"))
-        run_eval(name, "RoMAN-Flow NF-IQL", teachers[(name, seed)], temperature, seed,
-                 (teacher_checkpoint(name, seed), "flow"))
-        run_eval(name, VARIANTS["main"][3], runs[(name, seed, "main")]["policy"], 0.0, seed)
-        run_eval(name, T_ROW, runs[(name, seed, "main")]["policy"], temperature, seed)
+        evaluator.evaluate_model(name, series.IL, il_flow, temperature, seed, (folder.upstream(series.IL_FLOW, name), "policy"))
+        evaluator.evaluate_model(name, series.NF_IQL, teachers[(name, seed)], temperature, seed,
+                                 (folder.upstream(series.NFIQL, name, seed), "flow"))
+        evaluator.evaluate_model(name, VARIANTS["main"][3], runs[(name, seed, "main")]["policy"], 0.0, seed)
+        evaluator.evaluate_model(name, T_ROW, runs[(name, seed, "main")]["policy"], temperature, seed)
         for variant, (_, _, _, method) in VARIANTS.items():
             if variant != "main" and (name, seed, variant) in runs:
-                run_eval(name, method, runs[(name, seed, variant)]["policy"], 0.0, seed)
-    stage.release(name)
-eval_log = list(stage.eval_log)  # save_results empties it
-results = stage.save_results("distill_results.json")  # merged with other runs' rows (other seeds)
+                evaluator.evaluate_model(name, method, runs[(name, seed, variant)]["policy"], 0.0, seed)
+    evaluator.release(name)
+eval_log = list(evaluator.eval_log)  # save_results empties it
+results = evaluator.save_results()  # merged with other runs' rows (other seeds)
 
 # %% [markdown]
 # ## 8 · Tables, and the student against its teacher
@@ -465,28 +445,29 @@ results = stage.save_results("distill_results.json")  # merged with other runs' 
 # With one seed (smoke) there is no interval.
 
 # %%
-TEACHER, STUDENT = "RoMAN-Flow NF-IQL", VARIANTS["main"][3]
-order = [il.METHODS["flow"], TEACHER, STUDENT, T_ROW] + [VARIANTS[v][3] for v in VARIANTS if v != "main"]
-stage.write_tables(results, "05_distill", lambda b: (
+TEACHER, STUDENT = series.NF_IQL, VARIANTS["main"][3]
+order = [series.IL, TEACHER, STUDENT, T_ROW] + [VARIANTS[v][3] for v in VARIANTS if v != "main"]
+folder.write_tables(results, lambda b: (
     f"One-step distillation, {b.title}, scale {SCALE}: flows sample at temperature {temperature}, the "
-    f"one-step students act at z = 0 (row 'T=...': at that temperature); student {d_cfg[stage.names[0]].steps} "
+    f"one-step students act at z = 0 (row 'T=...': at that temperature); student {d_cfg[folder.names[0]].steps} "
     f"steps, " + (f"ablations on the first {ABLATION_SEEDS} seed(s)" if ablated(b.name)
                   else "no ablations (run option ablation_benchmarks)")), order)
 
 
-summary = {"scale": SCALE, "seed": SEED, "seeds": {name: stage.seeds(name) for name in stage.names},
+summary = {"scale": SCALE, "seed": SEED, "seeds": {name: folder.seeds(name) for name in folder.names},
            "temperature": temperature, "ablation_seeds": ABLATION_SEEDS,
            "distill_config": {name: cfg.to_dict() for name, cfg in d_cfg.items()},
            "parameter_counts": counts_of, "timing": timing, "branches": {name0: branch_stats},
-           "agreement": agreement, "z_response": z_resp, "benchmarks": stage.summaries(results),
-           "inputs": stage.consumed}
+           "agreement": agreement, "z_response": z_resp, "benchmarks": folder.summaries(results),
+           "inputs": folder.consumed}
 for benchmark, entry in summary["benchmarks"].items():
     if not {TEACHER, STUDENT} <= set(results[benchmark]):
         continue
-    groups = res.result_groups(results, benchmark)
+    groups = result_groups(results, benchmark)
     ratio = res.seed_ratio(results[benchmark][STUDENT], results[benchmark][TEACHER], groups)
     diff = res.seed_difference(results[benchmark][STUDENT], results[benchmark][TEACHER], groups)
-    entry["one_step_over_teacher"], entry["one_step_minus_teacher"] = ratio, diff
+    entry[series.CLAIM["One-Step / NF-IQL"].summary] = ratio
+    entry[series.CLAIM["One-Step - NF-IQL"].summary] = diff
     print(f"{benchmark}: student / teacher success per seed {[round(r, 3) for r in ratio['values']]} "
           f"(undefined where the teacher has 0 successes: seeds {ratio['undefined_seeds']}): mean {ratio['mean']:.3f}, 95% t-interval "
           f"[{ratio['ci'][0]:.3f}, {ratio['ci'][1]:.3f}]; student - teacher {diff['mean']:+.3f}, "
@@ -513,16 +494,16 @@ plt.show()
 # row of the same seed, not with a pooled one.
 
 # %%
-summary["stage_wall_s"] = stage.wall_s
+summary["stage_wall_s"] = folder.wall_s
 # None: an evaluation reused from an earlier stage's file (its eval log says which), not timed here
 summary["eval_wall_s"] = {f"{e['dataset']}/{e['method']}/s{e['seed']}": None if "reused_from" in e else e["wall_s"]
                           for e in eval_log}
 summary["train"] = {f"{n}/s{s}/{v}": {k: r["history"][k][-1] for k in r["history"] if k != "step"}
                     for (n, s, v), r in runs.items()}
-summary["checkpoints"] = {f"{n}/s{s}": str(stage.checkpoint("05_student", n, s).name)
+summary["checkpoints"] = {f"{n}/s{s}": str(folder.checkpoint(series.STUDENT, n, s).name)
                           for (n, s, v) in runs if v == "main"}
 # keep what a parallel run (other seeds) recorded
-summary = stage.save_summary("distill_summary.json", summary,
+summary = folder.save_summary(summary,
                              keep=("train", "agreement", "z_response", "eval_wall_s"))
 print(f"stage wall time {summary['stage_wall_s'] / 60:.1f} min")
 for key, t in teachers.items():
@@ -530,7 +511,7 @@ for key, t in teachers.items():
 for benchmark, methods in results.items():
     for m, per_seed in methods.items():
         assert all(c["episodes"] > 0 for counts in per_seed.values() for c in counts.values()), m
-assert all(stage.checkpoint("05_student", n, s).exists() for n in stage.names for s in stage.seeds(n))
+assert all(folder.checkpoint(series.STUDENT, n, s).exists() for n in folder.names for s in folder.seeds(n))
 
 # %% [markdown]
 # ## Summary
@@ -553,9 +534,9 @@ assert all(stage.checkpoint("05_student", n, s).exists() for n in stage.names fo
 #
 # **Exercises**
 #
-# 1. Evaluate the teacher at $z = 0$ too (`run_eval(name, "NF-IQL, z=0", teacher, 0.0, seed)`).
+# 1. Evaluate the teacher at $z = 0$ too (`evaluator.evaluate_model(name, "NF-IQL, z=0", teacher, 0.0, seed)`).
 #    Is the student at $z = 0$ closer to the teacher at $z = 0$ or at $T$?
-# 2. Set `prior_temperature` to 1.0 (`stage.config(DistillConfig, name, prior_temperature=1.0)`,
+# 2. Set `prior_temperature` to 1.0 (`folder.config(DistillConfig, name, prior_temperature=1.0)`,
 #    own checkpoint stem). Section 3's two histograms now overlap; how does the student's
 #    agreement with the teacher at $z = 0$ and at $T$ (section 6) change?
 # 3. Give the student one stage fewer than the teacher has blocks (drop one read-out). Which

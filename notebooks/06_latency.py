@@ -70,24 +70,28 @@ import torch
 from torch.profiler import profile
 
 import romanflow_lite  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)
+from romanflow_lite import series
+from romanflow_lite.base import results as res
+from romanflow_lite.base.files import write_json, write_text
+from romanflow_lite.base.timer import time_calls
 from romanflow_lite.config import CollectConfig, DistillConfig, EvalConfig, ILConfig
-from romanflow_lite.stages import Stage
-from romanflow_lite.tools import latency as lt, results as res
-from romanflow_lite.tools.files import write_json, write_text
+from romanflow_lite.run_folder import RunFolder
+from romanflow_lite.sim.benchmarks import result_groups
+from romanflow_lite.tools import latency as lt
 from romanflow_lite.tools.plots import save_figure
 
-stage = Stage(SCALE, SEED, RUN_DIR, DATA_DIR, BENCHMARKS)
-paths = stage.paths
+folder = RunFolder("06", SCALE, SEED, RUN_DIR, DATA_DIR, BENCHMARKS)
+paths = folder.paths
 DEFAULT_THREADS = torch.get_num_threads()
 threads = sorted({1, DEFAULT_THREADS}) if THREADS is None else list(THREADS)
 repeats = REPEATS or {"smoke": 10, "lite": 40, "full": 60}[SCALE]
 sweep_repeats = max(3, repeats // 3)
-temperature = ILConfig.at(SCALE).temperature if TEMPERATURE is None else TEMPERATURE
+temperature = folder.temperature(TEMPERATURE)
 # one dataset per benchmark is timed, its first: robosuite's per-task networks share every size
 # but the encoder's input width (the task's observation), so they cost the same
 first_of = {}
-for name in stage.names:
-    first_of.setdefault(stage.record(name).name, name)
+for name in folder.names:
+    first_of.setdefault(folder.record(name).name, name)
 TIMED = list(first_of.values())
 machine = lt.machine()
 print(f"scale {SCALE}; timed datasets {TIMED}; thread counts {threads} (torch default {DEFAULT_THREADS}); "
@@ -97,14 +101,14 @@ print(machine)
 # %% [markdown]
 # ## 1 · Timing honestly
 #
-# **The harness times what it says.** `lt.time_policies` runs untimed warm-up rounds, then
+# **The harness times what it says.** `time_calls` (`romanflow_lite/base/timer.py`) runs untimed warm-up rounds, then
 # rounds in which each policy is called once, in an order rotated from round to round, and
 # keeps every call's `time.perf_counter` interval (a monotonic clock with sub-microsecond
 # resolution; `time.time` can jump and is coarser). A fake policy that sleeps a known time is
 # the simplest check: `sleep` never returns early, so its median can only be a little above.
 
 # %%
-fake = lt.time_policies({"sleep 5 ms": lambda: time.sleep(0.005), "sleep 12 ms": lambda: time.sleep(0.012)},
+fake = time_calls({"sleep 5 ms": lambda: time.sleep(0.005), "sleep 12 ms": lambda: time.sleep(0.012)},
                         repeats=5, warmup=1)
 for name, t in fake.items():
     print(f"{name}: median {t['median_ms']:.2f} ms, IQR {t['iqr_ms']:.2f} ms over {t['repeats']} calls")
@@ -121,9 +125,9 @@ print({k: time.get_clock_info(k).resolution for k in ("perf_counter", "time")}, 
 
 # %%
 def load(name):
-    files = lt.checkpoint_files(paths.checkpoints, name, stage.seeds(name)[0])
-    return lt.load_policies(stage.flow_config(name), stage.config(ILConfig, name),
-                            stage.config(DistillConfig, name), files, len(stage.record(name).tasks), SEED)
+    files = lt.checkpoint_files(paths.checkpoints, name, folder.seeds(name)[0])
+    return lt.load_policies(folder.flow_config(name), folder.config(ILConfig, name),
+                            folder.config(DistillConfig, name), files, len(folder.record(name).tasks), SEED)
 
 
 name0 = TIMED[0]
@@ -158,7 +162,7 @@ def blocks(fn_a, fn_b, n):
 
 same_blocks = [blocks(cached1, cached1, repeats) for _ in range(3)]
 same_inter = [(lambda r: r["B"]["median_ms"] / r["A"]["median_ms"])(
-    lt.time_policies({"A": cached1, "B": cached1}, repeats, 2)) for _ in range(3)]
+    time_calls({"A": cached1, "B": cached1}, repeats, 2)) for _ in range(3)]
 print(f"first 8 calls (ms): {np.round(first_calls, 2)}; then median {np.median(spread):.2f} ms, mean "
       f"{np.mean(spread):.2f} ms, IQR [{np.percentile(spread, 25):.2f}, {np.percentile(spread, 75):.2f}], "
       f"max {np.max(spread):.2f}")
@@ -195,7 +199,7 @@ plt.show()
 # ## 2 · The policies, and checks before any timing
 #
 # For the first dataset of each benchmark (`TIMED`: robosuite's three per-task networks differ
-# only in the encoder's input width): the NF-IQL teacher of notebook 03 (seed `stage.seeds(name)[0]`), its
+# only in the encoder's input width): the NF-IQL teacher of notebook 03 (seed `folder.seeds(name)[0]`), its
 # student from notebook 05 and the Gaussian BC of notebook 02, from this run folder where the
 # checkpoints exist, else same-sized random weights (timing does not depend on the values; the
 # table says which). Then, in the same run, two checks: the cached and the naive inverse give
@@ -210,9 +214,9 @@ for name in TIMED:
     obs, task = lt.observation_batch(p.teacher.encoder, 8, SEED)
     checks[name] = {"max_abs_diff_cached_naive": lt.check_cached_inverse(p.teacher, obs, task, SEED),
                     **lt.check_student(p.student, obs, task, p.checkpoints.get("student"))}
-    record, e_cfg = stage.record(name), stage.config(EvalConfig, name)
+    record, e_cfg = folder.record(name), folder.config(EvalConfig, name)
     # the tasks notebook 00 generated data for (a per-task dataset: one), as the stage layer has them
-    n_eval_tasks = 1 if record.per_task else len(stage.config(CollectConfig, name).tasks or record.tasks)
+    n_eval_tasks = 1 if record.per_task else len(folder.config(CollectConfig, name).tasks or record.tasks)
     eval_batch[name] = lt.evaluation_batch(n_eval_tasks, e_cfg.episodes_per_task, e_cfg.max_envs)
     print(f"{name}: weights {p.weights}; files {[f.name for f in p.checkpoints.values()]}; parameters "
           f"{p.parameters()}; evaluation batch {eval_batch[name]}; checks {checks[name]}")
@@ -288,7 +292,7 @@ with torch.no_grad():
     ctx1 = p0.student.encoder(obs_t, task_t)
     z1 = torch.zeros(1, p0.teacher.flow_cfg.chunk, p0.teacher.flow_cfg.action_dim)
     calls0 = lt.policy_calls(p0, obs1, task1, temperature, SEED)
-    pieces = lt.time_policies({"student act (whole chunk)": calls0["student"],
+    pieces = time_calls({"student act (whole chunk)": calls0["student"],
                                "context encoder": lambda: p0.student.encoder(obs_t, task_t),
                                "student pass (actions only)": lambda: p0.student.student.actions(z1, ctx1),
                                "student forward (all read-outs)": lambda: p0.student.student(z1, ctx1),
@@ -367,15 +371,15 @@ plt.show()
 H_SWEEP = [2, 4, 8, 12, 16]
 L_SWEEP = {"smoke": [1, 2, 4], "lite": [1, 2, 4, 6, 8], "full": [1, 2, 4, 6, 8]}[SCALE]
 SWEPT = ("teacher_naive", "teacher_cached", "student")
-record0 = stage.record(name0)
-base_flow = stage.flow_config(name0)
+record0 = folder.record(name0)
+base_flow = folder.flow_config(name0)
 SWEEP_BATCH = eval_batch[name0]
 
 
 def swept(**changes):
-    flow_cfg = stage.flow_config(name0, **changes)
+    flow_cfg = folder.flow_config(name0, **changes)
     no_files = lt.checkpoint_files(paths.checkpoints / "no such folder", name0, 0)  # random weights
-    p = lt.load_policies(flow_cfg, stage.config(ILConfig, name0), stage.config(DistillConfig, name0), no_files,
+    p = lt.load_policies(flow_cfg, folder.config(ILConfig, name0), folder.config(DistillConfig, name0), no_files,
                          len(record0.tasks), SEED)
     return p, lt.measure(p, sorted({1, SWEEP_BATCH}), sweep_repeats, 2, temperature, SEED, only=SWEPT)
 
@@ -446,15 +450,16 @@ print("student / cached teacher at batch 1, 1 thread, over H: " + ", ".join(f"H=
 # network and decode as the NF-IQL teacher, so it shares the cached teacher's latency.
 
 # %%
-SOURCES = {  # row: (results file, method in it, timed policy, notebook that writes the file)
-    "IL (AR-NF)": ("il_results.json", "RoMAN-Flow IL", "teacher_cached", "02"),
-    "NF-IQL teacher, cached inverse": ("nfiql_results.json", "RoMAN-Flow NF-IQL", "teacher_cached", "03"),
-    "NF-IQL teacher, naive inverse": ("nfiql_results.json", "RoMAN-Flow NF-IQL", "teacher_naive", "03"),
-    "One-Step student": ("distill_results.json", "RoMAN-Flow One-Step", "student", "05"),
-    "BC (Gaussian MLP)": ("il_results.json", "BC (Gaussian MLP)", "bc", "02"),
+SOURCES = {  # row: (the notebook whose results file holds it, method in it, timed policy)
+    "IL (AR-NF)": (series.notebook("02"), series.IL, "teacher_cached"),
+    "NF-IQL teacher, cached inverse": (series.notebook("03"), series.NF_IQL, "teacher_cached"),
+    "NF-IQL teacher, naive inverse": (series.notebook("03"), series.NF_IQL, "teacher_naive"),
+    "One-Step student": (series.notebook("05"), series.ONE_STEP, "student"),
+    series.BC: (series.notebook("02"), series.BC, "bc"),
 }
 loaded, missing = {}, []
-for file, _, _, notebook in SOURCES.values():
+for notebook, _, _ in SOURCES.values():
+    file = notebook.results_file()
     path = paths.results / file
     if file in loaded or file in missing:
         continue
@@ -462,17 +467,18 @@ for file, _, _, notebook in SOURCES.values():
         loaded[file] = res.load_results(path)
     else:
         missing.append(file)
-        print(f"{path}: not found; run notebook {notebook} first (same RUN_DIR and SCALE): its rows are left out")
+        print(f"{path}: not found; run notebook {notebook.number} first (same RUN_DIR and SCALE): its rows are left out")
 T_FIG = min(threads)  # the figure's thread count (1 by default)
 points_of = {}
 for bench_name, name in first_of.items():
     ms = {r["policy"]: r["median_ms"] for r in rows[name] if r["threads"] == T_FIG and r["batch"] == 1}
     params = policies[name].parameters()
-    for row, (file, method, policy, _) in SOURCES.items():
+    for row, (notebook, method, policy) in SOURCES.items():
+        file = notebook.results_file()
         table_ = loaded.get(file, {}).get(bench_name, {})
         if method not in table_:
             continue
-        s = res.method_summary(table_[method], res.result_groups(loaded[file], bench_name))["Mean"]
+        s = res.method_summary(table_[method], result_groups(loaded[file], bench_name))["Mean"]
         points_of.setdefault(bench_name, []).append(dict(row=row, latency_ms=ms[policy], success=s["mean"], ci=s["ci"],
                                                          episodes=s["episodes"], params=params[policy], policy=policy))
 fig, axes = plt.subplots(1, max(1, len(first_of)), figsize=(10 * max(1, len(first_of)), 5), squeeze=False)
@@ -485,7 +491,7 @@ for ax, bench_name in zip(axes[0], first_of):
                     color=f"C{k}", capsize=3)
     ax.set_xscale("log")
     H = policies[first_of[bench_name]].teacher.flow_cfg.chunk
-    ax.set(title=f"{stage.record(first_of[bench_name]).title}: speed against performance (H={H}, batch 1, {T_FIG} thread(s))",
+    ax.set(title=f"{folder.record(first_of[bench_name]).title}: speed against performance (H={H}, batch 1, {T_FIG} thread(s))",
            xlabel="action-chunk latency (ms, log scale)", ylabel="success rate (mean over groups / tasks)",
            ylim=(-0.05, 1.05))
     if points_of.get(bench_name):
@@ -508,7 +514,7 @@ summary = {
     "scale": SCALE, "seed": SEED, "threads": threads, "machine": machine, "temperature": temperature,
     "repeats": repeats, "paper": {"teacher_ms": 697, "student_ms": 81.5, "speedup": 8.55, "H": 16,
                                   "benchmark": "LIBERO-Long", "hardware": "not stated"},
-    "datasets": {name: {"benchmark": stage.record(name).name, "chunk": policies[name].teacher.flow_cfg.chunk,
+    "datasets": {name: {"benchmark": folder.record(name).name, "chunk": policies[name].teacher.flow_cfg.chunk,
                         "eval_batch": eval_batch[name], "weights": policies[name].weights,
                         "checkpoints": {k: v.name for k, v in policies[name].checkpoints.items()},
                         "parameters": policies[name].parameters(), "checks": checks[name],
@@ -553,5 +559,5 @@ for name in TIMED:
 # 1. Rerun section 3 with `THREADS = [2]` while another job runs (`./run.sh test` in a
 #    terminal). How much do the medians and the IQRs move, and which policy suffers most?
 # 2. From the fitted model, predict the speed-up at $H = 32$ and check it with `swept(chunk=32)`.
-# 3. Make the student deeper (`stage.config(DistillConfig, name0, depth=2)` in `swept`): where
+# 3. Make the student deeper (`folder.config(DistillConfig, name0, depth=2)` in `swept`): where
 #    does the cost model put its latency, and at which $H$ does it still beat the teacher?

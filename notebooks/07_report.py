@@ -21,7 +21,7 @@
 # The series ends where a reader wants to look: **what the policies do**, and **every stage's
 # numbers in one place**, beside the paper's. Nothing here trains or re-evaluates a table: the
 # tables come from the results files the stages wrote (`results/*_results.json` and
-# `*_summary.json`), through `romanflow_lite/tools/report.py`, the same code that writes the
+# `*_summary.json`), through `romanflow_lite/tools/report/`, the same code that writes the
 # README's Results section from the committed reference run. Only the videos run the policies
 # again, on one held-out layout each.
 #
@@ -34,7 +34,7 @@
 # - what the paper's numbers can and cannot tell you about ours (other data, scale, observations);
 # - to check a run of your own against the reference run: which cells differ by more than noise.
 #
-# **The statistics** (all in `tools/results.py`; `report.py` only arranges them). A cell of task
+# **The statistics** (all in `base/results.py`; the report only arranges them). A cell of task
 # $t$ pools $n_t$ episodes with $k_t$ successes over seeds; its rate $\hat p_t = k_t/n_t$ gets the
 # Wilson 95% interval
 # $$\frac{\hat p + \frac{z^2}{2n} \pm z\sqrt{\frac{\hat p(1-\hat p)}{n} + \frac{z^2}{4n^2}}}{1 + z^2/n},
@@ -70,18 +70,16 @@ import torch
 from IPython.display import Image, Markdown, Video, display
 
 import romanflow_lite  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)
-from romanflow_lite import distill, il
-from romanflow_lite.config import DistillConfig, EvalConfig, ILConfig
-from romanflow_lite.sim import collect
-from romanflow_lite.stages import Stage
+from romanflow_lite import il, policies, series
+from romanflow_lite.base.files import write_json, write_text
+from romanflow_lite.config import EvalConfig
+from romanflow_lite.run_folder import RunFolder
 from romanflow_lite.tools import report, video
-from romanflow_lite.tools.files import write_json, write_text
 from romanflow_lite.tools.plots import save_figure
 
-torch.set_num_threads(TORCH_THREADS)
-stage = Stage(SCALE, SEED, RUN_DIR, DATA_DIR, BENCHMARKS)
-paths = stage.paths
-temperature = ILConfig.at(SCALE).temperature if TEMPERATURE is None else TEMPERATURE
+folder = RunFolder("07", SCALE, SEED, RUN_DIR, DATA_DIR, BENCHMARKS, threads=TORCH_THREADS)
+paths = folder.paths
+temperature = folder.temperature(TEMPERATURE)
 run = report.load_run(paths.root)
 print(f"run folder {paths.root}: scale {report.run_scale(run)}; stage files "
       f"{sorted(run['results'])} (results) and {sorted(run['summaries'])} (summaries)")
@@ -109,7 +107,7 @@ PAPER_EXAMPLES = {"Easy": "door-open", "Medium": "bin-picking", "Hard": "assembl
 
 def video_tasks(name, tasks):
     """One task per difficulty group (MetaWorld) or the dataset's task (robosuite)."""
-    record = stage.record(name)
+    record = folder.record(name)
     if record.groups is None:
         return list(tasks)
     chosen = []
@@ -118,56 +116,34 @@ def video_tasks(name, tasks):
     return chosen
 
 
-def stage_policies(name, seed):
-    """{label: (policy, chunk)} of the trained stages whose checkpoints exist; [missing lines]."""
-    found, missing = {}, []
-    ckpts = {"IL": (stage.checkpoint("02_il_flow", name), "02"),
-             "NF-IQL": (stage.checkpoint("03_nfiql", name, seed), "03"),
-             "One-Step": (stage.checkpoint("05_student", name, seed), "05")}
-    for label, (path, nb) in ckpts.items():
-        if not path.exists():
-            missing.append(f"{label}: {path.resolve()} not found; run notebook {nb} first")
-    if not collect.dataset_path(stage.data_dir, SCALE, name).exists():  # never generate data here
-        return found, missing + [f"no dataset in {stage.data_dir / SCALE}; run notebook 00 first"]
-    have = {label for label, (path, _) in ckpts.items() if path.exists()}
-    if not have:
-        return found, missing
-    il_cfg = stage.config(ILConfig, name)
-    data = stage.data(name, il_cfg.val_fraction)
-    flow_cfg = stage.flow_config(name)
-    chunk = stage.record(name).chunk
-    if "IL" in have:
-        model = il.load_policy("flow", data, flow_cfg, il_cfg, ckpts["IL"][0])
-        found["IL"] = (il.policy_fn(model, temperature, seed), chunk)
-    if "NF-IQL" in have:
-        teacher = distill.load_teacher(ckpts["NF-IQL"][0], data, flow_cfg, il_cfg)
-        found["NF-IQL"] = (il.policy_fn(teacher, temperature, seed), chunk)
-        if "One-Step" in have:
-            student = distill.load_student(ckpts["One-Step"][0], teacher, stage.config(DistillConfig, name))
-            found["One-Step"] = (il.policy_fn(student, 0.0, seed), chunk)
-    elif "One-Step" in have:
-        missing.append("One-Step: needs its NF-IQL teacher's checkpoint (notebook 03) to load")
-    return found, missing
+def filmed_policies(name, seed):
+    """{label: (policy, chunk)} of the trained policies whose checkpoints exist; [missing lines].
+    The flows sample at `temperature`, the student acts at z = 0."""
+    models, missing = policies.trained(folder, name, seed)
+    chunk = folder.record(name).chunk
+    temps = {"IL": temperature, "NF-IQL": temperature, "One-Step": 0.0}
+    return {label: (il.policy_fn(m, temps[label], seed), chunk) for label, m in models.items()}, missing
 
 
 t_videos = time.perf_counter()
 videos = []
-for name in stage.names:
-    record = stage.record(name)
-    eval_cfg = stage.config(EvalConfig, name)
-    seed = stage.seeds(name)[0]
-    policies, missing = stage_policies(name, seed)
+for name in folder.names:
+    record = folder.record(name)
+    eval_cfg = folder.config(EvalConfig, name)
+    seed = folder.seeds(name)[0]
+    if not folder.dataset_path(name).exists():  # never generate data here
+        print(f"{name}: no dataset in {folder.data_dir / SCALE}; run notebook 00 first")
+        continue
+    filmed, missing = filmed_policies(name, seed)
     for line in missing:
         print(f"{name}: {line}")
-    if not collect.dataset_path(stage.data_dir, SCALE, name).exists():
-        continue
-    tasks = video_tasks(name, stage.dataset(name).tasks)
+    tasks = video_tasks(name, folder.dataset(name).tasks)
     for task in tasks:
         env = record.make_env(task, render=True, size=VIDEO_SIZE)
         for layout in record.eval_ids(eval_cfg.video_episodes):
-            episodes = {"scripted expert": video.record_episode(
+            episodes = {series.EXPERT: video.record_episode(
                 video.one_episode_expert(record, task, seed), task, layout, 1, env, seed, eval_cfg.max_steps)}
-            for label, (policy, chunk) in policies.items():
+            for label, (policy, chunk) in filmed.items():
                 episodes[label] = video.record_episode(policy, task, layout, chunk, env, seed, eval_cfg.max_steps)
             where = f"{record.group_of(task)}, " if record.groups is not None else ""
             title = (f"{record.title}: {task} ({where}held-out layout {layout}), stage seed {seed}, "
@@ -179,7 +155,6 @@ for name in stage.names:
                   + ", ".join(f"{k} {e.outcome()}" for k, e in episodes.items()))
             display(Video(str(path), embed=True, html_attributes="controls loop"))
         env.close()
-    stage.release(name)
 video_wall_s = time.perf_counter() - t_videos
 write_json(paths.videos / "07_videos.json", {"videos": videos, "wall_s": video_wall_s, "size": VIDEO_SIZE})
 print(f"{len(videos)} video(s) in {video_wall_s:.0f} s (torch {torch.get_num_threads()} thread(s))")
@@ -354,9 +329,8 @@ for benchmark in report.benchmarks_of(run):
             assert np.isclose(recorded["Mean"]["mean"], r["summary"]["Mean"]["mean"]), (benchmark, r["label"])
     for c in claims.get(benchmark, []):
         entry = run["summaries"].get(c["file"], {}).get("benchmarks", {}).get(benchmark, {})
-        recorded = {"NF-IQL - IL": entry.get("nfiql_minus_il"),
-                    "One-Step / NF-IQL": entry.get("one_step_over_teacher"),
-                    "One-Step - NF-IQL": entry.get("one_step_minus_teacher")}.get(c["label"])
+        key = series.CLAIM[c["label"]].summary  # what notebooks 03 and 05 recorded of this claim
+        recorded = entry.get(key) if key else None
         if recorded is not None:
             assert np.isclose(recorded["mean"], c["columns"]["Mean"]["mean"], equal_nan=True), (benchmark, c["label"])
 for v in videos[:1]:
@@ -372,7 +346,7 @@ print(f"checks passed: {sum(len(report.table_rows(run, b)) for b in report.bench
 # - The videos put the stages on one held-out layout per task; the tables, not the videos,
 #   measure them.
 # - Every number of the tables is recomputed from the counts in the stages' results files,
-#   with the intervals of `tools/results.py`, and checked against what each stage recorded.
+#   with the intervals of `base/results.py`, and checked against what each stage recorded.
 # - A claim is a paired difference between two rows of **one** file (same seeds, same layouts),
 #   with an interval over seeds; with one seed there is no interval, and no claim can be made.
 # - The paper's numbers sit beside ours for direction and size of the gaps, not as targets: its
@@ -386,5 +360,5 @@ print(f"checks passed: {sum(len(report.table_rows(run, b)) for b in report.bench
 #    and how much simulation and policy? (Hint: the smoke scale caps episodes at 60 steps.)
 # 2. Pick the task where NF-IQL and IL differ most in notebook 03's per-task rates
 #    (`res.pool_seeds`) and film it with `eval_ids(5)`: do the failures look alike?
-# 3. Why does `report.ROWS` take IL's row from notebook 03's file rather than 02's? (Hint:
+# 3. Why does `series.ROWS` take IL's row from notebook 03's file rather than 02's? (Hint:
 #    `EvalConfig.il_seeds`, and what a paired difference needs.)

@@ -36,11 +36,11 @@ from torch import Tensor, nn
 from .config import DistillConfig, FlowConfig, ILConfig
 from .il import build_policy, policy_config
 from .student import OneStepPolicy, OneStepStudent, StudentOutput
-from .tools.files import load_checkpoint
+from .base.files import load_checkpoint
 from .trainer import Learner, check_model_config, gradient_step, load_error, lr_factor
 
 if TYPE_CHECKING:
-    from .stages import StageData
+    from .prepare import TrainingData
 
 
 @dataclass
@@ -279,7 +279,7 @@ def student_config(teacher: nn.Module, cfg: DistillConfig) -> dict:
             "DistillConfig": {k: getattr(cfg, k) for k in ("width", "depth", "heads")}}
 
 
-def load_teacher(ckpt_path: str | Path, data: StageData, flow_cfg: FlowConfig, il_cfg: ILConfig,
+def load_teacher(ckpt_path: str | Path, data: TrainingData, flow_cfg: FlowConfig, il_cfg: ILConfig,
                  actor: str = "flow") -> nn.Module:
     """The AR-NF actor of an NF-IQL checkpoint (notebook 03) as a FlowPolicy in eval mode with
     requires_grad False: the teacher of the distillation. A checkpoint made for another model
@@ -289,9 +289,11 @@ def load_teacher(ckpt_path: str | Path, data: StageData, flow_cfg: FlowConfig, i
     if actor not in state.get("actors", {}):
         raise KeyError(f"{ckpt_path}: no actor {actor!r} (not an NF-IQL checkpoint?); it holds "
                        f"{sorted(state.get('actors', state))}")
-    saved = state.get("model_config", {}).get("actors", {}).get(actor)
-    if saved is not None:
-        check_model_config(saved, policy_config(model), ckpt_path)
+    saved = state.get("model_config", {}).get("actors", {})
+    if actor not in saved:
+        raise KeyError(f"{ckpt_path}: no model_config record of the actor {actor!r} (not an NF-IQL "
+                       f"checkpoint?); it holds {sorted(state)}")
+    check_model_config(saved[actor], policy_config(model), ckpt_path)
     try:
         model.load_state_dict(state["actors"][actor])
     except RuntimeError as e:
@@ -318,8 +320,10 @@ def load_student(ckpt_path: str | Path, teacher: nn.Module, cfg: DistillConfig,
     if weights not in state:
         raise KeyError(f"{ckpt_path}: no {weights!r} weights (not a distillation checkpoint?); "
                        f"it holds {sorted(state)}")
-    if "model_config" in state:
-        check_model_config(state["model_config"], student_config(teacher, cfg), ckpt_path)
+    if "model_config" not in state:
+        raise KeyError(f"{ckpt_path}: no 'model_config' record (not a distillation checkpoint?); "
+                       f"it holds {sorted(state)}")
+    check_model_config(state["model_config"], student_config(teacher, cfg), ckpt_path)
     try:
         student.load_state_dict(state[weights])
     except RuntimeError as e:

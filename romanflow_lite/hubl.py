@@ -9,6 +9,8 @@ Trajectory n has T_n steps, rewards r_t and terminal flags d_t; N trajectories i
     rank_lambdas         lambda_n = alpha #{m : s_m <= s_n} / N             in (0, alpha]
     relabel              r~_t = r_t + gamma_t lambda_n G_{t+1},  gamma~_t = gamma_t (1 - lambda_n)
     hubl_prefix_targets  y_k = sum_{j<=k} (prod_{i<j} gamma~_i) r~_j + (prod_{i<=k} gamma~_i) sg[V(c_{t+k+1})]
+    step_fields          G_t, G_{t+1} and lambda_n / alpha at every step of N trajectories: what
+                         the chunk dataset D_H (chunks.ChunkDataset) carries per window position
 
 lambda interpolates between bootstrapping (lambda 0: y_k is eq. 7's prefix target) and the
 observed return (lambda 1: y_k = G_t for every prefix, no bootstrap); higher-scoring
@@ -24,10 +26,12 @@ there is shrunk by lambda, not replaced.
 
 Ties count in the rank (<=), so every failure shares one lambda and the best trajectory gets
 alpha. `ChunkDataset` carries G_{t+1} (`mc_return_next`) and lambda_n / alpha (`hubl_rank`)
-per window position; NF-IQL multiplies by its own alpha, so the strength lives in one place.
+per window position, from `step_fields`; NF-IQL multiplies by its own alpha, so the strength
+lives in one place.
 
     critic_quality       how well a trained critic ranks dataset chunks (notebook 04): correlation
                          of Q-bar with G, advantages and eq. 11's weight mass per operator, ESS
+                         (the weights' part is nfiql.weight_summary, as the weight widget's)
 """
 from __future__ import annotations
 
@@ -35,11 +39,33 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from .data import mc_returns  # one definition of G_t, shared with ChunkDataset's returns
-from .nfiql import advantage_weights, clipped_fraction, effective_sample_size
+from .nfiql import weight_summary
 
 __all__ = ["mc_returns", "next_returns", "trajectory_scores", "rank_lambdas", "relabel",
-           "hubl_prefix_targets", "critic_quality"]
+           "hubl_prefix_targets", "step_fields", "critic_quality"]
+
+
+def mc_returns(rewards, dones, gamma: float) -> np.ndarray:
+    """Monte Carlo returns of one episode: G_t = r_t + gamma (1 - d_t) G_{t+1}, G_T = 0.
+
+    After a time-limit end nothing is bootstrapped (G_T = 0): the return is truncated there.
+    """
+    r = np.asarray(rewards, dtype=np.float64)
+    d = np.asarray(dones, dtype=np.float64)
+    if r.ndim != 1 or r.shape != d.shape:
+        raise ValueError(f"mc_returns: rewards {r.shape} and dones {d.shape} must be equal 1-D shapes")
+    if not 0.0 < gamma <= 1.0:
+        raise ValueError(f"mc_returns: gamma must be in (0, 1], got {gamma}")
+    bad = np.flatnonzero(~np.isfinite(r) | ~np.isfinite(d))
+    if len(bad):  # one NaN reward would make every earlier return NaN
+        raise ValueError(f"mc_returns: rewards or dones are not finite at step(s) {bad[:5].tolist()} "
+                         f"(reward {r[bad[0]]}, done {d[bad[0]]})")
+    G = np.zeros_like(r)
+    g = 0.0
+    for t in range(len(r) - 1, -1, -1):
+        g = r[t] + gamma * (1.0 - d[t]) * g
+        G[t] = g
+    return G.astype(np.float32)
 
 
 def next_returns(returns) -> np.ndarray:
@@ -75,6 +101,25 @@ def rank_lambdas(scores, alpha: float) -> np.ndarray:
     # side="right" counts every m with s_m <= s_n, the ties included
     at_or_below = np.searchsorted(np.sort(s), s, side="right")
     return alpha * at_or_below / len(s)
+
+
+def step_fields(rewards: list, dones: list, gamma: float) -> dict[str, np.ndarray]:
+    """HUBL's per-step arrays of N trajectories, concatenated in trajectory order (sum T_n,) float32:
+
+        returns         G_t (mc_returns with this gamma, the critic's)
+        mc_return_next  G_{t+1} (next_returns: 0 after a trajectory's last step)
+        hubl_rank       lambda_n / alpha of the step's trajectory: rank_lambdas(trajectory_scores,
+                        alpha 1), the rank itself; the learner scales it by its own alpha
+
+    rewards, dones: N per-trajectory (T_n,) arrays. The ranks are among these N trajectories.
+    """
+    if len(rewards) != len(dones):
+        raise ValueError(f"step_fields: {len(rewards)} reward arrays but {len(dones)} done arrays")
+    returns = [mc_returns(r, d, gamma) for r, d in zip(rewards, dones)]
+    lengths = [len(G) for G in returns]
+    return {"returns": np.concatenate(returns),
+            "mc_return_next": np.concatenate([next_returns(G) for G in returns]),
+            "hubl_rank": np.repeat(rank_lambdas(trajectory_scores(returns), 1.0), lengths).astype(np.float32)}
 
 
 def relabel(rewards, dones, next_returns, lam, gamma: float):
@@ -162,16 +207,14 @@ def critic_quality(q_bar, v, returns, operator, succeeded, beta: float, clip: fl
     adv = q - val
     scale = float(np.std(adv)) if adv_scale is None else float(adv_scale)
     a = adv / (scale + 1e-12)  # the scale beta reads on (NFIQLConfig.adv_norm)
-    w_t = advantage_weights(torch.from_numpy(a), beta, clip)  # eq. 11, as NF-IQL weighs
-    w = w_t.numpy()
-    total = float(w.sum())
+    weights = weight_summary(a, beta, clip, ops)  # eq. 11, as NF-IQL weighs
     mean_of = lambda x, m: float(x[m].mean()) if m.any() else float("nan")  # noqa: E731
     ref = ops == reference
     per_op = {}
-    for name in sorted(set(ops.tolist())):
-        m = ops == name
-        per_op[name] = {"n": int(m.sum()), "sample_share": float(m.mean()), "mean_adv": mean_of(a, m),
-                        "mean_weight": mean_of(w, m), "mass_share": float(w[m].sum()) / total}
+    for name in sorted(weights["operators"]):
+        s = weights["operators"][name]
+        per_op[name] = {"n": s["n"], "sample_share": s["sample_share"], "mean_adv": mean_of(a, ops == name),
+                        "mean_weight": s["mean_weight"], "mass_share": s["mass_share"]}
     return {
         "n": int(len(q)),
         "corr_q_return": _corr(q, G),
@@ -181,7 +224,7 @@ def critic_quality(q_bar, v, returns, operator, succeeded, beta: float, clip: fl
         "reference": reference,
         "reference_gap": (mean_of(a, ref) - mean_of(a, ~ref)) if ref.any() and (~ref).any() else float("nan"),
         "success_gap": (mean_of(a, ok) - mean_of(a, ~ok)) if ok.any() and (~ok).any() else float("nan"),
-        "ess_fraction": effective_sample_size(w_t) / len(w),
-        "fraction_clipped": clipped_fraction(w_t, clip),
+        "ess_fraction": weights["ess_fraction"],
+        "fraction_clipped": weights["fraction_clipped"],
         "operators": per_op,
     }

@@ -2,33 +2,31 @@
 
     L_IL = - E_{(c, a) ~ D_H} [ log pi_theta(a | c) ]                         (eq. 6)
 
-A policy (policy.py) is built for a stage's windows (`stages.StageData`: D_H split by episode,
+A policy (policy.py) is built for a stage's windows (`prepare.TrainingData`: D_H split by episode,
 with the state statistics), trained by `NLLLearner` in the shared loop `trainer.fit`, reloaded
 from its checkpoint, and wrapped as the rollout harness's policy callable (`policy_fn`). The
-benchmark's chunk length and action size arrive in the FlowConfig (`Stage.flow_config`): this
+benchmark's chunk length and action size arrive in the FlowConfig (`RunFolder.flow_config`): this
 module knows no benchmark.
 """
 from __future__ import annotations
 
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
 
+from .base.files import load_checkpoint
+from .chunks import ChunkDataset
 from .config import FlowConfig, ILConfig
-from .data import ChunkDataset
-from .tools.files import load_checkpoint
 from .policy import FlowPolicy, GaussianBC
-if TYPE_CHECKING:
-    from .stages import StageData
+from .prepare import TrainingData, restrict
 from .trainer import (Learner, check_model_config, fit, gradient_step, load_error, lr_factor,
                       nll_per_dim)
 
-METHODS = {"flow": "RoMAN-Flow IL", "bc": "BC (Gaussian MLP)"}
+KINDS = ("flow", "bc")  # the AR-NF policy and the Gaussian-MLP baseline
 
 
-def build_policy(kind: str, data: StageData, flow_cfg: FlowConfig, il_cfg: ILConfig,
+def build_policy(kind: str, data: TrainingData, flow_cfg: FlowConfig, il_cfg: ILConfig,
                  seed: int = 0) -> torch.nn.Module:
     """A fresh FlowPolicy ("flow") or GaussianBC ("bc") with the data's state normalisation."""
     torch.manual_seed(seed)
@@ -39,7 +37,7 @@ def build_policy(kind: str, data: StageData, flow_cfg: FlowConfig, il_cfg: ILCon
                            n_context=flow_cfg.n_context, context_dim=flow_cfg.context_dim,
                            hidden=il_cfg.encoder_hidden)
     else:
-        raise ValueError(f"unknown policy kind {kind!r}: choose one of {sorted(METHODS)}")
+        raise ValueError(f"unknown policy kind {kind!r}: choose one of {list(KINDS)}")
     model.encoder.set_normalization(data.stats["mean"], data.stats["std"])
     return model
 
@@ -130,7 +128,7 @@ class NLLLearner(Learner):
         self.model.train(mode)
 
 
-def train_policy(kind: str, data: StageData, flow_cfg: FlowConfig, il_cfg: ILConfig,
+def train_policy(kind: str, data: TrainingData, flow_cfg: FlowConfig, il_cfg: ILConfig,
                  ckpt_path: str | Path, seed: int = 0, progress: bool = True,
                  inputs: dict | None = None):
     """Train to il_cfg.steps (resuming, or returning at once if the checkpoint is finished).
@@ -144,7 +142,7 @@ def train_policy(kind: str, data: StageData, flow_cfg: FlowConfig, il_cfg: ILCon
     return model, history
 
 
-def load_policy(kind: str, data: StageData, flow_cfg: FlowConfig, il_cfg: ILConfig,
+def load_policy(kind: str, data: TrainingData, flow_cfg: FlowConfig, il_cfg: ILConfig,
                 ckpt_path: str | Path) -> torch.nn.Module:
     """Rebuild a trained policy from its checkpoint (weights_only load), refusing one made with
     another kind or settings in one line that names the setting."""
@@ -152,8 +150,10 @@ def load_policy(kind: str, data: StageData, flow_cfg: FlowConfig, il_cfg: ILConf
     state = load_checkpoint(ckpt_path)
     if "model" not in state:
         raise KeyError(f"{ckpt_path}: no 'model' weights; it holds {sorted(state)}")
-    if "model_config" in state:  # older checkpoints record none: only their shapes are checked
-        check_model_config(state["model_config"], policy_config(model), ckpt_path)
+    if "model_config" not in state:
+        raise KeyError(f"{ckpt_path}: no 'model_config' record (not an IL checkpoint?); "
+                       f"it holds {sorted(state)}")
+    check_model_config(state["model_config"], policy_config(model), ckpt_path)
     try:
         model.load_state_dict(state["model"])
     except RuntimeError as e:
@@ -169,3 +169,20 @@ def policy_fn(model: torch.nn.Module, temperature: float, seed: int = 0):
     def policy(obs, task_ids):
         return model.act(obs, task_ids, temperature=temperature, generator=generator)
     return policy
+
+
+def train_filtered_bc(data: TrainingData, flow_cfg: FlowConfig, il_cfg: ILConfig, ckpt_path: str | Path,
+                      seed: int = 0, inputs: dict | None = None):
+    """Filtered BC: the Gaussian-BC baseline cloned on the successful episodes of `data`'s split
+    only, trained or loaded from `ckpt_path`; None when tiny data leaves a part of the split
+    without one. The successful episodes all end on a terminal, so no windowing option of `data`
+    (dropping time-limit windows) removes one of their windows: any notebook's data gives the same."""
+    try:
+        sub = restrict(data, lambda ep: ep.succeeded)
+    except ValueError as e:
+        print(f"filtered BC skipped: {e}")
+        return None
+    model, history = train_policy("bc", sub, flow_cfg, il_cfg, ckpt_path, seed, inputs=inputs)
+    print(f"filtered BC on {len(sub.train_episodes)} successful training episodes, "
+          f"final val NLL {history['val_nll'][-1]:.3f} nats/dim")
+    return model

@@ -15,12 +15,15 @@ terminal are dropped by the same product, so padded positions of D_H keep the te
 target (an absorbing state).
 
 Diagnostics of the weights: `effective_sample_size`, and `at_clip` / `clipped_fraction` (the one
-"at the clip" test, shared by the training log and the weight widget).
+"at the clip" test, shared by the training log and the weight widget), and `weight_summary` (eq.
+11's weights of a sample of chunks and where their mass goes per data operator: the one summary
+behind the weight widget, tools/widgets.py, and HUBL's critic_quality).
 """
 from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -97,6 +100,60 @@ def effective_sample_size(weights: Tensor) -> float:
     weights = torch.as_tensor(weights, dtype=torch.float64)
     total = weights.sum()
     return float(total * total / weights.pow(2).sum()) if weights.numel() else 0.0
+
+
+def weight_summary(advantages, beta: float, clip: float, operator) -> dict:
+    """Eq. 11 weights of one selection of samples and where their mass goes.
+
+    advantages: (N,) advantages of the selected samples (on the scale beta reads on); operator:
+    (N,) their operator names. Returns weights (N,), n, fraction_clipped (share of samples whose
+    weight is at the clip), saturation_point (ln(clip) / beta, in the units of the advantages),
+    ess and ess_fraction (ESS / n), and `operators`: {name: {n, sample_share, mass_share,
+    mean_weight}} in order of first appearance, where mass_share = sum of w over the operator /
+    sum of all w (NaN, and ess 0, where every weight underflows to 0).
+    """
+    adv = np.asarray(advantages, dtype=np.float64)
+    ops = np.asarray(operator)
+    if adv.ndim != 1:
+        raise ValueError(f"weight_summary: advantages must be 1-D (N,), got shape {adv.shape}")
+    if ops.shape != adv.shape:
+        raise ValueError(f"weight_summary: operator must have the advantages' length {adv.shape[0]}, "
+                         f"got shape {ops.shape}")
+    if adv.size == 0:
+        raise ValueError("weight_summary: advantages is empty (no sample selected)")
+    if not np.all(np.isfinite(adv)):
+        raise ValueError("weight_summary: advantages contains non-finite values")
+    if not beta >= 0:
+        raise ValueError(f"weight_summary: beta must be >= 0, got {beta}")
+    if not clip > 0:
+        raise ValueError(f"weight_summary: clip must be > 0, got {clip}")
+
+    weights_t = advantage_weights(torch.from_numpy(adv), beta, clip)
+    weights = weights_t.numpy()
+    n = adv.size
+    total = float(weights.sum())
+    ess = effective_sample_size(weights_t) if total > 0 else 0.0
+    per_operator = {}
+    for name in dict.fromkeys(ops.tolist()):
+        w = weights[ops == name]
+        per_operator[name] = {
+            "n": int(w.size),
+            "sample_share": w.size / n,
+            # All weights can underflow to 0 for a huge beta; the shares are undefined then.
+            "mass_share": float(w.sum()) / total if total > 0 else math.nan,
+            "mean_weight": float(w.mean()),
+        }
+    return {
+        "beta": float(beta),
+        "clip": float(clip),
+        "weights": weights,
+        "n": int(n),
+        "fraction_clipped": clipped_fraction(weights_t, clip),
+        "saturation_point": saturation_point(beta, clip),
+        "ess": ess,
+        "ess_fraction": ess / n,
+        "operators": per_operator,
+    }
 
 
 def weighted_nll(log_prob: Tensor, weights: Tensor, dims: int = 1) -> Tensor:

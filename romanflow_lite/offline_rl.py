@@ -21,7 +21,7 @@ Nothing is sampled from the policy: the stage never runs the flow's sequential i
 HUBL (cfg.hubl_alpha > 0): lambda = hubl_alpha * the batch's `hubl_rank`, and the critics regress
 on the relabeled targets built from the batch's `mc_return_next` (G_{t+1}); the data must be
 windowed with gamma = cfg.gamma (checked on every batch). With hubl_alpha 0 the step is eq. 7's,
-unchanged, and the run's settings (so its checkpoints) are those of a run before HUBL existed.
+unchanged. hubl_alpha is one of the run's settings (checked on resume) whatever its value.
 
 A run whose actors all have beta = 0 (the plain-NLL control) skips the critics and V: they
 cannot change its actors. It still draws the same batches and training noise as an NF-IQL run
@@ -43,7 +43,7 @@ from torch import nn
 from .config import NFIQLConfig
 from .critics import CriticEnsemble, ValueNet
 from .il import policy_config
-from .tools.files import load_checkpoint
+from .base.files import load_checkpoint
 from .hubl import hubl_prefix_targets, relabel
 from .nfiql import (advantage_weights, chunk_q, clipped_fraction, critic_loss,
                     effective_sample_size, expectile_loss, polyak_update, prefix_targets,
@@ -125,7 +125,7 @@ class NFIQL(Learner):
     # the settings that shape the trajectory of a run (checked on resume, with each actor's)
     RESUME_FIELDS = ("warmup_steps", "steps", "batch_size", "critic_lr", "actor_lr", "actor_warmup",
                      "gamma", "tau", "polyak", "adv_norm", "adv_norm_decay", "reward_scale",
-                     "grad_clip")
+                     "grad_clip", "hubl_alpha")
     postfix = {"q": "q_loss", "v": "v_mean"}
 
     def __init__(self, critics: CriticEnsemble, value: ValueNet, actors: dict[str, Actor],
@@ -146,10 +146,7 @@ class NFIQL(Learner):
 
     def settings(self) -> dict:
         actors = {f"actor {n} [beta, clip]": [a.beta, a.clip] for n, a in self.actors.items()}
-        # hubl_alpha only when on: a checkpoint from before HUBL has no such key, and listing
-        # alpha 0 would refuse to resume it; a HUBL run still differs from it (None vs alpha)
-        hubl = {"hubl_alpha": self.cfg.hubl_alpha} if self.cfg.hubl_alpha > 0 else {}
-        return {**{k: getattr(self.cfg, k) for k in self.RESUME_FIELDS}, **hubl, **actors}
+        return {**{k: getattr(self.cfg, k) for k in self.RESUME_FIELDS}, **actors}
 
     def model_config(self) -> dict:
         return {**critic_config(self.critics, self.value),
@@ -271,18 +268,17 @@ def load_nfiql(ckpt_path: str | Path, critics: CriticEnsemble, value: ValueNet,
     target critics (eq. 9 uses them). A checkpoint made with other sizes or actor kinds is
     refused in one line that names the setting."""
     state = load_checkpoint(ckpt_path)
-    missing = sorted({"critics", "target", "value", "actors"} - set(state))
+    missing = sorted({"critics", "target", "value", "actors", "model_config"} - set(state))
     if missing:
         raise KeyError(f"{ckpt_path}: not an NF-IQL checkpoint (no {missing}); "
                        f"it holds {sorted(state)}")
     for n in actors:
         if n not in state["actors"]:
             raise KeyError(f"{ckpt_path}: no actor {n!r}; it holds {sorted(state['actors'])}")
-    if "model_config" in state:  # older checkpoints record none: only their shapes are checked
-        saved = state["model_config"]
-        check_model_config({**saved, "actors": {n: saved["actors"][n] for n in actors}},
-                           {**critic_config(critics, value),
-                            "actors": {n: policy_config(m) for n, m in actors.items()}}, ckpt_path)
+    saved = state["model_config"]
+    check_model_config({**saved, "actors": {n: saved["actors"][n] for n in actors}},
+                       {**critic_config(critics, value),
+                        "actors": {n: policy_config(m) for n, m in actors.items()}}, ckpt_path)
     target = copy.deepcopy(critics).requires_grad_(False)
     try:
         critics.load_state_dict(state["critics"])

@@ -19,17 +19,18 @@ The checkpoint is flat: the learner's state_dict keys (IL: model, optimizer, sch
 the loop's own (LOOP_KEYS), so `load_checkpoint(path)["model"]` reads a policy's weights.
 Beside the weights it records what they were made from: `model_config` (the plain values that
 shape the networks, checked by the loaders and on resume) and `inputs` (what the run consumed,
-as the caller identifies it: the dataset's and upstream checkpoints' sha256, tools.files.sha256_file). A checkpoint
+as the caller identifies it: the dataset's and upstream checkpoints' sha256, base.files.sha256_file). A checkpoint
 whose recorded inputs differ from the given ones is stale: it is moved aside to
-`<name>.stale.pt` and the run trains afresh.
+`<name>.stale.pt` and the run trains afresh. base.files adds the checkpoint format ("format"),
+and refuses a checkpoint of another format on load, so every key here is always present.
 
 Precision (the configs' `precision`, config.PRECISIONS): "bf16" runs a learner's training
 passes under bf16 autocast (`Learner.autocast`): matrix products in bfloat16, weights, optimiser
 states, read-outs (nets.fp32_linear), log-determinant sums and losses in float32. "fp32" is the
 computation as it was before, bit for bit. "auto" picks bf16 where the CPU multiplies bf16
 matrices in hardware (`cpu_bf16_units`), else fp32; resuming, it keeps the checkpoint's path.
-`fit` prints the path that runs and records it in the settings that resume checks (a bf16 run
-as "precision": "bf16"; an fp32 run records no key, so its checkpoints are those of before).
+`fit` prints the path that runs and records it in the settings that resume checks
+("precision": "bf16" or "fp32").
 Evaluation, validation NLL and every inverse stay float32.
 """
 from __future__ import annotations
@@ -44,10 +45,11 @@ import torch
 from torch import nn
 
 from .config import PRECISIONS
-from .tools.files import load_checkpoint, save_checkpoint
+from .base.files import load_checkpoint, save_checkpoint
 
+# the loop's keys of a checkpoint, and base.files' "format", which save_checkpoint adds
 LOOP_KEYS = ("rng", "noise_rng", "history", "step", "running", "settings", "seed",
-             "model_config", "inputs")
+             "model_config", "inputs", "format")
 
 
 # /proc/cpuinfo flags of the units that multiply bf16 matrices in hardware (Intel AMX; the
@@ -100,12 +102,6 @@ def autocast(precision: str):
         raise ValueError(f"autocast: precision must be 'bf16' or 'fp32' (resolve 'auto' first), "
                          f"got {precision!r}")
     return torch.autocast("cpu", dtype=torch.bfloat16, enabled=precision == "bf16")
-
-
-def precision_setting(precision: str) -> dict:
-    """The resume settings' entry for a path: none for fp32 (runs from before bf16 existed
-    resume unchanged), {"precision": "bf16"} otherwise."""
-    return {} if precision == "fp32" else {"precision": precision}
 
 
 class NonFiniteError(RuntimeError):
@@ -274,7 +270,7 @@ def stale_path(ckpt_path: Path) -> Path:
 
 def _stale_reason(saved: dict | None, now: dict) -> str | None:
     """Why a checkpoint that recorded the inputs `saved` is stale for the inputs `now` (None: it
-    is not). Older checkpoints record none: what they were trained on is unknown."""
+    is not). A run started without inputs records none: what it was trained on is unknown."""
     if saved is None:
         return "it records no inputs"
     changed = _differing(saved, now)[0]
@@ -324,22 +320,20 @@ def fit(learner: Learner, data, ckpt_path: str | Path, seed: int = 0, desc: str 
             print(f"{ckpt_path}: stale ({reason}); moved to {stale_path(ckpt_path).name}, "
                   "training afresh")
             state = None
-    if state is not None and "settings" not in state:
-        raise ValueError(f"{ckpt_path}: no 'settings' key (written by an older trainer?); "
+    missing = [] if state is None else [k for k in LOOP_KEYS if k not in state]
+    if missing:
+        raise ValueError(f"{ckpt_path}: no {', '.join(map(repr, missing))} key"
+                         f"{'s' if len(missing) > 1 else ''} (not a checkpoint of trainer.fit?); "
                          "delete the checkpoint to train afresh")
-    # "auto" resumes on the checkpoint's path: results depend on it, and a run from before
-    # bf16 existed (no "precision" key) was fp32
-    resumed = None if state is None else state["settings"].get("precision", "fp32")
+    # "auto" resumes on the checkpoint's path: results depend on it
+    resumed = None if state is None else state["settings"].get("precision")
     learner.precision = resolve_precision(learner.precision, resumed)
-    settings = {**learner.settings(), **precision_setting(learner.precision), "seed": seed}
+    settings = {**learner.settings(), "precision": learner.precision, "seed": seed}
     if state is not None:
-        # compared with fp32 named, so a refusal reads "precision: checkpoint 'fp32', now 'bf16'"
-        check_resumable({"precision": resumed, **state["settings"]},
-                        {"precision": learner.precision, **settings}, ckpt_path)
-        if "model_config" in state:  # older checkpoints record none: their weights are checked
-            check_model_config(state["model_config"], model_config, ckpt_path)
+        check_resumable(state["settings"], settings, ckpt_path)
+        check_model_config(state["model_config"], model_config, ckpt_path)
         if inputs is None:
-            inputs = state.get("inputs")
+            inputs = state["inputs"]
         _load(learner, state, ckpt_path)
         rng.bit_generator.state = state["rng"]
         noise_gen.set_state(state["noise_rng"])

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from romanflow_lite.data import Episode
+from romanflow_lite.datasets import Episode
 
 
 @pytest.fixture(scope="module")

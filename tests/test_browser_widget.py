@@ -69,7 +69,7 @@ plt.show()
 """
 PATHS_CELL = """\
 import os
-from romanflow_lite.tools.files import project_path
+from romanflow_lite.base.files import project_path
 print("kernel cwd:", os.getcwd())
 print("RUN_DIR runs/smoke ->", project_path("runs/smoke"))
 """

@@ -258,7 +258,7 @@ def test_plan_episodes_train_goals_and_seeds():
 
 @pytest.mark.sim
 def test_tiny_generation_writes_reloads_and_replays(tmp_path, monkeypatch):
-    from romanflow_lite.data import load_dataset
+    from romanflow_lite.datasets import load_dataset
     from romanflow_lite.sim.mt50 import make_env
     cfg = CollectConfig.at("smoke", workers=1, cal_episodes=2, cal_iters=1)
     out = tmp_path / "smoke" / "metaworld_mt50.hdf5"
@@ -319,7 +319,7 @@ def test_cli_smoke_and_summary(tmp_path, capsys):
                        "--data-dir", str(tmp_path), "--workers", "1"])
     out = capsys.readouterr().out
     assert rc == 0 and "env steps/s" in out and "reach" in out
-    from romanflow_lite.data import load_dataset
+    from romanflow_lite.datasets import load_dataset
     ds = load_dataset(tmp_path / "smoke" / "metaworld_mt50.hdf5")
     rows = collect.summary_rows(ds.episodes, "metaworld")
     total = [r for r in rows if r["operator"] == "all"]
@@ -359,7 +359,7 @@ def test_robosuite_operator_path():
 
 def test_existing_dataset_with_other_settings_is_refused(tmp_path):
     import json
-    from romanflow_lite.data import DataError
+    from romanflow_lite.datasets import DataError
     out = tmp_path / "metaworld_mt50.hdf5"
     out.write_bytes(b"")
     manifest = {"attrs": {"env": "metaworld", "seed": 0, "generator_version": collect.GENERATOR_VERSION},
@@ -374,7 +374,7 @@ def test_a_dataset_with_an_older_observation_layout_is_refused_before_a_stage_us
     """Square's state gained its grasp geometry (14 -> 21 object numbers): a file generated before
     must be regenerated, and a stage asking for it hears so, naming the file and both layouts."""
     import json
-    from romanflow_lite.data import DataError
+    from romanflow_lite.datasets import DataError
     from romanflow_lite.sim.benchmarks import ROBOSUITE
     folder = tmp_path / "lite"
     folder.mkdir()
@@ -386,14 +386,17 @@ def test_a_dataset_with_an_older_observation_layout_is_refused_before_a_stage_us
     mpath = folder / "robosuite_square.hdf5.manifest.json"
     mpath.write_text(json.dumps(manifest))
     assert ROBOSUITE.obs_shapes("square")["object"] == 21
-    for call in (lambda: collect.ensure_dataset(tmp_path, "lite", "robosuite/square"),
+    for call in (lambda: collect.existing_dataset(tmp_path, "lite", "robosuite/square"),
                  lambda: collect.check_existing(out, ROBOSUITE, ["square"], 3, 0)):
         with pytest.raises(DataError, match=r"robosuite_square.hdf5: observation .*'object': 14.*now give"
                                             r" .*'object': 21.*regenerate it with --force"):
             call()
     manifest["obs_keys"] = ROBOSUITE.obs_shapes("square")   # today's layout: accepted as it is
     mpath.write_text(json.dumps(manifest))
-    assert collect.ensure_dataset(tmp_path, "lite", "robosuite/square") == out
+    assert collect.existing_dataset(tmp_path, "lite", "robosuite/square") == out
+    with pytest.raises(FileNotFoundError, match=r"no dataset 'robosuite/can' at scale lite; run notebook 00 first"):
+        collect.existing_dataset(tmp_path, "lite", "robosuite/can")   # never generated on the way
+    assert not (folder / "robosuite_can.hdf5").exists()
 
 
 # ----------------------------------------------------------------------------- inputs and the CLI

@@ -1,7 +1,8 @@
-"""Tests of romanflow_lite.data: HDF5 round trip, robomimic files, validation, D_H windows.
+"""Tests of romanflow_lite.datasets and romanflow_lite.chunks: HDF5 round trip, robomimic files,
+validation, D_H windows.
 
 Every expected value is worked out by hand in the test or by a brute-force loop written here,
-independently of the vectorised code in data.py.
+independently of the vectorised code in datasets.py and chunks.py.
 """
 import hashlib
 import json
@@ -12,10 +13,12 @@ import numpy as np
 import pytest
 import torch
 
-from romanflow_lite.data import (
-    ChunkDataset, DataError, DataWarning, Episode, check_rewards, load_dataset, manifest_path,
-    mc_returns, obs_stats, split_episodes, write_dataset,
+from romanflow_lite.chunks import ChunkDataset, obs_stats
+from romanflow_lite.datasets import (
+    DataError, DataWarning, Episode, check_rewards, load_dataset, manifest_path, split_episodes,
+    write_dataset,
 )
+from romanflow_lite.hubl import mc_returns
 
 from conftest import make_episode
 
@@ -250,7 +253,7 @@ def _robomimic_rewards(f):
     _set("data/demo_2/dones", np.zeros(4, np.int64))(f)
 
 
-@pytest.mark.filterwarnings("ignore:.*next_obs missing:romanflow_lite.data.DataWarning")
+@pytest.mark.filterwarnings("ignore:.*next_obs missing:romanflow_lite.datasets.DataWarning")
 @pytest.mark.parametrize("next_obs", [True, False])
 def test_robomimic_reward_convention_is_converted_with_a_record(tmp_path, next_obs):
     path = write_robomimic(tmp_path / "rm.hdf5", edit=_robomimic_rewards, next_obs=next_obs)

@@ -361,7 +361,7 @@ def test_no_denoise_targets_the_noised_chunk():
 
 
 def fake_data():
-    """What load_teacher needs of a StageData: sizes and state statistics."""
+    """What load_teacher needs of a TrainingData: sizes and state statistics."""
     from types import SimpleNamespace
     return SimpleNamespace(obs_dim=OBS_DIM, n_tasks=N_TASKS,
                            stats={"mean": np.zeros(OBS_DIM), "std": np.ones(OBS_DIM)})
@@ -370,7 +370,7 @@ def fake_data():
 def test_load_teacher_student_round_trip_and_refusals(tmp_path):
     from romanflow_lite.config import ILConfig
     from romanflow_lite.il import policy_config
-    from romanflow_lite.tools.files import save_checkpoint
+    from romanflow_lite.base.files import save_checkpoint
 
     il_cfg = ILConfig.at("smoke", encoder_hidden=16)
     source = make_teacher()

@@ -18,9 +18,10 @@ import pytest
 import torch
 
 from conftest import make_episode
-from romanflow_lite import config, data, hubl
+from romanflow_lite import chunks, config, datasets, hubl
 from romanflow_lite.config import NFIQLConfig
-from romanflow_lite.tools import files, pipeline
+from romanflow_lite.base import files
+from romanflow_lite.tools import pipeline
 from test_pipeline import DRIVER, SLEEPER, _alive, run, series, write_notebook  # noqa: F401
 
 
@@ -57,7 +58,7 @@ def test_a_bad_option_exits_2_and_keeps_the_done_stamp(series, tmp_path, capsys,
     stamp = tmp_path / "run" / "notebooks" / "00_first.done.json"
     assert stamp.exists()
     capsys.readouterr()
-    monkeypatch.setattr(pipeline, "NOTEBOOKS_DIR", series)
+    monkeypatch.setattr(pipeline.request, "NOTEBOOKS_DIR", series)
     code = pipeline.main(["--scale", "smoke", "--only", "00", "--run-dir", str(tmp_path / "run"),
                           "--option", "skip_evaluated=no"])
     err = capsys.readouterr().err.strip().splitlines()
@@ -87,11 +88,11 @@ WRITE_ON_A_FULL_DISK = textwrap.dedent('''
     import numpy as np
     sys.path.insert(0, sys.argv[1])
     from conftest import make_episode
-    from romanflow_lite import data
+    from romanflow_lite import datasets
     rng = np.random.default_rng(0)
     episodes = [make_episode(rng, 200, obs_dim=300, goal_id=i) for i in range(20)]  # about 10 MB
     try:
-        data.write_dataset(sys.argv[2], episodes, {"env": "metaworld"}, progress=False)
+        datasets.write_dataset(sys.argv[2], episodes, {"env": "metaworld"}, progress=False)
     except OSError as e:
         print("ERRNO", e.errno, str(e))
 ''')
@@ -118,7 +119,7 @@ def test_a_checkpoint_on_a_full_disk_is_an_enospc_and_leaves_no_temporary(tiny_d
     assert err.value.errno == errno.ENOSPC and str(target) in str(err.value)
     assert list(tiny_disk.iterdir()) == []
     # the pipeline reads a cell's error text: this one counts as a full disk (exit 3)
-    assert pipeline._is_no_space(f"OSError: {err.value}")
+    assert pipeline.worker.is_no_space(f"OSError: {err.value}")
 
 
 def test_the_collect_command_says_disk_full(monkeypatch, capsys):
@@ -152,11 +153,11 @@ def test_a_preset_edit_reruns_the_notebooks(series, tmp_path, monkeypatch):
     record = run(series, tmp_path, scale="smoke", only="00")
     assert record["notebooks"]["00_first"]["skipped_last_run"]
     monkeypatch.setitem(NFIQLConfig.PRESETS, "smoke", {**NFIQLConfig.PRESETS["smoke"], "beta": 0.25})
-    pipeline._preset_configs_json.cache_clear()
+    pipeline.stamps._preset_configs_json.cache_clear()
     try:
         record = run(series, tmp_path, scale="smoke", only="00")
     finally:
-        pipeline._preset_configs_json.cache_clear()
+        pipeline.stamps._preset_configs_json.cache_clear()
     assert not record["notebooks"]["00_first"]["skipped_last_run"]
 
 
@@ -166,7 +167,7 @@ def test_a_data_folder_that_is_a_file_is_one_line(series, tmp_path, monkeypatch,
     (tmp_path / "data").write_text("not a folder")
     with pytest.raises(pipeline.PipelineError, match=r"data folder .*data: .*data is a file, not a folder"):
         run(series, tmp_path, scale="smoke", data_dir=tmp_path / "data")
-    monkeypatch.setattr(pipeline, "NOTEBOOKS_DIR", series)
+    monkeypatch.setattr(pipeline.request, "NOTEBOOKS_DIR", series)
     code = pipeline.main(["--scale", "smoke", "--run-dir", str(tmp_path / "run"),
                           "--data-dir", str(tmp_path / "data" / "inner")])
     err = capsys.readouterr().err.strip().splitlines()
@@ -177,7 +178,7 @@ def test_a_data_folder_that_is_a_file_is_one_line(series, tmp_path, monkeypatch,
 
 def test_mc_returns_refuses_a_nan_reward():
     with pytest.raises(ValueError, match=r"mc_returns: rewards or dones are not finite at step\(s\) \[2\]"):
-        data.mc_returns([0.0, 0.0, float("nan"), 1.0], [0, 0, 0, 1], 0.9)
+        hubl.mc_returns([0.0, 0.0, float("nan"), 1.0], [0, 0, 0, 1], 0.9)
 
 
 def test_rank_lambdas_refuses_a_nan_score():
@@ -189,8 +190,8 @@ def test_a_chunk_dataset_refuses_an_episode_with_a_nan_reward():
     rng = np.random.default_rng(0)
     eps = [make_episode(rng, 10, success_at=9) for _ in range(3)]
     eps[1].rewards[4] = np.nan
-    with pytest.raises(data.DataError, match=r"ChunkDataset episode 1 .*rewards: contains NaN .*step 4"):
-        data.ChunkDataset(eps, 3, ["state"], {"reach": 0})
+    with pytest.raises(datasets.DataError, match=r"ChunkDataset episode 1 .*rewards: contains NaN .*step 4"):
+        chunks.ChunkDataset(eps, 3, ["state"], {"reach": 0})
 
 
 @pytest.mark.parametrize("alpha", [1.5, -0.1, float("nan"), float("inf")])

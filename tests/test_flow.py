@@ -469,7 +469,7 @@ def test_bad_inputs_raise_clear_errors():
 # -- benchmark CLI -------------------------------------------------------------------------------
 def test_bench_flow_cli_runs_at_smoke_scale(tmp_path, capsys):
     from romanflow_lite.tools import bench
-    from romanflow_lite.tools.files import read_json
+    from romanflow_lite.base.files import read_json
 
     default = torch.get_num_threads()
     results = bench.main(["flow", "--scale", "smoke", "--repeats", "1", "--threads", "1,2",

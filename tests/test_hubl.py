@@ -7,13 +7,13 @@ import torch
 
 from romanflow_lite import offline_rl, trainer
 from romanflow_lite.config import NFIQLConfig
-from romanflow_lite.data import ChunkDataset
+from romanflow_lite.chunks import ChunkDataset
 from romanflow_lite.hubl import (critic_quality, hubl_prefix_targets, mc_returns, next_returns,
-                                 rank_lambdas, relabel, trajectory_scores)
+                                 rank_lambdas, relabel, step_fields, trajectory_scores)
 from romanflow_lite.nfiql import prefix_targets
 from romanflow_lite.policy import GaussianBC
 from romanflow_lite.sim.benchmarks import METAWORLD, ROBOSUITE
-from romanflow_lite.tools.files import load_checkpoint, save_checkpoint
+from romanflow_lite.base.files import load_checkpoint
 
 from conftest import make_episode
 
@@ -165,6 +165,27 @@ def brute_force_hubl(episodes, H, gamma):
     return rows
 
 
+def test_step_fields_by_hand_are_what_the_chunk_dataset_carries():
+    """hubl.step_fields on the HAND episodes (gamma 0.5), worked out by hand, and the chunk
+    dataset's per-step arrays are exactly its output (ChunkDataset computes none itself)."""
+    fields = step_fields([r for r, _ in HAND], [d for _, d in HAND], 0.5)
+    np.testing.assert_allclose(fields["returns"], [0.125, 0.25, 0.5, 1.0, 0, 0, 0, 0.75, 0.5, 1.0,
+                                                   0, 0, 0, 0, 0])
+    np.testing.assert_allclose(fields["mc_return_next"], [0.25, 0.5, 1.0, 0.0, 0, 0, 0, 0.5, 1.0, 0.0,
+                                                          0, 0, 0, 0, 0])
+    # scores 15/32, 0, 3/4, 0: ranks #{s_m <= s_n} / 4 = 3/4, 2/4 (a tie), 1, 2/4, per step
+    np.testing.assert_allclose(fields["hubl_rank"], [0.75] * 4 + [0.5] * 3 + [1.0] * 3 + [0.5] * 5)
+    episodes = hand_episodes()
+    ds = ChunkDataset(episodes, H, ["state"], {"t0": 0}, gamma=0.5)
+    from_episodes = step_fields([ep.rewards for ep in episodes], [ep.dones for ep in episodes], 0.5)
+    for key, want in from_episodes.items():
+        got = getattr(ds, key)
+        assert got.dtype == want.dtype == np.float32 and np.array_equal(got, want), key
+        np.testing.assert_allclose(got, fields[key])
+    with pytest.raises(ValueError, match="2 reward arrays but 1 done arrays"):
+        step_fields([[0.0], [1.0]], [[0]], 0.5)
+
+
 @pytest.mark.parametrize("H_", [1, 3, 6])
 def test_dataset_returns_and_ranks_match_a_loop_over_the_episodes(H_):
     rng = np.random.default_rng(H_)
@@ -279,23 +300,26 @@ def test_hubl_run_resumes_to_the_uninterrupted_run(tmp_path):
     assert np.array_equal(full["q_loss"], resumed["q_loss"])
 
 
-def test_hubl_alpha_is_a_setting_only_when_on(tmp_path):
-    """alpha 0 keeps the settings of a run before HUBL (old checkpoints resume); a HUBL run
-    refuses to resume one of them and vice versa."""
+def test_hubl_alpha_is_always_a_setting(tmp_path):
+    """alpha is recorded like every other setting, 0 included: a HUBL run refuses to resume a
+    run without HUBL and vice versa."""
     off = NFIQLConfig.at("smoke", **{**CFG.to_dict(), "hubl_alpha": 0.0})
     _, agent = build(off)
-    assert "hubl_alpha" not in agent.settings()
+    assert agent.settings()["hubl_alpha"] == 0.0
     assert build()[1].settings()["hubl_alpha"] == 0.5
     data, agent = build(off)
-    trainer.fit(agent, data, tmp_path / "old.pt", progress=False, stop_after=2)
-    state = load_checkpoint(tmp_path / "old.pt")
-    assert "hubl_alpha" not in state["settings"]  # as an old checkpoint's
-    save_checkpoint(state, tmp_path / "old.pt")
+    trainer.fit(agent, data, tmp_path / "off.pt", progress=False, stop_after=2)
+    assert load_checkpoint(tmp_path / "off.pt")["settings"]["hubl_alpha"] == 0.0
     data, agent = build(off)
-    trainer.fit(agent, data, tmp_path / "old.pt", progress=False)  # resumes
+    trainer.fit(agent, data, tmp_path / "off.pt", progress=False)  # resumes
     data, agent = build()
-    with pytest.raises(ValueError, match=r"cannot resume.*hubl_alpha: checkpoint None, now 0.5"):
-        trainer.fit(agent, data, tmp_path / "old.pt", progress=False)
+    with pytest.raises(ValueError, match=r"cannot resume.*hubl_alpha: checkpoint 0.0, now 0.5"):
+        trainer.fit(agent, data, tmp_path / "off.pt", progress=False)
+    data, agent = build()
+    trainer.fit(agent, data, tmp_path / "on.pt", progress=False, stop_after=2)
+    data, agent = build(off)
+    with pytest.raises(ValueError, match=r"cannot resume.*hubl_alpha: checkpoint 0.5, now 0.0"):
+        trainer.fit(agent, data, tmp_path / "on.pt", progress=False)
 
 
 # ----------------------------------------------------------------------------- critic quality

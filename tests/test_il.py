@@ -3,11 +3,11 @@ import numpy as np
 import pytest
 import torch
 
-from romanflow_lite import il, stages
+from romanflow_lite import il, prepare
 from romanflow_lite.config import FlowConfig, ILConfig
 from romanflow_lite.sim.benchmarks import METAWORLD, ROBOSUITE
-from romanflow_lite.data import Dataset
-from romanflow_lite.tools.files import load_checkpoint, save_checkpoint
+from romanflow_lite.datasets import Dataset
+from romanflow_lite.base.files import load_checkpoint, save_checkpoint
 
 from conftest import make_episode
 
@@ -19,7 +19,7 @@ def fake_metaworld_dataset(tasks=("reach", "push"), per_task=4, T=15, seed=0):
     return Dataset(path="fake.hdf5", attrs={}, episodes=eps)
 
 def test_stage_round_trip(tmp_path):
-    data = stages.prepare(fake_metaworld_dataset(), METAWORLD, val_fraction=0.25)
+    data = prepare.prepare(fake_metaworld_dataset(), METAWORLD, val_fraction=0.25)
     assert data.n_tasks == 50 and data.obs_dim == 39 and data.tasks == ["push", "reach"]
     val_eps = {int(e) for e in np.unique(data.val.episode)}
     assert len(val_eps) == 2  # one validation episode per task
@@ -28,7 +28,7 @@ def test_stage_round_trip(tmp_path):
     flow_cfg = FlowConfig.at("smoke", chunk=METAWORLD.chunk, action_dim=METAWORLD.action_dim)
     assert (flow_cfg.chunk, flow_cfg.action_dim) == (5, 4)
     cfg = ILConfig.at("smoke", steps=6, ckpt_every=3, val_every=3, batch_size=8)
-    for kind in il.METHODS:
+    for kind in il.KINDS:
         model, hist = il.train_policy(kind, data, flow_cfg, cfg, tmp_path / f"{kind}.pt", progress=False)
         again = il.load_policy(kind, data, flow_cfg, cfg, tmp_path / f"{kind}.pt")
         for p, q in zip(model.state_dict().values(), again.state_dict().values()):
@@ -42,7 +42,7 @@ def test_stage_round_trip(tmp_path):
 
 
 def test_bad_kind():
-    data = stages.prepare(fake_metaworld_dataset(), METAWORLD, val_fraction=0.25)
+    data = prepare.prepare(fake_metaworld_dataset(), METAWORLD, val_fraction=0.25)
     with pytest.raises(ValueError, match="unknown policy kind 'diffusion'"):
         il.build_policy("diffusion", data, FlowConfig.at("smoke", chunk=5, action_dim=4), ILConfig.at("smoke"))
 
@@ -58,7 +58,7 @@ SMOKE_IL = ILConfig.at("smoke", steps=2, ckpt_every=2, val_every=2, batch_size=8
 
 
 def trained(tmp_path, kind, name, data=None, flow_cfg=None):
-    data = data or stages.prepare(fake_metaworld_dataset(), METAWORLD, val_fraction=0.25)
+    data = data or prepare.prepare(fake_metaworld_dataset(), METAWORLD, val_fraction=0.25)
     flow_cfg = flow_cfg or FlowConfig.at("smoke", chunk=5, action_dim=4)
     il.train_policy(kind, data, flow_cfg, SMOKE_IL, tmp_path / name, progress=False)
     return data, tmp_path / name
@@ -80,10 +80,10 @@ def test_a_smoke_checkpoint_into_a_lite_model_names_the_sizes(tmp_path):
 
 
 def test_a_robosuite_checkpoint_into_a_metaworld_model_names_the_shapes(tmp_path):
-    lift = stages.prepare(fake_robosuite_dataset(), ROBOSUITE, val_fraction=0.25)
+    lift = prepare.prepare(fake_robosuite_dataset(), ROBOSUITE, val_fraction=0.25)
     _, path = trained(tmp_path, "bc", "02_il_bc_robosuite_lift.pt", lift,
                       FlowConfig.at("smoke", chunk=10, action_dim=7))
-    metaworld = stages.prepare(fake_metaworld_dataset(), METAWORLD, val_fraction=0.25)
+    metaworld = prepare.prepare(fake_metaworld_dataset(), METAWORLD, val_fraction=0.25)
     message = refused("bc", metaworld, FlowConfig.at("smoke", chunk=5, action_dim=4), SMOKE_IL, path)
     assert message == (f"{path}: made with obs_dim 19, this model has 39 (also differ: n_tasks, "
                        "FlowConfig.chunk, FlowConfig.action_dim)")
@@ -106,17 +106,24 @@ def test_same_shapes_another_log_scale_bound_is_refused(tmp_path):
                    bc_path)
 
 
-def test_an_older_checkpoint_without_a_record_fails_in_one_line(tmp_path):
-    data, path = trained(tmp_path, "flow", "old.pt")
+def test_weights_that_do_not_fit_their_record_fail_in_one_line(tmp_path):
+    """A record that matches the model but weights that do not (a hand-edited file): torch's
+    error, first line only. A checkpoint without a record is refused by name."""
+    data, path = trained(tmp_path, "flow", "edited.pt")
+    lite_flow, lite_il = FlowConfig.at("lite", chunk=5, action_dim=4), ILConfig.at("lite")
     state = load_checkpoint(path)
+    state["model_config"] = il.policy_config(il.build_policy("flow", data, lite_flow, lite_il))
+    save_checkpoint(state, path)
+    message = refused("flow", data, lite_flow, lite_il, path)
+    assert message.startswith(f"{path}: the weights do not fit a 'flow' policy of these settings: ")
     del state["model_config"]
     save_checkpoint(state, path)
-    message = refused("flow", data, FlowConfig.at("lite", chunk=5, action_dim=4), ILConfig.at("lite"), path)
-    assert message.startswith(f"{path}: the weights do not fit a 'flow' policy of these settings: ")
+    with pytest.raises(KeyError, match="no 'model_config' record"):
+        il.load_policy("flow", data, lite_flow, lite_il, path)
 
 
 def test_train_policy_records_its_inputs(tmp_path):
-    data = stages.prepare(fake_metaworld_dataset(), METAWORLD, val_fraction=0.25)
+    data = prepare.prepare(fake_metaworld_dataset(), METAWORLD, val_fraction=0.25)
     flow_cfg = FlowConfig.at("smoke", chunk=5, action_dim=4)
     inputs = {"dataset_sha256": "abc"}
     il.train_policy("bc", data, flow_cfg, SMOKE_IL, tmp_path / "bc.pt", progress=False, inputs=inputs)

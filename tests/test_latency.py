@@ -6,14 +6,15 @@ import numpy as np
 import pytest
 import torch
 
-from romanflow_lite import decode, distill
+from romanflow_lite import decode, distill, policies
 from romanflow_lite.config import DistillConfig, FlowConfig, ILConfig
 from romanflow_lite.il import build_policy, policy_config
 from romanflow_lite.nets import Layer
 from romanflow_lite.policy import FlowPolicy
 from romanflow_lite.student import OneStepStudent
 from romanflow_lite.tools import bench, latency
-from romanflow_lite.tools.files import read_json, save_checkpoint
+from romanflow_lite.base import timer
+from romanflow_lite.base.files import read_json, save_checkpoint
 
 FLOW = FlowConfig.at("smoke")
 IL = ILConfig.at("smoke")
@@ -21,7 +22,7 @@ CFG = DistillConfig.at("smoke")
 
 
 def sizes(obs_dim=7, n_tasks=3):
-    return latency._Sizes(obs_dim, n_tasks)
+    return policies.Sizes(obs_dim, n_tasks)
 
 
 def random_policies(seed=0, flow=FLOW, cfg=CFG):
@@ -32,7 +33,7 @@ def random_policies(seed=0, flow=FLOW, cfg=CFG):
 # -- the harness times what it says -----------------------------------------------------------
 def test_a_sleeping_policy_times_as_its_sleep():
     # sleep() never returns early; a loaded machine can only make it later (generous bound)
-    out = latency.time_policies({"10ms": lambda: time.sleep(0.010), "25ms": lambda: time.sleep(0.025)},
+    out = timer.time_calls({"10ms": lambda: time.sleep(0.010), "25ms": lambda: time.sleep(0.025)},
                                 repeats=5, warmup=1)
     assert 10.0 <= out["10ms"]["median_ms"] < 10.0 + 40.0
     assert 25.0 <= out["25ms"]["median_ms"] < 25.0 + 40.0
@@ -48,7 +49,7 @@ def test_interleaving_rotates_the_order_and_warmup_is_not_timed():
             now[0] += seconds
         return call
     calls = {"a": fake("a", 0.001), "b": fake("b", 0.002), "c": fake("c", 0.004)}
-    out = latency.time_policies(calls, repeats=4, warmup=2, clock=lambda: now[0])
+    out = timer.time_calls(calls, repeats=4, warmup=2, clock=lambda: now[0])
     assert log == list("abc" "bca" "cab" "abc" "bca" "cab")  # round r starts at policy r mod 3
     assert {k: v["repeats"] for k, v in out.items()} == {"a": 4, "b": 4, "c": 4}
     for name, ms in (("a", 1.0), ("b", 2.0), ("c", 4.0)):
@@ -56,18 +57,18 @@ def test_interleaving_rotates_the_order_and_warmup_is_not_timed():
 
 
 def test_summary_is_median_and_quartiles():
-    s = latency.summarize([0.004, 0.001, 0.003, 0.002, 0.100])  # one slow outlier
+    s = timer.summarize([0.004, 0.001, 0.003, 0.002, 0.100])  # one slow outlier
     assert s["median_ms"] == pytest.approx(3.0) and s["q1_ms"] == pytest.approx(2.0)
     assert s["q3_ms"] == pytest.approx(4.0) and s["iqr_ms"] == pytest.approx(2.0)
 
 
 @pytest.mark.parametrize("kwargs, match", [
-    (dict(calls={}), "no policies"), (dict(repeats=0), "repeats"), (dict(repeats=2.5), "repeats"),
+    (dict(calls={}), "nothing to time"), (dict(repeats=0), "repeats"), (dict(repeats=2.5), "repeats"),
     (dict(warmup=-1), "warmup"), (dict(calls={"x": 3}), "'x' is not callable")])
 def test_harness_refuses_bad_arguments(kwargs, match):
     args = {"calls": {"x": lambda: None}, "repeats": 3, **kwargs}
     with pytest.raises((ValueError, TypeError), match=match):
-        latency.time_policies(**args)
+        timer.time_calls(**args)
 
 
 # -- the checks fail loudly ---------------------------------------------------------------------
@@ -111,13 +112,15 @@ def test_student_deployment_path_is_its_forward_bit_for_bit(dtype, batch):
 
 
 # -- the policies ---------------------------------------------------------------------------------
-def test_checkpoint_files_follow_the_stage_naming(tmp_path):
-    from romanflow_lite.stages import Stage
-    stage = Stage("smoke", 0, tmp_path / "run", tmp_path / "data", ["robosuite"])
-    files = latency.checkpoint_files(stage.paths.checkpoints, "robosuite/lift", 2)
-    assert files == {"teacher": stage.checkpoint("03_nfiql", "robosuite/lift", 2),
-                     "student": stage.checkpoint("05_student", "robosuite/lift", 2),
-                     "bc": stage.checkpoint("02_il_bc", "robosuite/lift")}
+def test_checkpoint_files_follow_the_run_folders_naming(tmp_path):
+    from romanflow_lite import series
+    from romanflow_lite.run_folder import RunFolder
+    folder = RunFolder("06", "smoke", 0, tmp_path / "run", tmp_path / "data", ["robosuite"])
+    files = latency.checkpoint_files(folder.paths.checkpoints, "robosuite/lift", 2)
+    assert files == {"teacher": folder.checkpoint(series.NFIQL, "robosuite/lift", 2),
+                     "student": folder.checkpoint(series.STUDENT, "robosuite/lift", 2),
+                     "bc": folder.checkpoint(series.IL_BC, "robosuite/lift")}
+    assert files["teacher"].name == "03_nfiql_robosuite_lift_s2.pt"  # the names users see on disk
 
 
 def save_teacher(teacher, path):

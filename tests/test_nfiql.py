@@ -9,12 +9,12 @@ import torch
 from romanflow_lite import offline_rl, trainer
 from romanflow_lite.config import FlowConfig, NFIQLConfig
 from romanflow_lite.critics import CriticEnsemble, PrefixCritic, ValueNet
-from romanflow_lite.data import ChunkDataset
+from romanflow_lite.chunks import ChunkDataset
 from romanflow_lite.nfiql import (advantage_weights, at_clip, chunk_q, clipped_fraction,
                                   critic_loss, effective_sample_size, expectile_loss,
                                   polyak_update, prefix_targets, saturation_point, weighted_nll)
 from romanflow_lite.policy import FlowPolicy, GaussianBC
-from romanflow_lite.tools.files import load_checkpoint, save_checkpoint
+from romanflow_lite.base.files import load_checkpoint, save_checkpoint
 from romanflow_lite.trainer import NonFiniteError
 
 from conftest import make_episode
@@ -392,13 +392,19 @@ def test_load_nfiql_refuses_other_sizes_and_kinds_by_name(tmp_path):
     assert one_line(e) == (f"{path}: made with actors.flow.FlowConfig.log_scale_bound 5.0, "
                            "this model has 3.0")
 
-    # an older checkpoint records no model_config: torch's error, its first line only
+    # a record that matches the networks but weights that do not (a hand-edited file):
+    # torch's error, its first line only; no record at all is refused by name
     state = load_checkpoint(path)
-    del state["model_config"]
+    state["model_config"] = {**offline_rl.critic_config(other_critics, other_value),
+                             "actors": state["model_config"]["actors"]}
     save_checkpoint(state, path)
     with pytest.raises(ValueError) as e:
         offline_rl.load_nfiql(path, other_critics, other_value, models)
     assert one_line(e).startswith(f"{path}: the weights do not fit these networks: ")
+    del state["model_config"]
+    save_checkpoint(state, path)
+    with pytest.raises(KeyError, match=r"not an NF-IQL checkpoint \(no \['model_config'\]\)"):
+        offline_rl.load_nfiql(path, critics, value, models)
 
 
 def test_resume_refuses_another_actor_flow(tmp_path):
@@ -455,7 +461,7 @@ def test_bf16_keeps_q_v_and_the_losses_float32_and_stays_close_to_fp32(tmp_path)
     assert load_checkpoint(tmp_path / "b.pt")["settings"]["precision"] == "bf16"
     data, critics, value, actors = build()
     h32 = fit(critics, value, actors, data, at_precision("fp32"), tmp_path / "a.pt", progress=False)
-    assert "precision" not in load_checkpoint(tmp_path / "a.pt")["settings"]
+    assert load_checkpoint(tmp_path / "a.pt")["settings"]["precision"] == "fp32"
     assert not exactly_equal(h16, h32)  # bf16 did run, so the closeness below can fail
     for key in ("q_loss", "v_loss", "v_mean", "flow/loss", "flow/nll", "gauss/nll"):
         np.testing.assert_allclose(h16[key], h32[key], rtol=0.05, atol=0.01, err_msg=key)

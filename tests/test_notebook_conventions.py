@@ -7,6 +7,7 @@ from pathlib import Path
 import jupytext
 import pytest
 
+from romanflow_lite import series
 from romanflow_lite.tools import pipeline
 
 NOTEBOOKS = sorted(pipeline.NOTEBOOKS_DIR.glob("[0-9][0-9]_*.ipynb"))
@@ -74,7 +75,7 @@ def test_imports_plumbing_from_package(path):
 
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=IDS)
 def test_declares_outputs_and_title(path):
-    assert path.name[:2] in pipeline.OUTPUTS, f"{path.name} has no entry in pipeline.OUTPUTS"
+    assert path.stem in [nb.name for nb in series.SERIES], f"{path.name} has no entry in romanflow_lite/series.py"
     first = jupytext.read(path).cells[0]
     assert first.cell_type == "markdown" and first.source.lstrip().startswith("# "), (
         f"{path.name}: the first cell should be a markdown title")

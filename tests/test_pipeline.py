@@ -13,6 +13,8 @@ import time
 import jupytext
 import pytest
 
+from romanflow_lite import series as manifest
+from romanflow_lite.series import Notebook
 from romanflow_lite.tools import pipeline
 
 GOOD = '''# %% tags=["parameters"]
@@ -53,18 +55,26 @@ def write_notebook(folder, name, text):
     jupytext.write(nb, folder / f"{name}.ipynb")
 
 
+def declare(monkeypatch, outputs: dict, inputs: dict | None = None, times_code=()):
+    """Stand in for the series manifest (romanflow_lite.series.SERIES, read when a run starts):
+    each notebook number's declared outputs and inputs, and which notebooks time code."""
+    inputs = inputs or {}
+    monkeypatch.setattr(manifest, "SERIES", tuple(
+        Notebook(number, f"{number}_test", outputs=tuple(files), reads_files=tuple(inputs.get(number, ())),
+                 times_code=number in times_code) for number, files in outputs.items()))
+
+
 @pytest.fixture
 def series(tmp_path, monkeypatch):
     nbdir = tmp_path / "notebooks"
     nbdir.mkdir()
     write_notebook(nbdir, "00_first", GOOD.format(name="first"))
     write_notebook(nbdir, "01_second", GOOD.format(name="second"))
-    monkeypatch.setattr(pipeline, "OUTPUTS", {
+    declare(monkeypatch, {
         "00": ["{run_dir}/tables/first.txt"],
         "01": ["{run_dir}/tables/second.txt"],
         "02": ["{run_dir}/tables/never.txt"],
     })
-    monkeypatch.setattr(pipeline, "INPUTS", {"00": [], "01": [], "02": []})
     return nbdir
 
 
@@ -106,8 +116,7 @@ def test_skips_done_notebooks_unless_forced(series, tmp_path, capsys):
 def test_a_glob_output_names_the_files_the_notebook_writes(series, tmp_path, monkeypatch):
     """A glob output (notebook 00's robosuite_*.hdf5) matches nothing before the first run: it is
     checked against what the notebook wrote, not against what was there when it started."""
-    monkeypatch.setattr(pipeline, "OUTPUTS", {"00": ["{run_dir}/tables/fir*.txt"],
-                                              "01": ["{run_dir}/tables/second.txt"]})
+    declare(monkeypatch, {"00": ["{run_dir}/tables/fir*.txt"], "01": ["{run_dir}/tables/second.txt"]})
     run(series, tmp_path, scale="smoke")
     timings = json.loads((tmp_path / "run" / "timings.json").read_text())
     assert timings["notebooks"]["00_first"]["status"] == "ok"
@@ -182,9 +191,10 @@ def test_notebook_without_parameters_cell(series, tmp_path):
 
 
 def test_notebook_without_declared_outputs(series, tmp_path, monkeypatch):
-    monkeypatch.setattr(pipeline, "OUTPUTS", {"00": ["{run_dir}/x"]})
+    declare(monkeypatch, {"00": ["{run_dir}/x"]})
     with pytest.raises(pipeline.PipelineError, match="01_second.ipynb: no declared outputs"):
         run(series, tmp_path, scale="smoke")
+    assert not (tmp_path / "run" / "tables" / "first.txt").exists()  # checked before running any
 
 
 def test_run_dir_not_writable(series, tmp_path):
@@ -239,7 +249,7 @@ def copy_notebook(folder, name, src, dst):
 def write_dataset(path, content: bytes, manifest=True):
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_bytes(content)
-    if manifest:  # as data.write_dataset does: sha256 and size of the file, written after it
+    if manifest:  # as datasets.write_dataset does: sha256 and size of the file, written after it
         (path.parent / f"{path.name}.manifest.json").write_text(json.dumps(
             {"file": path.name, "sha256": hashlib.sha256(content).hexdigest(), "bytes": len(content)}))
 
@@ -252,11 +262,9 @@ def chain(tmp_path, monkeypatch):
     copy_notebook(nbdir, "00_make", 'run / "ran.log"', 'run / "tables" / "made.txt"')
     copy_notebook(nbdir, "01_train", 'data / SCALE / "ds.hdf5"', 'run / "checkpoints" / "01_model.pt"')
     copy_notebook(nbdir, "02_eval", 'run / "checkpoints" / "01_model.pt"', 'run / "tables" / "eval.txt"')
-    monkeypatch.setattr(pipeline, "OUTPUTS", {"00": ["{run_dir}/tables/made.txt"],
-                                              "01": ["{run_dir}/checkpoints/01_model.pt"],
-                                              "02": ["{run_dir}/tables/eval.txt"]})
-    monkeypatch.setattr(pipeline, "INPUTS", {"00": [], "01": ["{data_dir}/{scale}/ds.hdf5"],
-                                             "02": ["{run_dir}/checkpoints/01_*.pt"]})
+    declare(monkeypatch, {"00": ["{run_dir}/tables/made.txt"], "01": ["{run_dir}/checkpoints/01_model.pt"],
+                          "02": ["{run_dir}/tables/eval.txt"]},
+            inputs={"01": ["{data_dir}/{scale}/ds.hdf5"], "02": ["{run_dir}/checkpoints/01_*.pt"]})
     write_dataset(tmp_path / "data" / "smoke" / "ds.hdf5", b"nine episodes")
     return nbdir
 
@@ -315,14 +323,18 @@ def test_fresh_deletes_the_selected_notebooks_checkpoints(chain, tmp_path):
 
 
 def test_notebook_without_declared_inputs(series, tmp_path, monkeypatch):
-    monkeypatch.setattr(pipeline, "INPUTS", {"00": []})
-    with pytest.raises(pipeline.PipelineError, match=r"01_second.ipynb: no declared inputs.*\[\] if"):
+    """What a notebook reads is declared with its entry in the manifest: a notebook without one
+    cannot silently skip over changed data either."""
+    declare(monkeypatch, {"00": []})
+    with pytest.raises(pipeline.PipelineError, match=r"01_second.ipynb: no declared outputs or inputs "
+                       r"for notebook 01: it has no entry in romanflow_lite/series.py SERIES.*"
+                       r"the datasets and checkpoints it reads \(none if it reads none\)"):
         run(series, tmp_path, scale="smoke")
 
 
 # ------------------------------------------------------------------ faults: one line, exit status
 def test_disk_full_in_the_runners_own_writes(series, tmp_path, monkeypatch):
-    real = pipeline.write_json
+    real = pipeline.errors.write_json  # the runner's own writes (errors.save_json)
 
     def full_for(suffix):
         def write_json(path, obj):
@@ -331,7 +343,7 @@ def test_disk_full_in_the_runners_own_writes(series, tmp_path, monkeypatch):
             return real(path, obj)
         return write_json
 
-    monkeypatch.setattr(pipeline, "write_json", full_for("00_first.done.json"))
+    monkeypatch.setattr(pipeline.errors, "write_json", full_for("00_first.done.json"))
     with pytest.raises(pipeline.PipelineError) as err:
         run(series, tmp_path, scale="smoke", only="00")
     assert err.value.code == pipeline.EXIT_DISK_FULL
@@ -341,7 +353,7 @@ def test_disk_full_in_the_runners_own_writes(series, tmp_path, monkeypatch):
     executed = tmp_path / "run" / "notebooks" / "00_first.ipynb"
     json.loads(executed.read_text())  # renamed into place whole
     assert not list(executed.parent.glob(".*.tmp"))
-    monkeypatch.setattr(pipeline, "write_json", full_for("timings.json"))
+    monkeypatch.setattr(pipeline.errors, "write_json", full_for("timings.json"))
     with pytest.raises(pipeline.PipelineError, match=r"^disk full: cannot write .*/timings.json "
                        r"\(before running 00_first.ipynb\)") as err:
         run(series, tmp_path, scale="smoke", only="00")
@@ -409,10 +421,12 @@ time.sleep(120)
 
 DRIVER = '''import json, sys
 from pathlib import Path
+from romanflow_lite import series
+from romanflow_lite.series import Notebook
 from romanflow_lite.tools import pipeline
-pipeline.NOTEBOOKS_DIR = Path(sys.argv[1])
-pipeline.OUTPUTS = {"00": ["{run_dir}/tables/first.txt"], "01": ["{run_dir}/tables/second.txt"]}
-pipeline.INPUTS = {"00": [], "01": []}
+pipeline.request.NOTEBOOKS_DIR = Path(sys.argv[1])
+series.SERIES = (Notebook("00", "00_first", outputs=("{run_dir}/tables/first.txt",)),
+                 Notebook("01", "01_second", outputs=("{run_dir}/tables/second.txt",)))
 sys.exit(pipeline.main(sys.argv[2:]))
 '''
 
@@ -510,7 +524,8 @@ def test_disk_full_while_papermill_saves_the_executed_notebook(series, tmp_path)
     result = json.loads(proc.stdout.split("ROMANFLOW_RESULT ")[-1])
     assert result["status"] == "disk_full"
     assert result["error"] == "cannot write the executed notebook: No space left on device"
-    note = pipeline._keep_executed(out, tmp_path / "00_first.ipynb", tmp_path / "00_first.failed.ipynb", ok=False)
+    note = pipeline.execute.keep_executed(out, tmp_path / "00_first.ipynb", tmp_path / "00_first.failed.ipynb",
+                                          ok=False)
     assert note == "; no partial notebook kept (it could not be written whole)"
     assert not out.exists() and not (tmp_path / "00_first.failed.ipynb").exists()
 
@@ -557,10 +572,9 @@ def parallel(tmp_path, monkeypatch):
     nbdir.mkdir()
     for name in ("00_a", "01_b", "02_c", "03_d"):
         write_notebook(nbdir, name, TIMED.format(name=name[3:], sleep=3, ok=True))
-    monkeypatch.setattr(pipeline, "OUTPUTS", {k: [f"{{run_dir}}/tables/{n}.json"]
-                                              for k, n in {"00": "a", "01": "b", "02": "c", "03": "d"}.items()})
-    monkeypatch.setattr(pipeline, "INPUTS", {"00": [], "01": [], "02": ["{run_dir}/tables/a.json"], "03": []})
-    monkeypatch.setattr(pipeline, "TIMES_CODE", {"03"})
+    declare(monkeypatch, {k: [f"{{run_dir}}/tables/{n}.json"]
+                          for k, n in {"00": "a", "01": "b", "02": "c", "03": "d"}.items()},
+            inputs={"02": ["{run_dir}/tables/a.json"]}, times_code={"03"})
     monkeypatch.setattr(os, "cpu_count", lambda: 4)
     return nbdir
 

@@ -1,4 +1,4 @@
-"""The results report (tools/report.py) on hand-built results: rows and their sources, tables,
+"""The results report (tools/report/) on hand-built results: rows and their sources, tables,
 paired claims, the paper's numbers, run against reference, the reference folder and the README."""
 import json
 import math
@@ -9,8 +9,9 @@ import pytest
 from scipy import stats
 
 import romanflow_lite  # noqa: F401
+from romanflow_lite import series
 from romanflow_lite.tools import report
-from romanflow_lite.tools import results as res
+from romanflow_lite.base import results as res
 
 Z = 1.959963984540054
 MW_TASKS = {"reach": "Easy", "door-open": "Easy", "pick-place": "Hard"}
@@ -84,10 +85,10 @@ def test_paper_tables_are_transcribed_consistently():
     assert rows["NF-IQL"]["Mean"][0] == pytest.approx((100 + 96 + 85) / 3)
     assert report.paper_rows("robosuite", ["lift", "can"])["IL"]["Mean"][0] == pytest.approx((100 + 97) / 2)
     # the claims' paper values, from the tables: +8.3 points; 78.5 / 81.1 ("approximately 97%")
-    diff, ratio = report.CLAIMS[0], report.CLAIMS[3]
+    diff, ratio = series.CLAIMS[0], series.CLAIMS[3]
     assert report.paper_claim(diff, "metaworld")["Mean"] == pytest.approx(81.1 - 72.8)
     assert report.paper_claim(ratio, "metaworld")["Mean"] == pytest.approx(78.5 / 81.1)
-    assert report.paper_claim(report.CLAIMS[1], "metaworld") == {}
+    assert report.paper_claim(series.CLAIMS[1], "metaworld") == {}
 
 
 # ----------------------------------------------------------------------------- rows and tables
@@ -242,7 +243,7 @@ def test_save_reference_copies_a_complete_run_with_provenance(tmp_path, monkeypa
     assert prov["benchmarks"] == ["metaworld", "robosuite"]
     assert set(prov["files"]) == {f"results/{k}_{kind}.json" for k in report.STAGE_FILES
                                   for kind in ("results", "summary")} | {"timings.json"}
-    from romanflow_lite.tools.files import sha256_file
+    from romanflow_lite.base.files import sha256_file
     assert all(sha256_file(target / f) == h for f, h in prov["files"].items())
     assert report.reference_scales(root) == ["lite"]
     section = report.readme_section(root)

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 import romanflow_lite  # noqa: F401
-from romanflow_lite.tools import results as ev
+from romanflow_lite.base import results as ev
 
 
 # ----------------------------------------------------------------------------- statistics

@@ -7,11 +7,11 @@ import torch
 
 from romanflow_lite import trainer
 from romanflow_lite.config import FlowConfig, ILConfig
-from romanflow_lite.data import ChunkDataset
+from romanflow_lite.chunks import ChunkDataset
 from romanflow_lite.il import NLLLearner
 from romanflow_lite.policy import ContextEncoder, FlowPolicy, GaussianBC
 from romanflow_lite.trainer import NonFiniteError, lr_factor
-from romanflow_lite.tools.files import load_checkpoint, save_checkpoint, sha256_file
+from romanflow_lite.base.files import load_checkpoint, save_checkpoint, sha256_file
 
 from conftest import make_episode
 
@@ -163,11 +163,12 @@ def test_resume_refuses_changed_settings(tmp_path):
 
 
 def test_weights_that_do_not_fit_are_named_in_one_line(tmp_path):
-    """A checkpoint recording no model_config (an older one): torch's error, first line only."""
+    """A model_config that matches the model but weights that do not (a hand-edited file):
+    torch's error, first line only."""
     train, val = toy_data()
     fit(make_policy(), train, val, CFG, tmp_path / "g.pt", stop_after=4, progress=False)
     state = load_checkpoint(tmp_path / "g.pt")
-    del state["model_config"]
+    state["model_config"] = NLLLearner(make_policy("bc"), CFG, val).model_config()
     save_checkpoint(state, tmp_path / "g.pt")
     with pytest.raises(ValueError, match="g.pt: the checkpoint's weights do not fit") as e:
         fit(make_policy("bc"), train, val, CFG, tmp_path / "g.pt", progress=False)
@@ -183,8 +184,46 @@ def test_checkpoint_is_flat_and_an_old_one_is_refused_by_name(tmp_path):
     assert state["settings"]["val_seed"] == 0 and state["settings"]["seed"] == 0
     del state["settings"]
     save_checkpoint(state, tmp_path / "e.pt")
-    with pytest.raises(ValueError, match=r"e.pt: no 'settings' key"):
+    with pytest.raises(ValueError, match=r"e.pt: no 'settings' key \(not a checkpoint of trainer.fit\?\)"):
         fit(make_policy(), train, val, CFG, tmp_path / "e.pt", progress=False)
+    del state["model_config"]
+    save_checkpoint(state, tmp_path / "e.pt")
+    with pytest.raises(ValueError, match=r"e.pt: no 'settings', 'model_config' keys"):
+        fit(make_policy(), train, val, CFG, tmp_path / "e.pt", progress=False)
+
+
+def test_every_checkpoint_records_its_format_and_one_without_it_is_refused(tmp_path):
+    """base.files writes "format": CHECKPOINT_FORMAT into every checkpoint; load_checkpoint (so
+    fit and every loader) refuses one without it or with an older one, naming the file and how
+    to make it again (the notebook's number is the name's prefix)."""
+    from romanflow_lite.base import files
+
+    train, val = toy_data()
+    path = tmp_path / "02_il_flow_metaworld.pt"
+    fit(make_policy(), train, val, CFG, path, stop_after=4, progress=False)
+    state = load_checkpoint(path)
+    assert state["format"] == files.CHECKPOINT_FORMAT == 2
+    assert torch.load(files.save_checkpoint({"x": 1}, tmp_path / "x.pt"))["format"] == 2
+    del state["format"]
+    torch.save(state, path)  # as the kit wrote checkpoints before they had a format
+    with pytest.raises(ValueError) as e:
+        load_checkpoint(path)
+    assert str(e.value) == (f"{path}: records no checkpoint format (written by an older version "
+                            "of the kit); regenerate it: rerun notebook 02, which makes it, with "
+                            "--fresh: ./run.sh pipeline --only 02 --fresh (with the run's --scale)")
+    with pytest.raises(ValueError, match=r"02_il_flow_metaworld.pt: records no checkpoint format"):
+        fit(make_policy(), train, val, CFG, path, progress=False)  # not resumed, not retrained
+    torch.save({**state, "format": 1}, path)
+    with pytest.raises(ValueError, match=r"02_il_flow_metaworld.pt: has checkpoint format 1, older "
+                                         r"than this version's 2; .*--only 02 --fresh"):
+        load_checkpoint(path)
+    torch.save(state, tmp_path / "old.pt")  # a name without a notebook number: the general hint
+    with pytest.raises(ValueError, match=r"old.pt: records no checkpoint format.*rerun the notebook "
+                                         r"that makes it with --fresh, e\.g\. \./run\.sh pipeline "
+                                         r"--only 02 --fresh"):
+        load_checkpoint(tmp_path / "old.pt")
+    with pytest.raises(ValueError, match=r"a checkpoint's 'format' key is the file format \(2\), got 1"):
+        files.save_checkpoint({**state, "format": 1}, tmp_path / "y.pt")
 
 
 def test_a_non_finite_gradient_norm_is_named(tmp_path):
@@ -294,9 +333,8 @@ def test_the_fp32_path_is_the_plain_float32_training_bit_for_bit(tmp_path, kind)
     fit(by_fit, train, val, FP32, tmp_path / "a.pt", progress=False)
     plain_fp32_training(by_hand, train, FP32)
     assert same_weights(by_fit, by_hand)
-    # an fp32 run records no precision: its settings are those of a run before bf16 existed,
-    # so such checkpoints resume unchanged
-    assert "precision" not in load_checkpoint(tmp_path / "a.pt")["settings"]
+    # every run records its path where resume checks it, fp32 too
+    assert load_checkpoint(tmp_path / "a.pt")["settings"]["precision"] == "fp32"
 
 
 def test_bf16_autocast_keeps_weights_log_det_and_losses_in_float32(tmp_path):
@@ -353,7 +391,7 @@ def test_auto_takes_bf16_only_where_the_cpu_has_bf16_units(tmp_path, monkeypatch
     fit(auto, train, val, at_precision("auto"), tmp_path / "a.pt", progress=False)
     fit(plain, train, val, FP32, tmp_path / "b.pt", progress=False)
     assert same_weights(auto, plain)
-    assert "precision" not in load_checkpoint(tmp_path / "a.pt")["settings"]
+    assert load_checkpoint(tmp_path / "a.pt")["settings"]["precision"] == "fp32"
     monkeypatch.setattr(trainer, "cpu_bf16_units", lambda: ("amx_bf16",))
     assert trainer.resolve_precision("auto") == "bf16"
     fit(make_policy(), train, val, at_precision("auto"), tmp_path / "c.pt", progress=False)

@@ -10,6 +10,8 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
+from romanflow_lite import hubl, nfiql  # noqa: E402
+from romanflow_lite.nfiql import weight_summary  # noqa: E402
 from romanflow_lite.tools import widgets  # noqa: E402
 
 TAUS = (0.5, 0.7, 0.9)
@@ -43,7 +45,7 @@ def brute_histogram(weights, edges):
 def test_summary_against_brute_force(data, beta, clip):
     advantages, _, operator = data
     adv = advantages[0.7]
-    s = widgets.weight_summary(adv, beta, clip, operator)
+    s = weight_summary(adv, beta, clip, operator)
     w = brute_weights(adv, beta, clip)
     n = len(adv)
 
@@ -73,9 +75,36 @@ def test_summary_against_brute_force(data, beta, clip):
 
 def test_beta_zero_weighs_every_sample_alike(data):
     advantages, _, operator = data
-    s = widgets.weight_summary(advantages[0.5], 0.0, 10.0, operator)
+    s = weight_summary(advantages[0.5], 0.0, 10.0, operator)
     assert np.all(s["weights"] == 1.0) and s["fraction_clipped"] == 0.0
     assert math.isinf(s["saturation_point"]) and s["ess_fraction"] == pytest.approx(1.0)
+
+
+def test_the_widget_and_critic_quality_use_one_weight_summary(data, monkeypatch):
+    """nfiql.weight_summary is the one per-operator weight summary: the explorer and HUBL's
+    critic_quality both call it, and critic_quality's weight numbers are its numbers."""
+    assert widgets.weight_summary is hubl.weight_summary is nfiql.weight_summary
+    advantages, task, operator = data
+    calls = []
+
+    def spy(*args, **kwargs):
+        calls.append(len(args[0]))
+        return nfiql.weight_summary(*args, **kwargs)
+
+    monkeypatch.setattr(widgets, "weight_summary", spy)
+    monkeypatch.setattr(hubl, "weight_summary", spy)
+    widgets.AdvantageExplorer(advantages, task, operator, beta=2.0, clip=5.0)
+    assert calls == [len(operator)]
+    adv = advantages[0.7].astype(np.float64)
+    ok = operator == "clean"
+    q = hubl.critic_quality(adv, np.zeros_like(adv), adv, operator, ok, beta=2.0, clip=5.0,
+                            adv_scale=1.0)
+    assert calls == [len(operator)] * 2
+    s = nfiql.weight_summary(adv / (1.0 + 1e-12), 2.0, 5.0, operator)
+    assert q["ess_fraction"] == s["ess_fraction"] and q["fraction_clipped"] == s["fraction_clipped"]
+    assert list(q["operators"]) == sorted(s["operators"])
+    for name, o in q["operators"].items():
+        assert {k: o[k] for k in s["operators"][name]} == s["operators"][name]
 
 
 def left_bars(explorer):
@@ -182,15 +211,15 @@ def test_bad_inputs_name_the_parameter(data):
     advantages, task, operator = data
     adv = advantages[0.5]
     with pytest.raises(ValueError, match="beta"):
-        widgets.weight_summary(adv, -1.0, 10.0, operator)
+        weight_summary(adv, -1.0, 10.0, operator)
     with pytest.raises(ValueError, match="clip"):
-        widgets.weight_summary(adv, 1.0, 0.0, operator)
+        weight_summary(adv, 1.0, 0.0, operator)
     with pytest.raises(ValueError, match="operator"):
-        widgets.weight_summary(adv, 1.0, 10.0, operator[:-1])
+        weight_summary(adv, 1.0, 10.0, operator[:-1])
     with pytest.raises(ValueError, match="advantages"):
-        widgets.weight_summary(adv[:0], 1.0, 10.0, operator[:0])
+        weight_summary(adv[:0], 1.0, 10.0, operator[:0])
     with pytest.raises(ValueError, match="advantages"):
-        widgets.weight_summary(np.array([0.0, np.nan]), 1.0, 10.0, ["a", "b"])
+        weight_summary(np.array([0.0, np.nan]), 1.0, 10.0, ["a", "b"])
     with pytest.raises(ValueError, match="tau=0.6"):
         widgets.pick_tau(advantages, 0.6)
     with pytest.raises(ValueError, match="advantages"):

@@ -143,34 +143,22 @@ ROBOSUITE = Benchmark(
     canonical=rt.resolve_task, short=rt.short_name, miscal_slices=rt.seen_positions,
     env_args=rt.env_args, train_ids=rt.train_placement_ids, eval_ids=rt.eval_placement_ids,
     overrides={
-        # lite: the same 256k samples as 1000 x 256 (which left Can and Square at 0), in more, smaller
-        # steps: Can 27/40 and Lift 35/40 on unseen training-range placements, one seed
-        # (environment.md, "robosuite at lite"). bf16 is cheaper per sample at 128. Square learns
-        # only from 600 episodes with its grasp geometry in the state, and its validation NLL still
-        # fell at 6000 steps (19/40 there): 12000 ("Square: the grasp geometry in the state").
-        # Can: 150 episodes cured the overfitting of 60 and reached 17/20 at 4000 steps against
-        # 27/40 from 60 at 2000 (training-range placements); 300 episodes did worse than 150 at two
-        # training seeds, 94/160 against 133/160 ("Can IL: more data and other temperatures").
+        # lite steps, batch and per-task data: data/findings.md, "robosuite: the imitation-learning recipe"
         ILConfig: {"smoke": dict(steps=20), "lite": dict(steps=2000, batch_size=128),
                    "lite/can": dict(steps=4000), "lite/square": dict(steps=12000), "full": dict(steps=20000)},
         NFIQLConfig: {"*": dict(gamma=0.997, clip=20.0, hubl_alpha=0.15),  # the paper's RoboMimic HUBL
                       "smoke": dict(warmup_steps=5, steps=5),
-                      # Square, from the 12000-step IL (33/40 on training-range placements):
-                      # 2000 + 3000 kept 33/40 at beta 0.5 (ESS/n 0.81) and gave 31/40 at beta 2
-                      # (ESS/n 0.20). It was 500 + 500, 1/24 of the IL's steps
+                      # lite schedule: data/findings.md, "NF-IQL schedule on robosuite"
                       "lite": dict(warmup_steps=2000, steps=3000),
                       "full": dict(warmup_steps=5000, steps=20000)},
-        # 10 envs at a time: a robosuite env holds about 135 MB, and the loop is simulation-bound, so
-        # a larger batch only costs memory and start-up. 50 Can episodes at 1 thread: 50 envs 7.0 GB
-        # peak and 190 s (53 s of it building the envs), 25 envs 3.9 GB and 153 s, 10 envs 2.1 GB
-        # and 140 s (environment.md, "robosuite facts")
+        # 10 envs at a time: data/findings.md, "robosuite evaluation: 10 envs at a time"
         EvalConfig: {"*": dict(seeds=(0,), max_envs=10), "smoke": dict(episodes_per_task=1),
                      "lite": dict(episodes_per_task=50), "full": dict(episodes_per_task=50)},
         CollectConfig: {"*": dict(cal_episodes=6),
                         "smoke": dict(tasks=("lift",), episodes_per_task=2, cal_iters=0),
                         "lite": dict(episodes_per_task=60, cal_iters=3),
-                        "lite/can": dict(episodes_per_task=150),      # 60: 27/40, 150: 17/20 (see ILConfig)
-                        "lite/square": dict(episodes_per_task=600),   # 200 left IL at 6/40 (see ILConfig)
+                        "lite/can": dict(episodes_per_task=150),      # data/findings.md, "Can from 150 episodes"
+                        "lite/square": dict(episodes_per_task=600),   # data/findings.md, "Square: the grasp geometry in the state"
                         "full": dict(episodes_per_task=200, cal_episodes=10, cal_iters=4)},
     },
 )
@@ -225,3 +213,10 @@ def of_dataset(name: str) -> tuple[Benchmark, str | None]:
                          + ("one dataset per task, e.g. " + record.dataset_names()[0] if record.per_task
                             else f"one dataset for all tasks, {record.name!r}"))
     return record, (record.canonical(task) if task else None)
+
+
+def result_groups(results: Mapping, name: str) -> dict[str, list[str]]:
+    """The default groups (columns) of every task that any method of benchmark `name` has
+    results for, in the results schema of `base/results.py`."""
+    tasks = sorted({t for m in results[name].values() for c in m.values() for t in c})
+    return benchmark(name).groups_of(tasks)

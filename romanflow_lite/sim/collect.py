@@ -63,7 +63,7 @@ from typing import Callable, Iterable, Sequence
 import numpy as np
 from tqdm.auto import tqdm
 
-from ..tools.files import project_path, read_json, write_json
+from ..base.files import project_path, read_json, write_json
 from ..config import CollectConfig, check_scale
 from .benchmarks import BENCHMARKS, METAWORLD, Benchmark, benchmark, of_dataset
 
@@ -245,7 +245,7 @@ def plan_episodes(sim: Benchmark, task: str, n: int, seed: int, stream: int = 0,
 
 def rollout(env, operator: Operator, goal_id: int):
     """Play one episode until the first success or the env's horizon; returns (Episode, perturbed mask)."""
-    from ..data import Episode
+    from ..datasets import Episode
     obs = env.reset(goal_id)
     operator.reset()
     rows = {"obs": [], "next_obs": [], "actions": [], "dense": [], "success": [], "perturbed": []}
@@ -530,22 +530,18 @@ def dataset_path(data_dir, scale: str, name: str) -> Path:
     return project_path(data_dir) / scale / record.dataset_file(task)
 
 
-def dataset_tasks(name: str, cfg: CollectConfig) -> list[str]:
-    """The tasks in dataset `name`: its one task, or the config's (all of the benchmark's if ())."""
-    record, task = of_dataset(name)
-    return [task] if task else [record.canonical(t) for t in cfg.tasks] or list(record.tasks)
-
-
-def ensure_dataset(data_dir, scale: str, name: str, seed: int = 0) -> Path:
-    """The path of notebook 00's dataset `name`, generating it first (same settings) if missing."""
+def existing_dataset(data_dir, scale: str, name: str) -> Path:
+    """The path of notebook 00's dataset `name`, its observation layout checked against today's
+    records; a FileNotFoundError saying how to make it if it is missing (nothing is generated
+    here: a training or evaluation never starts a data generation of its own)."""
     path = dataset_path(data_dir, scale, name)
     record, task = of_dataset(name)
-    if path.exists():
-        check_obs_layout(path, record, [task] if task else list(record.tasks))
-    else:
-        cfg = record.config(CollectConfig, scale, task=task, seed=seed)
-        collect(record.name, dataset_tasks(name, cfg), cfg.episodes_per_task, cfg, path, scale,
-                quiet=True)
+    if not path.exists():
+        raise FileNotFoundError(
+            f"{path}: no dataset {name!r} at scale {scale}; run notebook 00 first (same DATA_DIR and "
+            f"SCALE), or: python -m romanflow_lite.sim.collect {record.name} --scale {scale} "
+            f"--data-dir {data_dir}" + (f" --tasks {task}" if task else ""))
+    check_obs_layout(path, record, [task] if task else list(record.tasks))
     return path
 
 
@@ -561,7 +557,7 @@ def collect(name: str, tasks: Sequence[str], episodes_per_task: int, cfg: Collec
     out = Path(out)
     sim = benchmark(name)
     if out.exists() and not force:
-        from ..data import load_dataset
+        from ..datasets import load_dataset
         check_existing(out, sim, tasks, episodes_per_task, cfg.seed)
         ds = load_dataset(out)
         report = dict(out=str(out), skipped=True, table=success_table(ds.episodes))
@@ -583,7 +579,7 @@ def collect(name: str, tasks: Sequence[str], episodes_per_task: int, cfg: Collec
                  operator_base_param=json.dumps(BASE_PARAM), operator_param_cap=json.dumps(PARAM_CAP),
                  strengths=json.dumps(strengths), target_success=cfg.target_success,
                  reward="sparse: 1 and done at the first success, episode ends there; time limit: done 0")
-    from ..data import write_dataset
+    from ..datasets import write_dataset
     manifest = write_dataset(out, episodes, attrs)
     table = success_table(episodes)
     report = dict(out=str(out), skipped=False, table=table, strengths=strengths,
@@ -631,7 +627,7 @@ def check_obs_layout(out: Path, sim: Benchmark, tasks: Sequence[str]) -> None:
     """Refuse a generated dataset whose observation keys or widths are not what the envs give
     now (e.g. Square's state before its grasp geometry was added): a policy trained on it would
     fail on the first evaluation step."""
-    from ..data import DataError, manifest_path
+    from ..datasets import DataError, manifest_path
     mpath = manifest_path(out)
     if not mpath.exists():
         return
@@ -645,7 +641,7 @@ def check_obs_layout(out: Path, sim: Benchmark, tasks: Sequence[str]) -> None:
 def check_existing(out: Path, sim: Benchmark, tasks: Sequence[str], episodes_per_task: int,
                    seed: int) -> None:
     """Refuse to reuse a dataset made with other settings (its manifest says which)."""
-    from ..data import DataError, manifest_path
+    from ..datasets import DataError, manifest_path
     mpath = manifest_path(out)
     if not mpath.exists():
         return  # a file without a manifest (e.g. a real robomimic file) is the user's choice

@@ -42,7 +42,7 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-from ..tools.files import atomic_path
+from ..base.files import atomic_path
 
 GOAL_SEED = 0            # seed of metaworld.MT1 that draws the 50 goal variations per task
 N_GOALS = 50             # goal variations per task

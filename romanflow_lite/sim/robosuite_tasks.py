@@ -14,7 +14,7 @@ key ends with 7 numbers RoboMimic's files do not have (`GRASP_LAYOUT`): the vect
 to the nut's handle, and the handle's and the gripper's yaw as (cos 2y, sin 2y). They are a pure
 function of the other parts (`square_grasp_geometry`), so they add no information, only the
 geometry a small network failed to learn from 600 episodes: lite IL on Square went from 2 to 15
-successes of 40 with them at temperature 0.3, 19 at 0.5 (environment.md, "Square: the grasp
+successes of 40 with them at temperature 0.3, 19 at 0.5 (data/findings.md, "Square: the grasp
 geometry in the state").
 
 Action. 7-D in [-1, 1]: [dx, dy, dz, drx, dry, drz, gripper]. Position and rotation are deltas

@@ -18,7 +18,7 @@ the goal id alone, so a repeated id would replay the same episode under a determ
 the call, so a sampling policy that uses them gives the same numbers for the same seed, task
 list and batch layout.
 
-The per-task counts an evaluation returns go into the results schema of `tools/results.py`.
+The per-task counts an evaluation returns go into the results schema of `base/results.py`.
 """
 from __future__ import annotations
 
@@ -33,7 +33,8 @@ import numpy as np
 
 from . import mt50
 from .benchmarks import METAWORLD, of_task
-from ..tools.files import write_json
+from .. import series
+from ..base.files import write_json
 
 Policy = Callable[[np.ndarray, np.ndarray], np.ndarray]
 
@@ -252,7 +253,7 @@ def main(argv=None) -> None:
     b.add_argument("--repeats", type=int, default=3)
     b.add_argument("--chunk", type=int, default=5)
     b.add_argument("--out", default=None, help="optional JSON file for the numbers")
-    e = sub.add_parser("expert", help="sanity rows: scripted expert and random policy")
+    e = sub.add_parser("expert", help="sanity rows: MetaWorld's experts and a random policy")
     e.add_argument("--tasks", nargs="*", default=None, help="MT50 task names (default: all 50)")
     e.add_argument("--episodes", type=int, default=10)
     e.add_argument("--out", default=None, help="optional results JSON")
@@ -266,14 +267,14 @@ def main(argv=None) -> None:
         if args.out:
             write_json(args.out, res)
     else:
-        from ..tools.results import add_result, markdown_table, save_results
+        from ..base.results import add_result, markdown_table, save_results
         tasks = args.tasks or list(METAWORLD.tasks)
         results: dict = {}
         rand = random_policy(METAWORLD.action_dim, METAWORLD.chunk)
-        for name, pol, H in (("scripted expert", mt50.expert_policy(tasks), 1), ("random", rand, METAWORLD.chunk)):
+        for name, pol, H in ((series.EXPERT, mt50.expert_policy(tasks), 1), ("random", rand, METAWORLD.chunk)):
             run = evaluate(pol, tasks, args.episodes, chunk=H)
             add_result(results, METAWORLD.name, name, 0, run.counts)
-        print(markdown_table(results, METAWORLD.name))
+        print(markdown_table(results, METAWORLD.name, METAWORLD.groups_of(tasks)))
         if args.out:
             save_results(args.out, results)
 

@@ -1,2 +1,2 @@
-"""Tooling around the method: atomic files, results statistics and tables, plots, the
-advantage-weight widget, video, the papermill pipeline and the benchmarks."""
+"""The top floor: the papermill pipeline, the results report, the benchmarks, the latency
+harness, plots, the advantage-weight widget and videos. Nothing below imports from here."""

@@ -10,9 +10,7 @@ use a second core better than the cached path's one-token steps do.
 from __future__ import annotations
 
 import argparse
-import statistics
 import sys
-import time
 from typing import Callable
 
 import torch
@@ -20,38 +18,8 @@ from tqdm.auto import tqdm
 
 from ..config import SCALES, FlowConfig
 from . import latency, train_bench
-from .files import write_json
-
-
-def median_seconds(fn: Callable[[], object], repeats: int, warmup: int = 3) -> float:
-    """Median wall time of fn() over `repeats` calls, after `warmup` untimed calls."""
-    for _ in range(warmup):
-        fn()
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
-
-
-def median_seconds_interleaved(fns: dict[str, Callable[[], object]], repeats: int,
-                               warmup: int = 3) -> dict[str, float]:
-    """Median wall time of each fn, timing them in turn within every repeat.
-
-    On a shared machine the load changes from second to second; interleaving exposes the
-    compared paths to the same load, so their ratio is fairer than two separate runs.
-    """
-    for _ in range(warmup):
-        for fn in fns.values():
-            fn()
-    times: dict[str, list[float]] = {name: [] for name in fns}
-    for _ in range(repeats):
-        for name, fn in fns.items():
-            t0 = time.perf_counter()
-            fn()
-            times[name].append(time.perf_counter() - t0)
-    return {name: statistics.median(ts) for name, ts in times.items()}
+from ..base.files import write_json
+from ..base.timer import median_ms, time_calls
 
 
 def bench_flow(args) -> dict:
@@ -85,13 +53,13 @@ def bench_flow(args) -> dict:
         loss.backward()
         opt.step()
 
-    r["train_step_ms_b256"] = 1e3 * median_seconds(train_step, args.repeats)
+    r["train_step_ms_b256"] = median_ms(train_step, args.repeats)
     progress.update()
 
     a, c = batch(1024)
     with torch.inference_mode():
-        t = median_seconds(lambda: flow.log_prob(a, c), args.repeats)
-    r["log_prob_samples_per_s_b1024"] = 1024 / t
+        ms = median_ms(lambda: flow.log_prob(a, c), args.repeats)
+    r["log_prob_samples_per_s_b1024"] = 1024 / (ms / 1e3)
     progress.update()
 
     for B in (1, 64):
@@ -101,11 +69,10 @@ def bench_flow(args) -> dict:
             # a speed-up only counts between correct paths: they must give the same chunk
             diff = flow.inverse(z, c, "fast").actions - flow.inverse(z, c, "naive").actions
             r[f"max_abs_diff_cached_naive_b{B}"] = diff.abs().max().item()
-            t = median_seconds_interleaved(
-                {"cached": lambda: flow.inverse(z, c, "fast"),
-                 "naive": lambda: flow.inverse(z, c, "naive")}, args.repeats)
-        for name, seconds in t.items():
-            r[f"inverse_{name}_ms_b{B}"] = 1e3 * seconds
+            t = time_calls({"cached": lambda: flow.inverse(z, c, "fast"),
+                            "naive": lambda: flow.inverse(z, c, "naive")}, args.repeats)
+        for name, timing in t.items():
+            r[f"inverse_{name}_ms_b{B}"] = timing["median_ms"]
         r[f"speedup_cached_over_naive_b{B}"] = r[f"inverse_naive_ms_b{B}"] / r[
             f"inverse_cached_ms_b{B}"]
         progress.update()

@@ -13,7 +13,7 @@ the context encoder, the conversions and the clamp are inside the time. The poli
     student          the one-step student with the teacher's encoder (acts at z = 0)
     bc               the Gaussian-BC baseline (one MLP pass): the floor
 
-How. `time_policies`: untimed warm-up calls, then rounds in which every policy is called once,
+How. `base/timer.time_calls`: untimed warm-up calls, then rounds in which every policy is called once,
 in an order rotated from round to round, so that a change of load on a shared machine hits all
 policies alike; per policy the median and the inter-quartile range of the per-call
 `time.perf_counter` times. The torch thread count is the caller's (the bench and the notebook
@@ -63,9 +63,11 @@ import numpy as np
 import torch
 from torch import nn
 
+from .. import policies, series
+from ..base.files import load_checkpoint
+from ..base.timer import time_calls
 from ..config import DistillConfig, FlowConfig, ILConfig
 from ..student import OneStepPolicy, count_parameters
-from .files import load_checkpoint
 
 POLICIES = ("teacher_naive", "teacher_cached", "student", "bc")
 LABELS = {"teacher_naive": "NF-IQL teacher, naive inverse",
@@ -75,44 +77,6 @@ RANDOM_OBS_DIM = 39  # random-weight policies see MetaWorld's 39-dim state (only
 
 
 # ----------------------------------------------------------------------------- the harness
-
-def summarize(samples_s: Sequence[float]) -> dict:
-    """Median and quartiles (ms) of per-call times in seconds: the median is robust to the
-    slow outliers a shared machine produces; the IQR says how much a single call varies."""
-    if len(samples_s) == 0:
-        raise ValueError("summarize: no timings")
-    q1, med, q3 = (1e3 * float(v) for v in np.percentile(np.asarray(samples_s), [25, 50, 75]))
-    return {"median_ms": med, "q1_ms": q1, "q3_ms": q3, "iqr_ms": q3 - q1, "repeats": len(samples_s)}
-
-
-def time_policies(calls: Mapping[str, Callable[[], object]], repeats: int, warmup: int = 3,
-                  clock: Callable[[], float] = time.perf_counter) -> dict[str, dict]:
-    """{name: summarize(per-call times)} of each zero-argument call, timed interleaved.
-
-    `warmup` untimed rounds first (allocator, caches, lazy initialisation), then `repeats`
-    rounds; round r calls the policies in their order rotated by r, so none is always first
-    after another's work. Each time is one call, start to return (the call must block until its
-    result exists: the policies here return numpy arrays, so they do)."""
-    if not calls:
-        raise ValueError("time_policies: no policies to time")
-    if not (isinstance(repeats, int) and repeats >= 1):
-        raise ValueError(f"time_policies: repeats must be an integer >= 1, got {repeats!r}")
-    if not (isinstance(warmup, int) and warmup >= 0):
-        raise ValueError(f"time_policies: warmup must be an integer >= 0, got {warmup!r}")
-    names = list(calls)
-    for name in names:
-        if not callable(calls[name]):
-            raise TypeError(f"time_policies: {name!r} is not callable")
-    samples: dict[str, list[float]] = {name: [] for name in names}
-    for r in range(warmup + repeats):
-        k = r % len(names)
-        for name in names[k:] + names[:k]:
-            t0 = clock()
-            calls[name]()
-            if r >= warmup:
-                samples[name].append(clock() - t0)
-    return {name: summarize(samples[name]) for name in names}
-
 
 def parse_counts(text: str, option: str) -> list[int]:
     """"1,50" -> [1, 50] for a command-line option of positive integers, else a ValueError
@@ -146,35 +110,12 @@ class Policies:
 
 
 def checkpoint_files(checkpoints: str | os.PathLike, name: str, seed: int) -> dict[str, Path]:
-    """The files notebooks 03, 05 and 02 write for dataset `name` (Stage.checkpoint's naming):
+    """The files notebooks 03, 05 and 02 write for dataset `name` (the series manifest's names):
     the NF-IQL teacher and the student of stage seed `seed`, and the BC baseline."""
-    stem, folder = name.replace("/", "_"), Path(checkpoints)
-    return {"teacher": folder / f"03_nfiql_{stem}_s{seed}.pt",
-            "student": folder / f"05_student_{stem}_s{seed}.pt",
-            "bc": folder / f"02_il_bc_{stem}.pt"}
-
-
-@dataclass
-class _Sizes:
-    """What `il.build_policy` reads of a StageData: a checkpoint's recorded sizes stand in for
-    the dataset (the normalisation comes with the weights), so timing needs no data."""
-
-    obs_dim: int
-    n_tasks: int
-
-    @property
-    def stats(self) -> dict:
-        return {"mean": np.zeros(self.obs_dim), "std": np.ones(self.obs_dim)}
-
-
-def _recorded_sizes(path: Path, *keys: str) -> _Sizes:
-    config = load_checkpoint(path).get("model_config", {})
-    for key in keys:
-        config = config.get(key, {})
-    if "obs_dim" not in config:
-        raise ValueError(f"{path}: records no model_config{''.join(f'[{k!r}]' for k in keys)} "
-                         "sizes (obs_dim, n_tasks); retrain it with the current notebooks")
-    return _Sizes(int(config["obs_dim"]), int(config["n_tasks"]))
+    folder = Path(checkpoints)
+    return {"teacher": folder / series.checkpoint_name(series.NFIQL, name, seed),
+            "student": folder / series.checkpoint_name(series.STUDENT, name, seed),
+            "bc": folder / series.checkpoint_name(series.IL_BC, name)}
 
 
 def _randomise_heads(flow: nn.Module, seed: int) -> None:
@@ -197,23 +138,23 @@ def load_policies(flow_cfg: FlowConfig, il_cfg: ILConfig, d_cfg: DistillConfig,
     teacher_file, student_file, bc_file = (Path(files[k]) for k in ("teacher", "student", "bc"))
     weights, used = {}, {}
     if teacher_file.exists():
-        sizes = _recorded_sizes(teacher_file, "actors", "flow")
-        teacher = distill.load_teacher(teacher_file, sizes, flow_cfg, il_cfg)
+        sizes = policies.recorded_sizes(teacher_file, "actors", "flow")
+        teacher = policies.load_file(series.NFIQL, teacher_file, flow_cfg, il_cfg)
         weights["teacher"], used["teacher"] = "trained", teacher_file
     else:
-        sizes = _Sizes(RANDOM_OBS_DIM, n_tasks)
+        sizes = policies.Sizes(RANDOM_OBS_DIM, n_tasks)
         teacher = il.build_policy("flow", sizes, flow_cfg, il_cfg, seed).eval().requires_grad_(False)
         _randomise_heads(teacher.flow, seed)
         weights["teacher"] = "random"
     if student_file.exists() and weights["teacher"] == "trained":
-        student = distill.load_student(student_file, teacher, d_cfg)
+        student = policies.load_file(series.STUDENT, student_file, flow_cfg, il_cfg, d_cfg, teacher)
         weights["student"], used["student"] = "trained", student_file
     else:
         net = distill.build_student(teacher, d_cfg, seed).requires_grad_(False)
         student = OneStepPolicy(teacher.encoder, net).eval()
         weights["student"] = "random"
     if bc_file.exists():
-        bc = il.load_policy("bc", _recorded_sizes(bc_file), flow_cfg, il_cfg, bc_file)
+        bc = policies.load_file(series.IL_BC, bc_file, flow_cfg, il_cfg)
         weights["bc"], used["bc"] = "trained", bc_file
     else:
         bc = il.build_policy("bc", sizes, flow_cfg, il_cfg, seed).eval()
@@ -308,7 +249,7 @@ def measure(policies: Policies, batches: Sequence[int], repeats: int, warmup: in
     for B in batches:
         obs, task = observation_batch(policies.teacher.encoder, B, seed)
         calls = policy_calls(policies, obs, task, temperature, seed)
-        timed = time_policies({p: calls[p] for p in only}, repeats, warmup)
+        timed = time_calls({p: calls[p] for p in only}, repeats, warmup)
         for policy, t in timed.items():
             rows.append({"policy": policy, "threads": torch.get_num_threads(), "batch": B, **t,
                          "per_step_ms": t["median_ms"] / H})
@@ -434,7 +375,7 @@ def _dataset(name: str) -> str:
 
 
 def _folder(text: str) -> Path:
-    from .files import project_path
+    from ..base.files import project_path
     path = project_path(text)
     if not path.is_dir():
         raise ValueError(f"no such folder {str(path)!r}")
@@ -468,7 +409,7 @@ def bench(args) -> dict:
     """`bench latency` at the current thread count: the four policies at each --batch, with the
     checks, the speed-ups, per-control-step figures and the cost model's counts."""
     from ..sim.benchmarks import of_dataset
-    from .files import project_path
+    from ..base.files import project_path
 
     record, _ = of_dataset(args.dataset)
     scale = args.scale

@@ -6,8 +6,9 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
-from . import results as evaluate
-from .files import atomic_path
+from ..base import results as res
+from ..sim.benchmarks import result_groups
+from ..base.files import atomic_path
 
 DPI = 120  # every saved figure: sharp enough to read, small enough for a course folder
 
@@ -21,13 +22,13 @@ def save_figure(fig, path: str | os.PathLike, dpi: int = DPI):
 
 def success_bars(ax, results: Mapping, benchmark: str, methods: Sequence[str] | None = None) -> None:
     """Grouped bars of success per difficulty group (or task) and their mean, one bar per
-    method, with the Wilson / mean-of-means 95% intervals of `evaluate.method_summary`."""
+    method, with the Wilson / mean-of-means 95% intervals of `res.method_summary`."""
     methods = list(results[benchmark]) if methods is None else list(methods)
-    groups = evaluate.result_groups(results, benchmark)
+    groups = result_groups(results, benchmark)
     cols = list(groups) + ["Mean"]
     width = 0.8 / len(methods)
     for k, m in enumerate(methods):
-        s = evaluate.method_summary(results[benchmark][m], groups)
+        s = res.method_summary(results[benchmark][m], groups)
         means = np.array([s[c]["mean"] for c in cols])
         err = [means - np.array([s[c]["ci"][0] for c in cols]),
                np.array([s[c]["ci"][1] for c in cols]) - means]

@@ -34,10 +34,10 @@ import numpy as np
 import torch
 
 from ..config import FlowConfig, ILConfig
-from ..data import Dataset, Episode, load_dataset
+from ..datasets import Dataset, Episode, load_dataset
 from ..il import NLLLearner, build_policy
 from ..trainer import cpu_bf16_units, resolve_precision
-from .files import project_path
+from ..base.files import project_path
 
 SLICE_S = 2.0  # seconds one run trains before the other takes its turn
 VAL_EVERY = 50  # steps between untimed validations (the equal-step comparison)
@@ -76,11 +76,11 @@ def synthetic_data(tasks: list[str], episodes_per_task: int = 4, T: int = 200,
 
 
 def bench_data(scale: str, path: str | None, seed: int = 0):
-    """(StageData, description) for MetaWorld's record: the dataset file if present, else
+    """(TrainingData, description) for MetaWorld's record: the dataset file if present, else
     synthetic episodes with the record's task names."""
-    # the stage layer and the records pull in the simulators: imported when the bench runs
+    # the records pull in the simulators: imported when the bench runs
+    from ..prepare import prepare
     from ..sim.benchmarks import benchmark
-    from ..stages import prepare
 
     record = benchmark("metaworld")
     cfg = record.config(ILConfig, scale)

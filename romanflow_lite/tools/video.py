@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .files import atomic_path
+from ..base.files import atomic_path
 
 
 def _mediapy():

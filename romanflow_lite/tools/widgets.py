@@ -2,11 +2,10 @@
 
 A = Q-bar - V(c), with V an expectile-tau baseline, is computed elsewhere (the notebook runs the
 trained critics over a subsample of the offline dataset) and handed in as one advantage array
-per fitted tau. This module only turns advantages into weights (with `nfiql.advantage_weights`)
-and shows where the weight mass goes: how much is clipped, how many samples the weights are
-worth (ESS), and which data operators (clean, gauss, eps, sloppy, miscal, ...) receive it.
+per fitted tau. This module only shows what `nfiql.weight_summary` computes from them (the
+weights, with `nfiql.advantage_weights`): how much is clipped, how many samples the weights are
+worth (ESS), and which data operators (clean, gauss, eps, sloppy, miscal, ...) receive the mass.
 
-    weight_summary(advantages, beta, clip, operator)   numbers for one selection (a dict)
     AdvantageExplorer(advantages, task, operator)       sliders and filters; `.widget` to display
     static_figure(advantages, task, operator, settings) the same panels for fixed settings
 
@@ -23,10 +22,8 @@ from typing import Iterable, Mapping, Sequence
 import ipywidgets
 import matplotlib.figure
 import numpy as np
-import torch
 
-from romanflow_lite.nfiql import (advantage_weights, clipped_fraction, effective_sample_size,
-                                  saturation_point)
+from romanflow_lite.nfiql import weight_summary
 
 ALL = "all"
 HIST_BINS = 40
@@ -36,59 +33,6 @@ HIST_BINS = 40
 FLOOR_DECADES = 8
 # The beta slider spans these values of beta * std(A): from nearly uniform weights to a filter.
 BETA_SPAN = (0.05, 20.0)
-
-
-def weight_summary(advantages, beta: float, clip: float, operator) -> dict:
-    """Eq. 11 weights of one selection of samples and where their mass goes.
-
-    advantages: (N,) advantages of the selected samples; operator: (N,) their operator names.
-    Returns weights (N,), n, fraction_clipped (share of samples whose weight is at the clip),
-    saturation_point (ln(clip) / beta, in the units of the advantages), ess and ess_fraction
-    (ESS / n), and `operators`: {name: {n, sample_share, mass_share, mean_weight}} in order of
-    first appearance, where mass_share = sum of w over the operator / sum of all w.
-    """
-    adv = np.asarray(advantages, dtype=np.float64)
-    ops = np.asarray(operator)
-    if adv.ndim != 1:
-        raise ValueError(f"weight_summary: advantages must be 1-D (N,), got shape {adv.shape}")
-    if ops.shape != adv.shape:
-        raise ValueError(f"weight_summary: operator must have the advantages' length {adv.shape[0]}, "
-                         f"got shape {ops.shape}")
-    if adv.size == 0:
-        raise ValueError("weight_summary: advantages is empty (no sample selected)")
-    if not np.all(np.isfinite(adv)):
-        raise ValueError("weight_summary: advantages contains non-finite values")
-    if not beta >= 0:
-        raise ValueError(f"weight_summary: beta must be >= 0, got {beta}")
-    if not clip > 0:
-        raise ValueError(f"weight_summary: clip must be > 0, got {clip}")
-
-    weights_t = advantage_weights(torch.from_numpy(adv), beta, clip)
-    weights = weights_t.numpy()
-    n = adv.size
-    total = float(weights.sum())
-    ess = effective_sample_size(weights_t)
-    per_operator = {}
-    for name in dict.fromkeys(ops.tolist()):
-        w = weights[ops == name]
-        per_operator[name] = {
-            "n": int(w.size),
-            "sample_share": w.size / n,
-            # All weights can underflow to 0 for a huge beta; the shares are undefined then.
-            "mass_share": float(w.sum()) / total if total > 0 else math.nan,
-            "mean_weight": float(w.mean()),
-        }
-    return {
-        "beta": float(beta),
-        "clip": float(clip),
-        "weights": weights,
-        "n": int(n),
-        "fraction_clipped": clipped_fraction(weights_t, clip),
-        "saturation_point": saturation_point(beta, clip),
-        "ess": ess if total > 0 else 0.0,
-        "ess_fraction": (ess if total > 0 else 0.0) / n,
-        "operators": per_operator,
-    }
 
 
 def check_inputs(advantages: Mapping[float, np.ndarray], task, operator) -> tuple[np.ndarray, np.ndarray]:

@@ -135,33 +135,73 @@ def _jsonable(x):
     raise TypeError(f"cannot write {type(x).__name__} to JSON")
 
 
+# The checkpoint format: every checkpoint records it as "format" at the top level of its dict,
+# and load_checkpoint reads only this one. Raise it when what the loaders may rely on changes
+# (2: every checkpoint of trainer.fit records its settings with the precision and, for NF-IQL,
+# hubl_alpha, its model_config and its inputs), so no loader needs a branch for older files.
+CHECKPOINT_FORMAT = 2
+
+
 def checkpoint_bytes(obj: dict) -> bytes:
-    """`obj` as torch.save writes it, serialised in memory. torch.save names the zip members
-    after the file it writes to; into a buffer they are always "archive/...", so identical
-    weights give identical bytes (and one sha256) whatever the temporary file was called."""
+    """`obj` as torch.save writes it, with "format": CHECKPOINT_FORMAT added, serialised in
+    memory. torch.save names the zip members after the file it writes to; into a buffer they
+    are always "archive/...", so identical weights give identical bytes (and one sha256)
+    whatever the temporary file was called."""
     import torch
 
+    if not isinstance(obj, dict):
+        raise TypeError(f"a checkpoint is a dict, got {type(obj).__name__}")
+    if obj.get("format", CHECKPOINT_FORMAT) != CHECKPOINT_FORMAT:
+        raise ValueError(f"a checkpoint's 'format' key is the file format ({CHECKPOINT_FORMAT}), "
+                         f"got {obj['format']!r}")
     buf = io.BytesIO()
-    torch.save(obj, buf)
+    torch.save({**obj, "format": CHECKPOINT_FORMAT}, buf)
     return buf.getvalue()
 
 
 def save_checkpoint(obj: dict, path: str | os.PathLike) -> Path:
-    """Save a dict of state dicts, tensors and plain values (loadable with weights_only=True)."""
+    """Save a dict of state dicts, tensors and plain values (loadable with weights_only=True),
+    recording the checkpoint format ("format": CHECKPOINT_FORMAT)."""
     return write_bytes(path, checkpoint_bytes(obj))
 
 
+def regenerate_hint(path: str | os.PathLike) -> str:
+    """How to make checkpoint `path` again: rerun the notebook that writes it with --fresh
+    (checkpoint names begin with that notebook's number, e.g. 03_nfiql_metaworld_s0.pt)."""
+    number = re.match(r"(\d\d)_", Path(path).name)
+    if number:
+        nn = number.group(1)
+        return (f"regenerate it: rerun notebook {nn}, which makes it, with --fresh: "
+                f"./run.sh pipeline --only {nn} --fresh (with the run's --scale)")
+    return ("regenerate it: rerun the notebook that makes it with --fresh, e.g. "
+            "./run.sh pipeline --only 02 --fresh for notebook 02's (with the run's --scale)")
+
+
 def load_checkpoint(path: str | os.PathLike, map_location: str = "cpu") -> dict:
-    """Load a checkpoint without unpickling arbitrary objects (weights_only=True)."""
+    """Load a checkpoint without unpickling arbitrary objects (weights_only=True); refuse one
+    whose format is not CHECKPOINT_FORMAT (none recorded: written before formats existed)."""
     import torch
 
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"{path}: checkpoint not found")
     try:
-        return torch.load(path, map_location=map_location, weights_only=True)
+        state = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as e:  # truncated zip, foreign pickle, ...
         raise ValueError(f"{path}: not a loadable checkpoint ({type(e).__name__}: {e})") from None
+    if not isinstance(state, dict):
+        raise ValueError(f"{path}: not a checkpoint of this kit (holds a {type(state).__name__}, "
+                         "not a dict)")
+    found = state.get("format")
+    if found != CHECKPOINT_FORMAT:
+        if found is None:
+            what = "records no checkpoint format (written by an older version of the kit)"
+        elif isinstance(found, int) and found < CHECKPOINT_FORMAT:
+            what = f"has checkpoint format {found}, older than this version's {CHECKPOINT_FORMAT}"
+        else:
+            what = f"has checkpoint format {found!r}; this version reads format {CHECKPOINT_FORMAT}"
+        raise ValueError(f"{path}: {what}; {regenerate_hint(path)}")
+    return state
 
 
 @dataclass(frozen=True)

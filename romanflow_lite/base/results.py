@@ -7,8 +7,9 @@ Results schema (JSON, written by every stage with `save_results`):
 e.g. {"metaworld": {"RoMAN-Flow NF-IQL": {"0": {"reach": {"successes": 19, "episodes": 20}, ...}}}}.
 Rates, group means, the unweighted group mean (the paper's Table 1) and Wilson 95% intervals
 are all derived from these counts by the functions below; nothing else needs to be stored.
-Groups come from the benchmark record (`sim/benchmarks.py`): MetaWorld's difficulty groups,
-robosuite's one column per task.
+The statistics take the groups (column name -> tasks) as an argument; the benchmark records
+give them (`sim/benchmarks.py`, `result_groups`): MetaWorld's difficulty groups, robosuite's one
+column per task.
 """
 from __future__ import annotations
 
@@ -17,7 +18,6 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
-from ..sim.benchmarks import benchmark as _benchmark
 from .files import read_json, write_json
 
 Z95 = 1.959963984540054  # standard normal quantile for a two-sided 95% interval
@@ -133,12 +133,6 @@ def method_summary(per_seed: Mapping[str, Mapping], groups: Mapping[str, Sequenc
     return out
 
 
-def result_groups(results: Mapping, benchmark: str) -> dict[str, list[str]]:
-    """The default groups of every task that any method of `benchmark` has results for."""
-    tasks = sorted({t for m in results[benchmark].values() for c in m.values() for t in c})
-    return _benchmark(benchmark).groups_of(tasks)
-
-
 def t_interval(values: Sequence[float]) -> dict:
     """Mean, sample std and Student-t 95% interval (n - 1 degrees of freedom) of per-seed values;
     no interval for fewer than two. The seed is the unit of replication: with 3 seeds the
@@ -190,15 +184,12 @@ def seeds_cell(summary: Mapping, cols: Sequence[str]) -> str:
     return str(counts[0]) if min(counts) == max(counts) else f"{min(counts)}-{max(counts)}"
 
 
-def markdown_table(results: Mapping, benchmark: str, groups: Mapping[str, Sequence[str]] | None = None,
+def markdown_table(results: Mapping, benchmark: str, groups: Mapping[str, Sequence[str]],
                    methods: Sequence[str] | None = None) -> str:
     """One row per method, one column per group and the unweighted mean:
     "rate [Wilson 95% lo, hi]" over seed-pooled counts, then the episode count."""
     table = results[benchmark]
     methods = list(table) if methods is None else list(methods)
-    if groups is None:
-        tasks = sorted({t for m in methods for c in table[m].values() for t in c})
-        groups = _benchmark(benchmark).groups_of(tasks)
     cols = list(groups) + ["Mean"]
     lines = ["| method | " + " | ".join(cols) + " | episodes | seeds |",
              "|---" * (len(cols) + 3) + "|"]

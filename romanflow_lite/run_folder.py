@@ -1,0 +1,189 @@
+"""The run folder of one notebook: its settings, datasets, checkpoint names, upstream checks,
+provenance, summaries and tables.
+
+    folder = RunFolder("03", SCALE, SEED, RUN_DIR, DATA_DIR, BENCHMARKS, threads=TORCH_THREADS)
+    for name in folder.names:                          # "metaworld", "robosuite/lift", ...
+        data = folder.data(name, val_fraction)         # train/val windows D_H (prepare.py)
+        il_ckpt = folder.upstream(series.IL_FLOW, name)  # notebook 02's, or an error naming 02
+        ckpt = folder.checkpoint(series.NFIQL, name, seed)
+    folder.save_summary(summary)                       # results/nfiql_summary.json
+
+A dataset name is a benchmark ("metaworld": one multitask dataset) or a benchmark and task
+("robosuite/lift": one dataset and one network per task), as the benchmark record says; every
+per-benchmark number (chunk length, steps, discount, evaluation episodes) comes from the record
+(`sim/benchmarks.py`) through `folder.config`. File names come from the series manifest
+(`series.py`); evaluation is `evaluator.py`'s.
+"""
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Callable, Sequence
+
+import torch
+
+from . import series
+from .base.files import project_path, read_json, run_paths, sha256_file, write_json, write_text
+from .base import results as res
+from .config import CollectConfig, EvalConfig, FlowConfig, ILConfig, check_scale
+from .datasets import Dataset, load_dataset, manifest_path
+from .prepare import TrainingData, prepare
+from .run_options import RunOptions
+from .sim import collect
+from .sim.benchmarks import BENCHMARKS, Benchmark, benchmark, of_dataset, result_groups
+
+
+class RunFolder:
+    """One notebook's view of a run: scale, seed, folders, datasets and the files it writes."""
+
+    def __init__(self, notebook: str, scale: str, seed: int, run_dir, data_dir,
+                 benchmarks: Sequence[str] | None = None, options: RunOptions | None = None,
+                 threads: int | None = None):
+        if threads is not None:
+            torch.set_num_threads(int(threads))
+        self.notebook = series.notebook(notebook)
+        self.scale, self.seed = check_scale(scale), int(seed)
+        self.paths = run_paths(run_dir)
+        self.data_dir = project_path(data_dir)  # relative: from the project root, in Lab too
+        self.options = RunOptions.from_env() if options is None else options
+        self.benchmarks = [benchmark(b) for b in (benchmarks or list(BENCHMARKS))]
+        if self.options.benchmarks is not None:  # e.g. a MetaWorld-only run of the whole series
+            keep = {benchmark(b).name for b in self.options.benchmarks}
+            self.benchmarks = [b for b in self.benchmarks if b.name in keep]
+        if not self.benchmarks:
+            raise ValueError(f"RunFolder: no benchmark selected (notebook: {list(benchmarks or BENCHMARKS)}, "
+                             f"run option benchmarks: {self.options.benchmarks})")
+        self.names = [n for b in self.benchmarks for n in self._dataset_names(b)]
+        self.consumed: dict[str, str] = {}  # what this run read, by sha256 (for the summaries)
+        self.started = time.perf_counter()
+        self._datasets: dict[str, Dataset] = {}
+        self._data: dict = {}
+
+    def _dataset_names(self, record: Benchmark) -> list[str]:
+        """The datasets notebook 00 makes for `record` at this scale (less any not in options.tasks)."""
+        cfg = record.config(CollectConfig, self.scale)
+        tasks = [record.canonical(t) for t in cfg.tasks] or list(record.tasks)
+        if record.per_task and self.options.tasks is not None:
+            keep = {record.canonical(t) for t in self.options.tasks}
+            tasks = [t for t in tasks if t in keep]
+        return record.dataset_names(tasks)
+
+    # -- configs -------------------------------------------------------------------------------
+    def record(self, name: str) -> Benchmark:
+        return of_dataset(name)[0]
+
+    def config(self, cls: type, name: str, **changes):
+        """`cls` at this scale with the record's overrides for dataset `name` (and its task, for
+        a per-task benchmark) applied."""
+        record, task = of_dataset(name)
+        return record.config(cls, self.scale, task=task, **changes)
+
+    def flow_config(self, name: str, **changes) -> FlowConfig:
+        """The scale's AR-NF with the benchmark's chunk length H and action size d."""
+        record = self.record(name)
+        return FlowConfig.at(self.scale, **{"chunk": record.chunk, "action_dim": record.action_dim,
+                                            **changes})
+
+    def seeds(self, name: str) -> list[int]:
+        """The stage seeds of dataset `name`: options.seeds, else EvalConfig's for its benchmark."""
+        if self.options.seeds is not None:
+            return [int(s) for s in self.options.seeds]
+        return list(self.config(EvalConfig, name).seeds)
+
+    def temperature(self, value: float | None = None) -> float:
+        """The AR-NF's sampling temperature: `value` (a notebook's TEMPERATURE), else the scale's."""
+        return ILConfig.at(self.scale).temperature if value is None else float(value)
+
+    # -- data ----------------------------------------------------------------------------------
+    def dataset_path(self, name: str) -> Path:
+        return collect.dataset_path(self.data_dir, self.scale, name)
+
+    def dataset(self, name: str) -> Dataset:
+        """Notebook 00's dataset `name`; a FileNotFoundError saying how to make it if it is missing
+        (nothing here generates data: that is notebook 00's and `sim/collect.py`'s)."""
+        if name not in self._datasets:
+            path = collect.existing_dataset(self.data_dir, self.scale, name)
+            self._datasets[name] = load_dataset(path, progress=False)
+        return self._datasets[name]
+
+    def data(self, name: str, val_fraction: float, **window_options) -> TrainingData:
+        """Train/validation windows of dataset `name`, split by episode with the stage seed."""
+        key = (name, val_fraction, tuple(sorted(window_options.items())))
+        if key not in self._data:
+            self._data[key] = prepare(self.dataset(name), self.record(name), val_fraction,
+                                      self.seed, **window_options)
+        return self._data[key]
+
+    # -- provenance ----------------------------------------------------------------------------
+    def dataset_id(self, name: str) -> str:
+        """The sha256 of dataset `name`'s file: its manifest's (checked against the file when it
+        is loaded), else the file's own. Recorded in `self.consumed`."""
+        path = self.dataset_path(name)
+        self.dataset(name)  # validated
+        manifest = manifest_path(path)
+        sha = read_json(manifest)["sha256"] if manifest.exists() else sha256_file(path)
+        self.consumed[f"dataset {name}"] = sha
+        return sha
+
+    def file_id(self, path) -> str:
+        """The sha256 of an upstream file (a checkpoint), recorded in `self.consumed`."""
+        sha = sha256_file(path)
+        self.consumed[str(Path(path).name)] = sha
+        return sha
+
+    def inputs(self, name: str, **upstream) -> dict:
+        """What a training run on dataset `name` consumes, by sha256: the dataset and the
+        upstream files given by keyword (e.g. il_flow=path). A checkpoint made from other
+        inputs is stale and is trained afresh (trainer.fit)."""
+        return {"dataset": self.dataset_id(name), **{k: self.file_id(p) for k, p in upstream.items()}}
+
+    # -- files ---------------------------------------------------------------------------------
+    def checkpoint(self, stem: str, name: str, seed: int | None = None, tag: str = "") -> Path:
+        """checkpoints/<stem>_<name with / as _>[_s<seed>]<tag>.pt (series.checkpoint_name)"""
+        return self.paths.checkpoints / series.checkpoint_name(stem, name, seed, tag)
+
+    def upstream(self, stem: str, name: str, seed: int | None = None, tag: str = "") -> Path:
+        """Another notebook's checkpoint if it exists, else a FileNotFoundError saying which
+        notebook makes it."""
+        path = self.checkpoint(stem, name, seed, tag)
+        if not path.exists():
+            raise FileNotFoundError(f"{path.resolve()}: not found; run notebook {series.maker_of(stem).number} "
+                                    f"first (same RUN_DIR, SCALE and BENCHMARKS)")
+        return path
+
+    def save_summary(self, summary: dict, keep: Sequence[str] = ()) -> dict:
+        """Write `summary` to results/<notebook's key>_summary.json; each entry of the dicts under
+        `keep` that an earlier run of the notebook recorded there (other seeds or tasks) stays
+        unless this run has it too. Returns what was written."""
+        path = self.paths.results / self.notebook.results_file("summary")
+        earlier = read_json(path) if path.exists() else {}
+        summary = {**summary, **{k: {**earlier.get(k, {}), **summary[k]} for k in keep}}
+        write_json(path, summary)
+        return summary
+
+    def write_tables(self, results: dict, header: Callable[[Benchmark], str],
+                     order: Sequence[str]) -> dict[str, str]:
+        """One markdown table per benchmark in `results` (rows in `order`, then any others),
+        written to tables/<notebook's table prefix>_<benchmark>.md and printed; {benchmark: table}."""
+        tables = {}
+        for name, methods in results.items():
+            rows = [m for m in order if m in methods] + sorted(set(methods) - set(order))
+            text = header(benchmark(name)) + "\n\n" + res.markdown_table(
+                results, name, result_groups(results, name), methods=rows)
+            write_text(self.paths.tables / f"{self.notebook.tables}_{name}.md", text)
+            print(text)
+            tables[name] = text
+        return tables
+
+    @staticmethod
+    def summaries(results: dict) -> dict:
+        """{benchmark: {method: group summary over seeds}} of `results`."""
+        out = {}
+        for name, methods in results.items():
+            groups = result_groups(results, name)
+            out[name] = {m: res.method_summary(per_seed, groups) for m, per_seed in methods.items()}
+        return out
+
+    @property
+    def wall_s(self) -> float:
+        return time.perf_counter() - self.started

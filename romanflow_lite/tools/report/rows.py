@@ -1,0 +1,111 @@
+"""The report's rows of one run: each of `series.ROWS` found in its best source file, the
+placeholder rows (notebook 04's main alpha, notebook 05's student at its teacher's temperature)
+resolved to the method they stand for, and per-column summaries with standard errors."""
+from __future__ import annotations
+
+import math
+from typing import Mapping, Sequence
+
+import numpy as np
+
+from ... import series
+from ...base import results as res
+from ...sim.benchmarks import benchmark as _benchmark
+from .load import STAGE_FILES
+
+# notebook 05 names its temperature row after T, so the row is found by the label's fixed part
+_ONE_STEP_AT_PREFIX = series.one_step_at(0)[: -len("0")]
+
+
+def hubl_main_method(run: Mapping, benchmark: str) -> str | None:
+    """Notebook 04's row at its main alpha for `benchmark` (from hubl_summary's main_alpha)."""
+    summary = run["summaries"].get("hubl")
+    if not summary or "main_alpha" not in summary:
+        return None
+    alphas = {float(a) for name, a in summary["main_alpha"].items() if name.split("/")[0] == benchmark}
+    if not alphas:
+        return None
+    if len(alphas) > 1:
+        raise ValueError(f"hubl_summary.json: main_alpha differs between {benchmark}'s datasets "
+                         f"{summary['main_alpha']}; the report has one NF-IQL + HUBL row per benchmark")
+    (alpha,) = alphas
+    return series.hubl_row(alpha)
+
+
+def resolve_method(run: Mapping, benchmark: str, method: str) -> str | None:
+    """The method label a row or claim names in this run: itself, or what a placeholder stands
+    for (None: the run has nothing for it)."""
+    if method == series.ONE_STEP_AT_T:
+        rows = run["results"].get("distill", {}).get(benchmark, {})
+        return next((m for m in sorted(rows) if m.startswith(_ONE_STEP_AT_PREFIX)), None)
+    return hubl_main_method(run, benchmark) if method == series.HUBL_MAIN else method
+
+
+def find_row(run: Mapping, benchmark: str, row: series.Row) -> tuple[str, str] | None:
+    """(file key, method) of the first source of `row` that has results for `benchmark`."""
+    for key, method in row.sources:
+        method = resolve_method(run, benchmark, method)
+        if method is not None and method in run["results"].get(key, {}).get(benchmark, {}):
+            return key, method
+    return None
+
+
+def column_se(per_seed: Mapping, groups: Mapping[str, Sequence[str]], column: str, seed_std: float) -> float:
+    """Standard error of one column's success rate, for comparing two independent runs: the
+    larger of the binomial part (per-task Agresti-Coull variances of the seed-pooled counts,
+    as in results.group_summary) and the seed-to-seed part (std over seeds / sqrt(seeds)), which
+    includes training noise and, with several seeds, the binomial noise too."""
+    pooled = res.pool_seeds(per_seed)
+
+    def group_var(ts):
+        return sum(res.agresti_coull_var(pooled[t]["successes"], pooled[t]["episodes"]) for t in ts) / len(ts) ** 2
+
+    if column == "Mean":
+        binomial = sum(group_var(ts) for ts in groups.values()) / len(groups) ** 2
+    else:
+        binomial = group_var(groups[column])
+    seeds = len(res.complete_seeds(per_seed, groups, column))
+    seed_part = seed_std / math.sqrt(seeds) if seeds > 1 and np.isfinite(seed_std) else 0.0
+    return max(math.sqrt(binomial), seed_part)
+
+
+def table_rows(run: Mapping, benchmark: str) -> list[dict]:
+    """The report's rows for `benchmark` that this run has: label, file, method, notebook,
+    groups, per-column summary (results.method_summary) and standard errors."""
+    rows = []
+    for row in series.ROWS:
+        found = find_row(run, benchmark, row)
+        if found is None:
+            continue
+        key, method = found
+        per_seed = run["results"][key][benchmark][method]
+        tasks = sorted({t for counts in per_seed.values() for t in counts})
+        groups = _benchmark(benchmark).groups_of(tasks)
+        summary = res.method_summary(per_seed, groups)
+        rows.append(dict(label=row.label, file=key, method=method, notebook=STAGE_FILES[key], groups=groups,
+                         summary=summary, evaluations=sum(len(c) for c in per_seed.values()),
+                         se={c: column_se(per_seed, groups, c, summary[c]["seed_std"]) for c in summary}))
+    return rows
+
+
+def absent_rows(run: Mapping, benchmark: str) -> list[str]:
+    """Report rows this run lacks for `benchmark`, each with the notebook that makes it."""
+    out = []
+    for row in series.ROWS:
+        if find_row(run, benchmark, row) is None:
+            notebooks = sorted({STAGE_FILES[k] for k, _ in row.sources})
+            out.append(f"{row.label} (notebook {' or '.join(notebooks)})")
+    return out
+
+
+def columns_of(rows: Sequence[Mapping], benchmark: str) -> list[str]:
+    """Group columns in the benchmark's order (those any row has), then Mean."""
+    record = _benchmark(benchmark)
+    order = list(record.groups) if record.groups is not None else list(record.tasks)
+    have = {g for r in rows for g in r["groups"]}
+    return [g for g in order if g in have] + ["Mean"]
+
+
+def column_names(record, cols: Sequence[str]) -> list[str]:
+    """Column headings: robosuite's tasks by their short names, MetaWorld's groups as they are."""
+    return [record.short(c).capitalize() if record.groups is None and c != "Mean" else c for c in cols]
