@@ -79,3 +79,28 @@ def test_declares_outputs_and_title(path):
     first = jupytext.read(path).cells[0]
     assert first.cell_type == "markdown" and first.source.lstrip().startswith("# "), (
         f"{path.name}: the first cell should be a markdown title")
+
+
+@pytest.mark.parametrize("path", sorted(pipeline.NOTEBOOKS_DIR.glob("[0-9][0-9]_*.py")), ids=lambda p: p.stem)
+def test_every_package_attribute_a_notebook_uses_exists(path):
+    """`collect.dataset_tasks`, `lt.checkpoint_files`, ...: a name the package no longer has fails
+    here in a second, not minutes into the notebook's smoke run."""
+    import ast
+    import importlib
+    tree = ast.parse(path.read_text())
+    modules = {}
+    for node in ast.walk(tree):
+        if isinstance(node, ast.ImportFrom) and (node.module or "").startswith("romanflow_lite"):
+            for alias in node.names:
+                try:
+                    modules[alias.asname or alias.name] = importlib.import_module(f"{node.module}.{alias.name}")
+                except ImportError:  # a function or class, not a module
+                    pass
+        elif isinstance(node, ast.Import):
+            for alias in node.names:
+                if alias.name.startswith("romanflow_lite"):
+                    modules[alias.asname or alias.name] = importlib.import_module(alias.name)
+    missing = [f"line {node.lineno}: {node.value.id}.{node.attr}" for node in ast.walk(tree)
+               if isinstance(node, ast.Attribute) and isinstance(node.value, ast.Name)
+               and node.value.id in modules and not hasattr(modules[node.value.id], node.attr)]
+    assert modules and not missing, f"{path.name} uses names the package does not have: {missing}"

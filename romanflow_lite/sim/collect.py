@@ -530,6 +530,12 @@ def dataset_path(data_dir, scale: str, name: str) -> Path:
     return project_path(data_dir) / scale / record.dataset_file(task)
 
 
+def dataset_tasks(name: str, cfg: CollectConfig) -> list[str]:
+    """The tasks in dataset `name`: its one task, or the config's (all of the benchmark's if ())."""
+    record, task = of_dataset(name)
+    return [task] if task else [record.canonical(t) for t in cfg.tasks] or list(record.tasks)
+
+
 def existing_dataset(data_dir, scale: str, name: str) -> Path:
     """The path of notebook 00's dataset `name`, its observation layout checked against today's
     records; a FileNotFoundError saying how to make it if it is missing (nothing is generated
