@@ -17,6 +17,11 @@
 # %% [markdown]
 # # 00 · Offline data: mixed-quality demonstrations
 #
+# **Prerequisites:** none in the series; Python and NumPy, and the words of an MDP (state,
+# action, reward, episode, discount).
+#
+# **Time:** smoke about 1 min, lite about 10 min on the 2-core CPU
+#
 # RoMAN-Flow is an **offline** RL method: it never interacts with the simulator while it learns.
 # Everything it knows comes from a fixed dataset of trajectories, and what it can learn depends
 # on what is in that dataset. The paper uses public datasets (LeRobot's MetaWorld-MT50 and
@@ -153,9 +158,10 @@ print(f"{mw_path}: {len(mw.episodes)} episodes, {mw.num_steps} steps, obs keys {
 # %% [markdown]
 # The robosuite stand-ins for RoboMimic MH (Lift, Can, Square) use the same operators and
 # calibration; each robosuite step costs about ten MetaWorld steps, so the smoke scale plays
-# only two Lift episodes. At lite, Square gets 600 episodes, Can 150 and Lift 60: Square's
-# policies need ten times the placements to learn where its handle is (see `data/findings.md`,
-# "Square: where the learned policies fail").
+# only a few Lift episodes. The number of episodes is set per task (the record's `CollectConfig`
+# entries, `"<scale>/<task>"`; the cell below prints each task's, checked against the file):
+# Square's policies need many more placements to learn where its handle is (`data/findings.md`,
+# "Square: where the learned policies fail"), and Can more than Lift ("Can from 150 episodes").
 
 # %%
 robo_cfg = cfg[ROBOSUITE.name]
@@ -164,7 +170,7 @@ robo = {}
 for name in ROBOSUITE.dataset_names(robo_cfg.tasks):  # "robosuite/lift", ...: one file per task
     path = collect.dataset_path(DATA_DIR, SCALE, name)
     robo[name] = load_dataset(path)
-    # a task may have its own count (lite: Square 600, the others 60)
+    # a task may have its own count: the record's "<scale>/<task>" entry
     task = robo[name].tasks[0]
     assert len(robo[name].episodes) == ROBOSUITE.for_task(robo_cfg, SCALE, task).episodes_per_task
     print(f"{path}: {len(robo[name].episodes)} episodes, {robo[name].num_steps} steps")
@@ -349,3 +355,100 @@ plt.show()
 #
 # Next: notebook 01 builds the AR-NF likelihood from scratch; notebook 02 fits it to these
 # action chunks.
+#
+# **Where the series tests the premise.** That cloning only the successful episodes throws data
+# away, and that a critic can use it instead, is the reason for offline RL here. Notebook 03
+# trains filtered BC (a Gaussian MLP on the successful episodes only) beside NF-IQL on the same
+# data, notebook 04 sets NF-IQL + HUBL against it, and both end with what the committed lite
+# reference found, and why. On MetaWorld the success filter beat the critic: at the lite scale
+# the critic's weights hardly tell the clean operator's chunks from the rest, so NF-IQL stays
+# close to plain imitation, while the AR-NF trained on the success labels themselves (a probe)
+# does as well as filtered BC, so the policy class is not what limits it. On robosuite the
+# Gaussian MLPs fail, filtered BC included, so there the comparison measures the policy class,
+# not the success label. The cell below prints the reference's numbers.
+
+# %%
+from IPython.display import Markdown, display
+
+from romanflow_lite.tools import report
+
+# the committed lite reference, at any SCALE of this notebook: its numbers, not typed here
+probes = report.load_probes("lite")
+for ref in report.load_reference("lite"):
+    for b in report.benchmarks_of(ref):
+        display(Markdown(f"**{benchmark(b).title}**\n\n" + report.findings_table(ref, b, "hubl") + "\n"
+                         + " ".join(report.stage_findings(ref, b, "nfiql", probes))))
+
+# %% [markdown]
+# **Check your understanding**
+#
+# **Q1.** An episode that runs into the time limit ends with $d = 0$, one that succeeds with
+# $d = 1$. What would go wrong if the time limit also set $d = 1$?
+#
+# <details><summary>Answer</summary>
+#
+# $d = 1$ tells the critic that nothing follows: the bootstrap term
+# $\gamma\,(1-d)\,V(s')$ vanishes and the target of the last step is its reward, 0. The
+# critic would learn that the states where slow episodes happen to be cut off are worth
+# nothing, although the task could still be solved from them. With $d = 0$ the target
+# bootstraps from $V(s')$, which is what an unknown future calls for.
+#
+# </details>
+#
+# **Q2.** Why does each task get its own perturbation strength $k$ instead of one noise level
+# for all tasks?
+#
+# <details><summary>Answer</summary>
+#
+# Tasks differ in how much perturbation their expert tolerates (`reach` shrugs off noise that
+# ruins `assembly`). One level would give some tasks only successes and others only failures,
+# and a task with a single outcome teaches a critic nothing about which chunks are better.
+# The bisection on $\log k$ aims every task at about 50 % success.
+#
+# </details>
+#
+# **Q3.** Suppose every episode were either played cleanly throughout or perturbed throughout.
+# What could a per-chunk critic add over cloning the successful episodes?
+#
+# <details><summary>Answer</summary>
+#
+# Little: the episode's outcome would already label every chunk in it, so filtering episodes
+# by success selects the good chunks and nothing else. A critic earns its keep only when good
+# and bad chunks share an episode (the eps and sloppy operators), because then the outcome
+# label is wrong for part of the episode and only a value estimate per chunk can tell them
+# apart.
+#
+# </details>
+
+# %% [markdown]
+# ## Exercises
+#
+# Worked solutions: `notebooks/solutions/00_solutions.ipynb`. Each code cell below checks
+# your answer once you replace `None` by it.
+#
+# **Exercise 0.1** Filtered behaviour cloning keeps only the successful episodes. What share of
+# the MetaWorld dataset's environment steps does it keep (steps of successful episodes over
+# all steps of `mw`)? Is it larger or smaller than the share of successful *episodes*, and why?
+
+# %%
+# Exercise 0.1: your answer
+answer_0_1 = None
+if answer_0_1 is not None:  # self-check
+    kept = sum(len(ep) for ep in mw.episodes if ep.succeeded)
+    assert abs(answer_0_1 - kept / sum(len(ep) for ep in mw.episodes)) < 1e-9, \
+        "count the steps (len(ep)) of the successful episodes, over the steps of all episodes"
+    print("correct")
+
+# %% [markdown]
+# **Exercise 0.2** With the sparse reward, the return at the first step of an episode is
+# $G_0 = \gamma^{T-1}$ for a success at step $T$ and 0 for a failure. Compute the mean $G_0$
+# over all MetaWorld episodes at `GAMMA` from this formula alone, without `mc_returns`.
+
+# %%
+# Exercise 0.2: your answer
+answer_0_2 = None
+if answer_0_2 is not None:  # self-check
+    expected = np.mean([mc_returns(ep.rewards, ep.dones, GAMMA)[0] for ep in mw.episodes])
+    assert abs(answer_0_2 - expected) < 1e-6, \
+        "a success at step T (its length, counting from 1) is worth GAMMA ** (T - 1); a failure 0"
+    print("correct")

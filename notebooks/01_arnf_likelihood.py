@@ -18,6 +18,11 @@
 # %% [markdown]
 # # 01 · AR-NF likelihood from scratch
 #
+# **Prerequisites:** none in the series (the toy data is made here); probability densities
+# and the Gaussian, the chain rule, PyTorch tensors and autograd.
+#
+# **Time:** smoke about 1 min, lite about 2 min on the 2-core CPU
+#
 # RoMAN-Flow's policy is an **autoregressive normalizing flow** (AR-NF): an invertible map
 # $F_\theta$ from an action chunk $\mathbf a \in \mathbb R^{H\times d}$ to a Gaussian latent
 # $\mathbf z$, conditioned on context tokens $\mathbf C$. This notebook builds its likelihood up
@@ -481,6 +486,42 @@ fig.suptitle("Held-out contexts, one sampled chunk each")
 show_figure(fig, "mode_probability")
 
 # %% [markdown]
+# ### The sampling temperature
+#
+# Every sample above drew $\mathbf z\sim\mathcal N(0, I)$ and inverted the flow (eq. 7). The
+# policies of notebooks 02-06 sample at a *temperature* $T_z$ (the slider's T): $\mathbf z\sim\mathcal
+# N(0, T_z^2 I)$, so $T_z = 0$ is one deterministic chunk per context and $T_z = 1$ the
+# flow's own distribution (not to be confused with the demonstrator's side temperature in
+# $\sigma(-o/T)$). Move the slider: for each $T_z$ of a grid the same draw of $\mathbf z$ is
+# scaled by $T_z$ and inverted, once, before the slider appears, so moving it only picks
+# precomputed samples. Watch where each mode goes: at $T_z = 0$ each offset gets one path on
+# one side, and the other mode's share of the demonstrations is lost; as $T_z$ grows the
+# second mode fills in, and above 1 the paths spread past the demonstrations towards the
+# obstacle. The right panel follows the share passing above and the hit rate over the grid.
+
+# %%
+from IPython.display import display
+
+from romanflow_lite.tools import widgets
+
+T_GRID = [round(0.05 * k, 2) for k in range(31)]  # 0 to 1.5
+per_offset = 200
+ctx_T = toy.context_of(torch.tensor(show_offsets).repeat_interleave(per_offset), task)
+z_T = torch.randn(len(ctx_T), task.chunk, 2, generator=torch.Generator().manual_seed(SEED + 2))
+with torch.no_grad():  # one draw of z for every T_z (only its scale changes), in one batched inverse
+    sampled = flow.inverse(torch.cat([T_z * z_T for T_z in T_GRID]), ctx_T.repeat(len(T_GRID), 1, 1)).actions
+paths_T = {T_z: a.reshape(len(show_offsets), per_offset, task.chunk, 2).numpy()
+           for T_z, a in zip(T_GRID, sampled.split(len(ctx_T)))}
+demos_T = [train_set.actions[(train_set.offset - o).abs() < 0.02].numpy() for o in show_offsets]
+temperature_explorer = widgets.TemperatureExplorer(
+    paths_T, show_offsets, task, toy.p_above(torch.tensor(show_offsets), task).numpy(), demos_T, temperature=1.0)
+display(temperature_explorer.widget)
+for T_z in (0.0, 0.5, 1.0, 1.5):  # the numbers behind the slider, for papermill
+    st = temperature_explorer.stats[T_z]
+    print(f"T_z {T_z:.1f}: P(above) " + ", ".join(f"o {o:+.2f}: {p:.2f}" for o, p in zip(show_offsets, st["p_above"]))
+          + f"; hit rate {st['hit_rate'].mean():.3f}; spread within a side {st['spread'].mean():.4f}")
+
+# %% [markdown]
 # ## 4. The package `ARFlow` is exactly this math
 #
 # `romanflow_lite.flow.ARFlow` stacks $L$ blocks. Block $l$ maps $\mathbf h^{(l-1)}$ to
@@ -741,13 +782,104 @@ assert big["inverse_cached_ms"] > 2 * big["forward_ms"], big
 # - The likelihood costs $L$ parallel passes; sampling costs $H\cdot L$ sequential steps. This is
 #   why NF-IQL (notebook 03) is built to need only the likelihood of dataset chunks, and why
 #   notebook 05 distils the inverse into a one-step student.
+
+# %% [markdown]
+# **Check your understanding**
 #
+# **Q1.** Why is the log-determinant of an autoregressive affine block $-\sum_j \mathbf 1^\top
+# \mathbf s_j$, however complicated the networks that produce $\boldsymbol\mu_j$ and
+# $\mathbf s_j$ are?
+#
+# <details><summary>Answer</summary>
+#
+# Position $j$'s output depends on $\mathbf h_j$ only through $(\mathbf h_j - \boldsymbol\mu_j)
+# e^{-\mathbf s_j}$, and $\boldsymbol\mu_j, \mathbf s_j$ see only the earlier positions. So the
+# Jacobian is triangular with $e^{-\mathbf s}$ on its diagonal, and a triangular matrix's
+# determinant is the product of its diagonal. The networks only fill the off-diagonal part,
+# which the determinant never reads (section 2 checks it with autograd).
+#
+# </details>
+#
+# **Q2.** Why does the likelihood of a chunk take $L$ parallel passes while drawing a chunk
+# takes $H\cdot L$ sequential steps?
+#
+# <details><summary>Answer</summary>
+#
+# Scoring a dataset chunk knows every $\mathbf h^{(l-1)}_j$ in advance, so one masked pass
+# computes all $(\boldsymbol\mu_j, \mathbf s_j)$ of a block at once. Sampling runs the map
+# backwards: $\mathbf h^{(l-1)}_j = \boldsymbol\mu_j + e^{\mathbf s_j}\mathbf h^{(l)}_j$ needs
+# $\boldsymbol\mu_j$, which needs $\mathbf h^{(l-1)}_{<j}$, the positions being recovered. So
+# each block recovers its $H$ positions one after the other, and the $L$ blocks one after the
+# other (section 5 times it).
+#
+# </details>
+#
+# **Q3.** The Gaussian MLP is trained by maximum likelihood on the two-mode obstacle data.
+# Where does its mean path go, and why do its *samples* hit the obstacle so often although
+# they land on both sides in roughly the right proportions?
+#
+# <details><summary>Answer</summary>
+#
+# The maximum-likelihood mean of a unimodal Gaussian is the average of the two modes: a path
+# through the middle, into the obstacle near $o = 0$. To cover both modes its variance grows
+# to span them, so much of its mass lies between them, where the obstacle is; sampling that
+# density often lands inside. The side proportions can look right while the mass in between
+# is wrong (section 3's height histogram shows it).
+#
+# </details>
+
+# %% [markdown]
 # ## Exercises
 #
-# 1. Set `log_scale_bound` to 0.5 in the toy `FlowConfig` and retrain (use a fresh `RUN_DIR`).
-#    Which of the quality checks fail, and why does a tight bound on $s$ hurt a two-mode fit?
-# 2. Train the toy flow with `n_blocks=1`. A single block is Gaussian at every position given
-#    the earlier ones: where along the path can it still put two modes, and what does the sample
-#    figure show?
-# 3. In `block_by_hand`, feed position $j$ the prefix *including* $\mathbf h_j$ (drop the shift
-#    by one). Which assertion breaks first, and what happens to the block's Jacobian diagonal?
+# Worked solutions: `notebooks/solutions/01_solutions.ipynb`. Each code cell below checks
+# your answer once you replace `None` by it.
+#
+# **Exercise 1.1** Every block soft-clips its log-scale to $|s| < b$ (`log_scale_bound`). Show
+# that a flow of $L$ blocks then has $\log\pi(\mathbf a\mid c)/(Hd) < -\tfrac12\log 2\pi + Lb$,
+# whatever its weights, and give the lowest NLL per dimension (nats) that this scale's toy flow
+# (`flow_cfg.n_blocks` blocks) could reach with $b = 0.5$. Compare it with the NLL the
+# demonstrator's own jitter implies (a Gaussian of std `task.noise` per number:
+# $\tfrac12\log(2\pi e\sigma^2)$) and with `nll_flow`: why does a tight bound hurt a two-mode
+# fit? (Lite: retrain with `log_scale_bound=0.5` in a fresh `RUN_DIR` and see which quality
+# checks fail.)
+
+# %%
+# Exercise 1.1: your answer
+answer_1_1 = None
+if answer_1_1 is not None:  # self-check
+    import dataclasses
+    tight = ARFlow(dataclasses.replace(flow_cfg, log_scale_bound=0.5))
+    with torch.no_grad():  # the flow at its limit: mu = 0 and s = -b everywhere, scored at a = 0
+        for block in tight.blocks:
+            block.head.weight.zero_()
+            d = flow_cfg.action_dim  # the head's outputs: d shifts mu, then d raw log-scales
+            block.head.bias.copy_(torch.cat([torch.zeros(d), torch.full((d,), -1e4)]))
+        floor = -tight(torch.zeros(1, task.chunk, d), test_set.context[:1]).log_prob.item() / DIMS
+    assert abs(answer_1_1 - floor) < 1e-4, "bound log N(z) per number and each block's -s"
+    print("correct")
+
+# %% [markdown]
+# **Exercise 1.2** With a single block (`n_blocks=1`, natural time order) the first waypoint
+# is one Gaussian given the context, and every later one is Gaussian given the earlier ones.
+# Such a flow can only tell the two modes apart from earlier waypoints that already differ.
+# From the training demonstrations with $|o| < 0.05$, find the first waypoint index $j$ at
+# which the mean $y$ of the paths that pass above and that of the paths that pass below differ
+# by more than 4 × `task.noise`. What does that mean for where a one-block flow can put two
+# modes? (Lite: train the one-block flow and compare its samples and hit rate with section 3's.)
+
+# %%
+# Exercise 1.2: your answer
+answer_1_2 = None
+if answer_1_2 is not None:  # self-check
+    near = train_set.offset.abs() < 0.05
+    gap = (train_set.actions[near & train_set.above, :, 1].mean(0)
+           - train_set.actions[near & ~train_set.above, :, 1].mean(0)).abs()
+    assert answer_1_2 == int(torch.nonzero(gap > 4 * task.noise)[0]), \
+        "compare the two sides' mean y waypoint by waypoint"
+    print("correct")
+
+# %% [markdown]
+# **Exercise 1.3** In `block_by_hand`, feed position $j$ the prefix *including*
+# $\mathbf h_j$ (drop the shift by one: no start token, tokens $\mathbf h_0..\mathbf h_j$).
+# Which assertion of section 4 breaks first, and what happens to the block's Jacobian diagonal
+# and to $\log|\det| = -\sum s$?

@@ -18,6 +18,11 @@
 # %% [markdown]
 # # 02 · Imitation learning: maximum likelihood on action chunks
 #
+# **Prerequisites:** notebook 00 (the datasets it writes, the operators) and notebook 01 (the
+# AR-NF likelihood, eq. 2-5); maximum likelihood, train/validation splits.
+#
+# **Time:** smoke about 1 min, lite about 44 min on the 2-core CPU
+#
 # Stage I of RoMAN-Flow's Algorithm 1 fits the conditional AR-NF of notebook 01 to the offline
 # chunks of notebook 00 by maximum likelihood, then measures the policy in the simulators.
 #
@@ -210,18 +215,33 @@ plt.show()
 # %% [markdown]
 # ## 5 · Evaluation on held-out goal variations
 #
-# Every method is rolled out on the same goal variations (MetaWorld ids 40-49, never seen in
-# training; robosuite placements from their own id range) with the same seeds. The policy is
-# asked for a chunk, all $H$ actions are executed, then it is asked again. An episode succeeds
-# if the task is solved at any step within 200 (MetaWorld) or 500 (robosuite) steps. The flow
-# samples at temperature `temperature` (stated in the table); BC acts with its mean.
+# Every method is rolled out on the same held-out layouts with the same seeds: goal variations
+# (MetaWorld) or placements (robosuite) that no training episode used, one per evaluation
+# episode, taken from the benchmark record (`eval_ids`); the cell below prints them and checks
+# them against the dataset's. The policy is asked for a chunk, all $H$ actions are executed,
+# then it is asked again. An episode succeeds if the task is solved at any step before it ends
+# (at the record's horizon, or the scale's cap, printed below). The flow samples at temperature
+# `temperature` (stated in the table); BC acts with its mean.
 #
 # The scripted expert is a sanity row: it is what the clean operator of the data does.
+
+# %%
+for name in folder.names:  # the layouts come from the record: these are the ids rolled out
+    record, e_cfg = folder.record(name), eval_cfg[name]
+    held_out = record.eval_ids(e_cfg.episodes_per_task)
+    seen = {ep.attrs["goal_id"] for ep in folder.dataset(name).episodes}
+    assert not seen & set(held_out), f"{name}: an evaluation layout is in the training data"
+    steps = min(e_cfg.max_steps or record.horizon, record.horizon)  # the scale's cap, if any, first
+    ids = f"{held_out[0]}" if len(held_out) == 1 else f"{held_out[0]}-{held_out[-1]}"
+    print(f"{name}: held-out layouts {ids} ({len(held_out)} per task; the training "
+          f"data used {min(seen)}-{max(seen)}); episodes end after {steps} steps")
 
 # %%
 for name in folder.names:
     for seed in seeds[name]:
         for kind, temp in (("flow", temperature), ("bc", 0.0)):
+            if kind == "bc" and seed != seeds[name][0]:  # acts with its mean: another seed replays it
+                continue
             evaluator.evaluate_model(name, series.IL_ROWS[kind], trained[(name, kind)]["model"], temp, seed,
                                      source=(folder.checkpoint(series.IL_STEMS[kind], name), "policy"))
     record = folder.record(name)
@@ -288,11 +308,109 @@ if SCALE != "smoke" and "metaworld" in results:
 #   operators' actions at a state, the Gaussian cannot; whether that helps success depends on
 #   how the modes differ (a multimodal sample is only useful if each mode is a good action).
 # - Success is measured on goal variations the policy never saw, with counts and intervals.
+
+# %% [markdown]
+# **Check your understanding**
 #
-# **Exercises**
+# **Q1.** The validation NLL keeps falling while the success rate stays flat. How can both be
+# true?
 #
-# 1. Evaluate the flow at temperature 0 (z = 0, its "mode") and 1.0. Which is better, and why
-#    might the answer differ between the flow and a Gaussian?
-# 2. Train on the clean operator's episodes only (`ep.attrs["operator"] == "clean"`). Does the
-#    success go up or down, and what does that say about the value of the rest of the data?
-# 3. Plot validation NLL per operator. Which operators does the model find most surprising?
+# <details><summary>Answer</summary>
+#
+# The NLL measures how much density the policy puts on *all* demonstrated chunks, those of the
+# noisy and sloppy operators included. Fitting them better is better imitation, not better
+# acting: the policy can become a more faithful copy of a mixture that succeeds only half of the
+# time. Success also depends on states the data never shows (small errors compound once the
+# policy drifts), which no likelihood on dataset chunks sees.
+#
+# </details>
+#
+# **Q2.** Why is the evaluation run on goal variations that no training episode used, and
+# why is the whole chunk executed before the policy is asked again?
+#
+# <details><summary>Answer</summary>
+#
+# Held-out layouts measure whether the policy generalises, not whether it memorised the
+# training layouts (a MetaWorld task is deterministic given its goal variation, so replaying a
+# memorised episode would score). Executing all $H$ actions is the protocol of the paper's
+# chunked policies: the chunk is the unit the policy models, and re-planning after every step
+# would evaluate a different controller.
+#
+# </details>
+#
+# **Q3.** A smoke table reads 0.000 [0.00, 0.49]. What does the interval say, and why a Wilson
+# interval rather than $\hat p \pm 1.96\sqrt{\hat p(1-\hat p)/n}$?
+#
+# <details><summary>Answer</summary>
+#
+# With a handful of episodes, no success is compatible with a true rate anywhere up to about
+# one half: the smoke numbers measure nothing about the method, only that the code runs. The
+# normal interval collapses to $[0, 0]$ at $\hat p = 0$ (its width is $\sqrt{\hat p(1-\hat p)}$),
+# claiming certainty from a few episodes; the Wilson interval stays honest at small $n$ and at
+# rates near 0 or 1.
+#
+# </details>
+
+# %% [markdown]
+# ## Exercises
+#
+# Worked solutions: `notebooks/solutions/02_solutions.ipynb`. Each code cell below checks
+# your answer once you replace `None` by it.
+#
+# **Exercise 2.1** At temperature $T$ the flow acts with $\mathbf a = F^{-1}(T\mathbf z)$,
+# $\mathbf z\sim\mathcal N(0, I)$, so $T = 0$ returns one chunk per state, the image of the
+# latent's mode. For the first anchor state of section 4 (`anchors[0]`, the multitask
+# dataset's flow), compute $\log\pi(\mathbf a_{T=0}\mid c)/(Hd)$, the log-density per action
+# dimension of that chunk. Is it above the mean of the same quantity over $T = 1$ samples, and
+# must the image of $\mathbf z = 0$ be the most likely chunk? (Lite: evaluate the flow at
+# $T = 0$ and $T = 1$ on the held-out layouts. Which is better, and why might the answer differ
+# for a Gaussian policy, whose $T = 0$ is its mean?)
+
+# %%
+# Exercise 2.1: your answer
+answer_2_1 = None
+if answer_2_1 is not None:  # self-check
+    flow_policy, i = trained[(mw_name, "flow")]["model"], anchors[0]
+    obs0, task0 = torch.as_tensor(data.train.obs[i:i + 1]), torch.as_tensor(data.train.task[i:i + 1])
+    with torch.no_grad():
+        chunk0 = torch.as_tensor(flow_policy.act(obs0, task0, temperature=0.0))
+        per_dim = flow_policy.log_prob(obs0, task0, chunk0).item() / chunk0[0].numel()
+    assert abs(answer_2_1 - per_dim) < 1e-4, "score the T = 0 chunk with the flow's log_prob, per H * d"
+    print("correct")
+
+# %% [markdown]
+# **Exercise 2.2** What share of the multitask dataset's training windows (`data.train`, one
+# per start step) comes from the clean operator's episodes? (Lite: train the flow on those
+# episodes only, `prepare.restrict(data, lambda ep: ep.attrs["operator"] == "clean")`, and
+# evaluate it. Does success go up or down, and what does that say about the value of the rest
+# of the data?)
+
+# %%
+# Exercise 2.2: your answer
+answer_2_2 = None
+if answer_2_2 is not None:  # self-check
+    window_ops = np.array([data.train_episodes[e].attrs["operator"] for e in data.train.episode[data.train.starts]])
+    assert abs(answer_2_2 - np.mean(window_ops == "clean")) < 1e-9, \
+        "data.train.episode[data.train.starts] names each window's episode in data.train_episodes"
+    print("correct")
+
+# %% [markdown]
+# **Exercise 2.3** Which operator's validation chunks (`data.val`, no training noise) does the
+# multitask flow find most surprising, i.e. has the highest mean NLL per dimension? Give its
+# name, and explain the order of the operators.
+
+# %%
+# Exercise 2.3: your answer
+answer_2_3 = None
+if answer_2_3 is not None:  # self-check
+    flow_policy, val = trained[(mw_name, "flow")]["model"], data.val
+    val_ops = np.array([data.val_episodes[e].attrs["operator"] for e in val.episode[val.starts]])
+    mean_nll = {}
+    with torch.no_grad():
+        for op in sorted(set(val_ops)):
+            idx = np.flatnonzero(val_ops == op)
+            total = sum(float(nll_per_dim(flow_policy, val.batch(idx[k:k + 1024]), noise=False)) * len(idx[k:k + 1024])
+                        for k in range(0, len(idx), 1024))
+            mean_nll[op] = total / len(idx)
+    assert answer_2_3 == max(mean_nll, key=mean_nll.get), f"mean NLL per operator: {mean_nll}"
+    print("correct")

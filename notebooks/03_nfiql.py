@@ -18,6 +18,12 @@
 # %% [markdown]
 # # 03 · NF-IQL with prefix critics
 #
+# **Prerequisites:** notebooks 00-02 (the datasets, the likelihood of eq. 6 and the IL
+# checkpoints this stage starts from); TD targets, Q and V functions, and the idea of
+# advantage-weighted regression (Spinning Up's introduction to RL covers them).
+#
+# **Time:** smoke about 2 min, lite about 40 min on the 2-core CPU
+#
 # Stage II of RoMAN-Flow's Algorithm 1 improves the imitation policy of notebook 02 from the
 # rewards in the offline data, **without ever sampling from the autoregressive policy**. It
 # learns which dataset chunks are better than the policy's average at their state, then
@@ -26,27 +32,27 @@
 # **What you will learn**
 #
 # - prefix critics: one causal transformer pass gives a Q value for every action prefix
-#   $Q^{(j)}(c_t, a_{t:t+j})$, each with its own TD target (eq. 7-8);
+#   $Q^{(j)}(c_t, a_{t:t+j})$, each with its own TD target (eq. 8-9);
 # - expectile regression: a state value $V$ that sits near the *upper* end of the dataset's
-#   chunk values (eq. 9-10);
+#   chunk values (eq. 10-11);
 # - advantage-weighted likelihood: $w = \min(e^{\beta A}, \text{clip})$ and why only
-#   $\beta\cdot\mathrm{std}(A)$ matters (eq. 11-12), with an interactive widget;
+#   $\beta\cdot\mathrm{std}(A)$ matters (eq. 12-13), with an interactive widget;
 # - how to tell whether the stage did anything: weights per operator, paired seeds, intervals.
 #
 # **The equations** (B windows from $\mathcal D_H$, $M$ critics, prefixes $j = 0..H-1$):
 #
 # $$y_{t,j} = \sum_{i=0}^{j}\gamma^i r_{t+i} + \gamma^{j+1}\prod_{i\le j}(1-d_{t+i})\,
-#   \mathrm{sg}[V_\phi(c_{t+j+1})] \qquad\text{(7)}$$
+#   \mathrm{sg}[V_\phi(c_{t+j+1})] \qquad\text{(8)}$$
 # $$\mathcal L_Q = \mathbb E\Big[\tfrac{1}{MH}\sum_{m,j}\big(Q^{(j)}_{\omega_m}(c_t,a_{t:t+j})
-#   - y_{t,j}\big)^2\Big] \qquad\text{(8)}\qquad
-#   \bar Q = \tfrac{1}{MH}\sum_{m,j} Q^{(j)}_{\bar\omega_m} \qquad\text{(9)}$$
+#   - y_{t,j}\big)^2\Big] \qquad\text{(9)}\qquad
+#   \bar Q = \tfrac{1}{MH}\sum_{m,j} Q^{(j)}_{\bar\omega_m} \qquad\text{(10)}$$
 # $$\mathcal L_V = \mathbb E\big[\rho_\tau(\mathrm{sg}[\bar Q] - V_\phi(c_t))\big],\quad
-#   \rho_\tau(u) = |\tau - \mathbb 1[u<0]|\,u^2 \qquad\text{(10)}$$
-# $$A_t = \bar Q - V_\phi(c_t),\quad w_t = \min(e^{\beta A_t}, \text{clip}) \qquad\text{(11)}
+#   \rho_\tau(u) = |\tau - \mathbb 1[u<0]|\,u^2 \qquad\text{(11)}$$
+# $$A_t = \bar Q - V_\phi(c_t),\quad w_t = \min(e^{\beta A_t}, \text{clip}) \qquad\text{(12)}
 #   \qquad \mathcal L_\pi = -\mathbb E\big[\mathrm{sg}[w_t]\log\pi_\theta(\mathbf a_t\mid c_t)\big]
-#   \qquad\text{(12)}$$
+#   \qquad\text{(13)}$$
 #
-# The paper writes eq. 7 without the done factor; a success ends our episodes, so the product
+# The paper writes eq. 8 without the done factor; a success ends our episodes, so the product
 # of $(1-d)$ cuts the bootstrap at a terminal inside the chunk.
 #
 # **Pseudocode** (`romanflow_lite/offline_rl.py`: `NFIQL.update` is one pass of the loop body,
@@ -54,8 +60,8 @@
 #
 # ```
 # load pi_theta from the IL checkpoint; init critics Q_1..Q_M, targets, V
-# repeat N_warm times:   batch -> y (eq. 7) -> update Q (eq. 8), V (eq. 10) -> Polyak targets
-# repeat N_iql times:    the same, then A (eq. 11) -> update pi_theta with eq. 12 (w fixed)
+# repeat N_warm times:   batch -> y (eq. 8) -> update Q (eq. 9), V (eq. 11) -> Polyak targets
+# repeat N_iql times:    the same, then A (eq. 12) -> update pi_theta with eq. 13 (w fixed)
 # ```
 
 # %% tags=["parameters"]
@@ -124,7 +130,7 @@ for name, data in data_of.items():
           f"IL checkpoints {folder.upstream(series.IL_FLOW, name).name}, {folder.upstream(series.IL_BC, name).name}")
 
 # %% [markdown]
-# ## 2 · Eq. 7 on a real window, by hand
+# ## 2 · Eq. 8 on a real window, by hand
 #
 # Take a training window that ends in a success inside the chunk. Walk it step by step: add
 # discounted rewards, and bootstrap from $V(c_{t+j+1})$ only if the episode is still running.
@@ -167,7 +173,8 @@ assert np.allclose(by_hand, package, atol=1e-9)
 # - **reward** 0/1 at success, the data's sparse reward; $\gamma$ = 0.995 (MetaWorld) and 0.997
 #   (robosuite) as in the paper's table.
 # - **weight sharpness.** With this reward the advantages are a few hundredths, so the paper's
-#   $\beta$ = 45 lands somewhere that depends on how converged the critic is. We divide $A$ by a
+#   $\beta$ (45 on MT50, 10 on RoboMimic: its table of training settings) lands somewhere that
+#   depends on how converged the critic is. We divide $A$ by a
 #   running std of $A$ and set $\beta$ on that scale (`adv_norm`): at $\beta$ = 0.5 a chunk one
 #   std above $V$ gets the weight $e^{0.5} \approx 1.65$ and one std below $e^{-0.5} \approx 0.61$
 #   (a prototype, an MLP autoregressive flow on 8 MetaWorld tasks, found
@@ -223,12 +230,97 @@ for name, data in data_of.items():
             runs[(name, seed)]["actors"]["control"] = control["control"]
             print(f"  control (beta 0): plain NLL {c_hist['control/nll'][-1]:.3f} nats/dim")
 
+
+# %% [markdown]
+# ### Eq. 9-13 on a real batch, by hand
+#
+# Eq. 8 was checked on a window above; the other five are checked here, on a batch of real
+# training windows and the critics, value and flow just trained (first benchmark, first
+# seed). Each is recomputed with plain loops over critics, windows and prefixes in float64,
+# from the same inputs as the function that training calls (`romanflow_lite/nfiql.py`, via
+# `offline_rl.NFIQL.update`), and compared with that function's output:
+#
+# - eq. 9, the prefix critic loss $\frac{1}{MH}\sum_{m,j}(Q^{(j)}_{\omega_m} - y_{t,j})^2$
+#   averaged over the batch (`critic_loss`), on the online critics and eq. 8's targets;
+# - eq. 10, the chunk value $\bar Q$: the mean of the *target* critics over critics and
+#   prefixes (`chunk_q`);
+# - eq. 11, the expectile value loss $\rho_\tau(\bar Q - V)$ (`expectile_loss`);
+# - eq. 12, the advantage $A = \bar Q - V$ (`offline_rl.dataset_advantages`) and its weight
+#   $\min(e^{\beta A / s}, \text{clip})$, with $s$ training's running std of $A$
+#   (`advantage_weights`; the paper's weight has no clip);
+# - eq. 13, the weighted policy loss $-\frac{1}{B}\sum_t w_t\log\pi_\theta(\mathbf a_t\mid c_t)$,
+#   reported per action dimension (`weighted_nll`).
+
+# %%
+from romanflow_lite import nfiql  # noqa: E402  (the functions checked here)
+
+check_name, check_seed = first, folder.seeds(first)[0]
+check_data, check_cfg, check_record = data_of[check_name], rl_cfg[check_name], folder.record(check_name)
+# the online critics are not kept in `runs`: load them (and V) again from the run's checkpoint
+check_critics, check_value = offline_rl.build_critics(check_data.obs_dim, check_data.n_tasks, check_record.chunk,
+                                                      check_record.action_dim, check_cfg, check_data.stats)
+check_target = offline_rl.load_nfiql(folder.checkpoint(series.NFIQL, check_name, check_seed, tag),
+                                     check_critics, check_value, {})
+check_flow = runs[(check_name, check_seed)]["actors"]["flow"]
+check_std = math.sqrt(runs[(check_name, check_seed)]["adv_std"] ** 2 + 1e-12)  # as NFIQL.advantages divides
+check_idx = np.random.default_rng(SEED).choice(len(check_data.train), size=min(64, len(check_data.train)),
+                                               replace=False)
+b = check_data.train.batch(check_idx)
+with torch.no_grad():
+    q = check_critics(b["obs"], b["task"], b["actions"])         # (M, B, H), online critics
+    q_target = check_target(b["obs"], b["task"], b["actions"])   # (M, B, H), target critics
+    y = prefix_targets(check_cfg.reward_scale * b["rewards"], b["dones"],
+                       offline_rl.next_values(check_value, b), check_cfg.gamma)
+    v = check_value(b["obs"], b["task"])
+    log_pi = check_flow.model.log_prob(b["obs"], b["task"], b["actions"])
+    q_bar = nfiql.chunk_q(q_target)
+    package = {"eq. 9 critic loss": nfiql.critic_loss(q, y).item(),
+               "eq. 10 chunk Q": q_bar.double().numpy(),
+               "eq. 11 expectile loss": nfiql.expectile_loss(q_bar - v, check_cfg.tau).item(),
+               "eq. 12 advantage": offline_rl.dataset_advantages(check_target, check_value, check_data.train,
+                                                                 check_idx)["adv"].astype(np.float64)}
+    w_package = nfiql.advantage_weights(torch.from_numpy(package["eq. 12 advantage"]) / check_std,
+                                        check_flow.beta, check_flow.clip)
+    package["eq. 12 weight"] = w_package.numpy()
+    H_a, d_a = b["actions"].shape[1:]
+    package["eq. 13 policy loss"] = nfiql.weighted_nll(log_pi.double(), w_package, H_a * d_a).item()
+
+# By hand, in float64, each equation from the same inputs as its package function
+Q, Q_t, Y, V, LP = (t.double().numpy() for t in (q, q_target, y, v, log_pi))
+A_pkg, W_pkg, Qbar_pkg = package["eq. 12 advantage"], package["eq. 12 weight"], package["eq. 10 chunk Q"]
+M, B, H = Q.shape
+squares = 0.0
+for m in range(M):
+    for t in range(B):
+        for j in range(H):
+            squares += (Q[m, t, j] - Y[t, j]) ** 2
+q_bar_hand = np.array([sum(Q_t[m, t, j] for m in range(M) for j in range(H)) / (M * H) for t in range(B)])
+tau_c = check_cfg.tau
+by_hand = {
+    "eq. 9 critic loss": (squares / (M * B * H), (Q, Y)),
+    "eq. 10 chunk Q": (q_bar_hand, (Q_t,)),
+    "eq. 11 expectile loss": (sum((tau_c if x >= 0 else 1 - tau_c) * x * x for x in Qbar_pkg - V) / B,
+                              (Qbar_pkg - V,)),
+    "eq. 12 advantage": (q_bar_hand - V, (Q_t, V)),
+    "eq. 12 weight": (np.array([min(math.exp(check_flow.beta * a / check_std), check_flow.clip) for a in A_pkg]),
+                      (W_pkg,)),
+    "eq. 13 policy loss": (-sum(W_pkg[t] * LP[t] for t in range(B)) / B / (H_a * d_a), (W_pkg, LP)),
+}
+for key, (hand, inputs) in by_hand.items():
+    pkg = package[key]
+    gap = float(np.max(np.abs(np.asarray(hand) - np.asarray(pkg))))
+    size = max(float(np.max(np.abs(x))) for x in inputs)
+    print(f"{key:22s} by hand {np.ravel(hand)[0]: .6e}{' ...' if np.ndim(hand) else '    '}  "
+          f"package {np.ravel(pkg)[0]: .6e}  max gap {gap:.1e}")
+    # float32 networks against float64 sums: equal to float32 rounding of the inputs' size
+    assert gap <= 1e-6 * size + 1e-12, (key, gap, size)
+
 # %% [markdown]
 # ## 4 · Losses and weights during training
 #
-# The critic loss (eq. 8) falls as the prefix values fit their targets; the mean of $V$
+# The critic loss (eq. 9) falls as the prefix values fit their targets; the mean of $V$
 # rises as value propagates back from successes (bootstrapping moves it $H$ steps per
-# update, not one). After the warm-up (grey line), the actor's weighted NLL (eq. 12) and the
+# update, not one). After the warm-up (grey line), the actor's weighted NLL (eq. 13) and the
 # weight statistics: mean weight, fraction clipped, and the effective sample size
 # $(\sum w)^2/\sum w^2$ as a fraction of the batch.
 
@@ -248,10 +340,10 @@ for row, name in zip(axes, folder.names):
         row[3].plot(h["step"], h["flow/ess"], label=f"ESS / n, seed {seed}")
         row[3].plot(h["step"], h["flow/clipped"], ls="--", label=f"clipped, seed {seed}")
     warm = rl_cfg[name].warmup_steps
-    titles = [("critic and V losses (eq. 8, 10)", "squared error (reward units²)"),
+    titles = [("critic and V losses (eq. 9, 11)", "squared error (reward units²)"),
               ("value scale", "V, std(A) (reward units)"),
-              ("actor loss (eq. 12)", "nats per action dimension"),
-              ("weight statistics (eq. 11)", "fraction of the batch")]
+              ("actor loss (eq. 13)", "nats per action dimension"),
+              ("weight statistics (eq. 12)", "fraction of the batch")]
     for ax, (title, ylabel) in zip(row, titles):
         ax.axvline(warm, color="grey", lw=0.8)
         ax.set(title=f"{name}: {title}", xlabel="gradient step", ylabel=ylabel)
@@ -286,7 +378,7 @@ task_names = {v: k for k, v in data0.task_index.items()}
 task = np.array([task_names[int(t)] for t in data0.train.task[data0.train.starts[idx]]])
 a_norm = adv["adv"] / run0["adv_std"]  # the scale the weights were computed on in training
 clip0 = run0["actors"]["flow"].clip
-summary0 = weight_summary(a_norm, beta, clip0, operator)  # eq. 11 and where its mass goes
+summary0 = weight_summary(a_norm, beta, clip0, operator)  # eq. 12 and where its mass goes
 w = summary0["weights"]
 ops = sorted(summary0["operators"])
 per_op = {op: dict(share=s["sample_share"], mean_adv=float(a_norm[operator == op].mean()),
@@ -337,7 +429,7 @@ print(weight_checks)
 # sample size, and the weight mass each operator receives. Filter by task or operator.
 #
 # $\tau$ changes $V$, so each $\tau$ needs its own baseline: below, one small network fits
-# $V_\tau$ for several $\tau$ at once on the frozen $(c, \bar Q)$ pairs (eq. 10 per output).
+# $V_\tau$ for several $\tau$ at once on the frozen $(c, \bar Q)$ pairs (eq. 11 per output).
 # Higher $\tau$ moves $V$ up, so advantages shift down and fewer chunks are up-weighted.
 #
 # Under papermill (no live kernel) the widget cannot be used, so the same cell also draws a
@@ -362,28 +454,75 @@ assert all(np.mean(v_tau[a]) <= np.mean(v_tau[b]) + 1e-3 for a, b in zip(taus, t
 settings = [(beta, rl_cfg[name0].tau, clip0), (0.2, rl_cfg[name0].tau, clip0), (3.0, rl_cfg[name0].tau, clip0),
             (beta, 0.9, clip0)]
 explorer = widgets.AdvantageExplorer(adv_by_tau, task, operator, beta=beta, tau=rl_cfg[name0].tau,
-                                     clip=clip0, adv_label="A / std(A)")
+                                     clip=clip0, adv_label="A / std(A)", outcome=succeeded)
 display(explorer.widget)  # the live controls first; the static figure below is for papermill
 fig = widgets.static_figure(adv_by_tau, task, operator, settings, adv_label="A / std(A)")
 save_figure(fig, paths.figures / "03_weights_static.png")
 plt.show()
 
 # %% [markdown]
-# ## 7 · Filtered BC: the baseline that only needs success labels
+# ### NF-IQL's weights beside filtered BC's
+#
+# Filtered BC (section 7) is a weighting too: $w = 1$ on every chunk of a successful episode
+# and $w = 0$ on the rest. The explorer above knows each chunk's episode outcome (from the
+# chunk dataset: every window belongs to one training episode). Its **episodes** filter keeps
+# all, only successful or only failed episodes' chunks, and its **weights** toggle switches the
+# left panel between NF-IQL's $w = \min(e^{\beta A}, \text{clip})$ (eq. 12, stacked by outcome)
+# and the **filtered-BC weights** preset. The status line states both schemes side by side:
+# the share of the weight on successful episodes, the ESS and, per operator, each scheme's
+# share of the weight mass.
+#
+# What to look for: filtered BC puts all of its weight on successful episodes, whatever the
+# critic thinks, and its ESS is simply the number of such chunks. NF-IQL spreads its weight
+# over both outcomes and over the operators by the critic's advantages. If the critic cannot
+# tell the chunks of successful episodes from the others, NF-IQL's share on them stays near
+# their share of the samples: NF-IQL then trains on almost the IL data, while filtered BC
+# trains on the successes only. The cell below prints both schemes at the training settings.
+
+# %%
+weights_vs_fbc = widgets.explorer_numbers(adv_by_tau, task, operator, beta, rl_cfg[name0].tau, clip0, outcome=succeeded)
+print(f"{name0}, {weights_vs_fbc['n']} chunks, {weights_vs_fbc['n_successful']} of successful episodes "
+      f"({weights_vs_fbc['successful_sample_share']:.3f} of the chunks); beta {beta}, tau {rl_cfg[name0].tau}, clip {clip0}")
+print(f"  NF-IQL weights:      ESS/n {weights_vs_fbc['ess_fraction']:.3f}, share of weight on successful episodes "
+      f"{weights_vs_fbc['success_share']:.3f}")
+print(f"  filtered-BC weights: ESS/n {weights_vs_fbc['filtered_bc']['ess_fraction']:.3f}, share of weight on successful "
+      f"episodes {weights_vs_fbc['filtered_bc']['success_share']:.3f}")
+for k, op in enumerate(weights_vs_fbc["bar_operators"]):
+    print(f"  {op:7s} share of chunks {weights_vs_fbc['sample_share'][k]:.3f}; weight mass: NF-IQL {weights_vs_fbc['mass_share'][k]:.3f}, "
+          f"filtered BC {weights_vs_fbc['fbc_mass_share'][k]:.3f}")
+if succeeded.any():
+    fig = widgets.static_figure(adv_by_tau, task, operator, [
+        {"beta": beta, "tau": rl_cfg[name0].tau, "clip": clip0},
+        {"beta": beta, "tau": rl_cfg[name0].tau, "clip": clip0, "weights": widgets.FILTERED_BC_WEIGHTS}],
+        adv_label="A / std(A)", outcome=succeeded)
+    save_figure(fig, paths.figures / "03_weights_filtered_bc.png")
+    plt.show()
+
+# %% [markdown]
+# ## 7 · Filtered BC and the filtered AR-NF: baselines that only need success labels
 #
 # Clone only the episodes that succeeded. It is the cheapest way to use rewards, and on data
 # where the clean operator is the main source of successes it is hard to beat: NF-IQL has to
-# do better than this to justify its critics. Same Gaussian MLP, same steps as BC.
+# do better than this to justify its critics. Two such baselines, so that each comparison
+# changes one thing:
+#
+# - **filtered BC**: the Gaussian MLP of notebook 02's BC, same steps, on the successes only;
+# - **filtered AR-NF**: the AR-NF of notebook 02's IL, same steps, trained by eq. 6 on the
+#   successes only. Against NF-IQL it differs only in how the data is weighted (a success
+#   filter, $w \in \{0, 1\}$ per episode, against the critic's $w = \min(e^{\beta A}, \text{clip})$
+#   per chunk, eq. 13); against filtered BC only in the policy class (flow against Gaussian).
 
 # %%
-filtered = {}  # IL's split, successful episodes only (prepare.restrict); tiny data: no row
+FILTERED_STEMS = {"bc": series.FILTERED_BC, "flow": series.FILTERED_FLOW}
+filtered = {}  # {(name, kind): policy}; IL's split, successful episodes only (prepare.restrict)
 if folder.options.baselines:
     for name, data in data_of.items():
-        print(f"{name}:", end=" ")
-        model = il.train_filtered_bc(data, folder.flow_config(name), il_cfg[name],
-                                     folder.checkpoint(series.FILTERED_BC, name), SEED, inputs=folder.inputs(name))
-        if model is not None:
-            filtered[name] = model
+        for kind, stem in FILTERED_STEMS.items():
+            print(f"{name}:", end=" ")
+            model = il.train_filtered(kind, data, folder.flow_config(name), il_cfg[name],
+                                      folder.checkpoint(stem, name), SEED, inputs=folder.inputs(name))
+            if model is not None:  # tiny data: no success in a part of the split, no row
+                filtered[(name, kind)] = model
 
 # %% [markdown]
 # ## 8 · Evaluation on held-out goal variations
@@ -393,7 +532,7 @@ if folder.options.baselines:
 # and NF-IQL are evaluated with the same seeds, so each seed gives a paired difference.
 
 # %%
-METHOD = {"bc": series.BC, "filtered": series.FILTERED,
+METHOD = {"bc": series.BC, "filtered": series.FILTERED, "filtered_flow": series.FILTERED_FLOW_ROW,
           "gauss": series.GAUSSIAN_IQL + tag.replace("_b", ", beta "),
           "il": series.IL, "flow": series.NF_IQL + tag.replace("_b", ", beta "),
           "control": series.CONTROL_ROW}
@@ -404,6 +543,9 @@ for name, data in data_of.items():
     seeds = folder.seeds(name)
     il_policies = actors_for(name, data)  # fresh copies of the IL policies (the runs moved theirs)
     for seed in seeds:
+        if (name, "flow") in filtered:  # trained once, sampled like IL with each seed
+            evaluator.evaluate_model(name, METHOD["filtered_flow"], filtered[(name, "flow")], temperature, seed,
+                                     (folder.checkpoint(series.FILTERED_FLOW, name), "policy"))
         nfiql_ckpt = folder.checkpoint(series.NFIQL, name, seed, tag)
         evaluator.evaluate_model(name, METHOD["il"], il_policies["flow"].model, temperature, seed, (folder.upstream(series.IL_FLOW, name), "policy"))
         evaluator.evaluate_model(name, METHOD["flow"], runs[(name, seed)]["actors"]["flow"].model, temperature, seed, (nfiql_ckpt, "flow"))
@@ -412,9 +554,9 @@ for name, data in data_of.items():
             evaluator.evaluate_model(name, METHOD["control"], runs[(name, seed)]["actors"]["control"].model, temperature, seed)
     if folder.options.baselines:  # deterministic policies trained once: one evaluation seed
         evaluator.evaluate_model(name, METHOD["bc"], il_policies["gauss"].model, 0.0, seeds[0], (folder.upstream(series.IL_BC, name), "policy"))
-        if name in filtered:
-            evaluator.evaluate_model(name, METHOD["filtered"], filtered[name], 0.0, seeds[0],
-                     (folder.checkpoint(series.FILTERED_BC, name), "policy"))
+        if (name, "bc") in filtered:
+            evaluator.evaluate_model(name, METHOD["filtered"], filtered[(name, "bc")], 0.0, seeds[0],
+                                     (folder.checkpoint(series.FILTERED_BC, name), "policy"))
     evaluator.release(name)
 results = evaluator.save_results()  # merged with other runs' rows (other seeds)
 
@@ -423,17 +565,20 @@ results = evaluator.save_results()  # merged with other runs' rows (other seeds)
 #
 # Rows as in the paper's Table 1 (MetaWorld, difficulty groups and their unweighted mean)
 # and Table 4 (robosuite). Cells pool the seeds' episodes, with Wilson 95% intervals. The
+# `runs` column says what a row's seeds are: NF-IQL's and Gaussian IQL's are training seeds
+# (one network per seed), IL's and the filtered AR-NF's sampling seeds (one network trained
+# once), and BC and filtered BC are one deterministic run each. The
 # NF-IQL minus IL difference is paired by seed (same goals, same sampling seed), with a
 # Student-t 95% interval over seeds: the seed is the unit of replication.
 
 # %%
-order = [METHOD[m] for m in ("bc", "filtered", "gauss", "il", "control", "flow")]
+order = [METHOD[m] for m in ("bc", "filtered", "filtered_flow", "gauss", "il", "control", "flow")]
 main_flow = series.NF_IQL
 folder.write_tables(results, lambda b: (
     f"NF-IQL results, {b.title}, scale {SCALE}, AR-NF temperature {temperature}, beta "
     f"{NFIQLConfig.at(SCALE).beta} on A/std(A) (rows marked 'beta X': that beta), clip "
     f"{b.config(NFIQLConfig, SCALE).clip}, HUBL alpha {b.config(NFIQLConfig, SCALE).hubl_alpha} "
-    f"(the paper's per-benchmark value; 0: plain eq. 7 targets)"), order)
+    f"(the paper's per-benchmark value; 0: plain eq. 8 targets)"), order)
 summary = {"scale": SCALE, "seed": SEED, "seeds": {name: folder.seeds(name) for name in folder.names},
            "temperature": temperature, "nfiql_config": {name: cfg.to_dict() for name, cfg in rl_cfg.items()},
            "benchmarks": folder.summaries(results), "operators": {name0: per_op},
@@ -470,9 +615,63 @@ if SCALE != "smoke" and not folder.record(name0).per_task:
     assert all(weight_checks.values()), weight_checks
 
 # %% [markdown]
+# ## What the reference found, and why
+#
+# The sections above measured this run. The committed lite reference (`data/reference/lite/`,
+# the README's Results) is a complete lite run of this notebook at its stage seeds. The cell
+# below reads its files and the probes measured on it (`data/reference/lite/findings.json`,
+# each with its `data/findings.md` section and command) and prints the rows this notebook
+# compares, then the findings in the words the report code writes from those numbers
+# (`romanflow_lite/tools/report/findings.py`): nothing in them is typed in, and a new
+# reference rewrites them. How to read them:
+#
+# - **Filtered BC against NF-IQL.** Filtered BC uses the reward as one label per episode. Where
+#   it beats NF-IQL, the critic's per-chunk weights use the same rewards less well than that
+#   label does. That is notebook 00's premise put to the test: cloning only the successes
+#   throws data away, and NF-IQL has to earn its critic by using every chunk better.
+# - **How far the weights move the loss.** NF-IQL's loss is IL's likelihood with one weight per
+#   chunk. If the clean operator's share of the weight mass is close to its share of the chunks
+#   (the right panel: the two bars of each operator) and the effective sample size stays near
+#   the whole batch, the weights barely separate good chunks from bad ones: NF-IQL is then IL
+#   trained a little longer with a slight tilt, and it stays close to IL.
+# - **Policy class or critic?** Filtered BC is a Gaussian MLP and NF-IQL a flow, so the gap
+#   between them mixes the policy class with the weights. The probe separates the two: it trains
+#   the AR-NF itself on filtered BC's success labels, and on the critic's weights in the same
+#   schedule. If the flow on the labels matches filtered BC, the class is not the limit and the
+#   critic's weights are. Where every Gaussian MLP fails (BC near 0), filtered BC measures the
+#   class, not the label, and says nothing about the critic.
+
+# %%
+from romanflow_lite.tools import report
+from romanflow_lite.tools.report import findings
+
+
+def weights_panel(ax, ref, b):  # where the reference's weights went, per operator of the data
+    w = findings.weights(ref, b)
+    if w is None:
+        ax.set_axis_off()
+        return
+    ops = sorted(w["operators"])
+    x = np.arange(len(ops))
+    ax.bar(x - 0.2, [100 * w["operators"][o]["share"] for o in ops], 0.4, label="share of chunks")
+    ax.bar(x + 0.2, [100 * w["operators"][o]["mass"] for o in ops], 0.4, label="share of weight mass")
+    ax.set_xticks(x, ops)
+    ax.set(title=f"{w['dataset']}: where the reference's weights go (beta {w['beta']:g})",
+           xlabel="operator of the data", ylabel="% of notebook 03's sampled windows")
+    ax.legend(fontsize=8)
+
+
+# the committed lite reference at any SCALE of this notebook: its files, never this run's
+shown, probes = report.show_stage_findings("nfiql", probe="metaworld_weights")
+if shown:
+    fig = report.stage_findings_figure(shown, "nfiql", weights_panel)
+    save_figure(fig, paths.figures / "03_reference_findings.png")
+    plt.show()
+
+# %% [markdown]
 # ## Summary
 #
-# - The critics give a value for every action prefix in one masked pass; the targets of eq. 7
+# - The critics give a value for every action prefix in one masked pass; the targets of eq. 8
 #   stop at a terminal inside the chunk, checked against a step-by-step walk.
 # - The expectile $V$ is an upper baseline, so most dataset chunks get $A<0$ and a weight
 #   below 1. Where the critics rank well, the clean operator's chunks get more weight than the
@@ -481,13 +680,121 @@ if SCALE != "smoke" and not folder.record(name0).per_task:
 #   too soft and NF-IQL equals IL; too sharp and it becomes a filter on few chunks (low ESS).
 # - Compare with filtered BC: if cloning only the successes beats NF-IQL, the rewards are
 #   being used less well than a success label already allows.
+
+# %% [markdown]
+# **Check your understanding**
 #
-# **Exercises**
+# **Q1.** NF-IQL trains an actor without ever drawing an action from it. Which two properties
+# of the method make that possible?
 #
-# 1. The control row is NF-IQL at $\beta$ = 0. Rerun with `BETA = 2` (its own checkpoints and
-#    rows): the ESS falls and more weights reach the clip. Does the flow move away from the
-#    control row, and does the Gaussian IQL row move the same way?
-# 2. With the widget, find the $\beta$ where the ESS falls below 30% of the batch. Train at
-#    that $\beta$ and compare the z = 0 and T = 1 decoding of the flow.
-# 3. Replace the mean over prefixes in eq. 9 by the last prefix only ($Q^{(H-1)}$). Do the
-#    weights per operator change?
+# <details><summary>Answer</summary>
+#
+# The critics and $V$ learn from dataset chunks only (the targets of eq. 8 bootstrap from
+# $V$, not from $Q$ at a policy action), so they never ask the actor for an action; and the
+# actor's loss (eq. 13) is the exact log-likelihood of those same dataset chunks, weighted, which
+# the flow computes in one parallel pass. Sampling, the flow's slow direction, is needed only
+# to act.
+#
+# </details>
+#
+# **Q2.** With $\tau = 0.75$ most dataset chunks get $A < 0$ and a weight below 1. Why is $V$
+# placed that high, and why is a mean weight below 1 harmless?
+#
+# <details><summary>Answer</summary>
+#
+# The upper expectile approximates the value of the better actions seen at that state, so
+# $A > 0$ marks chunks better than most of what the data does there, not merely better than
+# average. Only the weights' ratios between chunks shape what the policy learns; a common
+# factor on all of them acts like a change of learning rate (and Adam largely undoes it).
+#
+# </details>
+#
+# **Q3.** Why does only $\beta\cdot\mathrm{std}(A)$ matter, and what does the weighting become
+# once most chunks with $A > 0$ sit above the saturation point $\ln(\text{clip})/\beta$?
+#
+# <details><summary>Answer</summary>
+#
+# $e^{\beta A} = e^{(\beta\,\mathrm{std}(A))\,(A/\mathrm{std}(A))}$: rescaling the rewards or a
+# critic that has not converged changes $\mathrm{std}(A)$, and only the product sets how
+# different the weights are (hence the running normalisation). Above saturation every chunk
+# gets the same weight, the clip, and chunks far below get almost none: the weighting becomes
+# a filter on "better than $V$", and the effective sample size falls towards the share of
+# such chunks.
+#
+# </details>
+#
+# **Q4.** Filtered BC (successful episodes only) beats NF-IQL on some dataset. Which two
+# explanations do the baselines of section 7 let you tell apart?
+#
+# <details><summary>Answer</summary>
+#
+# Filtered BC differs from NF-IQL in two things at once: the data weighting (a success
+# filter against the critic's weights) and the policy class (a Gaussian MLP against the flow).
+# The filtered AR-NF changes only the weighting: if it also beats NF-IQL, the critic's weights
+# are the weaker signal (e.g. too flat, an ESS near the batch size, so NF-IQL stays close to
+# IL); if it does not, the policy class explains the gap.
+#
+# </details>
+
+# %% [markdown]
+# ## Exercises
+#
+# Worked solutions: `notebooks/solutions/03_solutions.ipynb`. Each code cell below checks
+# your answer once you replace `None` by it. They use section 5's sample: the normalised
+# advantages `a_norm` of `n_sample` training windows, their `operator`, and `clip0`.
+#
+# **Exercise 3.1** What effective sample size, as a fraction of the sample, would the weights
+# of eq. 12 have at $\beta = 2$ (same advantages, same clip)? (Lite: rerun the notebook with
+# `BETA = 2`, which writes its own checkpoints and rows. The ESS falls and more weights reach
+# the clip: does the flow move away from the control row, and does the Gaussian IQL row move
+# the same way?)
+
+# %%
+# Exercise 3.1: your answer
+answer_3_1 = None
+if answer_3_1 is not None:  # self-check
+    w_b2 = np.minimum(np.exp(2.0 * a_norm.astype(np.float64)), clip0)
+    assert abs(answer_3_1 - w_b2.sum() ** 2 / (w_b2 ** 2).sum() / len(w_b2)) < 1e-6, \
+        "ESS = (sum w)^2 / sum w^2, over the number of weights"
+    print("correct")
+
+# %% [markdown]
+# **Exercise 3.2** Find the smallest $\beta$ on the grid 0.01, 0.02, ..., 10.00 at which the
+# ESS of section 5's weights falls below half of the sample (`math.inf` if none does). The
+# widget's $\beta$ slider shows the same curve. (Lite: train at that $\beta$ with `BETA` and
+# compare the flow's $T = 0$ and $T = 1$ decoding on the held-out layouts.)
+
+# %%
+# Exercise 3.2: your answer
+answer_3_2 = None
+if answer_3_2 is not None:  # self-check
+    def ess_fraction_at(b):
+        w_b = np.minimum(np.exp(b * a_norm.astype(np.float64)), clip0)
+        return w_b.sum() ** 2 / (w_b ** 2).sum() / len(w_b)
+    first_below = next((b for b in np.arange(1, 1001) / 100 if ess_fraction_at(b) < 0.5), math.inf)
+    assert answer_3_2 == first_below or abs(answer_3_2 - first_below) < 1e-9, \
+        "scan the grid in order and stop at the first beta whose ESS / n is below 0.5"
+    print("correct")
+
+# %% [markdown]
+# **Exercise 3.3** Replace eq. 10's mean over prefixes by the last prefix only,
+# $\bar Q_{\text{last}} = \frac1M\sum_m Q^{(H-1)}_{\bar\omega_m}$ (target critics), keep $V$, the
+# running std, $\beta$ and the clip, and recompute the weights of section 5's sample. Give the
+# share of the weight mass each operator receives, as a dict `{operator: share}`. Do the
+# weights per operator change, and why would they?
+
+# %%
+# Exercise 3.3: your answer
+answer_3_3 = None
+if answer_3_3 is not None:  # self-check
+    q_last = []
+    with torch.no_grad():
+        for k in range(0, len(idx), 1024):
+            b_k = data0.train.batch(idx[k:k + 1024])
+            q_last.append(run0["target"](b_k["obs"], b_k["task"], b_k["actions"])[:, :, -1].mean(0).numpy())
+    a_last = (np.concatenate(q_last) - adv["v"]) / run0["adv_std"]
+    expected = weight_summary(a_last, beta, clip0, operator)["operators"]
+    assert set(answer_3_3) == set(expected), f"one share per operator: {sorted(expected)}"
+    assert all(abs(answer_3_3[op] - expected[op]["mass_share"]) < 1e-6 for op in expected), \
+        "Q^(H-1) is the last entry of the critics' (M, B, H) output, averaged over the M critics"
+    print("correct")

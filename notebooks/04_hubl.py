@@ -18,6 +18,13 @@
 # %% [markdown]
 # # 04 · HUBL reward relabeling
 #
+# **Prerequisites:** notebook 03 (NF-IQL: the prefix TD targets, the critics, the advantage
+# and its weights), discounted returns; the run folder of notebooks 00-02 (this notebook
+# starts from notebook 02's IL flow and reuses notebook 03's runs where they exist).
+#
+# **Time:** smoke about 2 min, lite about 191 min on the 2-core CPU (the MetaWorld run's 66 min
+# and the robosuite run's 124 min).
+#
 # Notebook 03's critics learn from **bootstrapped** targets: the value of a chunk is its reward
 # plus the discounted value the critic itself predicts for the next context. With the data's
 # reward (1 at a success, 0 everywhere else) and $\gamma \approx 0.995$, that is a weak signal.
@@ -43,9 +50,9 @@
 # - the Monte Carlo return, the trajectory score and its rank, and how the rank sets how much
 #   of each trajectory's target comes from its observed return;
 # - that HUBL is only a relabeling: a new reward and a shorter discount, fed to the same
-#   prefix targets of eq. 7, so the critic, V and actor updates of notebook 03 are unchanged;
+#   prefix targets of eq. 8, so the critic, V and actor updates of notebook 03 are unchanged;
 # - how to measure whether a critic ranks chunks better: correlation of $\bar Q$ with the
-#   return, the advantage gap between operators, std(A), where eq. 11's weight mass goes, ESS;
+#   return, the advantage gap between operators, std(A), where eq. 12's weight mass goes, ESS;
 # - an ablation over $\alpha$ with paired seeds, against IL and filtered BC.
 #
 # **The equations** (trajectory $n$ of $N$ in the training split, $T_n$ steps, rewards $r$,
@@ -62,19 +69,21 @@
 #   + \Big(\prod_{i\le k}\tilde\gamma_{t+i}\Big)\,\mathrm{sg}[V_\phi(c_{t+k+1})]
 #   \qquad\text{(H5: relabeled prefix targets)}$$
 #
+# H1-H4 are the paper's eq. 18-21; H5 writes out the prefix targets its text builds from them.
+#
 # Read H4 as one step: $\tilde r + \tilde\gamma V(c') = r + \gamma(1-d)\,[\lambda G_{t+1}
 # + (1-\lambda) V(c')]$: the next step's value is a blend of what was observed and what the
-# critic predicts. $\lambda = 0$ gives eq. 7 back; $\lambda = 1$ gives $\tilde y_{t,k} = G_t$
+# critic predicts. $\lambda = 0$ gives eq. 8 back; $\lambda = 1$ gives $\tilde y_{t,k} = G_t$
 # for every prefix (no bootstrap at all). Ties count in the rank, so every failed episode
 # (score 0) shares one $\lambda$, the lowest, and the best trajectory gets $\alpha$.
 #
 # **Pseudocode** (`romanflow_lite/hubl.py` holds H1-H5 as pure functions; `ChunkDataset`
 # stores $G_{t+1}$ and the rank per window position; `NFIQLConfig.hubl_alpha` switches
-# `offline_rl.NFIQL`'s critic step from eq. 7 to H5):
+# `offline_rl.NFIQL`'s critic step from eq. 8 to H5):
 #
 # ```
 # G, s, rank from the training episodes (once, when the windows are built)
-# per batch: lambda = alpha * rank; (r~, gamma~) = H4; y = H5; then eq. 8-12 as in notebook 03
+# per batch: lambda = alpha * rank; (r~, gamma~) = H4; y = H5; then eq. 9-13 as in notebook 03
 # ```
 
 # %% tags=["parameters"]
@@ -116,7 +125,7 @@ temperature = folder.temperature(TEMPERATURE)
 
 # The ablation's strengths. "record": the benchmark's own HUBL alpha (robosuite 0.15, the
 # paper's RoboMimic value); MetaWorld's record trains without HUBL (alpha 0), so it takes the
-# paper's LIBERO value 0.2 instead. alpha 0 (plain eq. 7, the NF-IQL row) is always in the table.
+# paper's LIBERO value 0.2 instead. alpha 0 (plain eq. 8, the NF-IQL row) is always in the table.
 LIBERO_ALPHA = 0.2
 DEFAULT_ALPHAS = {"smoke": (0.0, "record", 0.5), "lite": (0.0, "record", 0.5),
                   "full": (0.0, 0.05, "record", 0.3, 0.5)}
@@ -225,7 +234,7 @@ print(f"G_t by hand {G_n[t]:.4f}, dataset {float(b['returns'][0, 0]):.4f}; "
 print("rewards        ", b["rewards"][0].numpy(), "\ndones          ", b["dones"][0].numpy())
 print("r~ by hand     ", np.round(r_tilde, 4), "\nr~ package     ", r_pkg[0].numpy().round(4)[:len(r_tilde)])
 print("y~ by hand     ", np.round(by_hand, 4), "\ny~ package     ", package.round(4))
-print("y eq. 7 (raw)  ", raw.round(4))
+print("y eq. 8 (raw)  ", raw.round(4))
 hand_check = dict(max_abs_diff=float(np.max(np.abs(np.array(by_hand) - package))), lam=lam,
                   lam_package=alpha0 * float(b["hubl_rank"][0, 0]), window=w)
 assert np.allclose(by_hand, package, atol=1e-6), (by_hand, package)
@@ -350,7 +359,7 @@ for (ax_q, ax_v), name in zip(axes, folder.names):
         ax.legend(fontsize=7)
     if any(np.nanmax(r["history"]["q_loss"]) > 0 for (n_, _, _), r in runs.items() if n_ == name):
         ax_q.set_yscale("log")  # (a dataset without any reward at smoke has a critic loss of 0)
-    ax_q.set(title=f"{name}: critic loss (eq. 8 on H5 targets)", xlabel="gradient step",
+    ax_q.set(title=f"{name}: critic loss (eq. 9 on H5 targets)", xlabel="gradient step",
              ylabel="squared error (reward units²)")
     ax_v.set(title=f"{name}: mean V during training", xlabel="gradient step", ylabel="V (reward units)")
 fig.tight_layout()
@@ -361,9 +370,9 @@ plt.show()
 # ## 5 · Relabeled against raw targets along two episodes
 #
 # One successful and one failed training episode, one window per step. The curves are the
-# mean over prefixes of the targets (what $\bar Q$ of eq. 9 is fitted to, on average), all
+# mean over prefixes of the targets (what $\bar Q$ of eq. 10 is fitted to, on average), all
 # computed with **the same** $V$ (the $\alpha = 0$ run's, first seed), so they differ only in
-# the relabeling. The black line is the observed return $G_t$. The raw eq. 7 target follows the
+# the relabeling. The black line is the observed return $G_t$. The raw eq. 8 target follows the
 # critic; HUBL pulls it towards $G_t$: up along the successful episode (a stronger pull, its
 # rank is higher), down to 0 along the failed one.
 
@@ -392,7 +401,7 @@ for ax, (label, e) in zip(axes, picks):
     r, d = b["rewards"].double(), b["dones"].double()
     y_raw = prefix_targets(r, d, v_next, rl_cfg[name_e].gamma).mean(1).numpy()
     ax.plot(ts, b["returns"][:, 0].numpy(), color="k", lw=2, label="observed return G_t (H1)")
-    ax.plot(ts, y_raw, color="tab:blue", label="raw target, eq. 7")
+    ax.plot(ts, y_raw, color="tab:blue", label="raw target, eq. 8")
     for alpha in [a for a in alphas_for(name_e) if a > 0]:
         lam_b = alpha * b["hubl_rank"].double()
         r_new, g_new = hubl.relabel(r, d, b["mc_return_next"].double(), lam_b, rl_cfg[name_e].gamma)
@@ -409,6 +418,47 @@ plt.show()
 print("mean |target - G_t| along the episode:", {k: round(v, 4) for k, v in target_rows.items()})
 
 # %% [markdown]
+# ### The blending strength as a slider
+#
+# The same episodes, the same fixed $V$ (the $\alpha = 0$ run's predictions, computed once
+# here), and $\alpha$ on a slider from 0 to 1. At $\alpha = 0$ the dashed line lies on eq. 8's
+# raw target. As $\alpha$ grows, each trajectory's $\lambda_n = \alpha \cdot \text{rank}_n$
+# (eq. 20) grows with it, and eq. 21 takes that share of each step's value from the observed
+# return instead of from $V$: the targets move towards $G_t$, the more the higher the episode's
+# rank. The right panel is the staircase of eq. 20 over all training episodes at this
+# $\alpha$ (the two episodes as stars): every failure shares the bottom step. Moving the
+# slider only relabels and sums; nothing is trained. The status line gives each episode's
+# $\lambda$ and how far its targets are from $G_t$, raw and relabeled.
+
+# %%
+from IPython.display import display
+
+from romanflow_lite.tools import widgets
+
+hubl_episodes = []
+for label, e in picks:
+    if e is None:
+        continue
+    b = data_e.batch(np.flatnonzero(win_ep == e))
+    with torch.no_grad():  # V once, for every alpha: the slider changes the relabeling only
+        v_fixed = offline_rl.next_values(run_e["value"], b).double().numpy()
+    hubl_episodes.append(dict(label=f"{label} episode {e} ({eps_e[e].attrs.get('operator', '?')})",
+                              t=b["t"].numpy(), rewards=b["rewards"].numpy(), dones=b["dones"].numpy(),
+                              next_returns=b["mc_return_next"].numpy(), rank=b["hubl_rank"][:, 0].numpy(),
+                              next_values=v_fixed, returns=b["returns"][:, 0].numpy()))
+scores_e = hubl.trajectory_scores([hubl.mc_returns(ep.rewards, ep.dones, rl_cfg[name_e].gamma) for ep in eps_e])
+if hubl_episodes:
+    alpha_explorer = widgets.HublExplorer(hubl_episodes, scores_e, [ep.succeeded for ep in eps_e],
+                                          rl_cfg[name_e].gamma, alpha=main_alpha(name_e) or LIBERO_ALPHA,
+                                          value_label="V of the alpha = 0 run")
+    display(alpha_explorer.widget)
+    for row in alpha_explorer.data["episodes"]:  # the numbers at the starting alpha, for papermill
+        print(f"alpha {alpha_explorer.data['alpha']:.2f}, {row['label']}: lambda {row['lam']:.3f}, mean |target - G_t| "
+              f"raw {row['error_raw']:.4f}, relabeled {row['error_relabeled']:.4f}")
+else:
+    print(f"{name_e}: no training episode with windows to show at this scale")
+
+# %% [markdown]
 # ## 6 · Critic quality with and without HUBL
 #
 # Does the relabeling make the critic rank chunks better? For every run, on a sample of
@@ -422,7 +472,7 @@ print("mean |target - G_t| along the episode:", {k: round(v, 4) for k, v in targ
 #   other operators', and the same for successful minus failed episodes. A critic that ranks
 #   well separates them;
 # - **std(A)** (reward units): how much the critic distinguishes chunks at one context at all;
-# - **weight mass** of eq. 11 on the clean operator, against its share of the chunks, and the
+# - **weight mass** of eq. 12 on the clean operator, against its share of the chunks, and the
 #   **ESS** of the weights as a fraction of the sample.
 
 # %%
@@ -501,7 +551,7 @@ filtered = {}  # notebook 03's filtered BC, trained here only if 03 has not run
 if folder.options.baselines:
     for name, data in data_of.items():
         print(f"{name}:", end=" ")
-        model = il.train_filtered_bc(data, folder.flow_config(name), il_cfg[name],
+        model = il.train_filtered("bc", data, folder.flow_config(name), il_cfg[name],
                                      folder.checkpoint(series.FILTERED_BC, name), SEED, inputs=folder.inputs(name))
         if model is not None:
             filtered[name] = model
@@ -510,10 +560,13 @@ if folder.options.baselines:
 # ## 8 · Evaluation on held-out goal variations
 #
 # The protocol of notebooks 02-03: held-out layouts, whole chunks executed, success at any
-# step; the flows sample at the stated temperature, filtered BC acts with its mean. Every row
-# is evaluated with every stage seed (the same goals per seed), so each seed gives paired
-# differences: between $\alpha$ values (same batches in training), and against IL and
-# filtered BC (same evaluation layouts; IL and filtered BC were trained once).
+# step; the flows sample at the stated temperature, filtered BC acts with its mean. Every
+# flow row is evaluated with every stage seed (the same goals per seed), so each seed gives
+# paired differences: between $\alpha$ values (same batches in training) and against IL (same
+# layouts; IL was trained once, so its seeds are sampling seeds). Filtered BC is deterministic:
+# another seed would replay the same episodes, so it is evaluated once, and that one run meets
+# every seed of a row in the paired differences (`results.one_run_as_seeds`). The tables' `runs`
+# column says what each row's seeds count: training seeds, sampling seeds, or one run.
 
 # %%
 IL_ROW, FILTERED_ROW = series.IL, series.FILTERED
@@ -529,7 +582,7 @@ for name, data in data_of.items():
         for alpha in alphas_for(name):
             evaluator.evaluate_model(name, row_of(alpha), runs[(name, alpha, seed)]["flow"], temperature, seed,
                                      source=(runs[(name, alpha, seed)]["checkpoint"], "flow"), hubl_alpha=alpha)
-        if name in filtered:
+        if name in filtered and seed == folder.seeds(name)[0]:  # deterministic: one run
             evaluator.evaluate_model(name, FILTERED_ROW, filtered[name], 0.0, seed,
                                      source=(folder.checkpoint(series.FILTERED_BC, name), "policy"))
     evaluator.release(name)
@@ -553,14 +606,17 @@ order = [IL_ROW, FILTERED_ROW] + [row_of(a) for a in sorted(set().union(*alphas_
 folder.write_tables(results, lambda b: (
     f"HUBL ablation, {b.title}, scale {SCALE}, AR-NF temperature {temperature}, NF-IQL beta "
     f"{b.config(NFIQLConfig, SCALE).beta} on A/std(A), clip {b.config(NFIQLConfig, SCALE).clip}; "
-    f"HUBL alpha per row (0: eq. 7's targets); the record's alpha {b.config(NFIQLConfig, SCALE).hubl_alpha}"
+    f"HUBL alpha per row (0: eq. 8's targets); the record's alpha {b.config(NFIQLConfig, SCALE).hubl_alpha}"
     f" (0: MetaWorld, whose main alpha here is the paper's LIBERO value {LIBERO_ALPHA})"), order)
 
 
 def paired(benchmark, a, b_):
     if a not in results[benchmark] or b_ not in results[benchmark]:
         return None
-    return res.seed_difference(results[benchmark][a], results[benchmark][b_], result_groups(results, benchmark))
+    b_runs = results[benchmark][b_]
+    if series.seed_kind(b_) == series.DETERMINISTIC:  # filtered BC: one run, met by every seed of a
+        b_runs = res.one_run_as_seeds(b_runs, results[benchmark][a])
+    return res.seed_difference(results[benchmark][a], b_runs, result_groups(results, benchmark))
 
 
 def show(d):
@@ -660,10 +716,58 @@ for benchmark, methods in results.items():
 assert all(np.isfinite(q[s]["adv_std"]) for q in quality.values() for s in ("train", "val"))
 
 # %% [markdown]
+# ## What the reference found, and why
+#
+# Section 10 answered the notebook's question from this run. The cell below answers it from the
+# committed lite reference (`data/reference/lite/`: its files and the probes measured on it, as
+# in notebook 03), in the words the report code writes from those numbers
+# (`romanflow_lite/tools/report/findings.py`), so a new reference rewrites them. How to read them:
+#
+# - **Ranking against sharpness.** HUBL changes the targets the critic regresses on, so it can
+#   change which chunks rank high: the Spearman correlation of Q-bar with the return, on
+#   validation windows whose returns HUBL never fitted. It also widens the advantages, but the
+#   weights are computed on A/std(A) (`adv_norm`), so the wider scale cancels: the effective
+#   sample size, the sharpness the policy feels, changes only where the ranking moves weight.
+#   A better-ranking critic at the same ESS/n tilts the same amount of weight towards better
+#   chunks, which is why its gain in success can stay small.
+# - **Paired differences.** HUBL minus no HUBL, and NF-IQL + HUBL minus filtered BC, are paired
+#   by seed with a t interval over seeds; one seed gives no interval, and no claim.
+# - **Against filtered BC.** A gain from HUBL that leaves NF-IQL below filtered BC leaves
+#   notebook 00's premise unmet on that data: the episode's success label is still the better
+#   use of the reward there (notebook 03's section of this name says why the critic's weights
+#   fall short).
+
+# %%
+from romanflow_lite.tools import report
+from romanflow_lite.tools.report import findings
+
+
+def critic_panel(ax, ref, b):  # how well the reference's critic ranks, against alpha
+    quality_of = findings.critic(ref, b)
+    for dataset, per_alpha in quality_of.items():
+        alphas = sorted(per_alpha)
+        line, = ax.plot(alphas, [per_alpha[a]["rank_corr_q_return"] for a in alphas], "o-",
+                        label=f"{dataset}: rank correlation of Q-bar with G")
+        ax.plot(alphas, [per_alpha[a]["ess_fraction"] for a in alphas], "s--", color=line.get_color(),
+                label=f"{dataset}: ESS / n")
+    ax.set(title=f"{b}: the reference's critic on validation windows (mean over seeds)",
+           xlabel="HUBL alpha", ylabel="Spearman rho; ESS as a fraction of n")
+    if quality_of:
+        ax.legend(fontsize=7)
+
+
+# the committed lite reference at any SCALE of this notebook: its files, never this run's
+shown, probes = report.show_stage_findings("hubl")
+if shown:
+    fig = report.stage_findings_figure(shown, "hubl", critic_panel)
+    save_figure(fig, paths.figures / "04_reference_findings.png")
+    plt.show()
+
+# %% [markdown]
 # ## Summary
 #
 # - HUBL is a relabeling of the data: $\tilde r = r + \gamma_t\lambda G_{t+1}$ and
-#   $\tilde\gamma = \gamma_t(1-\lambda)$, fed to eq. 7's prefix targets unchanged (checked by
+#   $\tilde\gamma = \gamma_t(1-\lambda)$, fed to eq. 8's prefix targets unchanged (checked by
 #   hand on a real window). $\lambda$ is a rank: a staircase over ties in $(0, \alpha]$, with
 #   every failure on the lowest step.
 # - Along a successful episode the relabeled targets move from the critic's estimate towards
@@ -672,15 +776,121 @@ assert all(np.isfinite(q[s]["adv_std"]) for q in quality.values() for s in ("tra
 # - Whether the critic ranks better is measured on validation windows (rank correlation with
 #   $G$, which HUBL does not fit there) and on the operator gap of the advantages; whether it
 #   helps the policy, by success rates paired by seed, against no HUBL, IL and filtered BC.
+
+# %% [markdown]
+# **Check your understanding**
 #
-# **Exercises**
+# 1. What are a window's relabeled prefix targets at $\lambda = 0$, and at $\lambda = 1$?
 #
-# 1. Set `ALPHAS = [0, 1.0]`: $\lambda$ reaches 1 for the best trajectory, whose targets are
-#    then its Monte Carlo return. What happens to std(A) and to the ESS, and why?
-# 2. Replace the rank in H3 by the score itself, $\lambda_n = \alpha\, s_n / \max_m s_m$, in a
-#    copy of the dataset's `hubl_rank`. Failures get $\lambda = 0$. Which targets change?
-# 3. HUBL's correlation with $G$ on *training* windows rises partly by construction. Explain
-#    why, and why the validation number does not have that problem (hint: which returns enter
-#    the targets?).
-# 4. The time-limit windows are dropped here. Keep them (`drop_truncated=False`): HUBL takes
-#    $G$ after the last stored step as 0. How does that bias a failed episode's last targets?
+# <details><summary>Answer</summary>
+#
+# At $\lambda = 0$, $\tilde r = r$ and $\tilde\gamma = \gamma_t$: eq. 8's prefix targets,
+# bootstrapped from $V$. At $\lambda = 1$, $\tilde r_t = r_t + \gamma_t G_{t+1} = G_t$ and
+# $\tilde\gamma = 0$, so every prefix target is the Monte Carlo return $G_t$ and $V$ enters
+# nowhere (exercise 4.1 checks it on a real window).
+#
+# </details>
+#
+# 2. Why does every failed episode get the same $\lambda$, and why is it not 0?
+#
+# <details><summary>Answer</summary>
+#
+# A failure has no reward, so every return and its score are 0: all failures tie. The rank of
+# eq. 20 (H3) counts the episodes with $s_m \le s_n$, ties included, so each failure counts all
+# failures: $\lambda = \alpha \times$ (share of failed episodes), the lowest step of the
+# staircase, above 0 whenever some episode fails.
+#
+# </details>
+#
+# 3. Which parts of notebook 03's NF-IQL does HUBL change, and which does it leave alone?
+#
+# <details><summary>Answer</summary>
+#
+# Only the critic's targets: the rewards and discounts that enter the prefix targets are
+# relabeled (eq. 21, H4). The critic loss, the chunk-Q aggregation, the expectile value loss,
+# the advantage and the weighted policy loss (eq. 9-13) are the same code, and so are the
+# data, the batches and the seeds, which is why the $\alpha$ rows of one seed are paired.
+#
+# </details>
+
+# %% [markdown]
+# ## Exercises
+#
+# Each numeric exercise has a cell to fill in: set `answer_4_k` and run the cell; the check
+# under it compares your answer with one computed from this notebook's own variables (it does
+# nothing while the answer is `None`). Worked solutions are in
+# `notebooks/solutions/04_solutions.ipynb`.
+#
+# **Exercise 4.1** At $\alpha = 1$ the best training trajectory gets $\lambda = 1$. (a) Show on
+# one of its windows that its relabeled prefix targets are then its Monte Carlo return $G_t$
+# for every prefix, whatever $V$ is (try two made-up $V$). (b) Which $\lambda$ does every
+# failed training episode of `first` get at $\alpha = 1$? Set `answer_4_1` to it. (c) With a
+# lite run, set `ALPHAS = [0, 1.0]`: what happens to std(A) and to the ESS, and why? (The
+# solution trains the $\alpha = 1$ run at smoke to show the method.)
+
+# %%
+# Exercise 4.1: your answer, the lambda of every failed training episode of `first` at alpha = 1
+answer_4_1 = None
+if answer_4_1 is not None:  # self-check
+    failed_4 = [i for i, e in enumerate(eps0) if not e.succeeded]
+    assert failed_4, f"{first} has no failed training episode at this scale"
+    expected = hubl.rank_lambdas(np.array(scores), 1.0)[failed_4]
+    assert np.allclose(answer_4_1, expected, atol=1e-6), "not the rank of a failed episode (ties count)"
+    print("4.1: correct")
+
+# %% [markdown]
+# **Exercise 4.2** Replace the rank of H3 by the score itself, $\lambda_n = \alpha\, s_n /
+# \max_m s_m$. (a) Whose targets become eq. 8's exactly? (b) Redo section 2's window (`w`, of
+# episode `n`, with `alpha0` and the made-up `fake_v`) under this rule: set `answer_4_2` to its
+# $H$ relabeled prefix targets. (c) What does the score make $\lambda$ depend on that the rank
+# does not?
+
+# %%
+# Exercise 4.2: your answer, section 2's window's H prefix targets with lambda = alpha0 * s_n / max_m s_m
+answer_4_2 = None
+if answer_4_2 is not None:  # self-check
+    b_4 = d0.batch([w])
+    r_4, g_4 = hubl.relabel(b_4["rewards"].double(), b_4["dones"].double(), b_4["mc_return_next"].double(),
+                            alpha0 * scores[n] / max(scores), gamma)
+    expected = hubl.hubl_prefix_targets(r_4, g_4, torch.tensor(fake_v[None]))[0].numpy()
+    assert np.allclose(answer_4_2, expected, atol=1e-6), "not the prefix targets of the score-based lambda"
+    print("4.2: correct")
+
+# %% [markdown]
+# **Exercise 4.3** HUBL's rank correlation of $\bar Q$ with $G$ on *training* windows rises
+# partly by construction. For each $\alpha$ of this run, take the training correlation minus
+# the validation one for `first` (mean over seeds, from `quality`) and set `answer_4_3 =
+# {alpha: difference}`. Explain why HUBL inflates the training number, and why the
+# validation number does not share the problem (hint: which returns enter the targets?).
+
+# %%
+# Exercise 4.3: your answer, {alpha: training minus validation rank correlation of Q-bar with G}
+answer_4_3 = None
+if answer_4_3 is not None:  # self-check
+    expected = {a: np.mean([quality[(first, a, s)]["train"]["rank_corr_q_return"]
+                            - quality[(first, a, s)]["val"]["rank_corr_q_return"] for s in folder.seeds(first)])
+                for a in alphas_for(first)}
+    assert set(answer_4_3) == set(expected), f"one entry per alpha of this run: {sorted(expected)}"
+    assert all(np.isclose(answer_4_3[a], expected[a], atol=1e-6, equal_nan=True) for a in expected), \
+        "not the training minus the validation correlation"
+    print("4.3: correct")
+
+# %% [markdown]
+# **Exercise 4.4** The windows a time limit cuts short are dropped here. Keep them
+# (`folder.data(first, il_cfg[first].val_fraction, gamma=gamma, drop_truncated=False)`): HUBL
+# then takes the return after the last stored step as 0. (a) How many more training windows
+# does `first` get? (b) At the last step of a failed episode cut by the time limit, eq. 8's
+# one-step target is $\gamma V(c_T)$; by which factor does HUBL at `alpha0` scale it? Set
+# `answer_4_4 = (windows, factor)`. How does that bias the episode's last targets?
+
+# %%
+# Exercise 4.4: your answer, (training windows added, factor on the last one-step target)
+answer_4_4 = None
+if answer_4_4 is not None:  # self-check
+    kept_4 = folder.data(first, il_cfg[first].val_fraction, gamma=gamma, drop_truncated=False).train
+    cut_4 = [i for i, e in enumerate(eps0) if not e.succeeded and not e.dones[-1]]
+    assert cut_4, f"{first} has no failed training episode cut by the time limit at this scale"
+    expected = (len(kept_4) - len(d0), 1 - hubl.rank_lambdas(np.array(scores), alpha0)[cut_4[0]])
+    assert answer_4_4[0] == expected[0], "count the windows of both datasets"
+    assert abs(answer_4_4[1] - expected[1]) < 1e-6, "not the factor gamma~ / gamma of a failed episode"
+    print("4.4: correct")

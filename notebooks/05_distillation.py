@@ -18,6 +18,13 @@
 # %% [markdown]
 # # 05 · One-step distillation
 #
+# **Prerequisites:** notebook 01 (the AR-NF, its blocks and its sequential inverse) and
+# notebook 03 (NF-IQL, whose flow is the teacher here); a transformer layer (self-attention,
+# pre-LN); the run folder of notebooks 00-03 at the same scale.
+#
+# **Time:** smoke about 2 min, lite about 101 min on the 2-core CPU (the MetaWorld run's 35 min
+# and the robosuite run's 66 min).
+#
 # Stage III of RoMAN-Flow's Algorithm 1 makes the NF-IQL policy of notebook 03 fast to run.
 # The AR-NF computes its likelihood in one parallel pass, but **sampling is sequential**: the
 # inverse undoes the blocks one after another ($f_L^{-1}$ first), and inside each block the
@@ -39,14 +46,14 @@
 # **The equations** (teacher $F_{\theta^*}$ frozen, $L$ blocks, context tokens $C$):
 #
 # $$(u^{(1)}, \dots, u^{(L)}, \hat a) = g_\psi(z; C), \qquad u^{(r)} \approx h^{(L-r)}
-#   \qquad\text{(13)}$$
+#   \qquad\text{(14)}$$
 # $$\tilde a = a + \epsilon,\ (z, h^0, \dots, h^{L-1}) = F_{\theta^*}(\tilde a; C):\quad
 #   \mathcal L_\text{data} = \frac{\lambda_s}{L}\sum_{r=1}^{L}\|u^{(r)} - h^{(L-r)}\|^2
-#   + \lambda_a \|\hat a - a\|^2 \qquad\text{(14)}$$
+#   + \lambda_a \|\hat a - a\|^2 \qquad\text{(15)}$$
 # $$z^p \sim \mathcal N(0, T^2 I),\ (a^p, h^{p,0}, \dots) = F_{\theta^*}^{-1}(z^p; C):\quad
-#   \mathcal L_\text{prior} = \text{eq. 14 with } h^{p,\cdot},\ a^p \qquad\text{(15)}$$
+#   \mathcal L_\text{prior} = \text{eq. 15 with } h^{p,\cdot},\ a^p \qquad\text{(16)}$$
 # $$\mathcal L_\text{distill} = \mathcal L_\text{data} + \lambda_p \mathcal L_\text{prior}
-#   \qquad\text{(16)}$$
+#   \qquad\text{(17)}$$
 #
 # In the data branch the last target is the **clean** chunk $a$ while the student starts from
 # the latent of the noised $\tilde a$: the student also learns to remove the training noise.
@@ -57,9 +64,9 @@
 # ```
 # load the NF-IQL flow F (notebook 03) and freeze it; init g_psi and its EMA copy
 # repeat N times:  batch (c, a) -> C = encoder(c)
-#                  data:  F(a + eps; C) -> z, states; g_psi(z; C) vs states and a   (eq. 14)
-#                  prior: z^p ~ N(0, T^2 I); F^{-1}(z^p; C) -> a^p, states; the same (eq. 15)
-#                  Adam step on eq. 16; EMA of psi
+#                  data:  F(a + eps; C) -> z, states; g_psi(z; C) vs states and a   (eq. 15)
+#                  prior: z^p ~ N(0, T^2 I); F^{-1}(z^p; C) -> a^p, states; the same (eq. 16)
+#                  Adam step on eq. 17; EMA of psi
 # deploy: a = g_psi_ema(z = 0; encoder(c)) in one pass
 # ```
 
@@ -73,7 +80,9 @@ TEMPERATURE = None       # AR-NF sampling temperature; None: ILConfig default (s
 TORCH_THREADS = 2
 
 # %%
+import copy
 import hashlib
+import math
 
 import matplotlib.pyplot as plt
 import numpy as np
@@ -150,9 +159,10 @@ for name, data in data_of.items():
 # Time both ways of producing a chunk for the same contexts: the teacher's inverse (with its
 # key-value cache, the fastest sequential decode in the package) and one pass of a student of
 # the size trained below. The teacher's loop has $H \cdot L$ dependent steps; the student has
-# $L + 1$ stages of `DistillConfig.depth` layers, all positions at once. On a CPU with tiny
-# models the gap is smaller than on an accelerator with large ones, but the step count is the
-# point: it grows with the chunk length for the teacher and not for the student.
+# $L + 1$ stages of `DistillConfig.depth` layers, all positions at once. This project times
+# CPUs only: how the gap of these small models compares with large ones on an accelerator is
+# not measured here. The step count is the point: it grows with the chunk length for the
+# teacher and not for the student.
 
 # %%
 timing = {}
@@ -224,6 +234,175 @@ save_figure(fig, paths.figures / "05_branches.png")
 plt.show()
 
 # %% [markdown]
+# ### Eq. 14-17 by hand, on a real batch, equal to the package
+#
+# Before any training, the stage's four equations rebuilt from their parts on eight training
+# windows of `name0` and set against what `student.py` and `distill.py` compute. A fresh
+# student (seed `SEED`) is used: any weights do for the arithmetic.
+#
+# - **Eq. 14**, the student's reverse trajectory $(u^{(1)}, \dots, u^{(L)}, \hat a) =
+#   g_\psi(z; C)$: `student_by_hand` is the student's pass in numpy from its own weights. The
+#   tokens are $[C; z]$ (context, then one token per chunk position), then $L + 1$ stages of
+#   pre-LN layers whose attention has **no mask** (every token sees every token, where the
+#   teacher's blocks are prefix-causal), and after stage $r$ a read-out of the latent tokens:
+#   $u^{(r)}$, and after the last stage $\hat a$.
+# - **Eq. 15**, the data branch: $\tilde a = a + \epsilon$ with $\epsilon \sim \mathcal N(0,
+#   \sigma^2 I)$ drawn here ($\sigma$ = the teacher's `train_noise`), the teacher's forward pass
+#   of $\tilde a$ (adding no noise of its own), and $\mathcal L_\text{data}$ written out:
+#   $u^{(r)}$ against $h^{(L-r)}$ (the flow lists its states $h^0, \dots, h^{L-1}$, so the
+#   student's first read-out meets the last state), $\hat a$ against the **clean** $a$. Each
+#   $\|\cdot\|^2$ is a mean over the batch and the chunk's entries: the paper's squared norm
+#   divided by $Hd$, so $\lambda_s$ and $\lambda_a$ weigh the same at every chunk size.
+# - **Eq. 16**, the prior branch's teacher trajectory: $z^p$ drawn here, at the prior
+#   temperature $T_p$ (`prior_temperature`; the paper writes $\mathcal N(0, I)$, which is
+#   $T_p = 1$), decoded by `inverse_by_hand`: block by block from $f_L$ down, position by
+#   position, $h_j = \text{out}_j\, e^{s_j} + \mu_j$ (eq. 4 solved for its input), with
+#   $(\mu_j, s_j)$ read off the block's own forward pass over the positions already decoded.
+# - **Eq. 17**, the objective $\mathcal L_\text{distill} = \mathcal L_\text{data} + \lambda_p
+#   \mathcal L_\text{prior}$: one `Distiller.update` on a copy of the student, against the sum
+#   by hand from the same random draws (the update takes the data branch's noise, then $z^p$
+#   for the first `prior_count` contexts, from one generator).
+
+# %%
+def as_np(t):
+    return t.detach().double().numpy()
+
+
+def linear(x, lin):
+    return x @ as_np(lin.weight).T + as_np(lin.bias)
+
+
+def layer_norm(x, ln):
+    mean, var = x.mean(-1, keepdims=True), x.var(-1, keepdims=True)  # biased variance, as torch's
+    return (x - mean) / np.sqrt(var + ln.eps) * as_np(ln.weight) + as_np(ln.bias)
+
+
+def gelu(x):  # nn.GELU's exact form
+    return 0.5 * x * (1 + np.vectorize(math.erf)(x / math.sqrt(2)))
+
+
+def attention(x, attn):
+    """Multi-head self-attention without a mask: every token attends to every token."""
+    head_dim = x.shape[-1] // attn.heads
+    q, k, v = np.split(linear(x, attn.qkv), 3, axis=-1)
+    y = np.zeros_like(x)
+    for head in range(attn.heads):
+        cols = slice(head * head_dim, (head + 1) * head_dim)
+        scores = q[..., cols] @ k[..., cols].transpose(0, 2, 1) / math.sqrt(head_dim)
+        p = np.exp(scores - scores.max(-1, keepdims=True))
+        y[..., cols] = (p / p.sum(-1, keepdims=True)) @ v[..., cols]
+    return linear(y, attn.proj)
+
+
+def student_by_hand(student, z, C):
+    """Eq. 14 in numpy: ([u^(1), ..., u^(L)], a-hat) of g_psi(z; C) from the student's weights."""
+    x = np.concatenate([linear(as_np(C), student.context_in) + as_np(student.context_pos),
+                        linear(as_np(z), student.latent_in) + as_np(student.latent_pos)], axis=1)
+    reads = []
+    for stage, (norm, out) in zip(student.stages, student.heads):
+        for layer in stage:
+            x = x + attention(layer_norm(x, layer.ln1), layer.attn)
+            up, _, down = layer.mlp
+            x = x + linear(gelu(linear(layer_norm(x, layer.ln2), up)), down)
+        reads.append(linear(layer_norm(x[:, C.shape[1]:], norm), out))  # the latent tokens only
+    return reads[:-1], reads[-1]
+
+
+def inverse_by_hand(flow, z, C):
+    """Eq. 16's decode (a^p, [h^0, ..., h^{L-1}]) = F^{-1}(z; C) from the blocks' forward passes
+    alone. A block maps h_j to (h_j - mu_j) exp(-s_j) with (mu_j, s_j) from the positions before
+    j in its own time order, so once those are decoded h_j = out_j exp(s_j) + mu_j (the zeros
+    standing in for the positions still to come are what position j cannot see)."""
+    h, states = z, []
+    for block in reversed(flow.blocks):
+        out, h_in = h, torch.zeros_like(h)
+        order = range(h.shape[1] - 1, -1, -1) if block.reverse else range(h.shape[1])
+        for j in order:
+            h_out, s = block(h_in, C)
+            mu = h_in - h_out * torch.exp(s)
+            h_in = h_in.clone()
+            h_in[:, j] = out[:, j] * torch.exp(s[:, j]) + mu[:, j]
+        h = h_in
+        states.append(h)
+    return h, states[::-1]
+
+
+def branch_loss_by_hand(reads, h, target, lambda_s, lambda_a):
+    """Eq. 15's form on one trajectory: lambda_s / L sum_r ||u^(r) - h^(L-r)||^2 + lambda_a
+    ||a-hat - target||^2, h = [h^0, ..., h^{L-1}]; (loss, per-stage errors)."""
+    u, a_hat = reads
+    L = len(h)
+    errors = [float(np.mean((u[r - 1] - h[L - r]) ** 2)) for r in range(1, L + 1)]
+    return lambda_s / L * sum(errors) + lambda_a * float(np.mean((a_hat - target) ** 2)), errors
+
+
+hand_batch = data0.train.sample(8, np.random.default_rng(SEED + 3))
+hand_student = distill.build_student(teacher0, cfg0, SEED)
+sigma, T_p = teacher0.flow_cfg.train_noise, cfg0.prior_temperature
+hand_a = hand_batch["actions"]
+with torch.no_grad():
+    hand_ctx = teacher0.encoder(hand_batch["obs"], hand_batch["task"])
+    # eq. 15's trajectory, with the noise drawn here
+    a_tilde = hand_a + sigma * torch.randn(hand_a.shape, generator=torch.Generator().manual_seed(SEED))
+    fwd = teacher0.flow(a_tilde, hand_ctx)
+    data_pkg = distill.data_trajectory(teacher0.flow, hand_a, hand_ctx, torch.Generator().manual_seed(SEED))
+    # eq. 14 on that trajectory's latent
+    reads_hand = student_by_hand(hand_student, fwd.z, hand_ctx)
+    out_pkg = hand_student(data_pkg.z, hand_ctx)
+    loss_hand, errors_hand = branch_loss_by_hand(reads_hand, [as_np(s) for s in fwd.states], as_np(hand_a),
+                                                 cfg0.lambda_s, cfg0.lambda_a)
+    loss_pkg, errors_pkg, _ = distill.trajectory_loss(out_pkg, data_pkg, cfg0.lambda_s, cfg0.lambda_a)
+    # eq. 16
+    z_p = T_p * torch.randn(hand_a.shape, generator=torch.Generator().manual_seed(SEED + 1))
+    a_p_hand, states_p_hand = inverse_by_hand(teacher0.flow, z_p, hand_ctx)
+    prior_pkg = distill.prior_trajectory(teacher0.flow, hand_ctx, T_p, torch.Generator().manual_seed(SEED + 1))
+
+# eq. 17: one update on a copy (the draws of its generator, in its order, are repeated by hand)
+hand_update = distill.Distiller(teacher0, copy.deepcopy(hand_student), cfg0).update(
+    hand_batch, 0, torch.Generator().manual_seed(SEED + 2))
+with torch.no_grad():
+    g = torch.Generator().manual_seed(SEED + 2)
+    a_tilde2 = hand_a + sigma * torch.randn(hand_a.shape, generator=g)
+    n_p = distill.prior_count(len(hand_ctx), cfg0.prior_fraction)
+    fwd2 = teacher0.flow(a_tilde2, hand_ctx)
+    l_data, _ = branch_loss_by_hand(student_by_hand(hand_student, fwd2.z, hand_ctx), [as_np(s) for s in fwd2.states],
+                                    as_np(hand_a), cfg0.lambda_s, cfg0.lambda_a)
+    l_prior = 0.0
+    if cfg0.lambda_p > 0:  # the update skips the prior branch, and its draw, at lambda_p = 0
+        z_p2 = T_p * torch.randn((n_p, *hand_a.shape[1:]), generator=g)
+        inv2 = teacher0.flow.inverse(z_p2, hand_ctx[:n_p])
+        l_prior, _ = branch_loss_by_hand(student_by_hand(hand_student, z_p2, hand_ctx[:n_p]),
+                                         [as_np(s) for s in inv2.states], as_np(inv2.actions),
+                                         cfg0.lambda_s, cfg0.lambda_a)
+l_distill = l_data + cfg0.lambda_p * l_prior
+
+hand_check = {
+    "eq14_max_abs_diff": max(float(np.abs(x - as_np(y)).max())
+                             for x, y in zip(reads_hand[0] + [reads_hand[1]], out_pkg.states + [out_pkg.actions])),
+    "eq15": (loss_hand, float(loss_pkg)),
+    "eq16_max_abs_diff": max([float((a_p_hand - prior_pkg.actions).abs().max())] + [
+        float((s - t).abs().max()) for s, t in zip(reversed(states_p_hand), prior_pkg.states)]),
+    "eq17": (l_distill, float(hand_update["loss"])),
+}
+L0 = teacher0.flow_cfg.n_blocks
+print(f"{name0}: batch of {len(hand_ctx)}, L = {L0}, sigma = {sigma}, T_p = {T_p}, {n_p} prior contexts")
+print(f"eq. 14: student read-outs by hand vs package, max |diff| {hand_check['eq14_max_abs_diff']:.1e}")
+print(f"eq. 15: per-stage errors u(r) vs h(L-r) by hand {np.round(errors_hand, 6)}, package "
+      f"{np.round(errors_pkg.numpy(), 6)}; L_data by hand {loss_hand:.6f}, package {float(loss_pkg):.6f}")
+print(f"eq. 16: z^p drawn here is the package's: {torch.equal(z_p, prior_pkg.z)}; a^p and states by hand vs "
+      f"package, max |diff| {hand_check['eq16_max_abs_diff']:.1e}")
+print(f"eq. 17: L_data + {cfg0.lambda_p} L_prior by hand {l_data:.6f} + {cfg0.lambda_p} x {l_prior:.6f} = "
+      f"{l_distill:.6f}; Distiller.update's loss {float(hand_update['loss']):.6f}")
+assert torch.equal(fwd.states[0], a_tilde) and torch.equal(data_pkg.z, fwd.z), "h^0 must be the noised chunk a~"
+assert torch.equal(data_pkg.actions, hand_a), "a-hat's data target must be the clean chunk"
+assert hand_check["eq14_max_abs_diff"] < 1e-5
+assert np.allclose(errors_hand, errors_pkg.numpy(), rtol=1e-5, atol=1e-7)
+assert math.isclose(*hand_check["eq15"], rel_tol=1e-5)
+assert torch.equal(z_p, prior_pkg.z) and hand_check["eq16_max_abs_diff"] < 1e-4
+assert math.isclose(l_data, float(hand_update["data/loss"]), rel_tol=1e-5)
+assert math.isclose(*hand_check["eq17"], rel_tol=1e-5)
+
+# %% [markdown]
 # ## 4 · Train the student, and the ablations
 #
 # Per seed, the student of that seed's teacher (the one notebooks 06 and 07 load, from
@@ -280,7 +459,7 @@ print("every teacher is bit for bit what notebook 03 saved")
 # ## 5 · Per-stage alignment error during training
 #
 # Each curve is one read-out $u^{(r)}$ against its target $h^{(L-r)}$ (mean squared error per
-# entry, eq. 14), logged by the `Distiller` as means over each log interval, for the data and
+# entry, eq. 15), logged by the `Distiller` as means over each log interval, for the data and
 # the prior branch: $u^{(1)}$ is one teacher block away from $z$, $u^{(L)}$ is $L$ blocks away,
 # and the action read-out comes last. Right: the final per-stage errors of each variant.
 # Without state alignment ($\lambda_s = 0$) nothing ties the inside of the student to the
@@ -514,12 +693,62 @@ for benchmark, methods in results.items():
 assert all(folder.checkpoint(series.STUDENT, n, s).exists() for n in folder.names for s in folder.seeds(n))
 
 # %% [markdown]
+# ## What the reference found, and why
+#
+# The cell below reads the committed lite reference (`data/reference/lite/`: its files and the
+# probes measured on it) and prints the rows this notebook compares and the findings, in the
+# words the report code writes from those numbers (`romanflow_lite/tools/report/findings.py`).
+# The student's response to $z$ (section 6's slope per action dimension) comes from the
+# reference's `distill_summary.json` where notebook 05 recorded it there, and from the probe
+# otherwise; the printout says which. How to read them:
+#
+# - **The student's share of its teacher's success**, at $z = 0$ (the student's default) and
+#   sampled at the teacher's temperature, is a ratio per seed, set beside the paper's.
+# - **A slope well below 1** means the student moves with $z$ less than its teacher does: sampled
+#   at $T$ it acts like its teacher sampled at a lower temperature, and at $z = 0$ like the
+#   teacher's mode. That costs success exactly where the teacher needs its sampling, which the
+#   teacher's own success at $z = 0$ shows (where the probe measured it). Sampling such a student
+#   at a higher temperature is the test of that explanation: if its success rises towards the
+#   teacher's, the missing response to $z$ was what cost it.
+# - **What it does not explain.** A task where the gap stays at every temperature is lost to
+#   the student's remaining action error, not to its response to $z$.
+
+# %%
+from romanflow_lite.tools import report
+from romanflow_lite.tools.report import findings
+
+
+def z_panel(ax, ref, b):  # how much of the teacher's response to z the student keeps
+    response = findings.z_response(ref, b, probes)
+    if response is None:
+        ax.set_axis_off()
+        return
+    for dataset, slopes in response["slopes"].items():
+        ax.plot(range(len(slopes)), slopes, "o-", label=dataset)
+    dims = ((response["probe"] or {}).get("action_dims") or {}).get(b)
+    width = max(len(s) for s in response["slopes"].values())
+    ax.set_xticks(range(width), dims if dims and len(dims) == width else range(width), fontsize=8)
+    ax.axhline(1.0, color="grey", lw=0.8, ls=":")
+    source = "a probe" if response["probe"] is not None else "notebook 05"
+    ax.set(title=f"{b}: how much of the teacher's response to z the student keeps ({source})",
+           xlabel="action dimension", ylabel="slope of student on teacher (1: all of it)", ylim=(0, 1.1))
+    ax.legend(fontsize=8)
+
+
+# the committed lite reference at any SCALE of this notebook: its files, never this run's
+shown, probes = report.show_stage_findings("distill")
+if shown:
+    fig = report.stage_findings_figure(shown, "distill", z_panel)
+    save_figure(fig, paths.figures / "05_reference_findings.png")
+    plt.show()
+
+# %% [markdown]
 # ## Summary
 #
 # - The AR-NF's inverse is $H \cdot L$ dependent steps; the student is one parallel pass of
 #   $L + 1$ stages, with the teacher's encoder in front (a deployment keeps both).
 # - The student reads out the teacher's states $h^{L-1}, \dots, h^0$ at successive depths
-#   (eq. 13-14). Without that alignment only the end point is supervised, and the student's
+#   (eq. 14-15). Without that alignment only the end point is supervised, and the student's
 #   inside is free to take any path (section 5's right panel).
 # - The data branch supervises the student on latents of real behaviour, which sit at an RMS
 #   near 1; the prior branch supervises it near $z = 0$ and at the temperature, where it is
@@ -531,13 +760,132 @@ assert all(folder.checkpoint(series.STUDENT, n, s).exists() for n in folder.name
 # - The last data target is the clean chunk, so the student learns to remove the training
 #   noise; whether that (or acting at $z = 0$ instead of sampling) changes success is what the
 #   no-denoising row and the "T=..." row of section 7 measure.
+# - Eq. 14-17 rebuilt by hand on a real batch (the student's pass in numpy, the teacher's
+#   inverse position by position, both losses and their sum written out) give the package's
+#   numbers (section 3).
+
+# %% [markdown]
+# **Check your understanding**
 #
-# **Exercises**
+# 1. The teacher computes the likelihood of a chunk in one parallel pass per block, yet needs
+#    $H \cdot L$ dependent steps to sample one. Why the difference?
 #
-# 1. Evaluate the teacher at $z = 0$ too (`evaluator.evaluate_model(name, "NF-IQL, z=0", teacher, 0.0, seed)`).
-#    Is the student at $z = 0$ closer to the teacher at $z = 0$ or at $T$?
-# 2. Set `prior_temperature` to 1.0 (`folder.config(DistillConfig, name, prior_temperature=1.0)`,
-#    own checkpoint stem). Section 3's two histograms now overlap; how does the student's
-#    agreement with the teacher at $z = 0$ and at $T$ (section 6) change?
-# 3. Give the student one stage fewer than the teacher has blocks (drop one read-out). Which
-#    state would you stop aligning, and why is the action read-out not the one to drop?
+# <details><summary>Answer</summary>
+#
+# In the forward direction every input $h^{(l-1)}$ is known, so all positions' $(\mu_j, s_j) =
+# T_l(C, h^{(l-1)}_{<j})$ come out of one masked pass. In the inverse, $h^{(l-1)}_{<j}$ are the
+# outputs being computed: position $j$ can only be decoded once the positions before it are,
+# and block $l - 1$ only once block $l$ is done: $H$ steps per block, $L$ blocks.
+#
+# </details>
+#
+# 2. The student starts from the latent of the **noised** chunk $\tilde a$, but its last
+#    read-out is trained towards the **clean** $a$. What does the student learn from that, and
+#    which read-out does get $\tilde a$ as its target?
+#
+# <details><summary>Answer</summary>
+#
+# It learns to remove the training noise while it inverts the flow: $\hat a$ maps the latent
+# of $\tilde a$ to $a$. The read-out $u^{(L)}$ gets $h^0 = \tilde a$ (the flow's first state is
+# its noised input, checked by hand in section 3), so the last stage turns $\tilde a$ into $a$.
+#
+# </details>
+#
+# 3. The deployed student acts at $z = 0$. Which branch of eq. 17 trains it there, and why
+#    would the data branch alone not?
+#
+# <details><summary>Answer</summary>
+#
+# The prior branch: $z^p \sim \mathcal N(0, T_p^2 I)$ puts latents near 0 and at the
+# temperature. Latents of dataset chunks look like draws of $\mathcal N(0, I)$ if the teacher
+# fits the data, so in $Hd$ dimensions their RMS entry concentrates near 1 (section 3's
+# histogram): the data branch almost never shows the student a $z$ near 0.
+#
+# </details>
+#
+# 4. The student's action error against the teacher is small. Why is that not yet evidence
+#    that it samples like the teacher?
+#
+# <details><summary>Answer</summary>
+#
+# The error is dominated by how actions change with the context; the part that changes with
+# $z$ can be a small share of it. A student that ignores $z$ and returns the teacher's mean
+# over $z$ can have a small error and still lose the teacher's sampling. Section 6's slope of
+# the student's $z$-dependent part on the teacher's measures that part alone.
+#
+# </details>
+
+# %% [markdown]
+# ## Exercises
+#
+# Each numeric exercise has a cell to fill in: set `answer_5_k` and run the cell; the check
+# under it compares your answer with one computed from this notebook's own variables (it does
+# nothing while the answer is `None`). Worked solutions are in
+# `notebooks/solutions/05_solutions.ipynb`.
+#
+# **Exercise 5.1** Is the student at $z = 0$ closer to its teacher at $z = 0$ or to its
+# teacher sampled at the temperature $T$? Measure it in action space on section 6's held-out
+# contexts and latents for `name0`: the contexts of
+# `data_of[name0].val.sample(min(len(data_of[name0].val), 512), np.random.default_rng(SEED + 1))`
+# and $z = T\epsilon$ with $\epsilon$ drawn by `torch.randn(..., generator=torch.Generator().manual_seed(SEED + 1))`.
+# Compute the mean squared difference per action entry between the main student of `seed0`
+# at $z = 0$ and (a) the teacher's inverse at $z = 0$, (b) the teacher's inverse at those
+# latents, and set `answer_5_1 = (a, b)`. With a lite run, ask the same in success: evaluate
+# the teacher at $z = 0$ too (`evaluator.evaluate_model(name, "NF-IQL, z=0", teacher, 0.0, seed)`)
+# and set its row beside the student's.
+
+# %%
+# Exercise 5.1: your answer, (mean squared difference to the teacher at z = 0, to the teacher at z = T eps)
+answer_5_1 = None
+if answer_5_1 is not None:  # self-check
+    check_batch = data_of[name0].val.sample(min(len(data_of[name0].val), 512), np.random.default_rng(SEED + 1))
+    with torch.no_grad():
+        check_ctx = teacher0.encoder(check_batch["obs"], check_batch["task"])
+        check_shape = (len(check_ctx), teacher0.flow_cfg.chunk, teacher0.flow_cfg.action_dim)
+        check_zs = [torch.zeros(check_shape),
+                    temperature * torch.randn(check_shape, generator=torch.Generator().manual_seed(SEED + 1))]
+        student_at_0 = runs[(name0, seed0, "main")]["policy"].student(torch.zeros(check_shape), check_ctx).actions
+        expected = [float((student_at_0 - teacher0.flow.inverse(z, check_ctx).actions).pow(2).mean())
+                    for z in check_zs]
+    assert np.allclose(answer_5_1, expected, rtol=1e-3, atol=1e-9), \
+        "not what the main student and its teacher give on those contexts and latents"
+    print("5.1: correct")
+
+# %% [markdown]
+# **Exercise 5.2** Set `prior_temperature` to 1.0, the paper's $\mathcal N(0, I)$. First the
+# latents: draw $z^p \sim \mathcal N(0, I)$ for section 3's contexts, `z_data.shape` entries
+# with `torch.Generator().manual_seed(SEED)`, and set `answer_5_2` to the ratio of their mean
+# RMS entry per chunk (`rms` of section 3) to the data branch's (`branch_stats["data_rms_mean"]`).
+# Section 3's two histograms now overlap. Then train that student
+# (`folder.config(DistillConfig, name0, prior_temperature=1.0)`, checkpoint
+# `folder.checkpoint(series.STUDENT, name0, seed0, tag="_prior1")`) and redo section 6's
+# agreement at $z = 0$ and at $T$: which one changes, and why? (At smoke the solution shows the
+# method; the comparison means something from lite on.)
+
+# %%
+# Exercise 5.2: your answer, the prior branch's mean RMS at T_p = 1 over the data branch's
+answer_5_2 = None
+if answer_5_2 is not None:  # self-check
+    check_z = torch.randn(z_data.shape, generator=torch.Generator().manual_seed(SEED))
+    expected = float(rms(check_z).mean()) / branch_stats["data_rms_mean"]
+    assert abs(answer_5_2 - expected) < 1e-6, "not the ratio of the two branches' mean RMS entries"
+    print("5.2: correct")
+
+# %% [markdown]
+# **Exercise 5.3** Give the student one stage fewer than the teacher has blocks. (a) What does
+# the package do with $L - 1$ state read-outs against $L$ teacher states (try
+# `distill.alignment_errors`)? (b) If one alignment target had to go, $u^{(L)} \approx h^0$
+# would be the natural one: $h^0 = \tilde a$, which differs from $\hat a$'s target $a$ only by
+# the training noise. Measure that: the mean squared difference per entry between $h^0$ and
+# $a$ on section 3's batch (`distill.data_trajectory(teacher0.flow, b0["actions"], ctx0,
+# torch.Generator().manual_seed(SEED))`; a trajectory's `states[-1]` is $h^0$), and set
+# `answer_5_3`. Which number of the teacher's config should it be close to, and why is the
+# action read-out not the one to drop?
+
+# %%
+# Exercise 5.3: your answer, the mean squared difference per entry between h^0 and the clean chunk
+answer_5_3 = None
+if answer_5_3 is not None:  # self-check: a~ = a + N(0, sigma^2 I), so about sigma^2 per entry
+    expected = teacher0.flow_cfg.train_noise ** 2
+    assert abs(answer_5_3 - expected) < 0.1 * expected, "h^0 - a is the training noise: compare with its variance"
+    print("5.3: correct")

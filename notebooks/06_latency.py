@@ -18,6 +18,13 @@
 # %% [markdown]
 # # 06 · Latency
 #
+# **Prerequisites:** notebook 01's section on the sequential inverse and notebook 05 (the
+# one-step student); the checkpoints of notebooks 02, 03 and 05 in the run folder (without
+# them the policies are timed with random weights of the same sizes, and the table says so).
+#
+# **Time:** smoke about 1 min, lite about 2.5 min on the 2-core CPU (the MetaWorld run's 1 min and
+# the robosuite run's 1.5 min).
+#
 # RoMAN-Flow's deployment claim is a latency claim: on LIBERO-Long at chunk length $H = 16$
 # the one-step student generates an action chunk in about 81.5 ms where its NF-IQL teacher
 # needs about 697 ms ($8.55\times$), at the teacher's success. The paper does not state the
@@ -434,6 +441,44 @@ ratio_H = {H: next(r["median_ms"] for r in rs if r["policy"] == "teacher_cached"
 print("student / cached teacher at batch 1, 1 thread, over H: " + ", ".join(f"H={H}: {v:.1f}x" for H, v in ratio_H.items()))
 
 # %% [markdown]
+# ### The cost model on sliders: the committed lite reference
+#
+# The fit above is this run's, on this machine. The sliders below use the coefficients that
+# the committed lite reference run fitted (its `results/latency.json`, with the machine it
+# records) at the sizes it timed, and nothing is timed or trained when they move: set the
+# chunk length $H$, the flow blocks $L$, the batch and the student's layers per stage, and
+# read the predicted chunk latency of the naive and the cached teacher and of the student, and
+# the speed-up. Circles are what that run measured at 1 thread (its sweeps, random weights;
+# its timed policies, trained weights), drawn wherever the other settings match; the paper's
+# own speed-up (LIBERO-Long, $H = 16$, hardware not stated) is marked on the right. The model
+# has one cost per sequential layer call for every path: where a path's circles leave its line,
+# that single number is too coarse for it (compare the cached teacher's one-token calls with
+# the naive teacher's whole-prefix calls). A deeper student, too, is one slider away.
+
+# %%
+import json
+
+from IPython.display import display
+
+from romanflow_lite.base.files import project_path
+from romanflow_lite.tools import widgets
+
+timed_benchmarks = [folder.record(n).name for n in TIMED]
+reference_latency = [p for p in sorted(project_path("data/reference/lite").glob("*/results/latency.json"))
+                     if any(d["benchmark"] in timed_benchmarks for d in json.loads(p.read_text())["datasets"].values())]
+if reference_latency:
+    cost_explorer = widgets.CostModelExplorer.from_reference(reference_latency[0])
+    display(cost_explorer.widget)
+    ref_paper = cost_explorer.paper or {}
+    for H in sorted({cost_explorer.flow_cfg.chunk, ref_paper.get("H", 16)}):  # for papermill
+        pred = widgets.predicted_latency_ms(cost_explorer.model, cost_explorer.flow_cfg, cost_explorer.d_cfg,
+                                            H, cost_explorer.flow_cfg.n_blocks, 1, cost_explorer.d_cfg.depth)
+        print(f"{cost_explorer.title}, H {H}, batch 1: predicted cached teacher {pred['teacher_cached']['ms']:.2f} ms, "
+              f"student {pred['student']['ms']:.2f} ms, speed-up {pred['teacher_cached']['ms'] / pred['student']['ms']:.2f}x")
+else:
+    print(f"no committed lite reference latency.json for {timed_benchmarks}: the sliders need one")
+
+# %% [markdown]
 # Read the left panel against the table at the top: the cached teacher's calls are
 # $L H\,\mathrm{depth}$, so at batch 1 its latency rises linearly with $H$; the student's
 # $(L+1)\,\mathrm{depth}_s$ calls do not depend on $H$, so its latency stays flat until its
@@ -553,11 +598,116 @@ for name in TIMED:
 # - At batch 1 on a CPU the latency follows the sequential layer calls (plus a fixed cost
 #   both paths pay), so the student's gain grows with $H$; at the evaluation batch the
 #   multiply-adds start to count, and the gain shrinks.
+
+# %% [markdown]
+# **Check your understanding**
 #
-# **Exercises**
+# 1. Why does every row report the median and the quartiles of many calls rather than their
+#    mean?
 #
-# 1. Rerun section 3 with `THREADS = [2]` while another job runs (`./run.sh test` in a
-#    terminal). How much do the medians and the IQRs move, and which policy suffers most?
-# 2. From the fitted model, predict the speed-up at $H = 32$ and check it with `swept(chunk=32)`.
-# 3. Make the student deeper (`folder.config(DistillConfig, name0, depth=2)` in `swept`): where
-#    does the cost model put its latency, and at which $H$ does it still beat the teacher?
+# <details><summary>Answer</summary>
+#
+# Latencies have a slow tail (another job takes the core, the allocator, a page fault) that
+# pulls the mean up and makes it jump between runs; the median is the typical call and stays
+# put, and the quartiles say how far one call strays (section 1's histogram).
+#
+# </details>
+#
+# 2. Why is the student's speed-up taken against the cached inverse, and why must the cached
+#    and the naive inverse be checked equal in the same run?
+#
+# <details><summary>Answer</summary>
+#
+# A speed-up against a slower teacher than one could deploy would credit the student with
+# what a key-value cache gives for free; the cached inverse is the fastest correct teacher in
+# the package. The check makes sure the cache is correct on these weights: a wrong cache's
+# speed does not count.
+#
+# </details>
+#
+# 3. At batch 1 the cached teacher's latency grows linearly with $H$ and the student's hardly
+#    at all. Which column of the table at the top explains it?
+#
+# <details><summary>Answer</summary>
+#
+# The sequential layer calls: $L H\,\mathrm{depth}$ for the teacher (each position waits for
+# the one before it), $(L+1)\,\mathrm{depth}_s$ for the student, with no $H$ in it. At batch 1
+# a call costs mostly fixed overhead, not arithmetic, so the count of calls sets the latency.
+#
+# </details>
+#
+# 4. Why does the student's gain shrink at the evaluation batch?
+#
+# <details><summary>Answer</summary>
+#
+# A larger batch raises the multiply-adds of every call but not the number of calls. The
+# student's calls carry all $n_c + H$ tokens of the whole batch, so its arithmetic starts to
+# count, while the teacher's per-call overhead is shared by more rows: the cost model's MAC
+# term grows for both and the call term, where the student wins, weighs less.
+#
+# </details>
+
+# %% [markdown]
+# ## Exercises
+#
+# Each numeric exercise has a cell to fill in: set `answer_6_k` and run the cell; the check
+# under it compares your answer with one computed from this notebook's own variables (it does
+# nothing while the answer is `None`). Worked solutions are in
+# `notebooks/solutions/06_solutions.ipynb`.
+#
+# **Exercise 6.1** Which policy's latency strays furthest relative to its median, at batch 1
+# and the run's smallest thread count (`min(threads)`) for `name0`? Set `answer_6_1 =
+# (policy, IQR / median)` from section 3's `rows`. Then rerun section 3 with `THREADS = [2]`
+# while another job runs (`./run.sh test` in a terminal): how much do the medians and the IQRs
+# move, and which policy suffers most?
+
+# %%
+# Exercise 6.1: your answer, (policy, its IQR over its median) with the largest ratio
+answer_6_1 = None
+if answer_6_1 is not None:  # self-check
+    cells_6 = [r for r in rows[name0] if r["threads"] == min(threads) and r["batch"] == 1]
+    widest_6 = max(cells_6, key=lambda r: r["iqr_ms"] / r["median_ms"])
+    assert answer_6_1[0] == widest_6["policy"], "another policy strays further relative to its median"
+    assert abs(answer_6_1[1] - widest_6["iqr_ms"] / widest_6["median_ms"]) < 1e-6, "not its IQR over its median"
+    print("6.1: correct")
+
+# %% [markdown]
+# **Exercise 6.2** From section 5's fitted cost model (`model`), predict the cached teacher's
+# speed-up over the student at $H = 32$, batch 1 (`lt.teacher_cost`, `lt.student_cost` and
+# `lt.predict_latency` on `folder.flow_config(name0, chunk=32)`) and set `answer_6_2` to the
+# ratio of the two predicted latencies. Then check it with `swept(chunk=32)`: how far is the
+# measurement from the prediction, and which term of the model would you suspect?
+
+# %%
+# Exercise 6.2: your answer, predicted cached-teacher latency over predicted student latency at H = 32
+answer_6_2 = None
+if answer_6_2 is not None:  # self-check
+    flow_32 = folder.flow_config(name0, chunk=32)
+    expected = (lt.predict_latency(model, lt.teacher_cost(flow_32, "cached"), 1)
+                / lt.predict_latency(model, lt.student_cost(flow_32, folder.config(DistillConfig, name0)), 1))
+    assert abs(answer_6_2 - expected) < 1e-6 * max(1.0, abs(expected)), "not the ratio of the model's predictions"
+    print("6.2: correct")
+
+# %% [markdown]
+# **Exercise 6.3** Make the student deeper, two layers per stage
+# (`folder.config(DistillConfig, name0, depth=2)`). Where does the cost model put its latency
+# at the benchmark's $H$ (`base_flow.chunk`), batch 1, in ms, and what is the smallest $H$
+# from 1 to 64 at which the cached teacher's predicted latency is above the deeper student's
+# (None if there is none)? Set `answer_6_3 = (ms, H)`. Time the deeper student at that $H$ to
+# see whether the machine agrees.
+
+# %%
+# Exercise 6.3: your answer, (the depth-2 student's predicted ms at base_flow.chunk, the smallest H it beats)
+answer_6_3 = None
+if answer_6_3 is not None:  # self-check
+    deeper_6 = folder.config(DistillConfig, name0, depth=2)
+
+    def predicted_6(H, who):
+        f = folder.flow_config(name0, chunk=H)
+        cost = lt.student_cost(f, deeper_6) if who == "student" else lt.teacher_cost(f, "cached")
+        return lt.predict_latency(model, cost, 1)
+
+    expected_H = next((H for H in range(1, 65) if predicted_6(H, "teacher") > predicted_6(H, "student")), None)
+    assert abs(answer_6_3[0] - 1e3 * predicted_6(base_flow.chunk, "student")) < 1e-6, "not the model's ms"
+    assert answer_6_3[1] == expected_H, "not the smallest H at which the deeper student is predicted faster"
+    print("6.3: correct")

@@ -18,6 +18,13 @@
 # %% [markdown]
 # # 07 · Results report
 #
+# **Prerequisites:** notebooks 00-06 at the same scale (this notebook reads their results and
+# summary files and films their checkpoints; a stage that has not run is reported missing);
+# binomial success rates and confidence intervals.
+#
+# **Time:** smoke about 1 min, lite about 4 min on the 2-core CPU (the MetaWorld run's 1 min and the
+# robosuite run's 3 min).
+#
 # The series ends where a reader wants to look: **what the policies do**, and **every stage's
 # numbers in one place**, beside the paper's. Nothing here trains or re-evaluates a table: the
 # tables come from the results files the stages wrote (`results/*_results.json` and
@@ -173,7 +180,9 @@ print(f"{len(videos)} video(s) in {video_wall_s:.0f} s (torch {torch.get_num_thr
 # with the Wilson 95% interval of the seed-pooled episodes; the Mean is the unweighted mean over
 # the difficulty groups with its normal interval. The paper's rows follow, labelled: they come
 # from other data (LeRobot's expert demonstrations against our mixed-quality operators), at
-# another scale (1.45B parameters), from images. The notes under each table say where each row
+# another scale and from images: the last note under each table says what the paper's policies
+# of that table saw and how large they were (`PAPER_SETTING` in
+# `romanflow_lite/tools/report/paper.py`, per benchmark). The other notes say where each row
 # comes from (which file and method name), so every number can be traced.
 
 # %%
@@ -199,8 +208,20 @@ if show_table("metaworld"):
 # The paper's Table 4 reports mean $\pm$ standard deviation over 4 training seeds (100 rollouts
 # each) on RoboMimic's human multi-operator data; our cells give the mean $\pm$ the standard
 # deviation over seeds (– with one seed) and, in brackets, the Wilson interval of the pooled
-# episodes. robosuite episodes are 500 steps, so the lite scale evaluates one seed: there the
-# spread over seeds is unknown, and the bracket is all the uncertainty we can state.
+# episodes. robosuite episodes are long, which is why its preset may run fewer stage seeds than
+# MetaWorld's (the cell below prints each benchmark's from its record); a run can add seeds with
+# `pipeline --option seeds`, and the table's seeds column says what each row has. Where a row
+# has one seed, the spread over seeds is unknown, and the bracket is all the uncertainty we can
+# state.
+
+# %%
+from romanflow_lite.sim.benchmarks import benchmark
+
+for b in report.benchmarks_of(run) or BENCHMARKS:  # the presets, from the records: not typed here
+    record = benchmark(b)
+    print(f"{record.title}: {record.horizon}-step episodes; scale {SCALE} preset: stage seeds "
+          f"{list(record.config(EvalConfig, SCALE).seeds)}, {record.config(EvalConfig, SCALE).episodes_per_task} "
+          "evaluation episodes per task and seed")
 
 # %%
 if show_table("robosuite"):
@@ -353,12 +374,110 @@ print(f"checks passed: {sum(len(report.table_rows(run, b)) for b in report.bench
 #   data, model scale and observations differ from this CPU-sized reproduction.
 # - A run of your own is compared cell by cell with the committed reference of its scale; flags
 #   mark differences beyond sampling and seed noise.
+
+# %% [markdown]
+# **Check your understanding**
 #
-# **Exercises**
+# 1. The Mean column is the unweighted mean over MT50's difficulty groups, not the pooled rate
+#    of all episodes. What would pooling change?
 #
-# 1. Set `VIDEO_SIZE = 96` and compare the video cell's wall time: how much of it is rendering
-#    and how much simulation and policy? (Hint: the smoke scale caps episodes at 60 steps.)
-# 2. Pick the task where NF-IQL and IL differ most in notebook 03's per-task rates
-#    (`res.pool_seeds`) and film it with `eval_ids(5)`: do the failures look alike?
-# 3. Why does `series.ROWS` take IL's row from notebook 03's file rather than 02's? (Hint:
-#    `EvalConfig.il_seeds`, and what a paired difference needs.)
+# <details><summary>Answer</summary>
+#
+# Pooling weighs each group by its number of tasks and episodes, so the large easy group would
+# dominate the number. The unweighted mean over groups (the paper's "Average") gives each
+# difficulty the same say: a policy that only solves easy tasks cannot score high on it.
+#
+# </details>
+#
+# 2. Why does a paired difference with one stage seed come without an interval, even though
+#    its cells have Wilson intervals?
+#
+# <details><summary>Answer</summary>
+#
+# The seed is the unit of replication: training noise, not only the episodes' luck, varies
+# from seed to seed, and only several seeds show how much. The interval is a t-interval of the
+# per-seed differences, and one difference has no spread; the Wilson intervals cover the
+# episodes' sampling noise alone.
+#
+# </details>
+#
+# 3. Why does the variance of the Mean use $\tilde p_t = (k_t+2)/(n_t+4)$ instead of
+#    $\hat p_t = k_t/n_t$?
+#
+# <details><summary>Answer</summary>
+#
+# A task at $0/n$ or $n/n$ has $\hat p(1-\hat p) = 0$: with $\hat p$ it would count as known
+# exactly. The Agresti-Coull estimate keeps it uncertain, which matters with few episodes per
+# task.
+#
+# </details>
+#
+# 4. Against the reference run, two cells of fifty are flagged. Does that say the run is wrong?
+#
+# <details><summary>Answer</summary>
+#
+# Not by itself: each cell is tested at 95%, so about one in twenty is flagged by chance alone
+# when nothing differs. Flags that cluster (one row, one group) or far outnumber one in twenty
+# are the ones to chase.
+#
+# </details>
+
+# %% [markdown]
+# ## Exercises
+#
+# Each numeric exercise has a cell to fill in: set `answer_7_k` and run the cell; the check
+# under it compares your answer with one computed from this notebook's own variables (it does
+# nothing while the answer is `None`). Worked solutions are in
+# `notebooks/solutions/07_solutions.ipynb`.
+#
+# **Exercise 7.1** How many seconds did the video cell spend per frame it wrote? Set
+# `answer_7_1` to its wall time over the frames of all its videos (`video_wall_s`, `videos`).
+# Then set `VIDEO_SIZE = 96` and rerun the cell: how much of its time is rendering, and how
+# much simulation and policy? (Hint: the smoke scale caps episodes at 60 steps.)
+
+# %%
+# Exercise 7.1: your answer, the video cell's seconds per written frame
+answer_7_1 = None
+if answer_7_1 is not None:  # self-check
+    assert videos, "this run wrote no video"
+    expected = video_wall_s / sum(v["frames"] for v in videos)
+    assert abs(answer_7_1 - expected) < 1e-6 * max(1.0, expected), "not the wall time over all frames written"
+    print("7.1: correct")
+
+# %% [markdown]
+# **Exercise 7.2** In notebook 03's results (`run["results"][series.notebook("03").results]`),
+# on this run's first benchmark (`report.benchmarks_of(run)[0]`), which task has the largest
+# difference between NF-IQL's and IL's success rates, each pooled over seeds? Set
+# `answer_7_2` to its name (any of them, if several tie). Then film it with
+# `record.eval_ids(5)` as in section 1: do the two policies' failures look alike?
+
+# %%
+# Exercise 7.2: your answer, the task name
+answer_7_2 = None
+if answer_7_2 is not None:  # self-check
+    rows_7 = run["results"][series.notebook("03").results][report.benchmarks_of(run)[0]]
+
+    def pooled_rate_7(method, task):
+        counts = [per_task[task] for per_task in rows_7[method].values()]
+        return sum(c["successes"] for c in counts) / sum(c["episodes"] for c in counts)
+
+    gaps_7 = {task: abs(pooled_rate_7(series.NF_IQL, task) - pooled_rate_7(series.IL, task))
+              for task in next(iter(rows_7[series.IL].values()))}
+    assert answer_7_2 in gaps_7, f"not a task of this benchmark: {sorted(gaps_7)}"
+    assert gaps_7[answer_7_2] == max(gaps_7.values()), "another task's two rates differ more"
+    print("7.2: correct")
+
+# %% [markdown]
+# **Exercise 7.3** Why does `series.ROWS` take IL's row from notebook 03's file rather than
+# 02's? Count, for this run's first benchmark, the stage seeds IL's row has in notebook 02's
+# results and in notebook 03's, and set `answer_7_3 = (seeds in 02's, seeds in 03's)`.
+# (Hint: `EvalConfig.il_seeds`, and what a paired difference needs.)
+
+# %%
+# Exercise 7.3: your answer, (IL's seeds in notebook 02's results, in notebook 03's)
+answer_7_3 = None
+if answer_7_3 is not None:  # self-check
+    bench_7 = report.benchmarks_of(run)[0]
+    expected = tuple(len(run["results"][series.notebook(nb).results][bench_7][series.IL]) for nb in ("02", "03"))
+    assert tuple(answer_7_3) == expected, "count the seeds of IL's row in each file"
+    print("7.3: correct")

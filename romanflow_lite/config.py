@@ -178,7 +178,7 @@ class ILConfig(_Preset):
 
 @dataclass(frozen=True)
 class NFIQLConfig(_Preset):
-    """Stage II, NF-IQL post-training (paper eq. 7-12, Algorithm 1; offline_rl.py, notebook 03).
+    """Stage II, NF-IQL post-training (paper eq. 8-13, Algorithm 1; offline_rl.py, notebook 03).
 
     Paper values for MT50 (appendix table): tau 0.75, beta 45, clip 5, gamma 0.995, critic
     warm-up 5k, critic lr 5e-5, actor lr 5e-6, batch 128. At lite scale the stage is about 20x
@@ -203,7 +203,7 @@ class NFIQLConfig(_Preset):
     adv_norm: bool = True        # divide A by a running std before exp(beta A)
     adv_norm_decay: float = 0.99  # EMA decay of that std
     reward_scale: float = 1.0    # r <- reward_scale * r (sparse 0/1 success reward)
-    hubl_alpha: float = 0.0      # HUBL relabeling strength alpha (hubl.py); 0: eq. 7's targets
+    hubl_alpha: float = 0.0      # HUBL relabeling strength alpha (hubl.py); 0: eq. 8's targets
     # target critics: w_bar <- (1 - polyak) w_bar + polyak w. Each Q -> V round moves value H
     # steps back from a success and waits ~1/polyak steps for the targets, so 0.005 left V at
     # a fifth of its level after 2500 warm-up steps on MT50 lite; 0.05 had settled by 2000
@@ -252,7 +252,7 @@ class NFIQLConfig(_Preset):
 
 @dataclass(frozen=True)
 class DistillConfig(_Preset):
-    """Stage III, one-step distillation (paper eq. 13-16; student.py, distill.py).
+    """Stage III, one-step distillation (paper eq. 14-17; student.py, distill.py).
 
     Paper defaults (appendix table): 20k steps, batch 64, student lr 1e-4, Adam without weight
     decay, gradient clip 1, prior-loss weight lambda_p 1, prior-sample fraction 1, prior
@@ -278,11 +278,11 @@ class DistillConfig(_Preset):
     warmup: int = 200            # linear warm-up steps, then cosine decay to lr_floor * lr
     lr_floor: float = 0.1
     grad_clip: float = 1.0
-    lambda_s: float = 1.0        # weight of the intermediate-state alignment (eq. 14)
-    lambda_a: float = 1.0        # weight of the action-chunk reconstruction (eq. 14)
-    lambda_p: float = 1.0        # weight of the prior branch (eq. 16)
+    lambda_s: float = 1.0        # weight of the intermediate-state alignment (eq. 15)
+    lambda_a: float = 1.0        # weight of the action-chunk reconstruction (eq. 15)
+    lambda_p: float = 1.0        # weight of the prior branch (eq. 17)
     prior_fraction: float = 1.0  # share of the batch's contexts that also get a prior sample
-    prior_temperature: float = 0.5  # z^p ~ N(0, T^2 I) (eq. 15)
+    prior_temperature: float = 0.5  # z^p ~ N(0, T^2 I) (eq. 16)
     ema_horizon: float = 0.1     # EMA averaging horizon as a fraction of `steps` (see above)
     log_every: int = 200
     ckpt_every: int = 1000

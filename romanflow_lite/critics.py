@@ -1,4 +1,4 @@
-"""Prefix chunk critics Q^(j)(c, a_{0:j}) and the state value V(c) of NF-IQL (paper section 4.3).
+"""Prefix chunk critics Q^(j)(c, a_{0:j}) and the state value V(c) of NF-IQL (paper section 3.3).
 
     PrefixCritic:   [context tokens ; a_0 + p_0, ..., a_{H-1} + p_{H-1}] -> causal transformer
                     -> one Q value per action position. With the prefix-causal mask, action

@@ -1,16 +1,16 @@
 """Stage III of Algorithm 1: one-step distillation of the frozen AR-NF teacher F_theta* into
 the student g_psi (student.py), as short pure functions and a learner for `trainer.fit`.
 
-    data_trajectory   a~ = a + N(0, sigma^2 I), (z, h^0..h^{L-1}) = F_theta*(a~; C)       eq. 14
+    data_trajectory   a~ = a + N(0, sigma^2 I), (z, h^0..h^{L-1}) = F_theta*(a~; C)       eq. 15
                       targets u^(r) <- h^(L-r), a-hat <- a (the clean chunk)
-    prior_trajectory  z^p ~ N(0, T^2 I), (a^p, h^p,0..h^p,L-1) = F_theta*^{-1}(z^p; C)    eq. 15
+    prior_trajectory  z^p ~ N(0, T^2 I), (a^p, h^p,0..h^p,L-1) = F_theta*^{-1}(z^p; C)    eq. 16
                       targets u^(r) <- h^p,(L-r), a-hat <- a^p
-    trajectory_loss   lambda_s / L sum_r ||u^(r) - h^(L-r)||^2 + lambda_a ||a-hat - a||^2  eq. 14
-    distill_objective L = L_data + lambda_p L_prior                                       eq. 16
+    trajectory_loss   lambda_s / L sum_r ||u^(r) - h^(L-r)||^2 + lambda_a ||a-hat - a||^2  eq. 15
+    distill_objective L = L_data + lambda_p L_prior                                       eq. 17
     ema_update        psi_ema <- decay psi_ema + (1 - decay) psi, decay = ema_decay(steps, horizon)
     z_response        a diagnostic: how much of the teacher's dependence on z the student keeps
 
-The student itself is eq. 13. ||.||^2 is the mean over the batch and the chunk's entries (the
+The student itself is eq. 14. ||.||^2 is the mean over the batch and the chunk's entries (the
 paper's squared norm divided by H d), so lambda_s and lambda_a mean the same at every chunk
 size. sigma is the teacher's own FlowConfig.train_noise (the forward pass adds it), so the data
 branch sees latents of the same noised chunks the teacher was trained on; its last target is
@@ -61,7 +61,7 @@ def reverse_order(states: list[Tensor]) -> list[Tensor]:
 @torch.no_grad()
 def data_trajectory(flow: nn.Module, actions: Tensor, context: Tensor,
                     generator: torch.Generator | None = None, denoise: bool = True) -> Trajectory:
-    """Eq. 14's targets: the teacher's forward pass on the noised dataset chunk a~ (noise
+    """Eq. 15's targets: the teacher's forward pass on the noised dataset chunk a~ (noise
     N(0, train_noise^2) from `generator`), with the clean chunk as a-hat's target
     (denoise=False: the noised chunk h^0 = a~ itself, the ablation without denoising)."""
     out = flow(actions, context, noise=True, generator=generator)
@@ -72,7 +72,7 @@ def data_trajectory(flow: nn.Module, actions: Tensor, context: Tensor,
 @torch.no_grad()
 def prior_trajectory(flow: nn.Module, context: Tensor, temperature: float,
                      generator: torch.Generator | None = None, decode: str = "fast") -> Trajectory:
-    """Eq. 15's targets: z^p ~ N(0, temperature^2 I) decoded by the teacher's inverse; a-hat's
+    """Eq. 16's targets: z^p ~ N(0, temperature^2 I) decoded by the teacher's inverse; a-hat's
     target is the teacher's sample a^p."""
     B = context.shape[0]
     H, d = flow.cfg.chunk, flow.cfg.action_dim
@@ -106,7 +106,7 @@ def action_error(pred: Tensor, target: Tensor) -> Tensor:
 
 def trajectory_loss(out: StudentOutput, target: Trajectory, lambda_s: float,
                     lambda_a: float) -> tuple[Tensor, Tensor, Tensor]:
-    """Eq. 14 (and L_prior, the same on a prior trajectory): (loss, per-stage errors (L,),
+    """Eq. 15 (and L_prior, the same on a prior trajectory): (loss, per-stage errors (L,),
     action error). lambda_s / L sum_r is lambda_s times the mean over stages."""
     errors = alignment_errors(out.states, target.states)
     act = action_error(out.actions, target.actions)
@@ -114,7 +114,7 @@ def trajectory_loss(out: StudentOutput, target: Trajectory, lambda_s: float,
 
 
 def distill_objective(data_loss: Tensor, prior_loss: Tensor | float, lambda_p: float) -> Tensor:
-    """Eq. 16: L_distill = L_data + lambda_p L_prior."""
+    """Eq. 17: L_distill = L_data + lambda_p L_prior."""
     return data_loss + lambda_p * prior_loss
 
 
@@ -170,7 +170,7 @@ def prior_count(batch_size: int, fraction: float) -> int:
 
 
 class Distiller(Learner):
-    """Stage III for `trainer.fit`: Adam on eq. 16 for the student, the teacher frozen.
+    """Stage III for `trainer.fit`: Adam on eq. 17 for the student, the teacher frozen.
 
         distiller = Distiller(teacher, OneStepStudent(teacher.flow_cfg, cfg), cfg)
         history = trainer.fit(distiller, data.train, ckpt_path, seed=seed)
@@ -179,14 +179,14 @@ class Distiller(Learner):
     teacher: a FlowPolicy (`.encoder` gives the context tokens C, `.flow` the AR-NF); it is put
     in eval mode with requires_grad False, and no optimiser sees it. Each update: C from the
     encoder, the data trajectory of the batch's chunks, the prior trajectory of the first
-    prior_count(B, prior_fraction) contexts (skipped if lambda_p is 0), one Adam step on eq. 16
+    prior_count(B, prior_fraction) contexts (skipped if lambda_p is 0), one Adam step on eq. 17
     with gradient clipping (warm-up then cosine lr), then the EMA. The training noise and z^p
     both come from `fit`'s noise generator, so a resumed run is bit for bit an uninterrupted one.
     decode: how the teacher's inverse runs (ARFlow.inverse), "fast" by default.
     denoise: a-hat's data target is the clean chunk (True, the paper's) or the teacher's h^0 = a~
     (False: the ablation without learned denoising).
 
-    Logged per step (history: means over each log interval): loss (eq. 16); data/loss,
+    Logged per step (history: means over each log interval): loss (the objective, eq. 17); data/loss,
     data/u1..data/uL (per-stage alignment errors, u^(r) against h^(L-r)), data/action; the
     same under prior/.
     """
@@ -226,7 +226,7 @@ class Distiller(Learner):
         return student_config(self.teacher, self.cfg)
 
     def branch(self, name: str, target: Trajectory, context: Tensor) -> tuple[Tensor, dict]:
-        """One branch's loss (eq. 14 form) and its logged terms under `name`/."""
+        """One branch's loss (eq. 15 form) and its logged terms under `name`/."""
         with self.autocast():
             out = self.student(target.z, context)
         loss, errors, act = trajectory_loss(out, target, self.cfg.lambda_s, self.cfg.lambda_a)
@@ -235,7 +235,7 @@ class Distiller(Learner):
         return loss, logged
 
     def update(self, batch: dict, step: int, noise_gen: torch.Generator) -> dict:
-        """Eq. 14-16 on one batch, then the lr schedule and the EMA."""
+        """Eq. 15-17 on one batch, then the lr schedule and the EMA."""
         cfg = self.cfg
         with torch.no_grad():
             context = self.teacher.encoder(batch["obs"], batch["task"])

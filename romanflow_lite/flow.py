@@ -1,10 +1,10 @@
-"""The conditional autoregressive normalizing flow (AR-NF) policy, paper section 4.2.
+"""The conditional autoregressive normalizing flow (AR-NF) policy, paper section 3.2.
 
     h^0 = a,   h^l = f_l(h^{l-1}; C),   z = h^L                          (eq. 2, the blocks)
     (mu_j, s_j) = T_l(C, h^{l-1}_{<j})                                   (eq. 3, the parameters)
     h^l_j = (h^{l-1}_j - mu_j) * exp(-s_j)                               (eq. 4, the affine map)
     log pi(a | c) = log N(z; 0, I) - sum_{l, j, dims} s^l_j               (eq. 5, the likelihood)
-    a = f_1^{-1}( ... f_L^{-1}(z; C) ... )                               (the inverse, sequential)
+    a = f_1^{-1}( ... f_L^{-1}(z; C) ... )                               (eq. 7, the inverse, sequential)
 
 Each block is a small transformer over [context tokens ; action tokens] with the prefix-causal
 mask of `nets.prefix_causal_mask`. Odd blocks (1, 3, ...) run over the time-reversed chunk, so
@@ -127,7 +127,7 @@ class ARBlock(nn.Module):
 
     # -- forward: all positions in parallel ---------------------------------------------
     def affine_params(self, h_in: Tensor, context: Tensor) -> tuple[Tensor, Tensor]:
-        """(mu, s) for every position in one masked pass, (B, H, d) each, natural order."""
+        """(mu, s) for every position in one masked pass (eq. 3), (B, H, d) each, natural order."""
         x = self._order(h_in)
         seq = torch.cat([self._context_tokens(context), self._action_tokens(x, self.chunk)], 1)
         out = self.transformer(seq, self.mask)[:, self.n_context:]
@@ -135,7 +135,7 @@ class ARBlock(nn.Module):
         return self._order(mu), self._order(s)
 
     def forward(self, h_in: Tensor, context: Tensor) -> tuple[Tensor, Tensor]:
-        """h_out = (h_in - mu) * exp(-s) and the log-scales s, both (B, H, d)."""
+        """h_out = (h_in - mu) * exp(-s) (eq. 4) and the log-scales s, both (B, H, d)."""
         mu, s = self.affine_params(h_in, context)
         return (h_in - mu) * torch.exp(-s), s
 
@@ -216,7 +216,7 @@ class ARFlow(nn.Module):
     # -- density ------------------------------------------------------------------------------
     def forward(self, actions: Tensor, context: Tensor, noise: bool = False,
                 generator: torch.Generator | None = None) -> FlowOutput:
-        """a -> z in one parallel pass per block, with the exact log-likelihood.
+        """a -> z in one parallel pass per block (eq. 2), with the exact log-likelihood (eq. 5).
 
         noise=True adds N(0, cfg.train_noise^2) to the actions first (likelihood training on
         dataset actions: it keeps the density from collapsing onto repeated actions).
@@ -237,12 +237,12 @@ class ARFlow(nn.Module):
                           states=states, log_scales=log_scales)
 
     def log_prob(self, actions: Tensor, context: Tensor) -> Tensor:
-        """log pi(a | c), (B,)."""
+        """log pi(a | c) (eq. 5), (B,)."""
         return self.forward(actions, context).log_prob
 
     # -- generation ---------------------------------------------------------------------------
     def inverse(self, z: Tensor, context: Tensor, decode: str = "fast") -> InverseOutput:
-        """z -> a through f_1^{-1} o ... o f_L^{-1}, with the states [h^0, ..., h^{L-1}].
+        """z -> a through f_1^{-1} o ... o f_L^{-1} (eq. 7), with the states [h^0, ..., h^{L-1}].
 
         The states are the ones the forward pass would produce for the returned actions
         (h^0 = actions), which is what the one-step distillation trains on.
@@ -269,7 +269,7 @@ class ARFlow(nn.Module):
 
     def sample(self, context: Tensor, temperature: float = 1.0,
                generator: torch.Generator | None = None, decode: str = "fast") -> Tensor:
-        """Actions (B, H, d) from z ~ N(0, temperature^2 I); temperature 0 gives z = 0."""
+        """Actions (B, H, d): the inverse (eq. 7) of z ~ N(0, temperature^2 I); temperature 0 gives z = 0."""
         if not temperature >= 0:
             raise ValueError(f"temperature must be >= 0, got {temperature}")
         context = self._check_context(context)

@@ -1,4 +1,4 @@
-"""HUBL reward relabeling (the paper's appendix on reward relabeling), as short pure functions.
+"""HUBL reward relabeling (the paper's appendix on reward relabeling, eq. 18-21), as short pure functions.
 
 Trajectory n has T_n steps, rewards r_t and terminal flags d_t; N trajectories in the training split.
 
@@ -12,7 +12,7 @@ Trajectory n has T_n steps, rewards r_t and terminal flags d_t; N trajectories i
     step_fields          G_t, G_{t+1} and lambda_n / alpha at every step of N trajectories: what
                          the chunk dataset D_H (chunks.ChunkDataset) carries per window position
 
-lambda interpolates between bootstrapping (lambda 0: y_k is eq. 7's prefix target) and the
+lambda interpolates between bootstrapping (lambda 0: y_k is eq. 8's prefix target) and the
 observed return (lambda 1: y_k = G_t for every prefix, no bootstrap); higher-scoring
 trajectories lean more on what they actually achieved.
 
@@ -30,7 +30,7 @@ per window position, from `step_fields`; NF-IQL multiplies by its own alpha, so 
 lives in one place.
 
     critic_quality       how well a trained critic ranks dataset chunks (notebook 04): correlation
-                         of Q-bar with G, advantages and eq. 11's weight mass per operator, ESS
+                         of Q-bar with G, advantages and eq. 12's weight mass per operator, ESS
                          (the weights' part is nfiql.weight_summary, as the weight widget's)
 """
 from __future__ import annotations
@@ -46,7 +46,7 @@ __all__ = ["mc_returns", "next_returns", "trajectory_scores", "rank_lambdas", "r
 
 
 def mc_returns(rewards, dones, gamma: float) -> np.ndarray:
-    """Monte Carlo returns of one episode: G_t = r_t + gamma (1 - d_t) G_{t+1}, G_T = 0.
+    """Monte Carlo returns of one episode (eq. 18): G_t = r_t + gamma (1 - d_t) G_{t+1}, G_T = 0.
 
     After a time-limit end nothing is bootstrapped (G_T = 0): the return is truncated there.
     """
@@ -77,7 +77,7 @@ def next_returns(returns) -> np.ndarray:
 
 
 def trajectory_scores(returns: list) -> np.ndarray:
-    """s_n = mean of G over trajectory n's steps: a list of N (T_n,) return arrays -> (N,)."""
+    """s_n = mean of G over trajectory n's steps (eq. 19): a list of N (T_n,) return arrays -> (N,)."""
     if not returns:
         raise ValueError("trajectory_scores: no trajectories")
     for n, G in enumerate(returns):
@@ -88,7 +88,7 @@ def trajectory_scores(returns: list) -> np.ndarray:
 
 
 def rank_lambdas(scores, alpha: float) -> np.ndarray:
-    """lambda_n = alpha #{m : s_m <= s_n} / N, (N,) scores -> (N,) in (0, alpha]; ties included."""
+    """lambda_n = alpha #{m : s_m <= s_n} / N (eq. 20), (N,) scores -> (N,) in (0, alpha]; ties included."""
     s = np.asarray(scores, dtype=np.float64)
     if s.ndim != 1 or len(s) == 0:
         raise ValueError(f"rank_lambdas: scores must be a non-empty (N,) array, got shape {s.shape}")
@@ -123,7 +123,7 @@ def step_fields(rewards: list, dones: list, gamma: float) -> dict[str, np.ndarra
 
 
 def relabel(rewards, dones, next_returns, lam, gamma: float):
-    """Relabeled rewards and discounts (r~, gamma~): r + gamma_t lam G_{t+1} and gamma_t (1 - lam).
+    """Relabeled rewards and discounts (r~, gamma~) (eq. 21): r + gamma_t lam G_{t+1} and gamma_t (1 - lam).
 
     rewards, dones, next_returns (G_{t+1}) share one shape; lam broadcasts against them (one
     lambda per trajectory, repeated over its steps). numpy arrays or torch tensors.
@@ -138,7 +138,7 @@ def relabel(rewards, dones, next_returns, lam, gamma: float):
 
 
 def hubl_prefix_targets(rewards: Tensor, discounts: Tensor, next_values: Tensor) -> Tensor:
-    """Eq. 7 with per-step discounts, for every prefix k: (B, H) r~, gamma~ and V(c_{t+k+1}) -> (B, H).
+    """Eq. 8 with per-step discounts, for every prefix k: (B, H) r~, gamma~ and V(c_{t+k+1}) -> (B, H).
 
     y_k = sum_{j<=k} (prod_{i<j} gamma~_i) r~_j + (prod_{i<=k} gamma~_i) sg[V(c_{t+k+1})].
     With gamma~_i = gamma (1 - d_i) and r~ = r it is nfiql.prefix_targets.
@@ -177,7 +177,7 @@ def critic_quality(q_bar, v, returns, operator, succeeded, beta: float, clip: fl
                    adv_scale: float | None = None, reference: str = "clean") -> dict:
     """How well a trained critic ranks N dataset chunks, from its outputs on their windows.
 
-    q_bar, v, returns: (N,) Q-bar (eq. 9), V(c_t) and the Monte Carlo return G_t of each window's
+    q_bar, v, returns: (N,) Q-bar (eq. 10), V(c_t) and the Monte Carlo return G_t of each window's
     first step; operator (N,) the episode's operator; succeeded (N,) whether the episode succeeded.
     adv_scale: the std that divided A before the weights in training (NFIQL's running std);
     None: the std of A here. Returns
@@ -187,7 +187,7 @@ def critic_quality(q_bar, v, returns, operator, succeeded, beta: float, clip: fl
         fraction_positive                   share of chunks with A > 0
         reference_gap                       mean A/s of `reference`'s chunks minus the others'
         success_gap                         mean A/s of successful episodes' chunks minus failed
-        ess_fraction, fraction_clipped      of w = min(exp(beta A/s), clip) (eq. 11)
+        ess_fraction, fraction_clipped      of w = min(exp(beta A/s), clip) (eq. 12)
         operators                           {name: n, sample_share, mean_adv (A/s), mean_weight,
                                              mass_share (sum of w over the operator / sum of w)}
 
@@ -207,7 +207,7 @@ def critic_quality(q_bar, v, returns, operator, succeeded, beta: float, clip: fl
     adv = q - val
     scale = float(np.std(adv)) if adv_scale is None else float(adv_scale)
     a = adv / (scale + 1e-12)  # the scale beta reads on (NFIQLConfig.adv_norm)
-    weights = weight_summary(a, beta, clip, ops)  # eq. 11, as NF-IQL weighs
+    weights = weight_summary(a, beta, clip, ops)  # eq. 12, as NF-IQL weighs
     mean_of = lambda x, m: float(x[m].mean()) if m.any() else float("nan")  # noqa: E731
     ref = ops == reference
     per_op = {}

@@ -171,18 +171,21 @@ def policy_fn(model: torch.nn.Module, temperature: float, seed: int = 0):
     return policy
 
 
-def train_filtered_bc(data: TrainingData, flow_cfg: FlowConfig, il_cfg: ILConfig, ckpt_path: str | Path,
-                      seed: int = 0, inputs: dict | None = None):
-    """Filtered BC: the Gaussian-BC baseline cloned on the successful episodes of `data`'s split
-    only, trained or loaded from `ckpt_path`; None when tiny data leaves a part of the split
-    without one. The successful episodes all end on a terminal, so no windowing option of `data`
-    (dropping time-limit windows) removes one of their windows: any notebook's data gives the same."""
+def train_filtered(kind: str, data: TrainingData, flow_cfg: FlowConfig, il_cfg: ILConfig,
+                   ckpt_path: str | Path, seed: int = 0, inputs: dict | None = None):
+    """A policy of `kind` cloned by eq. 6 on the successful episodes of `data`'s split only
+    ("bc": filtered BC; "flow": the filtered AR-NF, the same flow as IL with the success filter
+    in place of the critic), trained or loaded from `ckpt_path`; None when tiny data leaves a
+    part of the split without one. The successful episodes all end on a terminal, so no windowing
+    option of `data` (dropping time-limit windows) removes one of their windows: any notebook's
+    data gives the same."""
+    what = {"bc": "filtered BC", "flow": "filtered AR-NF"}[kind]
     try:
         sub = restrict(data, lambda ep: ep.succeeded)
     except ValueError as e:
-        print(f"filtered BC skipped: {e}")
+        print(f"{what} skipped: {e}")
         return None
-    model, history = train_policy("bc", sub, flow_cfg, il_cfg, ckpt_path, seed, inputs=inputs)
-    print(f"filtered BC on {len(sub.train_episodes)} successful training episodes, "
+    model, history = train_policy(kind, sub, flow_cfg, il_cfg, ckpt_path, seed, inputs=inputs)
+    print(f"{what} on {len(sub.train_episodes)} successful training episodes, "
           f"final val NLL {history['val_nll'][-1]:.3f} nats/dim")
     return model

@@ -1,22 +1,22 @@
-"""The NF-IQL objectives of the paper (eq. 7-12), as short pure functions.
+"""The NF-IQL objectives of the paper (eq. 8-13), as short pure functions.
 
 Shapes: B windows, H positions (action prefixes j = 0..H-1), M critics.
 
-    prefix_targets     y_j = sum_{i<=j} gamma^i r_{t+i} + gamma^{j+1} prod_{i<=j}(1 - d_{t+i}) sg[V(c_{t+j+1})]   (eq. 7)
-    critic_loss        1/(M H) sum_m sum_j (Q_m^(j) - y_j)^2, averaged over the batch                    (eq. 8)
-    chunk_q            Q-bar = 1/(M H) sum_m sum_j Q-target_m^(j)                                          (eq. 9)
-    expectile_loss     rho_tau(u) = |tau - 1[u < 0]| u^2 with u = sg[Q-bar] - V(c)                          (eq. 10)
-    advantage_weights  w = min(exp(beta A), clip), A = Q-bar - V                                           (eq. 11)
-    weighted_nll       - mean(sg[w] log pi(a | c))                                                         (eq. 12)
+    prefix_targets     y_j = sum_{i<=j} gamma^i r_{t+i} + gamma^{j+1} prod_{i<=j}(1 - d_{t+i}) sg[V(c_{t+j+1})]   (eq. 8)
+    critic_loss        1/(M H) sum_m sum_j (Q_m^(j) - y_j)^2, averaged over the batch                    (eq. 9)
+    chunk_q            Q-bar = 1/(M H) sum_m sum_j Q-target_m^(j)                                         (eq. 10)
+    expectile_loss     rho_tau(u) = |tau - 1[u < 0]| u^2 with u = sg[Q-bar] - V(c)                          (eq. 11)
+    advantage_weights  w = min(exp(beta A), clip), A = Q-bar - V                                           (eq. 12)
+    weighted_nll       - mean(sg[w] log pi(a | c))                                                         (eq. 13)
 
-The paper writes eq. 7 without the done factor; a terminal inside the chunk (a success ends
+The paper writes eq. 8 without the done factor; a terminal inside the chunk (a success ends
 the episode) must cut the bootstrap, and the product of (1 - d) does that. Rewards after a
 terminal are dropped by the same product, so padded positions of D_H keep the terminal's
 target (an absorbing state).
 
 Diagnostics of the weights: `effective_sample_size`, and `at_clip` / `clipped_fraction` (the one
-"at the clip" test, shared by the training log and the weight widget), and `weight_summary` (eq.
-11's weights of a sample of chunks and where their mass goes per data operator: the one summary
+"at the clip" test, shared by the training log and the weight widget), and `weight_summary`
+(eq. 12's weights of a sample of chunks and where their mass goes per data operator: the one summary
 behind the weight widget, tools/widgets.py, and HUBL's critic_quality).
 """
 from __future__ import annotations
@@ -29,7 +29,7 @@ from torch import Tensor
 
 
 def prefix_targets(rewards: Tensor, dones: Tensor, next_values: Tensor, gamma: float) -> Tensor:
-    """Eq. 7 for every prefix j: (B, H) rewards, done flags and V(c_{t+j+1}) -> targets (B, H)."""
+    """Eq. 8 for every prefix j: (B, H) rewards, done flags and V(c_{t+j+1}) -> targets (B, H)."""
     if not (rewards.shape == dones.shape == next_values.shape) or rewards.ndim != 2:
         raise ValueError(f"prefix_targets: rewards, dones and next_values must share one (B, H) "
                          f"shape, got {tuple(rewards.shape)}, {tuple(dones.shape)}, "
@@ -43,7 +43,7 @@ def prefix_targets(rewards: Tensor, dones: Tensor, next_values: Tensor, gamma: f
 
 
 def critic_loss(q: Tensor, targets: Tensor) -> Tensor:
-    """Eq. 8: squared error averaged over critics (M), prefixes (H) and the batch; q is (M, B, H)."""
+    """Eq. 9: squared error averaged over critics (M), prefixes (H) and the batch; q is (M, B, H)."""
     if q.ndim != 3 or q.shape[1:] != targets.shape:
         raise ValueError(f"critic_loss: q must be (M, B, H) and targets (B, H), got "
                          f"{tuple(q.shape)} and {tuple(targets.shape)}")
@@ -51,12 +51,12 @@ def critic_loss(q: Tensor, targets: Tensor) -> Tensor:
 
 
 def chunk_q(q_target: Tensor) -> Tensor:
-    """Eq. 9: the mean over target critics and prefixes, (M, B, H) -> (B,)."""
+    """Eq. 10: the mean over target critics and prefixes, (M, B, H) -> (B,)."""
     return q_target.mean(dim=(0, 2))
 
 
 def expectile_loss(u: Tensor, tau: float) -> Tensor:
-    """Eq. 10: mean of |tau - 1[u < 0]| u^2 over the batch, u = sg[Q-bar] - V."""
+    """Eq. 11: mean of |tau - 1[u < 0]| u^2 over the batch, u = sg[Q-bar] - V."""
     if not 0.0 < tau < 1.0:
         raise ValueError(f"expectile_loss: tau must lie in (0, 1), got {tau}")
     weight = torch.where(u < 0, 1.0 - tau, tau)
@@ -64,7 +64,7 @@ def expectile_loss(u: Tensor, tau: float) -> Tensor:
 
 
 def advantage_weights(advantages: Tensor, beta: float, clip: float) -> Tensor:
-    """Eq. 11 with the weight clipped from above: min(exp(beta A), clip), no gradient.
+    """Eq. 12 with the weight clipped from above: min(exp(beta A), clip), no gradient.
 
     exp is taken of min(beta A, ln clip), which is the same number and cannot overflow.
     The weight saturates for A >= ln(clip) / beta.
@@ -80,7 +80,7 @@ AT_CLIP_RTOL = 1e-6
 
 
 def at_clip(weights, clip: float):
-    """Which eq. 11 weights sit at the clip (within AT_CLIP_RTOL, as exp(ln clip) rounds)."""
+    """Which eq. 12 weights sit at the clip (within AT_CLIP_RTOL, as exp(ln clip) rounds)."""
     return weights >= clip * (1 - AT_CLIP_RTOL)
 
 
@@ -103,7 +103,7 @@ def effective_sample_size(weights: Tensor) -> float:
 
 
 def weight_summary(advantages, beta: float, clip: float, operator) -> dict:
-    """Eq. 11 weights of one selection of samples and where their mass goes.
+    """Eq. 12 weights of one selection of samples and where their mass goes.
 
     advantages: (N,) advantages of the selected samples (on the scale beta reads on); operator:
     (N,) their operator names. Returns weights (N,), n, fraction_clipped (share of samples whose
@@ -157,7 +157,7 @@ def weight_summary(advantages, beta: float, clip: float, operator) -> dict:
 
 
 def weighted_nll(log_prob: Tensor, weights: Tensor, dims: int = 1) -> Tensor:
-    """Eq. 12: -mean(sg[w] log pi(a | c)), divided by `dims` to read in nats per action dim."""
+    """Eq. 13: -mean(sg[w] log pi(a | c)), divided by `dims` to read in nats per action dim."""
     if log_prob.shape != weights.shape:
         raise ValueError(f"weighted_nll: log_prob {tuple(log_prob.shape)} and weights "
                          f"{tuple(weights.shape)} must have one shape")

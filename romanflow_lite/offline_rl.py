@@ -1,15 +1,15 @@
 """Stage II of Algorithm 1: NF-IQL post-training as a learner for `trainer.fit`.
 
     NFIQL.update(batch), in this order:
-        critic_step   y_j = prefix_targets(r, d, sg V(c_{t+j+1}))                       eq. 7
+        critic_step   y_j = prefix_targets(r, d, sg V(c_{t+j+1}))                       eq. 8
                       hubl_alpha > 0: y_j = hubl_prefix_targets(r~, gamma~, sg V)       hubl.py
-                      L_Q = critic_loss(Q_m^(j)(c, a_{0:j}), y_j)                       eq. 8
-        value_step    Q-bar = chunk_q(target critics)                                   eq. 9
-                      L_V = expectile_loss(sg Q-bar - V(c), tau)                        eq. 10
+                      L_Q = critic_loss(Q_m^(j)(c, a_{0:j}), y_j)                       eq. 9
+        value_step    Q-bar = chunk_q(target critics)                                  eq. 10
+                      L_V = expectile_loss(sg Q-bar - V(c), tau)                        eq. 11
         polyak_update of the target critics
         advantages    A = Q-bar - V(c), divided by a running std s of A if adv_norm
-        actor_step    w = min(exp(beta A / s), clip)                                    eq. 11
-                      L_pi = weighted_nll(log pi(a | c), sg w), for every actor         eq. 12
+        actor_step    w = min(exp(beta A / s), clip)                                    eq. 12
+                      L_pi = weighted_nll(log pi(a | c), sg w), for every actor         eq. 13
 
 The first `warmup_steps` updates train the critics and V only (the actors' learning rate is 0,
 then ramps up over `actor_warmup` steps); `steps` joint updates follow. Critics, V and each actor
@@ -20,7 +20,7 @@ Nothing is sampled from the policy: the stage never runs the flow's sequential i
 
 HUBL (cfg.hubl_alpha > 0): lambda = hubl_alpha * the batch's `hubl_rank`, and the critics regress
 on the relabeled targets built from the batch's `mc_return_next` (G_{t+1}); the data must be
-windowed with gamma = cfg.gamma (checked on every batch). With hubl_alpha 0 the step is eq. 7's,
+windowed with gamma = cfg.gamma (checked on every batch). With hubl_alpha 0 the step is eq. 8's,
 unchanged. hubl_alpha is one of the run's settings (checked on resume) whatever its value.
 
 A run whose actors all have beta = 0 (the plain-NLL control) skips the critics and V: they
@@ -136,7 +136,7 @@ class NFIQL(Learner):
         self.v_opt = torch.optim.Adam(value.parameters(), lr=cfg.critic_lr)
         self.a_opt = {n: torch.optim.Adam(a.model.parameters(), lr=cfg.actor_lr)
                       for n, a in actors.items()}
-        self.adv_var = None  # running variance of A (eq. 11's s^2); None before the first batch
+        self.adv_var = None  # running variance of A (eq. 12's s^2); None before the first batch
         self.steps, self.batch_size = cfg.warmup_steps + cfg.steps, cfg.batch_size
         self.log_every, self.ckpt_every = cfg.log_every, cfg.ckpt_every
         self.log_at = (cfg.warmup_steps,)  # no history row mixes the warm-up and the joint phase
@@ -170,7 +170,7 @@ class NFIQL(Learner):
         return logged
 
     def critic_step(self, batch: dict, step: int) -> torch.Tensor:
-        """Eq. 7-8: every prefix critic Q_m^(j) regressed on y_j, bootstrapped from V before
+        """Eq. 8-9: every prefix critic Q_m^(j) regressed on y_j, bootstrapped from V before
         V's own step of this update."""
         with self.autocast():
             with torch.no_grad():
@@ -193,7 +193,7 @@ class NFIQL(Learner):
         return hubl_prefix_targets(rewards, discounts, next_values(self.value, batch))
 
     def value_step(self, batch: dict, step: int):
-        """Eq. 9-10: V(c) to the tau-expectile of Q-bar from the target critics; (Q-bar, V, L_V)."""
+        """Eq. 10-11: V(c) to the tau-expectile of Q-bar from the target critics; (Q-bar, V, L_V)."""
         with self.autocast():
             with torch.no_grad():
                 q_bar = chunk_q(self.target(batch["obs"], batch["task"], batch["actions"]))
@@ -203,8 +203,8 @@ class NFIQL(Learner):
         return q_bar, v.detach(), v_loss
 
     def advantages(self, q_bar: torch.Tensor, v: torch.Tensor):
-        """A = Q-bar - V of the dataset chunks, held fixed for the actors, divided by the running
-        std of A if adv_norm (so beta reads on that scale); returns (A / s, mean V, std A)."""
+        """A = Q-bar - V of the dataset chunks (eq. 12), held fixed for the actors, divided by the
+        running std of A if adv_norm (so beta reads on that scale); returns (A / s, mean V, std A)."""
         adv = q_bar - v
         batch_var = float(adv.var()) if len(adv) > 1 else 0.0
         decay = self.cfg.adv_norm_decay
@@ -220,7 +220,7 @@ class NFIQL(Learner):
 
     def actor_step(self, name: str, batch: dict, scaled: torch.Tensor, lr_scale: float, step: int,
                    noise_gen: torch.Generator) -> dict:
-        """Eq. 11-12: the NLL of the dataset chunks weighted by w = min(exp(beta A), clip)."""
+        """Eq. 12-13: the NLL of the dataset chunks weighted by w = min(exp(beta A), clip)."""
         actor, opt = self.actors[name], self.a_opt[name]
         B, H, d = batch["actions"].shape
         w = advantage_weights(scaled, actor.beta, actor.clip)
@@ -265,7 +265,7 @@ class NFIQL(Learner):
 def load_nfiql(ckpt_path: str | Path, critics: CriticEnsemble, value: ValueNet,
                actors: dict[str, nn.Module]) -> CriticEnsemble:
     """Load trained weights into the given modules (any subset of the run's actors); return the
-    target critics (eq. 9 uses them). A checkpoint made with other sizes or actor kinds is
+    target critics (eq. 10 uses them). A checkpoint made with other sizes or actor kinds is
     refused in one line that names the setting."""
     state = load_checkpoint(ckpt_path)
     missing = sorted({"critics", "target", "value", "actors", "model_config"} - set(state))
@@ -311,7 +311,7 @@ def dataset_advantages(target: CriticEnsemble, value: ValueNet, data, idx,
 def fit_expectiles(obs: np.ndarray, task: np.ndarray, q_bar: np.ndarray, taus, stats: dict,
                    n_tasks: int, steps: int = 500, batch_size: int = 512, lr: float = 1e-3,
                    hidden: int = 256, seed: int = 0) -> dict[float, np.ndarray]:
-    """V_tau(c) for several tau at once: eq. 10 on frozen (c, Q-bar) pairs, one output per tau.
+    """V_tau(c) for several tau at once: eq. 11 on frozen (c, Q-bar) pairs, one output per tau.
 
     A diagnostic for the advantage-weight widget (how the baseline moves with tau without
     retraining the critics), not part of training. Returns {tau: V_tau at the given pairs}.

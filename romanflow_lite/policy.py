@@ -4,7 +4,7 @@ Both see the same context c_t = (state, task id) through the same kind of encode
 comparison in notebook 02 isolates what the density model buys:
 
     ContextEncoder: normalised state -> (n_context - 1) tokens, task id -> 1 embedding token
-    FlowPolicy:     log pi(a | c) exactly through ARFlow (eq. 5), actions by the inverse (eq. 6)
+    FlowPolicy:     log pi(a | c) exactly through ARFlow (eq. 5), actions by the inverse (eq. 7)
     GaussianBC:     a ~ N(mu(c), diag sigma(c)^2) over the whole chunk: one mode per context,
                     so where operators disagree it averages them
 

@@ -169,7 +169,7 @@ class RunFolder:
         for name, methods in results.items():
             rows = [m for m in order if m in methods] + sorted(set(methods) - set(order))
             text = header(benchmark(name)) + "\n\n" + res.markdown_table(
-                results, name, result_groups(results, name), methods=rows)
+                results, name, result_groups(results, name), methods=rows, runs=series.runs_cell)
             write_text(self.paths.tables / f"{self.notebook.tables}_{name}.md", text)
             print(text)
             tables[name] = text

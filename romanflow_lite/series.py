@@ -23,6 +23,7 @@ IL_BC = "02_il_bc"                # the Gaussian-MLP BC baseline
 NFIQL = "03_nfiql"                # Stage II: the AR-NF actor and its critics, per stage seed
 CONTROL = "03_control"            # the plain-NLL control: the same extra steps without critics
 FILTERED_BC = "03_filtered_bc"    # Gaussian BC on the successful episodes only
+FILTERED_FLOW = "03_filtered_flow"  # the AR-NF trained by NLL (eq. 6) on the successful episodes only
 NFIQL_HUBL = "04_nfiql_hubl"      # NF-IQL with HUBL-relabeled targets (eq. 18-21), per alpha
 STUDENT = "05_student"            # Stage III: the one-step student (eq. 14-17)
 STUDENT_NO_STATE = "05_nostate"   # ablations of the student
@@ -35,6 +36,7 @@ EXPERT = "scripted expert"
 BC = "BC (Gaussian MLP)"
 IL = "RoMAN-Flow IL"
 FILTERED = "filtered BC (Gaussian MLP)"
+FILTERED_FLOW_ROW = "filtered AR-NF (NLL on successful episodes)"
 GAUSSIAN_IQL = "IQL (Gaussian MLP)"
 NF_IQL = "RoMAN-Flow NF-IQL"
 CONTROL_ROW = "AR-NF plain NLL, same extra steps (control)"
@@ -58,6 +60,36 @@ def hubl_row(alpha: float) -> str:
 def one_step_at(temperature: float) -> str:
     """Notebook 05's row of the student sampled with z ~ N(0, T^2 I)."""
     return f"One-Step, T={temperature:g}"
+
+
+# ----------------------------------------------------------------------------- what a seed is
+
+# A results row holds one entry per seed, and a seed means one of three things:
+# - TRAINING: each seed trained its own network (and sampled with it): NF-IQL of stage seed s,
+#   its students, the Gaussian IQL actor, the HUBL runs, the control;
+# - SAMPLING: one network trained once, evaluated with several sampling seeds: IL, filtered AR-NF;
+# - DETERMINISTIC: one network trained once acting with its mean (z = 0 or the Gaussian mean):
+#   another seed replays the same episodes, so the row is one run whatever the file holds.
+TRAINING, SAMPLING, DETERMINISTIC = "training", "sampling", "deterministic"
+_TRAINED_ONCE_SAMPLED = (IL, FILTERED_FLOW_ROW)
+_TRAINED_ONCE_DETERMINISTIC = (EXPERT, BC, FILTERED)
+
+
+def seed_kind(label: str) -> str:
+    """What the seeds of results row `label` count (TRAINING, SAMPLING or DETERMINISTIC)."""
+    if label in _TRAINED_ONCE_DETERMINISTIC:
+        return DETERMINISTIC
+    return SAMPLING if label in _TRAINED_ONCE_SAMPLED else TRAINING
+
+
+def runs_cell(label: str, seeds: str) -> str:
+    """A table's cell saying what the row's `seeds` (a count, or "lo-hi") are."""
+    kind = seed_kind(label)
+    if kind == DETERMINISTIC:
+        return "1 run (deterministic)"
+    if kind == SAMPLING:
+        return f"1 training x {seeds} sampling"
+    return f"{seeds} training"
 
 
 # ----------------------------------------------------------------------------- the notebooks
@@ -109,7 +141,8 @@ SERIES = (
              outputs=(f"{{run_dir}}/checkpoints/{TOY_FLOW}.pt", "{run_dir}/tables/01_inverse_timing.csv"),
              times_code=True),
     Notebook("02", "02_imitation_learning", results="il", tables="02_il", checkpoints=(IL_FLOW, IL_BC), reads_data=True),
-    Notebook("03", "03_nfiql", results="nfiql", tables="03_nfiql", checkpoints=(NFIQL, CONTROL, FILTERED_BC),
+    Notebook("03", "03_nfiql", results="nfiql", tables="03_nfiql",
+             checkpoints=(NFIQL, CONTROL, FILTERED_BC, FILTERED_FLOW),
              reads=("02_il",), reads_data=True),
     # 04: its row at the benchmark's own HUBL strength is 03's NF-IQL run, loaded
     Notebook("04", "04_hubl", results="hubl", tables="04_hubl", checkpoints=(NFIQL_HUBL,),
@@ -169,13 +202,17 @@ class Row:
 
 
 # Where a notebook evaluates a row on every stage seed, its file comes first: notebook 03
-# evaluates IL on all seeds (02 on the first only), notebook 04 filtered BC.
+# evaluates IL on all seeds (02 on the first only). A row that is the same policy as an earlier
+# one is left out by the report (notebook 04's no-HUBL row where 03's NF-IQL has alpha 0, its
+# main-alpha row where that is 03's alpha).
 ROWS = (
     Row("BC", (("il", BC), ("nfiql", BC))),
-    Row("filtered BC", (("hubl", FILTERED), ("nfiql", FILTERED))),
+    Row("filtered BC", (("nfiql", FILTERED), ("hubl", FILTERED))),
+    Row("filtered AR-NF", (("nfiql", FILTERED_FLOW_ROW),)),
     Row("Gaussian IQL", (("nfiql", GAUSSIAN_IQL),)),
     Row("IL", (("nfiql", IL), ("il", IL))),
     Row("NF-IQL", (("nfiql", NF_IQL),)),
+    Row("NF-IQL, no HUBL", (("hubl", NO_HUBL),)),
     Row("NF-IQL + HUBL", (("hubl", HUBL_MAIN),)),
     Row("One-Step", (("distill", ONE_STEP),)),
 )

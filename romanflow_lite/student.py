@@ -1,6 +1,6 @@
-"""The one-step student g_psi of the distillation stage, paper section 4.4.
+"""The one-step student g_psi of the distillation stage, paper section 3.4.
 
-    (u^(1), ..., u^(L), a-hat) = g_psi(z; C)                                 (eq. 13)
+    (u^(1), ..., u^(L), a-hat) = g_psi(z; C)                                 (eq. 14)
     u^(r) ~ h^(L-r):  u^(1) ~ h^(L-1), ..., u^(L) ~ h^0 (the perturbed input chunk)
 
 The teacher's inverse z -> a runs L blocks one after another, and each block one position
@@ -10,7 +10,7 @@ out of one parallel pass. It has L + 1 stages of `DistillConfig.depth` layers ea
 projection head after every stage: stage r reads out u^(r), the teacher's state after r of its
 inverse blocks, and the last stage reads out the clean action chunk a-hat. Reading the states
 out at successive depths (rather than all from the top) asks the student to walk the teacher's
-reverse trajectory layer by layer, which is what the alignment term of eq. 14 supervises.
+reverse trajectory layer by layer, which is what the alignment term of eq. 15 supervises.
 
 Context: the student takes the context tokens C (B, n_context, context_dim) that the frozen
 teacher's encoder produces, so it has no encoder of its own. That is the simplest choice and
@@ -34,7 +34,7 @@ from .nets import Layer, SelfAttention
 
 @dataclass
 class StudentOutput:
-    """What g_psi(z; C) returns (eq. 13)."""
+    """What g_psi(z; C) returns (eq. 14)."""
 
     states: list[Tensor]  # [u^(1), ..., u^(L)], each (B, H, d); u^(r) predicts h^(L-r)
     actions: Tensor       # (B, H, d) a-hat, the clean action chunk
@@ -87,7 +87,7 @@ class OneStepStudent(nn.Module):
                           self.latent_in(z) + self.latent_pos], dim=1)
 
     def forward(self, z: Tensor, context: Tensor) -> StudentOutput:
-        """One parallel pass: every stage's read-out of the latent tokens (eq. 13)."""
+        """One parallel pass: every stage's read-out of the latent tokens (eq. 14)."""
         c = self.flow_cfg
         x = self._inputs(z, context)
         outs = []

@@ -7,7 +7,7 @@
         every ckpt_every steps: an atomic checkpoint
 
 A learner owns its networks, optimisers and the equations of one update (il.NLLLearner: eq. 6;
-offline_rl.NFIQL: eq. 7-12). `fit` owns what every stage needs once: the batch sampler
+offline_rl.NFIQL: eq. 8-13). `fit` owns what every stage needs once: the batch sampler
 `np.random.default_rng(seed)`, the training-noise generator `torch.Generator().manual_seed(seed)`,
 the history, the checkpoint cadence and the refusal to resume under other settings; the learners
 share `gradient_step`, which stops with a NonFiniteError naming the step and the term. Everything

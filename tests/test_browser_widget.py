@@ -1,14 +1,26 @@
-"""The advantage-weight widget in a real browser: JupyterLab started by `./run.sh lab`, the widget
-driven in headless Chromium through Playwright with real input events (mouse drags on the sliders,
-arrow keys, Ctrl+clicks on the operator list), and what it shows checked against weights computed
-here: its figure (the PNG's bytes change) and its numbers (ESS, clipped fraction, weight mass per
-operator). Screenshots and redraw times go to $ROMANFLOW_SMOKE_ARTIFACTS/browser_widget/.
+"""The course's widgets in a real browser: JupyterLab started by `./run.sh lab`, each widget driven
+in headless Chromium through Playwright with real input events (mouse drags on the sliders, arrow
+keys, Ctrl+clicks on the operator list, dropdowns by keyboard, clicks on toggle buttons), and
+what it shows checked against numbers computed here: its figure (the PNG's bytes change) and its
+numbers (the status line and its table). Screenshots and redraw times go to
+$ROMANFLOW_SMOKE_ARTIFACTS/browser_widget/.
 
-The notebook is generated here (WIDGET_CELL mirrors notebook 03's widget cell: the live
-controls, then the static figure) on a small synthetic data set with known operator offsets:
-notebook 03 itself needs notebook 02's checkpoints and a minute of training before its widget
-appears, which the unit tests and the smoke run already cover. A later cell holds the kernel
-busy until the test lets it go, as the remaining cells do under Run All.
+The widgets, each in a cell of one notebook generated here, as the course's notebooks build them:
+
+    AdvantageExplorer    notebook 03: beta, tau, clip, task, operators, the episode-outcome filter
+                         and the filtered-BC preset, on a small synthetic data set with known
+                         operator offsets (WIDGET_CELL mirrors 03's cell: live controls, then the
+                         static figure)
+    HublExplorer         notebook 04: alpha, on two synthetic episodes whose targets are walked here
+    TemperatureExplorer  notebook 01: the sampling temperature, on a stand-in for the toy flow (one
+                         fixed z; the side and the jitter depend on T z)
+    CostModelExplorer    notebook 06: H, flow blocks, student depth and batch, on the committed lite
+                         reference's latency.json itself
+
+The course's own notebooks need a run folder and minutes of training before their widgets appear
+(notebook 03 needs notebook 02's checkpoints); the pipeline's smoke run executes them (tests/
+test_notebooks.py) and the unit tests (tests/test_widgets.py) check the same classes' numbers. A
+later cell holds the kernel busy until the test lets it go, as the remaining cells do under Run All.
 
 Needs Debian's chromium (`./run.sh setup` installs it as root) and the playwright package
 (requirements.txt); without them the test skips and says what is missing, except in CI
@@ -53,6 +65,7 @@ task = np.array(["reach", "push"] * 150 + ["pick"] * 60)
 offset = {"clean": 1.0, "gauss": 0.0, "eps": -1.0}
 base = np.array([offset[o] for o in operator]) + rng.normal(size=operator.size)
 adv_by_tau = {tau: base - 2 * (tau - 0.5) for tau in (0.5, 0.7, 0.9)}  # V rises with tau
+succeeded = (base + rng.normal(size=operator.size)) > 0.5  # episode outcomes: high advantage, more often
 """
 # ESS falls with beta only until the clip saturates (then it rises again, every weight at the
 # clip): from beta 0.3 at clip 20 the drags below stay on the falling side (minimum near 1.5).
@@ -62,10 +75,76 @@ import matplotlib.pyplot as plt
 from IPython.display import display
 from romanflow_lite.tools import widgets
 explorer = widgets.AdvantageExplorer(adv_by_tau, task, operator, beta={BETA0}, tau={TAU0},
-                                     clip={CLIP0}, adv_label="A / std(A)")
+                                     clip={CLIP0}, adv_label="A / std(A)", outcome=succeeded)
 display(explorer.widget)  # as in notebook 03: the live controls first, the static figure below
 fig = widgets.static_figure(adv_by_tau, task, operator, [({BETA0}, {TAU0}, {CLIP0}), (3.0, 0.9, {CLIP0})])
 plt.show()
+"""
+HUBL_SRC = """\
+import numpy as np
+GAMMA, H = 0.9, 4
+
+
+def episode_windows(T, success, rank, seed):
+    \"\"\"One episode's windows as the chunk dataset gives them: padded with done 1 after its end.\"\"\"
+    rng = np.random.default_rng(seed)
+    r, d = np.zeros(T), np.zeros(T)
+    if success:
+        r[-1] = d[-1] = 1.0
+    G = np.zeros(T + 1)
+    for t in reversed(range(T)):
+        G[t] = r[t] + GAMMA * (1 - d[t]) * G[t + 1]
+    idx = np.arange(T)[:, None] + np.arange(H)
+    pad = lambda x, fill: np.concatenate([x, np.full(H, fill)])
+    return dict(label=("successful" if success else "failed") + f" episode {seed}", t=np.arange(T),
+                rewards=pad(r, 0.0)[idx], dones=pad(d, 1.0)[idx], next_returns=pad(G[1:], 0.0)[idx],
+                rank=np.full(T, rank), next_values=rng.uniform(0, 0.5, size=(T, H)), returns=G[:T])
+
+
+hubl_episodes = [episode_windows(30, True, 0.9, 1), episode_windows(30, False, 0.4, 2)]
+hubl_scores = np.array([0.0] * 4 + [0.1, 0.2, 0.3, 0.5, 0.6, 0.8])  # ranks: failures 0.4, 0.6 -> 0.9
+"""
+HUBL_CELL = """\
+from IPython.display import display
+from romanflow_lite.tools import widgets
+hubl_explorer = widgets.HublExplorer(hubl_episodes, hubl_scores, hubl_scores > 0, GAMMA, alpha=0.2)
+display(hubl_explorer.widget)
+"""
+TEMPERATURE_SRC = """\
+import numpy as np
+import torch
+from romanflow_lite import toy
+obstacle = toy.ObstacleTask()
+offsets = np.array([-0.1, 0.0, 0.1])
+z_fixed = np.random.default_rng(5).normal(size=(3, 60, obstacle.chunk * 2 + 1))
+
+
+def stand_in(T):
+    \"\"\"(3, 60, H, 2) paths: above where -o / 0.05 + 3 T z_0 > 0, jitter 0.08 T z (a flow's z = T z_fixed).\"\"\"
+    out = []
+    for c, o in enumerate(offsets):
+        above = (-o / 0.05 + 3 * T * z_fixed[c, :, 0]) > 0
+        clean = toy.mode_paths(torch.full((60,), float(o)), torch.as_tensor(above), obstacle).numpy()
+        out.append(clean + 0.08 * T * z_fixed[c, :, 1:].reshape(60, obstacle.chunk, 2))
+    return np.array(out)
+
+
+paths_by_T = {round(0.1 * k, 2): stand_in(round(0.1 * k, 2)) for k in range(16)}
+demo_p = toy.p_above(torch.tensor(offsets), obstacle).numpy()
+"""
+TEMPERATURE_CELL = """\
+from IPython.display import display
+from romanflow_lite.tools import widgets
+temperature_explorer = widgets.TemperatureExplorer(paths_by_T, offsets, obstacle, demo_p, temperature=1.0)
+display(temperature_explorer.widget)
+"""
+REFERENCE_LATENCY = "data/reference/lite/metaworld/results/latency.json"
+COST_CELL = f"""\
+from IPython.display import display
+from romanflow_lite.base.files import project_path
+from romanflow_lite.tools import widgets
+cost_explorer = widgets.CostModelExplorer.from_reference(project_path("{REFERENCE_LATENCY}"))
+display(cost_explorer.widget)
 """
 PATHS_CELL = """\
 import os
@@ -98,16 +177,26 @@ STATE_JS = """async (box) => {
       readout: s.querySelector(".widget-readout").innerText.trim(),
       pos: handle.getAttribute("aria-valuetext")};
   }
+  const dropdowns = {};
+  for (const d of box.querySelectorAll(".widget-dropdown")) {
+    dropdowns[d.querySelector("label").innerText.trim()] = d.querySelector("select").value;
+  }
+  const tables = {};
+  for (const t of box.querySelectorAll("table")) {
+    tables[t.className] = Array.from(t.querySelectorAll("tr"), tr =>
+      Array.from(tr.cells, c => c.innerText.trim())).slice(1);
+  }
+  const multi = box.querySelector(".widget-select-multiple select");
+  const toggled = box.querySelector(".widget-toggle-button.mod-active");
   return {
     sha, shown,
     broken: shown && img.complete && img.naturalWidth === 0,
     html: Array.from(box.querySelectorAll(".widget-html-content"), e => e.innerText),
-    rows: Array.from(box.querySelectorAll("table.weight-mass tr"), tr =>
-      Array.from(tr.cells, c => c.innerText.trim())).slice(1),
-    sliders,
-    task: box.querySelector(".widget-dropdown select").value,
-    operators: Array.from(box.querySelector(".widget-select-multiple select").selectedOptions,
-                          o => o.value),
+    rows: tables["weight-mass"] || [],
+    tables, sliders, dropdowns,
+    task: dropdowns["task"] || null,
+    toggled: toggled ? toggled.innerText.trim() : null,
+    operators: multi ? Array.from(multi.selectedOptions, o => o.value) : [],
   };
 }"""
 
@@ -158,6 +247,9 @@ def _write_notebook(path: Path) -> None:
     nb.cells = [nbformat.v4.new_markdown_cell("Widget check, generated by tests/test_browser_widget.py"),
                 nbformat.v4.new_code_cell(PATHS_CELL),
                 nbformat.v4.new_code_cell(DATA_SRC + WIDGET_CELL),
+                nbformat.v4.new_code_cell(HUBL_SRC + HUBL_CELL),
+                nbformat.v4.new_code_cell(TEMPERATURE_SRC + TEMPERATURE_CELL),
+                nbformat.v4.new_code_cell(COST_CELL),
                 nbformat.v4.new_code_cell(LATER_CELL)]
     nbformat.write(nb, path)
 
@@ -333,30 +425,55 @@ def _release(lab, pg) -> None:
     _wait_idle(pg, 60)
 
 
-def _box(pg):
-    return pg.locator(".jp-OutputArea-output > .widget-vbox").first
+EXPLORER, HUBL, TEMPERATURE, COST = ("rf-advantage-explorer", "rf-hubl-explorer", "rf-temperature-explorer",
+                                     "rf-cost-model")
 
 
-def _slider(pg, label):
-    return _box(pg).locator(".widget-hslider", has=pg.locator("label", has_text=re.compile(f"^{label}$")))
+def _box(pg, kind=EXPLORER):
+    return pg.locator(f".jp-OutputArea-output > .widget-vbox.{kind}").first
 
 
-def _state(pg) -> dict:
-    s = _box(pg).evaluate(STATE_JS)
-    status = next((h for h in s["html"] if "ESS" in h or "Nothing to show" in h), "")
-    s["status"] = status
-    m = re.search(r"n = (\d+) samples, clipped ([\d.]+)%.*ESS = ([\d.]+)", status)
+def _slider(pg, label, kind=EXPLORER):
+    return _box(pg, kind).locator(".widget-hslider", has=pg.locator("label", has_text=re.compile(f"^{label}$")))
+
+
+def _dropdown(pg, label, kind=EXPLORER):
+    return _box(pg, kind).locator(".widget-dropdown", has=pg.locator("label", has_text=re.compile(f"^{label}$"))
+                                  ).locator("select")
+
+
+def _state(pg, kind=EXPLORER) -> dict:
+    s = _box(pg, kind).evaluate(STATE_JS)
+    # the status line: every HTML of the widget but the hint, which starts "Redrawn by the kernel"
+    s["status"] = next((h for h in s["html"] if not h.startswith("Redrawn by the kernel")), "")
+    if kind != EXPLORER:
+        return s
+    # two lines, the shown scheme's first: NF-IQL's and filtered BC's
+    st = s["status"]
+    m = re.search(r"n = (\d+) samples, clipped ([\d.]+)%[^\n]*?ESS = ([\d.]+)", st)
     s["n"], s["clipped_pct"], s["ess"] = (int(m[1]), float(m[2]), float(m[3])) if m else (0, None, None)
+    m = re.search(r"NF-IQL weights[^\n]*share of weight on successful episodes ([\d.]+|undefined)", st)
+    s["success_share"] = _number(m[1]) if m else None
+    m = re.search(r"(\d+) of successful episodes, ESS = ([\d.]+) \(ESS/n = ([\d.]+)\), share of weight on "
+                  r"successful episodes ([\d.]+|undefined)", st)
+    s["n_successful"], s["fbc_ess"], s["fbc_success_share"] = (int(m[1]), float(m[2]), _number(m[4])) if m else (
+        None, None, None)
+    s["scheme"] = "filtered BC" if st.startswith("shown: filtered-BC weights") else "NF-IQL"
     s["mass"] = {r[0]: float(r[3]) for r in s["rows"]}
     s["mean_w"] = {r[0]: float(r[4]) for r in s["rows"]}
+    s["fbc_mass"] = {r[0]: _number(r[5]) for r in s["rows"]}
     return s
 
 
-def _settle(pg, before: dict, what: str, timings: dict, timeout=TIMEOUT_S) -> dict:
+def _number(text: str) -> float:
+    return math.nan if text.startswith("undefined") else float(text)
+
+
+def _settle(pg, before: dict, what: str, timings: dict, timeout=TIMEOUT_S, kind=EXPLORER) -> dict:
     """Wait for the widget to show something else than `before`, then for it to stop changing
     (a key held down sends several values); records the time to the first change."""
     t0 = time.monotonic()
-    while (now := _state(pg))["status"] == before["status"] and now["sha"] == before["sha"]:
+    while (now := _state(pg, kind))["status"] == before["status"] and now["sha"] == before["sha"]:
         if time.monotonic() - t0 > timeout:
             pytest.fail(f"{what}: the widget did not change in {timeout} s (kernel "
                         f"{_kernel_status(pg)}); it shows {now['status']!r}")
@@ -364,7 +481,7 @@ def _settle(pg, before: dict, what: str, timings: dict, timeout=TIMEOUT_S) -> di
     timings.setdefault("redraw_s", []).append([what, round(time.monotonic() - t0, 2)])
     while True:
         time.sleep(0.5)
-        later = _state(pg)
+        later = _state(pg, kind)
         if later == now and _kernel_status(pg) == "idle":
             return later
         now = later
@@ -390,39 +507,58 @@ def _settings(s: dict) -> tuple[float, float, float]:
 def _data():
     ns = {}
     exec(DATA_SRC, ns)
-    return ns["adv_by_tau"], ns["task"], ns["operator"]
+    return ns["adv_by_tau"], ns["task"], ns["operator"], ns["succeeded"]
 
 
-def _expected(beta, tau, clip, task_filter="all", operators=("all",)) -> dict:
-    """Eq. 11 weights one sample at a time, and the numbers the widget should print."""
-    adv, task, operator = _data()
-    keep = [(task_filter in ("all", t)) and ("all" in operators or o in operators)
-            for t, o in zip(task, operator)]
+def _expected(beta, tau, clip, task_filter="all", operators=("all",), episodes="all") -> dict:
+    """Eq. 12 weights and filtered BC's 0/1 weights one sample at a time, and the numbers the
+    widget should print."""
+    adv, task, operator, succeeded = _data()
+    wanted = {"all": (True, False), "successful episodes": (True,), "failed episodes": (False,)}[episodes]
+    keep = [(task_filter in ("all", t)) and ("all" in operators or o in operators) and bool(s) in wanted
+            for t, o, s in zip(task, operator, succeeded)]
     a = [x for x, k in zip(adv[tau], keep) if k]
     ops = [o for o, k in zip(operator, keep) if k]
+    ok = [bool(s) for s, k in zip(succeeded, keep) if k]
     w = [min(math.exp(beta * x), clip) for x in a]
+    fbc = [1.0 if s else 0.0 for s in ok]
+
+    def shares(weights):
+        total = sum(weights)
+        return {o: (sum(x for x, p in zip(weights, ops) if p == o) / total if total else math.nan)
+                for o in dict.fromkeys(ops)}
     total = sum(w)
     return {"n": len(a), "ess": total ** 2 / sum(x * x for x in w),
             "clipped_pct": 100 * sum(math.exp(beta * x) >= clip for x in a) / len(a),
-            "mass": {o: sum(x for x, p in zip(w, ops) if p == o) / total for o in dict.fromkeys(ops)}}
+            "mass": shares(w), "success_share": sum(x for x, s in zip(w, ok) if s) / total,
+            "n_successful": sum(ok), "fbc_mass": shares(fbc),
+            "fbc_ess": sum(fbc) ** 2 / sum(x * x for x in fbc) if sum(fbc) else 0.0,
+            "fbc_success_share": 1.0 if sum(fbc) else math.nan}
 
 
 def _check_numbers(s: dict) -> dict:
     """What the widget prints against _expected at the settings its controls show."""
     beta, tau, clip = _settings(s)
-    exp = _expected(beta, tau, clip, s["task"], tuple(s["operators"]))
-    where = f"at beta {beta:.4g}, tau {tau}, clip {clip:.4g}, task {s['task']}, operators {s['operators']}"
+    episodes = s["dropdowns"]["episodes"]
+    exp = _expected(beta, tau, clip, s["task"], tuple(s["operators"]), episodes)
+    where = (f"at beta {beta:.4g}, tau {tau}, clip {clip:.4g}, task {s['task']}, operators {s['operators']}, "
+             f"episodes {episodes}")
     assert s["n"] == exp["n"], where
     assert s["ess"] == pytest.approx(exp["ess"], abs=0.051), where
     assert s["clipped_pct"] == pytest.approx(exp["clipped_pct"], abs=0.051), where
     assert s["mass"].keys() == exp["mass"].keys(), where
     for op, m in exp["mass"].items():
         assert s["mass"][op] == pytest.approx(m, abs=0.00051), f"{op} {where}"
+        assert s["fbc_mass"][op] == pytest.approx(exp["fbc_mass"][op], abs=0.00051, nan_ok=True), f"{op} {where}"
+    assert s["success_share"] == pytest.approx(exp["success_share"], abs=0.00051), where
+    assert s["n_successful"] == exp["n_successful"], where
+    assert s["fbc_ess"] == pytest.approx(exp["fbc_ess"], abs=0.051), where
+    assert s["fbc_success_share"] == pytest.approx(exp["fbc_success_share"], abs=0.00051, nan_ok=True), where
     return exp
 
 
-def _shot(pg, artifacts: Path, name: str) -> None:
-    _box(pg).screenshot(path=str(artifacts / f"{name}.png"))
+def _shot(pg, artifacts: Path, name: str, kind=EXPLORER) -> None:
+    _box(pg, kind).screenshot(path=str(artifacts / f"{name}.png"))
 
 
 # ---------------------------------------------------------------- the tests, in the order they run
@@ -561,7 +697,7 @@ def test_operator_toggles(lab, page, artifacts, timings):
 
 def test_task_dropdown_by_keyboard(lab, page, artifacts, timings):
     _release(lab, page)
-    select = _box(page).locator(".widget-dropdown select")
+    select = _dropdown(page, "task")
     before = _state(page)
     select.click()                                          # opens the list
     page.keyboard.press("ArrowDown")                        # all -> pick (sorted task names)
@@ -575,6 +711,233 @@ def test_task_dropdown_by_keyboard(lab, page, artifacts, timings):
     page.keyboard.press("Enter")
     back = _settle(page, pick, "task by keyboard, back", timings)
     assert back["task"] == "all" and back["n"] == 360
+
+
+def _choose(pg, select, steps: int) -> None:
+    """Pick an option of a dropdown by keyboard: open it, arrow down (or up) `steps`, Enter."""
+    select.click()
+    for _ in range(abs(steps)):
+        pg.keyboard.press("ArrowDown" if steps > 0 else "ArrowUp")
+    pg.keyboard.press("Enter")
+
+
+def test_episode_filter_and_the_filtered_bc_preset(lab, page, artifacts, timings):
+    _release(lab, page)
+    before = _state(page)
+    assert before["dropdowns"]["episodes"] == "all" and before["toggled"] == "NF-IQL weights"
+    _check_numbers(before)
+    _, _, _, succeeded = _data()
+    # the advantages favour the successful episodes here, so NF-IQL leans on them a little
+    assert before["success_share"] > succeeded.mean()
+
+    _choose(page, _dropdown(page, "episodes"), 1)                      # all -> successful episodes
+    ok = _settle(page, before, "episodes: successful, by keyboard", timings)
+    assert ok["dropdowns"]["episodes"] == "successful episodes" and ok["n"] == succeeded.sum()
+    assert ok["success_share"] == 1.0 and ok["sha"] != before["sha"]
+    _check_numbers(ok)
+
+    _choose(page, _dropdown(page, "episodes"), -1)                     # back to all
+    back = _settle(page, ok, "episodes: all, by keyboard", timings)
+    assert back["n"] == 360
+    _box(page).locator("button.widget-toggle-button", has_text="filtered-BC weights").click()
+    preset = _settle(page, back, "filtered-BC preset clicked", timings)
+    assert preset["toggled"] == "filtered-BC weights" and preset["scheme"] == "filtered BC"
+    assert preset["sha"] != back["sha"]                                  # the left panel: w in {0, 1}
+    # w = 1 on successful episodes: all the weight there, ESS = their number
+    assert preset["fbc_success_share"] == 1.0 and preset["fbc_ess"] == pytest.approx(succeeded.sum())
+    exp = _check_numbers(preset)
+    assert exp["fbc_ess"] / exp["n"] < exp["ess"] / exp["n"] or exp["fbc_mass"] != exp["mass"]
+    _shot(page, artifacts, "10_filtered_bc_preset")
+
+    _choose(page, _dropdown(page, "episodes"), 2)                      # all -> failed episodes
+    failed = _settle(page, preset, "episodes: failed under the preset", timings)
+    assert failed["n"] == (~succeeded).sum() and failed["fbc_ess"] == 0.0
+    assert math.isnan(failed["fbc_success_share"]) and all(math.isnan(m) for m in failed["fbc_mass"].values())
+    _check_numbers(failed)
+
+    _box(page).locator("button.widget-toggle-button", has_text="NF-IQL weights").click()
+    nfiql = _settle(page, failed, "NF-IQL weights clicked", timings)
+    assert nfiql["scheme"] == "NF-IQL" and nfiql["success_share"] == 0.0
+    _choose(page, _dropdown(page, "episodes"), -2)
+    assert _settle(page, nfiql, "episodes: all again", timings)["n"] == 360
+
+
+# ---------------------------------------------------------------- HUBL's alpha (notebook 04)
+
+def _hubl_expected(alpha: float) -> list[tuple[str, float, float, float]]:
+    """Per episode: lambda = alpha rank (eq. 20), and the mean |target - G_t| of eq. 8's raw and of
+    the relabeled targets (eq. 21), each window walked step by step."""
+    ns = {}
+    exec(HUBL_SRC, ns)
+    gamma, out = ns["GAMMA"], []
+    for e in ns["hubl_episodes"]:
+        err = {}
+        for a in (0.0, alpha):
+            lam = a * e["rank"][0]
+            diffs = []
+            for w in range(len(e["t"])):
+                ys = []
+                for k in range(ns["H"]):
+                    total, carry = 0.0, 1.0
+                    for j in range(k + 1):
+                        g_j = gamma * (1 - e["dones"][w, j])
+                        total += carry * (e["rewards"][w, j] + g_j * lam * e["next_returns"][w, j])
+                        carry *= g_j * (1 - lam)
+                    ys.append(total + carry * e["next_values"][w, k])
+                diffs.append(abs(sum(ys) / len(ys) - e["returns"][w]))
+            err[a] = sum(diffs) / len(diffs)
+        out.append((e["label"], alpha * e["rank"][0], err[0.0], err[alpha]))
+    return out
+
+
+def _check_hubl(s: dict) -> float:
+    alpha = float(s["sliders"]["alpha"]["readout"])
+    rows = s["tables"]["hubl-episodes"]
+    for row, (label, lam, raw, new) in zip(rows, _hubl_expected(alpha), strict=True):
+        assert row[0] == label and float(row[1]) == pytest.approx(lam, abs=5e-4), (alpha, row)
+        assert float(row[2]) == pytest.approx(raw, abs=5e-5) and float(row[3]) == pytest.approx(new, abs=5e-5), row
+    return alpha
+
+
+def test_hubl_alpha_slider(lab, page, artifacts, timings):
+    _release(lab, page)
+    before = _state(page, HUBL)
+    assert _check_hubl(before) == 0.2 and "lambda staircase" not in before["status"]
+    _drag(page, _slider(page, "alpha", HUBL).locator(".noUi-handle"), 150)
+    up = _settle(page, before, "HUBL alpha drag right", timings, kind=HUBL)
+    alpha = _check_hubl(up)
+    assert alpha > 0.2 and up["sha"] != before["sha"]
+    # a larger alpha: every episode's targets closer to its observed return
+    for b_row, u_row in zip(before["tables"]["hubl-episodes"], up["tables"]["hubl-episodes"]):
+        assert float(u_row[3]) < float(b_row[3]) and u_row[2] == b_row[2]   # raw targets do not move
+    assert f"every failed episode (40% of them) on one step, lambda {0.4 * alpha:.3f}" in up["status"]
+    _shot(page, artifacts, "11_hubl_alpha", HUBL)
+
+    _slider(page, "alpha", HUBL).locator(".noUi-handle").click()
+    for _ in range(3):
+        page.keyboard.press("ArrowLeft")
+    keyed = _settle(page, up, "HUBL alpha arrow keys", timings, kind=HUBL)
+    assert _check_hubl(keyed) == pytest.approx(alpha - 0.03)
+
+
+# ---------------------------------------------------------------- the sampling temperature (notebook 01)
+
+def _temperature_expected(T: float) -> list[tuple[float, float, float]]:
+    """Per offset: P(above), P(above) of the demonstrator, hit rate, from the paths' geometry."""
+    ns = {}
+    exec(TEMPERATURE_SRC, ns)
+    task, paths = ns["obstacle"], ns["paths_by_T"][T]
+    mid, out = task.chunk // 2, []
+    for c, o in enumerate(ns["offsets"]):
+        above = [(p[mid - 1, 1] + p[mid, 1]) / 2 - o > 0 for p in paths[c]]
+        hits = []
+        for p in paths[c]:
+            best = math.inf
+            for (ax, ay), (bx, by) in zip(p[:-1], p[1:]):
+                dx, dy = bx - ax, by - ay
+                t = max(0.0, min(1.0, (-ax * dx + (o - ay) * dy) / max(dx * dx + dy * dy, 1e-12)))
+                best = min(best, math.hypot(ax + t * dx, ay + t * dy - o))
+            hits.append(best < task.radius)
+        out.append((sum(above) / len(above), float(ns["demo_p"][c]), sum(hits) / len(hits)))
+    return out
+
+
+def _check_temperature(s: dict) -> float:
+    T = float(s["sliders"]["T"]["readout"])
+    rows = s["tables"]["temperature-stats"]
+    for row, (p_above, demo, hit) in zip(rows, _temperature_expected(T), strict=True):
+        assert float(row[1]) == pytest.approx(p_above, abs=5e-4), (T, row)
+        assert float(row[2]) == pytest.approx(demo, abs=5e-4) and float(row[3]) == pytest.approx(hit, abs=5e-4)
+    assert f"T = {T:.2f}" in s["status"]
+    return T
+
+
+def test_temperature_slider(lab, page, artifacts, timings):
+    _release(lab, page)
+    before = _state(page, TEMPERATURE)
+    assert _check_temperature(before) == 1.0
+    _slider(page, "T", TEMPERATURE).locator(".noUi-handle").click()
+    for _ in range(10):                                                 # 1.0 -> 0.0 on the 0.1 grid
+        page.keyboard.press("ArrowLeft")
+    zero = _settle(page, before, "temperature arrow keys to 0", timings, kind=TEMPERATURE)
+    assert _check_temperature(zero) == 0.0 and zero["sha"] != before["sha"]
+    # T = 0: one path per offset, so each offset passes on one side only
+    assert {float(r[1]) for r in zero["tables"]["temperature-stats"]} <= {0.0, 1.0}
+    _shot(page, artifacts, "12_temperature_0", TEMPERATURE)
+    _drag(page, _slider(page, "T", TEMPERATURE).locator(".noUi-handle"), 600)   # to the end of the grid
+    hot = _settle(page, zero, "temperature drag right", timings, kind=TEMPERATURE)
+    assert _check_temperature(hot) == 1.5
+    # both modes at every offset once the temperature is high
+    assert all(0 < float(r[1]) < 1 for r in hot["tables"]["temperature-stats"])
+
+
+# ---------------------------------------------------------------- the cost model (notebook 06)
+
+def _cost_expected(H: int, L: int, batch: int, depth_s: int) -> dict:
+    """Notebook 06's cost table written out, with the reference's fitted coefficients."""
+    from romanflow_lite.config import DistillConfig, FlowConfig
+    ref = json.loads((REPO / REFERENCE_LATENCY).read_text())
+    name = ref["student_profile"]["dataset"]
+    f = FlowConfig.at(ref["scale"], chunk=ref["datasets"][name]["chunk"], action_dim=4)
+    d = DistillConfig.at(ref["scale"])
+    nc, m = f.n_context, ref["latency_model"]
+
+    def ms(calls, token_layers, pairs, width):
+        macs = batch * (12 * width * width * token_layers + 2 * width * pairs)
+        return 1e3 * (m["fixed_s"] + m["per_layer_call_s"] * calls + m["per_mac_s"] * macs)
+    naive = ms(L * H * f.depth, L * f.depth * sum(nc + j + 1 for j in range(H)),
+               L * f.depth * sum((nc + j + 1) ** 2 for j in range(H)), f.width)
+    cached = ms(L * H * f.depth, L * f.depth * (nc + H),
+                L * f.depth * ((nc + 1) ** 2 + sum(nc + 1 + j for j in range(1, H))), f.width)
+    stages = (L + 1) * depth_s
+    student = ms(stages, stages * (nc + H), stages * (nc + H) ** 2, d.width)
+    return {"teacher, naive inverse": naive, "teacher, cached inverse": cached, "one-step student": student}
+
+
+def _check_cost(s: dict) -> dict:
+    setting = {k: int(s["sliders"][k]["readout"]) for k in ("H", "blocks L", "student depth")}
+    batch = int(s["dropdowns"]["batch"])
+    exp = _cost_expected(setting["H"], setting["blocks L"], batch, setting["student depth"])
+    rows = {r[0]: r for r in s["tables"]["cost-model"]}
+    for policy, want in exp.items():
+        assert float(rows[policy][3]) == pytest.approx(want, abs=0.006), (setting, batch, policy)
+    speedup = exp["teacher, cached inverse"] / exp["one-step student"]
+    assert f"predicted {speedup:.2f}x faster" in s["status"]
+    return {**setting, "batch": batch, "speedup": speedup, "rows": rows}
+
+
+def test_cost_model_sliders(lab, page, artifacts, timings):
+    _release(lab, page)
+    ref = json.loads((REPO / REFERENCE_LATENCY).read_text())
+    name = ref["student_profile"]["dataset"]
+    before = _state(page, COST)
+    start = _check_cost(before)
+    # at the timed sizes the trained policies' own timings stand beside the prediction
+    trained = {r["policy"]: r["median_ms"] for r in ref["datasets"][name]["rows"] if r["threads"] == 1 and r["batch"] == 1}
+    assert f"{trained['student']:.2f} (trained weights)" in start["rows"]["one-step student"][4]
+
+    _drag(page, _slider(page, "H", COST).locator(".noUi-handle"), 120)
+    longer = _settle(page, before, "cost model: H drag right", timings, kind=COST)
+    grown = _check_cost(longer)
+    assert grown["H"] > start["H"] and grown["speedup"] > start["speedup"] and longer["sha"] != before["sha"]
+    _shot(page, artifacts, "13_cost_model_H", COST)
+
+    _slider(page, "student depth", COST).locator(".noUi-handle").click()
+    page.keyboard.press("ArrowRight")
+    deeper = _settle(page, longer, "cost model: student depth arrow key", timings, kind=COST)
+    assert _check_cost(deeper)["student depth"] == start["student depth"] + 1
+    assert "not measured" in deeper["tables"]["cost-model"][2][4]      # nobody timed that student
+
+    options = [str(b) for b in _dropdown(page, "batch", COST).evaluate("s => Array.from(s.options, o => o.value)")]
+    steps = options.index(str(ref["sweep_batch"])) - options.index("1")
+    _choose(page, _dropdown(page, "batch", COST), steps)
+    batched = _settle(page, deeper, "cost model: batch by keyboard", timings, kind=COST)
+    assert _check_cost(batched)["batch"] == ref["sweep_batch"]
+
+    _slider(page, "blocks L", COST).locator(".noUi-handle").click()
+    page.keyboard.press("ArrowLeft")
+    fewer = _settle(page, batched, "cost model: blocks L arrow key", timings, kind=COST)
+    assert _check_cost(fewer)["blocks L"] == start["blocks L"] - 1 and fewer["sha"] != batched["sha"]
 
 
 def test_saving_writes_the_workspace_not_the_tracked_notebooks(lab, page, artifacts):

@@ -1,4 +1,4 @@
-"""One-step distillation (eq. 13-16): the student, the targets, the objective, the learner."""
+"""One-step distillation (eq. 14-17): the student, the targets, the objective, the learner."""
 import math
 
 import numpy as np
@@ -99,7 +99,7 @@ def context_and_actions(B=4, seed=1):
             torch.rand(B, FLOW.chunk, FLOW.action_dim, generator=g) * 2 - 1)
 
 
-# -- the student (eq. 13) ---------------------------------------------------------------------
+# -- the student (eq. 14) ---------------------------------------------------------------------
 def test_student_outputs_one_state_per_block_and_is_bidirectional():
     torch.manual_seed(0)
     student = OneStepStudent(FLOW, CFG)
@@ -144,7 +144,7 @@ def test_one_step_policy_acts():
     np.testing.assert_array_equal(a, expect.numpy())
 
 
-# -- the targets (eq. 14, 15) -----------------------------------------------------------------
+# -- the targets (eq. 15, 16) -----------------------------------------------------------------
 def test_targets_of_a_known_invertible_map_in_reverse_order():
     toy = AffineStack(FLOW)
     C, a = context_and_actions()
@@ -189,7 +189,7 @@ def test_targets_are_the_arflow_forward_and_inverse_exactly(decode):
     assert not data.z.requires_grad and not prior.actions.requires_grad
 
 
-# -- the objective (eq. 14, 16) and the EMA ---------------------------------------------------
+# -- the objective (eq. 15, 17) and the EMA ---------------------------------------------------
 def test_trajectory_loss_and_objective_by_hand():
     t = distill.Trajectory(z=torch.zeros(1, 1, 2), states=[torch.zeros(1, 1, 2)] * 2,
                            actions=torch.zeros(1, 1, 2))

@@ -1,4 +1,4 @@
-"""HUBL relabeling (hubl.py): hand-worked episodes, its limits (alpha 0: eq. 7; lambda 1: the MC
+"""HUBL relabeling (hubl.py): hand-worked episodes, its limits (alpha 0: eq. 8; lambda 1: the MC
 return), the chunk dataset's G_{t+1} and rank against loops over the raw episodes, NF-IQL
 with hubl_alpha > 0 (targets, resume, settings), and the critic-quality statistics."""
 import numpy as np

@@ -1,4 +1,4 @@
-"""NF-IQL (eq. 7-12): each objective against an independent computation, the critics' causality,
+"""NF-IQL (eq. 8-13): each objective against an independent computation, the critics' causality,
 and the training loop's warm-up, resume and non-finite stop."""
 import math
 
@@ -26,7 +26,7 @@ OBS_DIM, ACT_DIM, H = 5, 2, 4
 
 
 def brute_force_targets(rewards, dones, next_values, gamma):
-    """Eq. 7 with a Python loop: walk the prefix, stop adding (and bootstrapping) at a terminal."""
+    """Eq. 8 with a Python loop: walk the prefix, stop adding (and bootstrapping) at a terminal."""
     B, H = len(rewards), len(rewards[0])
     out = np.zeros((B, H))
     for b in range(B):
@@ -66,7 +66,7 @@ def episode(T, rewards, dones, seed=0, task="t0"):
                         seed=seed, rewards=rewards, dones=dones)
 
 def test_prefix_targets_on_chunk_windows_match_a_loop_over_the_episode():
-    """D_H padding + eq. 7 against a loop over the raw episode: the window starting 2 steps
+    """D_H padding + eq. 8 against a loop over the raw episode: the window starting 2 steps
     before a success keeps the success's value after it (an absorbing state)."""
     ep = episode(5, [0, 0, 0, 0, 1], [0, 0, 0, 0, 1])  # success at the last step
     ds = ChunkDataset([ep], H, ["state"], {"t0": 0}, drop_truncated=True)

@@ -3,10 +3,14 @@
 The series runs once, in order (later notebooks read what earlier ones wrote), into a temporary
 run folder and data folder; each notebook then gets its own test result. The executed notebooks
 and timings.json are copied to $ROMANFLOW_SMOKE_ARTIFACTS when that is set (CI keeps them).
+After the series, each worked-solutions notebook (notebooks/solutions/NN_solutions.ipynb) runs
+at smoke on the same run and data folders, so an exercise whose solution no longer works fails
+here; its executed copy goes to $ROMANFLOW_SMOKE_ARTIFACTS/solutions/.
 """
 import json
 import os
 import shutil
+import time
 import warnings
 
 import pytest
@@ -19,6 +23,9 @@ NOTEBOOKS = [nb.name for nb in pipeline.discover()]
 # test summary, and timings.json among the smoke artifacts), never a failure: speed targets are
 # measured by benchmark commands (`python -m romanflow_lite.tools.bench`), not by timed tests.
 SMOKE_BUDGET_S = 180
+SOLUTIONS = sorted((pipeline.NOTEBOOKS_DIR / "solutions").glob("[0-9][0-9]_solutions.ipynb"))
+# a solution reads its notebook's outputs and recomputes at small size: about 2 minutes at smoke
+SOLUTION_BUDGET_S = 120
 
 
 @pytest.fixture(scope="module")
@@ -50,6 +57,37 @@ def test_notebook_runs_at_smoke_scale(smoke_run, name):
     if entry["wall_s"] > SMOKE_BUDGET_S:
         warnings.warn(f"{name} took {entry['wall_s']:.0f} s at smoke scale, over the series' "
                       f"{SMOKE_BUDGET_S} s convention (a loaded machine?)")
+
+
+@pytest.mark.notebook
+@pytest.mark.parametrize("solution", SOLUTIONS, ids=lambda p: p.stem)
+def test_solutions_run_at_smoke_scale(smoke_run, solution, tmp_path):
+    """A solutions notebook on the smoke series' run and data folders, its self-checks included:
+    any error in a cell fails. The papermill parameters are the pipeline's (TORCH_THREADS 1 where
+    the notebook has it: the series is over, and the tiny smoke models gain nothing from two)."""
+    import papermill
+
+    timings, error, run_dir = smoke_run
+    stage = next(nb.name for nb in pipeline.discover() if nb.number == solution.name[:2])
+    if not timings["notebooks"].get(stage, {}).get("ok"):
+        pytest.fail(f"{stage} did not finish at smoke, so its solutions cannot run: {error}")
+    parameters = {"SCALE": "smoke", "SEED": 0, "RUN_DIR": str(run_dir), "DATA_DIR": str(run_dir.parent / "data")}
+    if pipeline.request.declares(solution, "TORCH_THREADS"):
+        parameters["TORCH_THREADS"] = 1
+    executed = tmp_path / solution.name
+    start = time.perf_counter()
+    try:
+        papermill.execute_notebook(str(solution), str(executed), parameters=parameters, kernel_name="python3",
+                                   cwd=str(pipeline.REPO_ROOT), progress_bar=False)
+    finally:
+        keep = os.environ.get("ROMANFLOW_SMOKE_ARTIFACTS")
+        if keep and executed.exists():
+            os.makedirs(os.path.join(keep, "solutions"), exist_ok=True)
+            shutil.copy(executed, os.path.join(keep, "solutions", solution.name))
+    wall_s = time.perf_counter() - start
+    if wall_s > SOLUTION_BUDGET_S:
+        warnings.warn(f"{solution.name} took {wall_s:.0f} s at smoke scale, over its {SOLUTION_BUDGET_S} s "
+                      "convention (a loaded machine?)")
 
 
 @pytest.mark.notebook

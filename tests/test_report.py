@@ -11,6 +11,7 @@ from scipy import stats
 import romanflow_lite  # noqa: F401
 from romanflow_lite import series
 from romanflow_lite.tools import report
+from romanflow_lite.tools.report import findings
 from romanflow_lite.base import results as res
 
 Z = 1.959963984540054
@@ -97,36 +98,44 @@ def test_rows_come_from_the_file_that_evaluated_them_on_every_seed(tmp_path):
     run = report.load_run(hand_run(tmp_path))
     rows = {r["label"]: r for r in report.table_rows(run, "metaworld")}
     assert list(rows) == ["BC", "filtered BC", "Gaussian IQL", "IL", "NF-IQL", "NF-IQL + HUBL", "One-Step"]
+    # 03's NF-IQL has alpha 0 on MetaWorld: 04's no-HUBL row is that same run, not repeated
     assert (rows["IL"]["file"], rows["IL"]["summary"]["Mean"]["seeds"]) == ("nfiql", 3)    # not 02's one seed
-    assert (rows["filtered BC"]["file"], rows["filtered BC"]["summary"]["Mean"]["seeds"]) == ("hubl", 2)
+    # filtered BC acts with its mean: one run, though 04's file holds it at two seeds
+    assert (rows["filtered BC"]["file"], rows["filtered BC"]["summary"]["Mean"]["seeds"]) == ("nfiql", 1)
+    assert rows["filtered BC"]["runs"] == "1 run (deterministic)"
+    hubl_only = report.load_run(hand_run(tmp_path / "h"))
+    del hubl_only["results"]["nfiql"]["metaworld"]["filtered BC (Gaussian MLP)"]
+    fbc = {r["label"]: r for r in report.table_rows(hubl_only, "metaworld")}["filtered BC"]
+    assert (fbc["file"], fbc["summary"]["Mean"]["episodes"]) == ("hubl", 30)  # one of its two identical seeds
+    assert rows["IL"]["runs"] == "1 training x 3 sampling" and rows["NF-IQL"]["runs"] == "3 training"
     assert rows["NF-IQL + HUBL"]["method"] == "RoMAN-Flow NF-IQL + HUBL, alpha 0.2"      # the main alpha
     assert rows["BC"]["file"] == "il"
     # the IL row's Mean, by hand: the mean over groups of the seed-pooled task rates
     pooled = [np.mean([IL[s][k] for s in IL]) for k in range(3)]
     assert rows["IL"]["summary"]["Mean"]["mean"] == pytest.approx(mw_mean(pooled))
-    assert report.absent_rows(run, "metaworld") == []
+    assert [a.split(" (")[0] for a in report.absent_rows(run, "metaworld")] == ["filtered AR-NF", "NF-IQL, no HUBL"]
     assert [a.split(" (")[0] for a in report.absent_rows(run, "robosuite")] == [
-        "BC", "filtered BC", "Gaussian IQL", "NF-IQL + HUBL", "One-Step"]
+        "BC", "filtered BC", "filtered AR-NF", "Gaussian IQL", "NF-IQL, no HUBL", "NF-IQL + HUBL", "One-Step"]
 
 
 def test_success_tables_have_the_papers_shapes_and_rows(tmp_path):
     run = report.load_run(hand_run(tmp_path))
     t1 = report.success_table(run, "metaworld")
     header = t1.splitlines()[0]
-    assert header == "| method | Easy | Hard | Mean | episodes | seeds |"
+    assert header == "| method | Easy | Hard | Mean | episodes | runs |"
     il = next(line for line in t1.splitlines() if line.startswith("| IL (ours)"))
     pooled = [np.mean([IL[s][k] for s in IL]) for k in range(3)]
     s_easy, n_easy = sum(round(10 * IL[s][k]) for s in IL for k in (0, 1)), 60
     lo, hi = res.wilson_interval(int(s_easy), n_easy)
     assert f"| {100 * (pooled[0] + pooled[1]) / 2:.1f} [{100 * lo:.1f}, {100 * hi:.1f}] |" in il
-    assert il.endswith("| 90 (10/task/seed) | 3 |")
+    assert il.endswith("| 90 (10/task/seed) | 1 training x 3 sampling |")
     assert "| paper Table 1: RoMAN-Flow (NF-IQL) | 80.0 | 90.0 | 81.1 | 500 (10/task) | not stated |" in t1
     notes = report.table_notes(run, "metaworld")
     assert any("3 of 50 tasks (2 of 4 groups)" in n for n in notes)
     assert any(n.startswith("IL: 'RoMAN-Flow IL' from results/nfiql_results.json") for n in notes)
     # Table 4 shape: mean ± sd over seeds (two seeds here), then the pooled Wilson interval
     t4 = report.success_table(run, "robosuite")
-    assert t4.splitlines()[0] == "| method | Lift | Can | Mean | episodes | seeds |"
+    assert t4.splitlines()[0] == "| method | Lift | Can | Mean | episodes | runs |"
     nf = next(line for line in t4.splitlines() if line.startswith("| NF-IQL (ours)"))
     sd = np.std([0.8, 0.6], ddof=1)
     assert f"| 70.0 ± {100 * sd:.1f} [" in nf
@@ -166,11 +175,11 @@ def test_claims_pair_rows_of_one_file_by_seed(tmp_path):
     r = found["One-Step / NF-IQL"]["columns"]["Mean"]
     m, ci = t_interval([mw_mean(STUDENT[s]) / mw_mean(NFIQL[s]) for s in range(3)])
     assert r["mean"] == pytest.approx(m) and r["ci"] == pytest.approx(ci)
-    # beyond the paper: HUBL's main alpha (0.2, here NFIQL's rates) against filtered BC on the seeds
-    # both have (0 and 1), and the student sampled at the teacher's temperature (its row is found
-    # by its name's prefix, whatever T was)
+    # beyond the paper: HUBL's main alpha (0.2, here NFIQL's rates) against filtered BC, whose one
+    # deterministic run meets every seed of HUBL's row, and the student sampled at the teacher's
+    # temperature (its row is found by its name's prefix, whatever T was)
     d = found["NF-IQL + HUBL - filtered BC"]["columns"]["Mean"]
-    assert d["seeds"] == ["0", "1"] and d["diffs"] == pytest.approx([mw_mean(NFIQL[s]) - 0.4 for s in (0, 1)])
+    assert d["seeds"] == ["0", "1", "2"] and d["diffs"] == pytest.approx([mw_mean(NFIQL[s]) - 0.4 for s in range(3)])
     r = found["One-Step (z ~ N(0, T^2 I)) / NF-IQL"]["columns"]["Mean"]
     assert r["values"] == pytest.approx([mw_mean(STUDENT_T[s]) / mw_mean(NFIQL[s]) for s in range(3)])
     assert found["One-Step (z ~ N(0, T^2 I)) / NF-IQL"]["a"] == "One-Step, T=0.5"
@@ -380,3 +389,164 @@ def test_notes_say_which_hubl_alpha_notebook_03_trained_with(tmp_path):
     run = report.load_run(folder)
     assert any("HUBL alpha 0.15" in n for n in report.table_notes(run, "robosuite"))
     assert any("HUBL alpha 0 " in n for n in report.table_notes(run, "metaworld"))
+    # alpha 0 in 03: 04's no-HUBL row is 03's run; a row at 03's own alpha likewise: shown once
+    assert any(n.startswith("NF-IQL, no HUBL: the NF-IQL row's own training run") for n in report.table_notes(run, "metaworld"))
+    assert "NF-IQL, no HUBL" not in " ".join(report.absent_rows(run, "metaworld"))
+    run["results"]["hubl"]["robosuite"] = {"RoMAN-Flow NF-IQL + HUBL, alpha 0.15": {"0": {"Lift": {"successes": 1, "episodes": 2}}},
+                                           "RoMAN-Flow NF-IQL (no HUBL)": {"0": {"Lift": {"successes": 2, "episodes": 2}}}}
+    labels = [r["label"] for r in report.table_rows(run, "robosuite")]
+    assert "NF-IQL, no HUBL" in labels and "NF-IQL + HUBL" not in labels
+
+
+# ----------------------------------------------------------------------------- what the reference found
+
+ROOT = report.README.parent
+
+
+def flat(text: str) -> str:
+    """Markdown or a notebook's comment lines as one line of words (no '#' or bold markers)."""
+    return " ".join(" ".join(line.lstrip("# ") for line in text.replace("**", "").splitlines()).split())
+
+
+def findings_md_section(title: str) -> str:
+    text = (ROOT / "data" / "findings.md").read_text()
+    start = text.index(f"### {title}\n")
+    end = min(i for i in (text.find("\n### ", start + 4), text.find("\n## ", start), len(text)) if i > 0)
+    return flat(text[start:end])
+
+
+def test_paper_caveat_names_each_benchmarks_own_setting(tmp_path):
+    mw, rs = report.paper_caveat("metaworld"), report.paper_caveat("robosuite")
+    assert "1.45B" in mw and "0.56B" in mw and "0.95B" not in mw and "78.2M" not in mw
+    assert "0.95B" in rs and "78.2M" in rs and "1.45B" not in rs and "84x84" in rs
+    assert "GPU" not in mw + rs  # the paper does not say what it trained on
+    run = report.load_run(hand_run(tmp_path))
+    assert report.table_notes(run, "robosuite")[-1].endswith(rs)
+    assert report.table_notes(run, "metaworld")[-1].endswith(mw)
+
+
+def test_probes_are_what_data_findings_md_measured():
+    probes = report.load_probes("lite")
+    assert set(probes) == {"metaworld_weights", "robosuite_z_response"}
+    parts = {report.part_name(report.benchmarks_of(r)): r for r in report.load_reference("lite")}
+    for name, probe in probes.items():
+        section = findings_md_section(probe["section"])
+        assert f"Command. {probe['command']}" in section, name      # copied, not paraphrased
+        assert f"Measured. {probe['measured']}" in section, name
+        for part in probe["reference"]:                             # measured on the committed runs
+            assert report.probe_of(parts[part], probes, name) is not None, (name, part)
+    mw = findings_md_section(probes["metaworld_weights"]["section"])
+    for r in probes["metaworld_weights"]["held_out"].values():
+        assert f"{r['mean']:.3f} [{r['ci'][0]:.2f}, {r['ci'][1]:.2f}]" in mw, r
+    assert "final ESS/n 0.37" in mw
+    z = probes["robosuite_z_response"]
+    zs = findings_md_section(z["section"])
+    for dataset, slopes in z["slopes"].items():
+        assert " ".join(f"{s:.2f}" for s in slopes) in zs, dataset
+        spread = z["gripper_spread"][dataset]
+        assert f"{' '.join(f'{s:.2f}' for s in slopes)} | {spread['teacher']:.2f} / {spread['student']:.2f} |" in zs
+    can = z["can_training_placements"]
+    n, student, teacher = can["episodes"], can["student_by_temperature"], can["teacher_by_temperature"]
+    assert f"571,715 parameters) | {student['0.5']}/{n} |" in zs
+    assert all(f"T {t}: {k}/{n}" in zs for t, k in student.items() if t != "0.5")
+    assert f"the teacher (NF-IQL, notebook 03) | {teacher['0.5']}/{n} | z = 0: {teacher['0']}/{n} |" in zs
+
+
+def set_summary(folder, key, **entries):
+    path = folder / "results" / f"{key}_summary.json"
+    summary = json.loads(path.read_text())
+    summary.update(entries)
+    path.write_text(json.dumps(summary))
+
+
+def test_findings_follow_the_numbers(tmp_path):
+    folder = hand_run(tmp_path)
+    operators = {"clean": {"share": 0.1, "mass": 0.12, "mean_w": 1.2},
+                 "sloppy": {"share": 0.9, "mass": 0.88, "mean_w": 0.98}}
+    set_summary(folder, "nfiql", operators={"metaworld": operators},
+                nfiql_config={"metaworld": {"beta": 0.5, "adv_norm": True, "hubl_alpha": 0.0}},
+                train={"metaworld/s0": {"flow/ess": 0.81}, "metaworld/s1": {"flow/ess": 0.77}})
+    run = report.load_run(folder)
+    text = " ".join(report.stage_findings(run, "metaworld", "nfiql", {}))
+    # filtered BC (0.5 on every task) is above every flow row of the hand-built run
+    assert "reaches 50.0% [" in text and "above every flow policy" in text
+    assert "clean operator's chunks are 10.0% of" in text and "receive 12.0% of the weight mass" in text
+    assert "0.77-0.81 of the batch (2 training run(s))" in text and "hardly tell the operators apart" in text
+    operators["clean"]["mass"] = 0.5
+    set_summary(folder, "nfiql", operators={"metaworld": operators})
+    results = json.loads((folder / "results" / "nfiql_results.json").read_text())
+    results["metaworld"][series.FILTERED] = mw({0: (0.0, 0.1, 0.0)})
+    (folder / "results" / "nfiql_results.json").write_text(json.dumps(results))
+    run = report.load_run(folder)
+    text = " ".join(report.stage_findings(run, "metaworld", "nfiql", {}))
+    assert "below every flow policy" in text and "favour the clean operator (5.0 times its share)" in text
+    assert "hardly" not in text
+    # the distillation claims, with the paper's ratio beside ours
+    distill = " ".join(report.stage_findings(run, "metaworld", "distill", {}))
+    ratio = report.claims(run, "metaworld")
+    z0 = next(c for c in ratio if c["label"] == "One-Step / NF-IQL")["columns"]["Mean"]
+    assert f"keeps {z0['mean']:.2f} [{z0['ci'][0]:.2f}, {z0['ci'][1]:.2f}] of NF-IQL's success at z = 0 " \
+           f"(the paper: {78.5 / 81.1:.2f})" in distill
+    with pytest.raises(ValueError, match="choose one of"):
+        report.stage_findings(run, "metaworld", "latency", {})
+
+
+def test_a_probe_is_quoted_only_beside_the_run_it_was_measured_on(tmp_path):
+    root = tmp_path / "reference"
+    target = report.save_reference(hand_run(tmp_path), root, notebooks=["00_offline_data"])
+    prov = json.loads((target / "provenance.json").read_text())
+    probe = json.loads((ROOT / "data" / "reference" / "lite" / "findings.json").read_text())
+    probe["probes"]["metaworld_weights"]["reference"] = {
+        target.name: {"run_dir": prov["run_dir"], "copied": prov["copied"]}}
+    (root / "lite" / "findings.json").write_text(json.dumps(probe))
+    probes = report.load_probes("lite", root)
+    run = report.load_run(target)
+    text = " ".join(report.stage_findings(run, "metaworld", "nfiql", probes))
+    assert "A probe on this reference's seed 0" in text and "76.0% [73, 79] (1000 held-out episodes)" in text
+    section = report.readme_section(root)
+    assert section.count("#### What the reference found, and why") == 1
+    assert "**MetaWorld MT50.** *Offline RL (notebook 03).*" in section and "findings.json" in section
+    # a refreshed reference (another copy date) drops the probe until it is measured again
+    probe["probes"]["metaworld_weights"]["reference"][target.name]["copied"] = "1999-01-01"
+    (root / "lite" / "findings.json").write_text(json.dumps(probe))
+    text = " ".join(report.stage_findings(run, "metaworld", "nfiql", report.load_probes("lite", root)))
+    assert "probe" not in text and "findings.json" not in report.readme_section(root)
+
+
+def test_notebook_00_says_what_the_committed_reference_found():
+    text = flat((ROOT / "notebooks" / "00_offline_data.py").read_text())
+    probes = report.load_probes("lite")
+    parts = {b: r for r in report.load_reference("lite") for b in report.benchmarks_of(r)}
+    said = {b: " ".join(report.stage_findings(r, b, "nfiql", probes)) for b, r in parts.items()}
+    fb = findings.claim(parts["metaworld"], "metaworld", "NF-IQL + HUBL - filtered BC")
+    assert "On MetaWorld the success filter beat the critic" in text
+    assert fb["ci"][1] < 0 and "above every flow policy" in said["metaworld"]
+    assert "the critic's weights hardly tell the clean operator's chunks from the rest" in text
+    assert "The weights hardly tell the operators apart" in said["metaworld"]
+    assert "does as well as filtered BC, so the policy class is not what limits it" in text
+    labels = probes["metaworld_weights"]["held_out"]["success_labels_from_scratch"]
+    assert labels["mean"] >= findings.success(parts["metaworld"], "metaworld")["filtered BC"]["ci"][0]
+    assert "the policy class is not what limits NF-IQL here" in said["metaworld"]
+    assert "On robosuite the Gaussian MLPs fail, filtered BC included" in text
+    assert "The Gaussian MLPs fail on these tasks" in said["robosuite"]
+
+
+def test_readme_latency_prose_states_the_records_evaluation_batches():
+    from romanflow_lite.config import EvalConfig
+    from romanflow_lite.sim.benchmarks import METAWORLD, ROBOSUITE
+    from romanflow_lite.tools import latency as lt
+
+    text = report.README.read_text()
+    section = flat(text[text.index("### Latency of the policies"):text.index("### Training speed")])
+
+    def batch(record):
+        cfg = record.config(EvalConfig, "lite")
+        return lt.evaluation_batch(1 if record.per_task else len(record.tasks), cfg.episodes_per_task, cfg.max_envs)
+
+    assert f"MetaWorld's is {batch(METAWORLD)} (one env per task)" in section
+    assert f"robosuite's is {batch(ROBOSUITE)} (`EvalConfig.max_envs`, one task per network)" in section
+    robosuite = next(r for r in report.load_reference("lite") if "robosuite" in report.benchmarks_of(r))
+    timed = {d["eval_batch"] for d in robosuite["latency"]["datasets"].values()}
+    assert timed == {50} and "so its notebook 06 timed batch 50" in section
+    assert "(evaluation) |" in section and f"| | {batch(METAWORLD)} (evaluation) |" in section
+    assert section.count("(evaluation) |") == 1  # the robosuite row's 20 is not its evaluation batch

@@ -176,7 +176,7 @@ def test_filtered_bc_needs_successes_in_both_parts_of_the_split(tmp_path, capsys
     stage = RunFolder("03", "smoke", 0, tmp_path / "run", tmp_path / "data", ["metaworld"], RunOptions())
     data = prepare.prepare(Dataset(path="fake.hdf5", attrs={}, episodes=fake_episodes()), METAWORLD, 0.25)
     ckpt = stage.checkpoint(series.FILTERED_BC, "metaworld")
-    assert il.train_filtered_bc(data, stage.flow_config("metaworld"), ILConfig.at("smoke"), ckpt) is None
+    assert il.train_filtered("bc", data, stage.flow_config("metaworld"), ILConfig.at("smoke"), ckpt) is None
     assert "filtered BC skipped" in capsys.readouterr().out                         # no success at all
     assert not ckpt.exists()
 

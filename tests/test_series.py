@@ -38,7 +38,7 @@ def offending(text: str) -> list[str]:
 
 
 def test_the_scan_sees_stems_and_labels():
-    assert len(STEMS) == 11 and series.NFIQL in STEMS and series.TOY_FLOW in STEMS
+    assert len(STEMS) == 12 and series.NFIQL in STEMS and series.TOY_FLOW in STEMS
     assert offending("checkpoints/03_nfiql_metaworld_s0.pt") == [series.NFIQL]
     assert offending(f"row {series.NF_IQL}, beta 2") == [series.NF_IQL]
     assert offending("03_nfiql.ipynb") == [series.NFIQL]  # a notebook name is a stem too: flag and read

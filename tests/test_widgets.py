@@ -1,4 +1,7 @@
-"""The advantage-weight explorer against brute-force weights computed here, one sample at a time."""
+"""The course's widgets against numbers computed here by brute force: the advantage-weight explorer
+(weights one sample at a time, filtered BC's beside them), HUBL's alpha (targets walked step by step),
+the sampling temperature (path geometry by hand) and the cost model (notebook 06's cost table)."""
+import json
 import math
 import re
 
@@ -9,8 +12,10 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
+import torch  # noqa: E402
 
-from romanflow_lite import hubl, nfiql  # noqa: E402
+from romanflow_lite import hubl, nfiql, toy  # noqa: E402
+from romanflow_lite.base.files import project_path  # noqa: E402
 from romanflow_lite.nfiql import weight_summary  # noqa: E402
 from romanflow_lite.tools import widgets  # noqa: E402
 
@@ -281,3 +286,359 @@ def test_beta_slider_spans_beta_times_std_and_sits_on_its_start(data):
     # a beta outside the span widens it instead of being clamped
     wide = widgets.AdvantageExplorer(advantages, task, operator, beta=100.0, tau=0.7)
     assert wide.beta.value == 100.0 and 10 ** wide.beta.max == pytest.approx(100.0)
+
+
+# ----------------------------------------------------------------------------- episode outcomes and filtered BC
+
+@pytest.fixture(scope="module")
+def outcome(data):
+    """Successes where the advantage is high, with noise: clean chunks succeed most often."""
+    advantages, _, _ = data
+    rng = np.random.default_rng(1)
+    return (advantages[0.5] + rng.normal(size=len(advantages[0.5]))) > 0.5
+
+
+def test_outcome_filter_keeps_one_outcome(data, outcome):
+    _, task, operator = data
+    ok = widgets.selection_mask(task, operator, outcome=outcome, outcome_filter=widgets.SUCCESSFUL)
+    bad = widgets.selection_mask(task, operator, outcome=outcome, outcome_filter=widgets.FAILED)
+    assert [i for i in range(len(task)) if ok[i]] == [i for i in range(len(task)) if outcome[i]]
+    assert [i for i in range(len(task)) if bad[i]] == [i for i in range(len(task)) if not outcome[i]]
+    both = widgets.selection_mask(task, operator, "push", "clean", outcome, widgets.FAILED)
+    assert both.sum() == sum(1 for t, o, s in zip(task, operator, outcome) if t == "push" and o == "clean" and not s)
+    with pytest.raises(ValueError, match="needs each sample's episode outcome"):
+        widgets.selection_mask(task, operator, outcome_filter=widgets.SUCCESSFUL)
+    with pytest.raises(ValueError, match="outcome_filter"):
+        widgets.selection_mask(task, operator, outcome=outcome, outcome_filter="won")
+    with pytest.raises(ValueError, match="among failed episodes"):
+        widgets.selection_mask(task, operator, outcome=np.ones(len(task), bool), outcome_filter=widgets.FAILED)
+    with pytest.raises(ValueError, match="outcome must have one entry per sample"):
+        widgets.AdvantageExplorer(data[0], task, operator, outcome=outcome[:-1])
+
+
+def brute_shares(w, operator, outcome):
+    """ESS, the share on successful episodes and the mass per operator, one sample at a time."""
+    total = sum(w)
+    ess = total ** 2 / sum(x * x for x in w) if total > 0 else 0.0
+    mass = {op: (sum(x for x, o in zip(w, operator) if o == op) / total if total > 0 else math.nan)
+            for op in dict.fromkeys(operator)}
+    on_success = sum(x for x, s in zip(w, outcome) if s) / total if total > 0 else math.nan
+    return ess, mass, on_success
+
+
+def test_filtered_bc_weights_and_their_shares(data, outcome):
+    _, _, operator = data
+    w = widgets.filtered_bc_weights(outcome)
+    assert [float(x) for x in w] == [1.0 if s else 0.0 for s in outcome]
+    s = widgets.weight_shares(w, operator, outcome)
+    ess, mass, on_success = brute_shares(list(w), list(operator), list(outcome))
+    assert s["ess"] == pytest.approx(ess) == outcome.sum()   # 0/1 weights: ESS = number of successes
+    assert s["ess_fraction"] == pytest.approx(outcome.mean())
+    assert s["success_share"] == on_success == 1.0
+    for op, m in mass.items():
+        assert s["operators"][op]["mass_share"] == pytest.approx(m)
+        assert s["operators"][op]["sample_share"] == pytest.approx(np.mean(operator == op))
+    graded = np.random.default_rng(4).uniform(0, 3, size=len(operator))   # any weights, not only 0/1
+    g = widgets.weight_shares(graded, operator, outcome)
+    ess, mass, on_success = brute_shares(list(graded), list(operator), list(outcome))
+    assert g["ess"] == pytest.approx(ess) and g["success_share"] == pytest.approx(on_success)
+    assert all(g["operators"][op]["mass_share"] == pytest.approx(m) for op, m in mass.items())
+    none = widgets.weight_shares(np.zeros(4), ["a", "a", "b", "b"], [False] * 4)
+    assert none["ess"] == 0.0 and math.isnan(none["success_share"])
+    assert all(math.isnan(o["mass_share"]) for o in none["operators"].values())
+    with pytest.raises(ValueError, match=">= 0"):
+        widgets.weight_shares(np.array([1.0, -1.0]), ["a", "b"])
+
+
+def status_lines(status):
+    shown = re.search(r'class="scheme-shown">(.*?)</div>', status)[1]
+    other = re.search(r'class="scheme-other">(.*?)</div>', status)[1]
+    return shown, other
+
+
+def test_explorer_sets_nfiql_beside_filtered_bc(data, outcome):
+    advantages, task, operator = data
+    ex = widgets.AdvantageExplorer(advantages, task, operator, beta=2.0, tau=0.7, clip=10.0, outcome=outcome)
+    w = brute_weights(advantages[0.7], 2.0, 10.0)
+    ess, mass, on_success = brute_shares(w, list(operator), list(outcome))
+    d = ex.data
+    assert d["success_share"] == pytest.approx(on_success) and d["n_successful"] == outcome.sum()
+    assert on_success > outcome.mean()     # the advantages favour the successful episodes here
+    shown, other = status_lines(ex.status.value)
+    assert "NF-IQL weights" in shown and f"share of weight on successful episodes {on_success:.3f}" in shown
+    assert f"ESS/n = {outcome.mean():.3f}" in other and "filtered-BC weights" in other
+    rows = [re.findall(r">([^<>]*)</td>", r) for r in re.findall(r"<tr>(.*?)</tr>", ex.status.value)[1:]]
+    fbc_ess, fbc_mass, _ = brute_shares([float(s) for s in outcome], list(operator), list(outcome))
+    for cells in rows:
+        assert float(cells[3]) == pytest.approx(mass[cells[0]], abs=5e-4)
+        assert float(cells[5]) == pytest.approx(fbc_mass[cells[0]], abs=5e-4)
+    # the right panel: samples, NF-IQL mass, filtered-BC mass per operator
+    heights = [p.get_height() for p in ex.figure.axes[1].patches]
+    names = d["bar_operators"]
+    np.testing.assert_allclose(heights, [np.mean(operator == k) for k in names] + [mass[k] for k in names]
+                               + [fbc_mass[k] for k in names])
+    # the left panel stacks the histogram by outcome: failed, then successful on top
+    bars = [p.get_height() for p in ex.figure.axes[0].patches]
+    ok_counts = brute_histogram(w[outcome], d["bin_edges"])
+    np.testing.assert_array_equal(bars[len(bars) // 2:], ok_counts)
+    np.testing.assert_array_equal(np.add(bars[:len(bars) // 2], ok_counts), brute_histogram(w, d["bin_edges"]))
+
+    ex.scheme.value = widgets.FILTERED_BC_WEIGHTS          # the preset: w = 1 on successful episodes
+    shown, other = status_lines(ex.status.value)
+    assert "filtered-BC weights" in shown and f"ESS = {fbc_ess:.1f}" in shown
+    assert f"share of weight on successful episodes {on_success:.3f}" in other
+    left = ex.figure.axes[0]
+    assert [p.get_height() for p in left.patches] == [(~outcome).sum(), outcome.sum()]
+    assert "filtered-BC weights" in left.get_title() and left.get_xlabel() and left.get_ylabel()
+
+    ex.outcome.value = widgets.FAILED                      # filtered BC gives these chunks nothing
+    assert ex.data["n"] == (~outcome).sum() and ex.data["filtered_bc"]["ess"] == 0.0
+    assert "share of weight on successful episodes undefined (no weight)" in ex.status.value
+    ex.scheme.value = widgets.NFIQL_WEIGHTS
+    keep = ~outcome
+    check_drawn_outcome = brute_weights(advantages[0.7][keep], 2.0, 10.0)
+    np.testing.assert_allclose(ex.data["weights"], check_drawn_outcome, rtol=1e-12)
+    assert ex.data["success_share"] == 0.0
+
+
+def test_static_figure_draws_the_filtered_bc_scheme(data, outcome):
+    advantages, task, operator = data
+    fig = widgets.static_figure(advantages, task, operator, [
+        {"beta": 2.0, "tau": 0.7, "clip": 10.0},
+        {"beta": 2.0, "tau": 0.7, "clip": 10.0, "weights": widgets.FILTERED_BC_WEIGHTS, "episodes": widgets.ALL}],
+        outcome=outcome)
+    try:
+        assert [p.get_height() for p in fig.axes[2].patches] == [(~outcome).sum(), outcome.sum()]
+        assert "filtered-BC weights" in fig.axes[2].get_title()
+        with pytest.raises(ValueError, match="weights="):
+            widgets.static_figure(advantages, task, operator,
+                                  [{"beta": 1, "tau": 0.7, "clip": 5, "weights": widgets.FILTERED_BC_WEIGHTS}])
+    finally:
+        plt.close(fig)
+
+
+# ----------------------------------------------------------------------------- HUBL's alpha
+
+def hubl_episode(rng, T=12, H=4, gamma=0.9, success=True, rank=0.75):
+    """One episode's windows as ChunkDataset gives them: after the terminal, padding with done 1."""
+    r = np.zeros(T)
+    d = np.zeros(T)
+    if success:
+        r[-1] = d[-1] = 1.0
+    G = np.zeros(T + 1)
+    for t in reversed(range(T)):
+        G[t] = r[t] + gamma * (1 - d[t]) * G[t + 1]
+    pad = lambda x, fill: np.concatenate([x, np.full(H, fill)])  # noqa: E731
+    rp, dp, gp = pad(r, 0.0), pad(d, 1.0), pad(G[1:], 0.0)
+    idx = np.arange(T)[:, None] + np.arange(H)
+    return dict(label="successful" if success else "failed", t=np.arange(T), rewards=rp[idx], dones=dp[idx],
+                next_returns=gp[idx], rank=np.full(T, rank), next_values=rng.uniform(0, 1, size=(T, H)),
+                returns=G[:T])
+
+
+def brute_hubl_target(e, w, alpha, gamma):
+    """Eq. 20-21 and eq. 8 walked step by step for window w: mean over the prefixes."""
+    lam = alpha * e["rank"][w]
+    ys = []
+    for k in range(e["rewards"].shape[1]):
+        total, carry = 0.0, 1.0
+        for j in range(k + 1):
+            g_j = gamma * (1 - e["dones"][w, j])
+            total += carry * (e["rewards"][w, j] + g_j * lam * e["next_returns"][w, j])
+            carry *= g_j * (1 - lam)
+        ys.append(total + carry * e["next_values"][w, k])
+    return sum(ys) / len(ys)
+
+
+@pytest.mark.parametrize("alpha", [0.0, 0.3, 1.0])
+def test_hubl_targets_against_a_walk(alpha):
+    rng = np.random.default_rng(2)
+    gamma = 0.9
+    e = hubl_episode(rng, gamma=gamma)
+    y = widgets.hubl_targets(e["rewards"], e["dones"], e["next_returns"], e["rank"], e["next_values"], alpha, gamma)
+    np.testing.assert_allclose(y, [brute_hubl_target(e, w, alpha, gamma) for w in range(len(e["t"]))], atol=1e-12)
+    if alpha == 0.0:  # eq. 8's own targets
+        raw = nfiql.prefix_targets(*(torch.tensor(e[k]) for k in ("rewards", "dones", "next_values")), gamma)
+        np.testing.assert_allclose(y, raw.mean(1).numpy(), atol=1e-12)
+    with pytest.raises(ValueError, match="alpha"):
+        widgets.hubl_targets(e["rewards"], e["dones"], e["next_returns"], e["rank"], e["next_values"], 1.5, gamma)
+
+
+def test_lambda_staircase_counts_ranks():
+    scores = np.array([0.0, 0.3, 0.0, 0.9, 0.3, 0.0])
+    st = widgets.lambda_staircase(scores, 0.4)
+    brute = [0.4 * sum(1 for m in scores if m <= s) / len(scores) for s in scores]
+    np.testing.assert_allclose(st["lambdas"], brute)
+    np.testing.assert_allclose(st["lam"], sorted(brute))
+    assert list(st["order"]) == [0, 2, 5, 1, 4, 3] and list(st["x"]) == pytest.approx([1 / 6 * k for k in range(1, 7)])
+
+
+def test_hubl_explorer_follows_alpha():
+    rng = np.random.default_rng(3)
+    gamma = 0.9
+    eps = [hubl_episode(rng, gamma=gamma, success=True, rank=1.0),
+           hubl_episode(rng, gamma=gamma, success=False, rank=0.5)]
+    scores = np.array([0.0, 0.0, 0.2, 0.5])
+    ex = widgets.HublExplorer(eps, scores, scores > 0, gamma, alpha=0.0)
+    raw = [row["relabeled"] for row in ex.data["episodes"]]
+    for e, row in zip(eps, ex.data["episodes"]):
+        np.testing.assert_allclose(row["raw"], row["relabeled"])   # alpha 0: eq. 8
+    ex.alpha.value = 0.6
+    for e, row in zip(eps, ex.data["episodes"]):
+        assert row["lam"] == pytest.approx(0.6 * e["rank"][0])
+        np.testing.assert_allclose(row["relabeled"], [brute_hubl_target(e, w, 0.6, gamma) for w in range(len(e["t"]))],
+                                   atol=1e-12)
+        assert row["error_relabeled"] < row["error_raw"]         # closer to G_t
+        assert f"{row['lam']:.3f}" in ex.status.value
+    assert not np.allclose(ex.data["episodes"][0]["relabeled"], raw[0])
+    ex.alpha.value = 1.0                                          # rank 1: the target is G_t itself
+    assert ex.data["episodes"][0]["error_relabeled"] == pytest.approx(0.0, abs=1e-12)
+    assert ex.data["lam_failed"] == (0.5, 0.5) and "every failed episode (50% of them) on one step, lambda 0.500" \
+        in ex.status.value
+    stairs = ex.figure.axes[-1]
+    assert stairs.get_title() == "lambda staircase (eq. 20) at alpha = 1.00"
+    for ax in ex.figure.axes:
+        assert ax.get_xlabel() and ax.get_ylabel() and ax.get_title()
+    with pytest.raises(ValueError, match="rank must be one value"):
+        widgets.HublExplorer([{**eps[0], "rank": np.linspace(0.1, 1, len(eps[0]["t"]))}], scores, scores > 0, gamma)
+    with pytest.raises(ValueError, match="lacks"):
+        widgets.HublExplorer([{"label": "x"}], scores, scores > 0, gamma)
+
+
+# ----------------------------------------------------------------------------- sampling temperature
+
+def brute_hits(path, offset, radius):
+    """Does the polyline through the waypoints come closer than the radius to (0, offset)?"""
+    best = math.inf
+    for (ax, ay), (bx, by) in zip(path[:-1], path[1:]):
+        dx, dy = bx - ax, by - ay
+        t = max(0.0, min(1.0, ((0 - ax) * dx + (offset - ay) * dy) / max(dx * dx + dy * dy, 1e-12)))
+        best = min(best, math.hypot(ax + t * dx, ay + t * dy - offset))
+    return best < radius
+
+
+def toy_paths(T, offsets, n=60, seed=0):
+    """A stand-in for the flow: one fixed z; the side is the sign of b(o) + T z_0, plus T-scaled jitter."""
+    task = toy.ObstacleTask()
+    z = np.random.default_rng(seed).normal(size=(len(offsets), n, task.chunk * 2 + 1))
+    out = []
+    for c, o in enumerate(offsets):
+        above = (-o / 0.05 + T * 3 * z[c, :, 0]) > 0
+        clean = toy.mode_paths(torch.full((n,), float(o)), torch.as_tensor(above), task).numpy()
+        out.append(clean + 0.08 * T * z[c, :, 1:].reshape(n, task.chunk, 2))
+    return task, np.array(out)
+
+
+def test_temperature_stats_against_geometry():
+    offsets = np.array([-0.1, 0.0, 0.1])
+    task, paths = toy_paths(1.2, offsets)
+    st = widgets.temperature_stats(paths, offsets, task)
+    mid = task.chunk // 2
+    for c, o in enumerate(offsets):
+        h = [(p[mid - 1, 1] + p[mid, 1]) / 2 - o for p in paths[c]]
+        above = [x > 0 for x in h]
+        assert st["p_above"][c] == pytest.approx(np.mean(above))
+        assert st["hit_rate"][c] == pytest.approx(np.mean([brute_hits(p, o, task.radius) for p in paths[c]]))
+        sides = [[x for x, a in zip(h, above) if a == side] for side in (True, False)]
+        dev = [x - np.mean(s) for s in sides if s for x in s]
+        assert st["spread"][c] == pytest.approx(math.sqrt(np.mean(np.square(dev))))
+    assert st["hit_rate"].max() > 0 and 0 < st["p_above"][1] < 1   # the stand-in reaches both
+    with pytest.raises(ValueError, match="paths must be"):
+        widgets.temperature_stats(paths[:2], offsets, task)
+
+
+def test_temperature_explorer_picks_the_precomputed_samples():
+    offsets = np.array([-0.1, 0.0, 0.1])
+    grid = [0.0, 0.5, 1.0, 1.5]
+    by_t = {}
+    for T in grid:
+        task, by_t[T] = toy_paths(T, offsets)
+    demo = toy.p_above(torch.tensor(offsets), task).numpy()
+    ex = widgets.TemperatureExplorer(by_t, offsets, task, demo, temperature=1.0)
+    assert ex.data["temperature"] == 1.0
+    ex.temperature.value = 0.0           # one path per offset: a single side, no spread
+    assert set(ex.data["p_above"]) <= {0.0, 1.0} and np.all(ex.data["spread"] == 0)
+    ex.temperature.value = 1.5
+    st = widgets.temperature_stats(by_t[1.5], offsets, task)
+    np.testing.assert_allclose(ex.data["p_above"], st["p_above"])
+    rows = [re.findall(r">([^<>]*)</td>", r) for r in re.findall(r"<tr>(.*?)</tr>", ex.status.value)[1:]]
+    assert [float(r[1]) for r in rows] == pytest.approx(list(st["p_above"]), abs=5e-4)
+    assert [float(r[2]) for r in rows] == pytest.approx(list(demo), abs=5e-4)
+    assert [float(r[3]) for r in rows] == pytest.approx(list(st["hit_rate"]), abs=5e-4)
+    assert "T = 1.50" in ex.status.value and len(ex.figure.axes) == len(offsets) + 1
+    curve = ex.figure.axes[-1]
+    assert curve.lines[0].get_ydata().tolist() == pytest.approx([widgets.temperature_stats(
+        by_t[T], offsets, task)["p_above"][0] for T in grid])
+    for ax in ex.figure.axes:
+        assert ax.get_xlabel() and ax.get_ylabel() and ax.get_title()
+
+
+# ----------------------------------------------------------------------------- the cost model
+
+REFERENCE = sorted(project_path("data/reference/lite").glob("*/results/latency.json"))
+
+
+def brute_latency_ms(model, L, H, nc, depth, width, depth_s, width_s, batch):
+    """The cost table of notebook 06, written out: layer calls and multiply-adds per path."""
+    def macs(token_layers, pairs, w):
+        return batch * (12 * w * w * token_layers + 2 * w * pairs)
+    naive = (L * H * depth, macs(L * depth * sum(nc + j + 1 for j in range(H)),
+                                 L * depth * sum((nc + j + 1) ** 2 for j in range(H)), width))
+    cached = (L * H * depth, macs(L * depth * (nc + H),
+                                  L * depth * ((nc + 1) ** 2 + sum(nc + 1 + j for j in range(1, H))), width))
+    stages = (L + 1) * depth_s
+    student = (stages, macs(stages * (nc + H), stages * (nc + H) ** 2, width_s))
+    return {p: 1e3 * (model["fixed_s"] + model["per_layer_call_s"] * calls + model["per_mac_s"] * m)
+            for p, (calls, m) in zip(("teacher_naive", "teacher_cached", "student"), (naive, cached, student))}
+
+
+def test_predicted_latency_is_the_cost_table():
+    from romanflow_lite.config import DistillConfig, FlowConfig
+    model = {"fixed_s": 1e-3, "per_layer_call_s": 2e-4, "per_mac_s": 3e-11}
+    f, d = FlowConfig.at("lite", chunk=5, action_dim=4), DistillConfig.at("lite")
+    for H, L, batch, depth_s in [(5, 4, 1, 1), (16, 2, 50, 3), (1, 1, 7, 2)]:
+        pred = widgets.predicted_latency_ms(model, f, d, H, L, batch, depth_s)
+        want = brute_latency_ms(model, L, H, f.n_context, f.depth, f.width, depth_s, d.width, batch)
+        for p in widgets.COST_POLICIES:
+            assert pred[p]["ms"] == pytest.approx(want[p], rel=1e-12)
+        assert pred["teacher_cached"]["layer_calls"] == L * H * f.depth
+        assert pred["student"]["macs"] == batch * 12 * d.width ** 2 * (L + 1) * depth_s * (f.n_context + H) \
+            + batch * 2 * d.width * (L + 1) * depth_s * (f.n_context + H) ** 2
+        assert pred["student"]["layer_calls"] == (L + 1) * depth_s
+
+
+@pytest.mark.skipif(not REFERENCE, reason="no committed lite reference latency.json")
+def test_cost_model_explorer_reads_the_reference():
+    path = REFERENCE[0]
+    ref = json.loads(path.read_text())
+    ex = widgets.CostModelExplorer.from_reference(path)
+    name = ref["student_profile"]["dataset"]
+    assert ex.model == {k: ref["latency_model"][k] for k in ("fixed_s", "per_layer_call_s", "per_mac_s")}
+    assert ex.flow_cfg.chunk == ref["datasets"][name]["chunk"]
+    # every 1-thread sweep row and timed row of the modelled policies is a measured point
+    n_sweep = sum(1 for axis in ref["sweeps"].values() for rows in axis.values() for r in rows
+                  if r["policy"] in widgets.COST_POLICIES and r["threads"] == 1)
+    n_rows = sum(1 for r in ref["datasets"][name]["rows"] if r["policy"] in widgets.COST_POLICIES and r["threads"] == 1)
+    assert len(ex.points) == n_sweep + n_rows
+    at_start = {(q["policy"], q["source"]): q["ms"] for q in ex.data["measured"]}
+    trained = {r["policy"]: r["median_ms"] for r in ref["datasets"][name]["rows"] if r["threads"] == 1 and r["batch"] == 1}
+    for p in widgets.COST_POLICIES:
+        assert at_start[(p, "trained weights")] == trained[p]
+
+    ex.H.value, ex.batch.value, ex.depth.value = 16, ref["sweep_batch"], 2
+    d = ex.data
+    want = brute_latency_ms(ex.model, ex.flow_cfg.n_blocks, 16, ex.flow_cfg.n_context, ex.flow_cfg.depth,
+                            ex.flow_cfg.width, 2, ex.d_cfg.width, ref["sweep_batch"])
+    assert d["speedup"] == pytest.approx(want["teacher_cached"] / want["student"])
+    assert f"{want['student']:.2f}" in ex.status.value and f"{d['speedup']:.2f}x faster" in ex.status.value
+    assert d["measured"] == []                        # nobody timed a depth-2 student
+    ex.depth.value = ex.d_cfg.depth
+    swept = {q["policy"] for q in ex.data["measured"] if q["source"] == "H sweep, random weights"}
+    assert swept == set(widgets.COST_POLICIES)
+    for ax in ex.figure.axes:
+        assert ax.get_xlabel() and ax.get_ylabel() and ax.get_title()
+
+    stale = json.loads(path.read_text())
+    stale["datasets"][name]["cost"]["student"]["layer_calls"] += 1
+    with pytest.raises(ValueError, match="the sizes changed since the run"):
+        widgets.reference_architecture(stale)

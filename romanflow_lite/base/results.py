@@ -14,7 +14,7 @@ column per task.
 from __future__ import annotations
 
 import math
-from typing import Mapping, Sequence
+from typing import Callable, Mapping, Sequence
 
 import numpy as np
 
@@ -177,6 +177,15 @@ def seed_ratio(per_seed_a: Mapping, per_seed_b: Mapping, groups: Mapping[str, Se
     return dict(seeds=seeds, values=values, undefined_seeds=undefined, **t_interval(values))
 
 
+def one_run_as_seeds(per_seed: Mapping[str, Mapping], seeds) -> dict:
+    """The first seed's counts of a deterministic policy as the counts of each of `seeds`: every
+    seed replays the same episodes, so a paired comparison meets the one run at each seed."""
+    if not per_seed:
+        raise ValueError("one_run_as_seeds: no run")
+    first = per_seed[min(per_seed, key=int)]
+    return {str(s): first for s in seeds}
+
+
 def seeds_cell(summary: Mapping, cols: Sequence[str]) -> str:
     """A table's seeds cell: the seed count, or "lo-hi" when columns have different counts
     (some tasks were run at more seeds than others)."""
@@ -185,18 +194,20 @@ def seeds_cell(summary: Mapping, cols: Sequence[str]) -> str:
 
 
 def markdown_table(results: Mapping, benchmark: str, groups: Mapping[str, Sequence[str]],
-                   methods: Sequence[str] | None = None) -> str:
+                   methods: Sequence[str] | None = None,
+                   runs: Callable[[str, str], str] = lambda method, seeds: seeds) -> str:
     """One row per method, one column per group and the unweighted mean:
-    "rate [Wilson 95% lo, hi]" over seed-pooled counts, then the episode count."""
+    "rate [Wilson 95% lo, hi]" over seed-pooled counts, then the episode count and the runs
+    cell: runs(method, seeds cell), e.g. what the seeds count (training or sampling seeds)."""
     table = results[benchmark]
     methods = list(table) if methods is None else list(methods)
     cols = list(groups) + ["Mean"]
-    lines = ["| method | " + " | ".join(cols) + " | episodes | seeds |",
+    lines = ["| method | " + " | ".join(cols) + " | episodes | runs |",
              "|---" * (len(cols) + 3) + "|"]
     for m in methods:
         s = method_summary(table[m], groups)
         cells = [f"{s[c]['mean']:.3f} [{s[c]['ci'][0]:.2f}, {s[c]['ci'][1]:.2f}]" for c in cols]
-        lines.append(f"| {m} | " + " | ".join(cells) + f" | {s['Mean']['episodes']} | {seeds_cell(s, cols)} |")
+        lines.append(f"| {m} | " + " | ".join(cells) + f" | {s['Mean']['episodes']} | {runs(m, seeds_cell(s, cols))} |")
     return "\n".join(lines) + "\n"
 
 

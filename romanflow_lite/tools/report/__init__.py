@@ -14,7 +14,7 @@ are those of `base/results.py`: cells pool the seeds' episodes with Wilson 95% i
 over groups: a normal interval), differences are paired by seed (same held-out layouts, same
 sampling seed) with a Student-t interval.
 
-    paper      the paper's Table 1 and Table 4 rows, protocols, caveat
+    paper      the paper's Table 1 and Table 4 rows, protocols, and the setting behind each
     load       a run folder's files, and which notebook writes a missing one
     rows       `series.ROWS` found in a run, placeholders resolved, per-column summaries
     markdown   cells and tables
@@ -25,6 +25,7 @@ sampling seed) with a Student-t interval.
     compare    a run against the reference, cell by cell
     reference  the committed reference folder: copying a run there, its provenance
     document   the whole markdown report of one run
+    findings   what the reference found, and why: its paragraphs, from its files and probes
     readme     the README's generated Results section
     cli        the command line (`python -m romanflow_lite.tools.report --help`)
 
@@ -39,9 +40,11 @@ from .compare import compare_reference, compare_runs, comparison_table
 from .costs import LATENCY_POLICIES, latency_table, timings_note, timings_table
 from .document import run_report
 from .figure import paper_figure
+from .findings import (PROBES_FILE, findings_bars, findings_paragraph, findings_section, findings_table, load_probes,
+                       probe_of, show_stage_findings, stage_findings, stage_findings_figure)
 from .load import STAGE_FILES, benchmarks_of, load_run, missing_stages, run_scale
 from .markdown import pct
-from .paper import PAPER_CAVEAT, PAPER_PROTOCOL, PAPER_TABLE1, PAPER_TABLE4, paper_claim, paper_rows
+from .paper import PAPER_PROTOCOL, PAPER_SETTING, PAPER_TABLE1, PAPER_TABLE4, paper_caveat, paper_claim, paper_rows
 from .readme import BEGIN, END, README, empty_section, readme_section, replace_section, update_readme
 from .reference import (REFERENCE_GLOBS, REFERENCE_ROOT, check_complete, git_state, load_reference, machine,
                         options_line, part_name, provenance_line, reference_dir, reference_parts,
@@ -50,13 +53,16 @@ from .rows import absent_rows, column_se, columns_of, find_row, hubl_main_method
 from .tables import success_table, table_notes
 
 __all__ = [
-    "BEGIN", "END", "LATENCY_POLICIES", "PAPER_CAVEAT", "PAPER_PROTOCOL", "PAPER_TABLE1", "PAPER_TABLE4",
-    "README", "REFERENCE_GLOBS", "REFERENCE_ROOT", "STAGE_FILES",
+    "BEGIN", "END", "LATENCY_POLICIES", "PAPER_PROTOCOL", "PAPER_SETTING", "PAPER_TABLE1", "PAPER_TABLE4",
+    "PROBES_FILE", "README", "REFERENCE_GLOBS", "REFERENCE_ROOT", "STAGE_FILES",
     "absent_rows", "benchmarks_of", "check_complete", "claims", "claims_table", "column_se", "columns_of",
-    "compare_reference", "compare_runs", "comparison_table", "empty_section", "find_row", "git_state",
-    "hubl_main_method", "latency_table", "load_reference", "load_run", "machine", "main", "missing_stages",
-    "options_line", "paper_claim", "paper_figure", "paper_rows", "part_name", "pct", "provenance_line",
+    "compare_reference", "compare_runs", "comparison_table", "empty_section", "find_row",
+    "findings_bars", "findings_paragraph", "findings_section", "findings_table", "git_state",
+    "hubl_main_method", "latency_table", "load_probes", "load_reference", "load_run", "machine", "main",
+    "missing_stages", "options_line", "paper_caveat", "paper_claim", "paper_figure", "paper_rows", "part_name",
+    "pct", "probe_of", "provenance_line",
     "readme_section", "reference_dir", "reference_parts", "reference_scales", "replace_section",
-    "run_options", "run_report", "run_scale", "save_reference", "success_table", "table_notes",
-    "table_rows", "timings_note", "timings_table", "update_readme",
+    "run_options", "run_report", "run_scale", "save_reference", "show_stage_findings", "stage_findings",
+    "stage_findings_figure", "success_table",
+    "table_notes", "table_rows", "timings_note", "timings_table", "update_readme",
 ]

@@ -27,7 +27,10 @@ def claims(run: Mapping, benchmark: str) -> list[dict]:
         tasks = sorted({t for m in (a, c.b) for counts in table[m].values() for t in counts})
         groups = _benchmark(benchmark).groups_of(tasks)
         fn = res.seed_difference if c.kind == "difference" else res.seed_ratio
-        columns = {col: fn(table[a], table[c.b], groups, col) for col in list(groups) + ["Mean"]}
+        b_runs = table[c.b]
+        if series.seed_kind(c.b) == series.DETERMINISTIC:  # one run, met by each seed of a
+            b_runs = res.one_run_as_seeds(b_runs, table[a])
+        columns = {col: fn(table[a], b_runs, groups, col) for col in list(groups) + ["Mean"]}
         out.append(dict(label=c.label, kind=c.kind, file=c.file, a=a, b=c.b, columns=columns,
                         paper=paper_claim(c, benchmark, tasks)))
     return out
@@ -63,9 +66,16 @@ def claims_table(run: Mapping, benchmark: str) -> str:
     table = "1" if record.groups is not None else "4"
     lines = []
     for f in found:
-        seeds = len(next(iter(f["columns"].values()))["seeds"])
         lines.append([f"{f['label']} (ours, results/{f['file']}_results.json)"]
-                     + [_cell(f, col) for col in cols] + [str(seeds)])
+                     + [_cell(f, col) for col in cols] + [paired_seeds_cell(f)])
         if f["paper"]:
             lines.append([f"{f['label']} (paper, Table {table})"] + _paper_cells(f, cols) + [""])
-    return md_table(["claim"] + column_names(record, cols) + ["seeds"], lines)
+    return md_table(["claim"] + column_names(record, cols) + ["paired seeds"], lines)
+
+
+def paired_seeds_cell(found: Mapping) -> str:
+    """How many seeds a claim pairs, and what a seed is on each side (series.seed_kind), e.g.
+    "3: training vs sampling" for NF-IQL (one network per seed) against IL (trained once)."""
+    n = len(next(iter(found["columns"].values()))["seeds"])
+    kinds = [series.seed_kind(found[side]) for side in ("a", "b")]
+    return f"{n}: {kinds[0]} vs {kinds[1]}"

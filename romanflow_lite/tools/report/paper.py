@@ -12,8 +12,7 @@ from ...series import Claim
 from ...sim.benchmarks import benchmark as _benchmark
 
 # RoMAN-Flow's rows of the paper's Table 1 (MetaWorld-MT50, success %; "Average" is the unweighted
-# mean over the four difficulty groups; 10 episodes per task, 50 tasks; RGB images and a 4-dim
-# state, 1.45B-parameter policies, 0.56B for One-Step, trained on LeRobot's MT50 expert data).
+# mean over the four difficulty groups; 10 episodes per task, 50 tasks; the setting: PAPER_SETTING).
 PAPER_TABLE1 = {
     "IL": {"Easy": 80.4, "Medium": 63.6, "Hard": 75.0, "Very Hard": 72.0, "Mean": 72.8},
     "NF-IQL": {"Easy": 80.0, "Medium": 74.5, "Hard": 90.0, "Very Hard": 80.0, "Mean": 81.1},
@@ -30,10 +29,23 @@ PAPER_PROTOCOL = {
     "metaworld": "Table 1: 10 episodes per task (500 per row), seeds not stated",
     "robosuite": "Table 4: 4 training seeds x 100 episodes per task",
 }
-PAPER_CAVEAT = ("The paper's numbers come from other data (LeRobot's MT50 demonstrations, RoboMimic's "
-                "human multi-operator data), at another scale (0.56-1.45B parameters, GPU training) and "
-                "from other observations (RGB images); ours are small state-based policies trained on "
-                "this project's generated mixed-quality data. Compare directions and gaps, not levels.")
+# What the paper's policies of each table saw and how large they were (its appendix, "Implementation
+# details" and the datasets' paragraphs); the paper does not state the hardware it trained on.
+PAPER_SETTING = {
+    "metaworld": ("LeRobot's MT50 expert demonstrations (2,500 trajectories), one RGB view, a 4-dim robot "
+                  "state and the task's instruction through a SmolVLM encoder; 1.45B inference-time "
+                  "parameters for IL and NF-IQL, 0.56B for One-Step"),
+    "robosuite": ("RoboMimic's multi-human (MH) demonstrations (300 per task), two 84x84 RGB views "
+                  "(third-person and wrist) through ResNet-18 encoders; 0.95B inference-time parameters "
+                  "for IL and NF-IQL, 78.2M for One-Step"),
+}
+
+
+def paper_caveat(benchmark: str) -> str:
+    """What separates the paper's numbers for `benchmark` from ours, for the notes of a table."""
+    return (f"The paper's numbers come from another setting ({PAPER_SETTING[_benchmark(benchmark).name]}); "
+            "ours are small state-based policies trained on this project's generated mixed-quality data. "
+            "Compare directions and gaps, not levels.")
 
 
 def paper_rows(benchmark: str, tasks: Sequence[str] | None = None) -> dict[str, dict[str, tuple[float, float | None]]]:

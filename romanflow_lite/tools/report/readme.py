@@ -1,5 +1,6 @@
 """The README's Results section: generated from the committed reference between two markers, so
-that a test can check the README says what the committed files give."""
+that a test can check the README says what the committed files give. Each reference run's part
+opens with what it found, and why (`findings.py`), then its tables."""
 from __future__ import annotations
 
 import os
@@ -8,6 +9,7 @@ from pathlib import Path
 from ...base.files import PROJECT_ROOT, write_text
 from ...sim.benchmarks import benchmark as _benchmark
 from .document import run_report
+from .findings import findings_section, load_probes
 from .load import benchmarks_of, load_run
 from .reference import REFERENCE_ROOT, options_line, provenance_line, reference_parts, reference_scales
 
@@ -31,7 +33,7 @@ def readme_section(root: str | os.PathLike = REFERENCE_ROOT) -> str:
         return empty_section()
     parts = []
     for scale in scales:
-        folders = reference_parts(scale, root)
+        folders, probes = reference_parts(scale, root), load_probes(scale, root)
         if len(folders) > 1:
             parts.append(f"The `{scale}` reference is {len(folders)} runs, one per benchmark "
                          f"({', '.join(f'`{f.name}`' for f in folders)}): each ran on its own.\n")
@@ -40,7 +42,8 @@ def readme_section(root: str | os.PathLike = REFERENCE_ROOT) -> str:
             titles = ", ".join(_benchmark(b).title for b in benchmarks_of(run))
             parts.append(f"### The `{scale}` reference run: {titles}\n\n{provenance_line(run['provenance'])}"
                          f"{options_line(run['provenance'])} "
-                         f"Files: `data/reference/{scale}/{folder.name}/`.\n\n" + run_report(run, heading="####"))
+                         f"Files: `data/reference/{scale}/{folder.name}/`.\n\n"
+                         + findings_section(run, probes, heading="####") + run_report(run, heading="####"))
     return "\n".join(parts)
 
 

@@ -69,21 +69,52 @@ def column_se(per_seed: Mapping, groups: Mapping[str, Sequence[str]], column: st
     return max(math.sqrt(binomial), seed_part)
 
 
+def nfiql_alpha(run: Mapping, benchmark: str) -> float | None:
+    """The HUBL strength of notebook 03's NF-IQL run on `benchmark`, as its summary records it."""
+    configs = run["summaries"].get("nfiql", {}).get("nfiql_config", {})
+    alphas = {float(c.get("hubl_alpha", 0.0)) for name, c in configs.items() if name.split("/")[0] == benchmark}
+    return alphas.pop() if len(alphas) == 1 else None
+
+
+def same_policy_as_nfiql(run: Mapping, benchmark: str, row: series.Row) -> bool:
+    """Notebook 04's no-HUBL row where 03's NF-IQL has alpha 0, or its main-alpha row where that
+    is 03's alpha: the same training run as the NF-IQL row, shown once."""
+    alpha = nfiql_alpha(run, benchmark)
+    if alpha is None:
+        return False
+    if row.sources == (("hubl", series.NO_HUBL),):
+        return alpha == 0
+    if row.sources == (("hubl", series.HUBL_MAIN),):
+        return hubl_main_method(run, benchmark) == series.hubl_row(alpha)
+    return False
+
+
+def runs_of(label: str, per_seed: Mapping) -> Mapping:
+    """The seeds a row counts: all of them, or the first one of a deterministic policy (every
+    seed replays the same episodes, so pooling them would count one run several times)."""
+    if series.seed_kind(label) == series.DETERMINISTIC and len(per_seed) > 1:
+        first = min(per_seed, key=int)
+        return {first: per_seed[first]}
+    return per_seed
+
+
 def table_rows(run: Mapping, benchmark: str) -> list[dict]:
     """The report's rows for `benchmark` that this run has: label, file, method, notebook,
-    groups, per-column summary (results.method_summary) and standard errors."""
+    groups, per-column summary (results.method_summary), standard errors and what its seeds
+    count (`runs`: series.runs_cell)."""
     rows = []
     for row in series.ROWS:
         found = find_row(run, benchmark, row)
-        if found is None:
+        if found is None or same_policy_as_nfiql(run, benchmark, row):
             continue
         key, method = found
-        per_seed = run["results"][key][benchmark][method]
+        per_seed = runs_of(method, run["results"][key][benchmark][method])
         tasks = sorted({t for counts in per_seed.values() for t in counts})
         groups = _benchmark(benchmark).groups_of(tasks)
         summary = res.method_summary(per_seed, groups)
+        runs = series.runs_cell(method, res.seeds_cell(summary, list(groups) + ["Mean"]))
         rows.append(dict(label=row.label, file=key, method=method, notebook=STAGE_FILES[key], groups=groups,
-                         summary=summary, evaluations=sum(len(c) for c in per_seed.values()),
+                         summary=summary, evaluations=sum(len(c) for c in per_seed.values()), runs=runs,
                          se={c: column_se(per_seed, groups, c, summary[c]["seed_std"]) for c in summary}))
     return rows
 
@@ -92,7 +123,7 @@ def absent_rows(run: Mapping, benchmark: str) -> list[str]:
     """Report rows this run lacks for `benchmark`, each with the notebook that makes it."""
     out = []
     for row in series.ROWS:
-        if find_row(run, benchmark, row) is None:
+        if find_row(run, benchmark, row) is None and not same_policy_as_nfiql(run, benchmark, row):
             notebooks = sorted({STAGE_FILES[k] for k, _ in row.sources})
             out.append(f"{row.label} (notebook {' or '.join(notebooks)})")
     return out

@@ -4,11 +4,11 @@ from __future__ import annotations
 
 from typing import Mapping, Sequence
 
-from ...base import results as res
+from ... import series
 from ...sim.benchmarks import benchmark as _benchmark
 from .markdown import interval, md_table, pct
-from .paper import PAPER_CAVEAT, PAPER_PROTOCOL, paper_rows
-from .rows import absent_rows, column_names, columns_of, table_rows
+from .paper import PAPER_PROTOCOL, paper_caveat, paper_rows
+from .rows import absent_rows, column_names, columns_of, same_policy_as_nfiql, table_rows
 
 
 def _our_line(r: Mapping, cols: Sequence[str], per_task: bool) -> list[str]:
@@ -23,8 +23,7 @@ def _our_line(r: Mapping, cols: Sequence[str], per_task: bool) -> list[str]:
         else:
             cells.append(f"{pct(s[c]['mean'])} {interval(s[c]['ci'])}")
     per = s["Mean"]["episodes"] // max(1, r["evaluations"])  # per (task, seed) evaluated
-    return [f"{r['label']} (ours)"] + cells + [f"{s['Mean']['episodes']} ({per}/task/seed)",
-                                              res.seeds_cell(s, [c for c in cols if c in s])]
+    return [f"{r['label']} (ours)"] + cells + [f"{s['Mean']['episodes']} ({per}/task/seed)", r["runs"]]
 
 
 def _paper_lines(rows: Sequence[Mapping], benchmark: str, cols: Sequence[str], per_task: bool) -> list[list[str]]:
@@ -40,7 +39,7 @@ def _paper_lines(rows: Sequence[Mapping], benchmark: str, cols: Sequence[str], p
             else:
                 m, sd = pcols[c]
                 cells.append(f"{m:.1f}" if sd is None else f"{m:.0f} ± {sd:.0f}")
-        episodes, seeds = ("500 (10/task)", "not stated") if not per_task else ("400/task (100/seed)", "4")
+        episodes, seeds = ("500 (10/task)", "not stated") if not per_task else ("400/task (100/seed)", "4 training")
         lines.append([f"paper {table}: RoMAN-Flow ({label})"] + cells + [episodes, seeds])
     return lines
 
@@ -59,7 +58,7 @@ def success_table(run: Mapping, benchmark: str, with_paper: bool = True) -> str:
     lines = [_our_line(r, cols, per_task) for r in rows]
     if with_paper:
         lines += _paper_lines(rows, benchmark, cols, per_task)
-    header = ["method"] + column_names(record, cols) + ["episodes", "seeds"]
+    header = ["method"] + column_names(record, cols) + ["episodes", "runs"]
     return md_table(header, lines)
 
 
@@ -91,10 +90,16 @@ def table_notes(run: Mapping, benchmark: str) -> list[str]:
     alphas = sorted({c.get("hubl_alpha") for n, c in configs.items() if n.split("/")[0] == benchmark} - {None})
     if alphas and any(r["label"] == "NF-IQL" for r in rows):
         notes.append(f"NF-IQL (notebook 03) trains with HUBL alpha {', '.join(f'{a:g}' for a in alphas)} "
-                     "(the benchmark record's; 0: eq. 7's plain targets)")
+                     "(the benchmark record's; 0: eq. 8's plain targets)")
+    same = [row.label for row in series.ROWS if same_policy_as_nfiql(run, benchmark, row)]
+    if same:
+        notes.append(f"{' and '.join(same)}: the NF-IQL row's own training run here, so not repeated")
+    notes.append("runs: 'N training' is N networks, each trained and sampled with its own seed; "
+                 "'1 training x N sampling' one network sampled with N seeds; '1 run (deterministic)' "
+                 "a policy acting with its mean, evaluated once (another seed replays the same episodes)")
     notes += _coverage_notes(rows, _benchmark(benchmark))
     absent = absent_rows(run, benchmark)
     if absent:
         notes.append("not in this run: " + "; ".join(absent))
-    notes.append(f"paper: {PAPER_PROTOCOL[benchmark]}. {PAPER_CAVEAT}")
+    notes.append(f"paper: {PAPER_PROTOCOL[benchmark]}. {paper_caveat(benchmark)}")
     return notes
