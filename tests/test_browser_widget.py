@@ -955,8 +955,8 @@ def test_saving_writes_the_workspace_not_the_tracked_notebooks(lab, page, artifa
     assert any(cell.get("outputs") for cell in nb.cells)     # Lab saved outputs: into the copy
     # run.sh copied the course's pairs into the workspace, byte for byte, and Lab serves that
     # folder only (a server writes nothing outside its root), so the tracked notebooks carry no
-    # outputs. (Not compared byte for byte after the session: in a shared working tree someone
-    # may be editing them meanwhile.)
+    # outputs. (Not compared byte for byte after the Lab run: someone may be editing the
+    # tracked notebooks of a working tree meanwhile.)
     copies = _tree_hashes(lab.work)
     assert copies and copies.items() <= lab.tracked.items()
     assert {Path(n).stem for n in copies} == {Path(n).stem for n in lab.tracked}

@@ -27,7 +27,8 @@ facts behind it are in `environment.md` ("MetaWorld facts"):
   upside-down; a 180 degree rotation gives the physically right view. We render through
   `mujoco.Renderer`, which makes its own GL context current on every call: gymnasium's
   viewer does not, which is why several envs rendering in one process corrupt each other's
-  frames (metaworld issue #448). Multisampling, shadows and reflections are off (~10x faster).
+  frames (a problem known upstream, in metaworld's own tracker). Multisampling, shadows and
+  reflections are off (~10x faster).
 """
 from __future__ import annotations
 
