@@ -533,8 +533,8 @@ if folder.options.baselines:
 
 # %%
 METHOD = {"bc": series.BC, "filtered": series.FILTERED, "filtered_flow": series.FILTERED_FLOW_ROW,
-          "gauss": series.GAUSSIAN_IQL + tag.replace("_b", ", beta "),
-          "il": series.IL, "flow": series.NF_IQL + tag.replace("_b", ", beta "),
+          "gauss": series.with_beta(series.GAUSSIAN_IQL, None if BETA is None else beta),
+          "il": series.IL, "flow": series.with_beta(series.NF_IQL, None if BETA is None else beta),
           "control": series.CONTROL_ROW}
 # source (checkpoint, policy in it): notebooks 04 and 05 reuse these counts for the same policy
 

@@ -89,7 +89,7 @@ import numpy as np
 import torch
 
 import romanflow_lite  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)
-from romanflow_lite import distill, il, policies, series, trainer
+from romanflow_lite import distill, policies, series, trainer
 from romanflow_lite.base import results as res
 from romanflow_lite.base.timer import time_calls
 from romanflow_lite.config import DistillConfig, ILConfig

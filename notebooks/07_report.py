@@ -215,10 +215,10 @@ if show_table("metaworld"):
 # state.
 
 # %%
-from romanflow_lite.sim.benchmarks import benchmark
+from romanflow_lite.sim.benchmarks import benchmark as record_of  # `benchmark` names a loop variable below
 
 for b in report.benchmarks_of(run) or BENCHMARKS:  # the presets, from the records: not typed here
-    record = benchmark(b)
+    record = record_of(b)
     print(f"{record.title}: {record.horizon}-step episodes; scale {SCALE} preset: stage seeds "
           f"{list(record.config(EvalConfig, SCALE).seeds)}, {record.config(EvalConfig, SCALE).episodes_per_task} "
           "evaluation episodes per task and seed")

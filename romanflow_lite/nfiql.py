@@ -130,12 +130,31 @@ def weight_summary(advantages, beta: float, clip: float, operator) -> dict:
 
     weights_t = advantage_weights(torch.from_numpy(adv), beta, clip)
     weights = weights_t.numpy()
-    n = adv.size
+    mass = weight_mass(weights, ops)
+    return {
+        "beta": float(beta),
+        "clip": float(clip),
+        "weights": weights,
+        "n": mass["n"],
+        "fraction_clipped": clipped_fraction(weights_t, clip),
+        "saturation_point": saturation_point(beta, clip),
+        "ess": mass["ess"],
+        "ess_fraction": mass["ess_fraction"],
+        "operators": mass["operators"],
+    }
+
+
+def weight_mass(weights: np.ndarray, operator: np.ndarray) -> dict:
+    """Where weights w >= 0 of N samples put their mass: n, ess and ess_fraction (ESS / n; 0
+    where every weight is 0), and `operators`: {name: {n, sample_share, mass_share, mean_weight}}
+    in order of first appearance (mass_share NaN where every weight is 0). Any weighting: the
+    advantage weights of eq. 12, or filtered BC's 0/1 per episode."""
+    n = weights.size
     total = float(weights.sum())
-    ess = effective_sample_size(weights_t) if total > 0 else 0.0
+    ess = effective_sample_size(torch.from_numpy(np.asarray(weights))) if total > 0 else 0.0
     per_operator = {}
-    for name in dict.fromkeys(ops.tolist()):
-        w = weights[ops == name]
+    for name in dict.fromkeys(operator.tolist()):
+        w = weights[operator == name]
         per_operator[name] = {
             "n": int(w.size),
             "sample_share": w.size / n,
@@ -143,17 +162,7 @@ def weight_summary(advantages, beta: float, clip: float, operator) -> dict:
             "mass_share": float(w.sum()) / total if total > 0 else math.nan,
             "mean_weight": float(w.mean()),
         }
-    return {
-        "beta": float(beta),
-        "clip": float(clip),
-        "weights": weights,
-        "n": int(n),
-        "fraction_clipped": clipped_fraction(weights_t, clip),
-        "saturation_point": saturation_point(beta, clip),
-        "ess": ess,
-        "ess_fraction": ess / n,
-        "operators": per_operator,
-    }
+    return {"n": int(n), "ess": ess, "ess_fraction": ess / n, "operators": per_operator}
 
 
 def weighted_nll(log_prob: Tensor, weights: Tensor, dims: int = 1) -> Tensor:

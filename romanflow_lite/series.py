@@ -199,6 +199,7 @@ class Row:
 
     label: str
     sources: tuple[tuple[str, str], ...]  # (results key, method label in that file)
+    hubl: str | None = None  # a notebook-04 NF-IQL row: "none" (alpha 0) or "main" (its main alpha)
 
 
 # Where a notebook evaluates a row on every stage seed, its file comes first: notebook 03
@@ -212,8 +213,8 @@ ROWS = (
     Row("Gaussian IQL", (("nfiql", GAUSSIAN_IQL),)),
     Row("IL", (("nfiql", IL), ("il", IL))),
     Row("NF-IQL", (("nfiql", NF_IQL),)),
-    Row("NF-IQL, no HUBL", (("hubl", NO_HUBL),)),
-    Row("NF-IQL + HUBL", (("hubl", HUBL_MAIN),)),
+    Row("NF-IQL, no HUBL", (("hubl", NO_HUBL),), hubl="none"),
+    Row("NF-IQL + HUBL", (("hubl", HUBL_MAIN),), hubl="main"),
     Row("One-Step", (("distill", ONE_STEP),)),
 )
 

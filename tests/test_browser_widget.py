@@ -47,6 +47,7 @@ from types import SimpleNamespace
 import nbformat
 import psutil
 import pytest
+from test_widgets import brute_hubl_target  # the same step-by-step walk as the unit tests
 
 REPO = Path(__file__).resolve().parents[1]
 IN_CI = os.environ.get("ROMANFLOW_CI") == "1"
@@ -773,18 +774,7 @@ def _hubl_expected(alpha: float) -> list[tuple[str, float, float, float]]:
     for e in ns["hubl_episodes"]:
         err = {}
         for a in (0.0, alpha):
-            lam = a * e["rank"][0]
-            diffs = []
-            for w in range(len(e["t"])):
-                ys = []
-                for k in range(ns["H"]):
-                    total, carry = 0.0, 1.0
-                    for j in range(k + 1):
-                        g_j = gamma * (1 - e["dones"][w, j])
-                        total += carry * (e["rewards"][w, j] + g_j * lam * e["next_returns"][w, j])
-                        carry *= g_j * (1 - lam)
-                    ys.append(total + carry * e["next_values"][w, k])
-                diffs.append(abs(sum(ys) / len(ys) - e["returns"][w]))
+            diffs = [abs(brute_hubl_target(e, w, a, gamma) - e["returns"][w]) for w in range(len(e["t"]))]
             err[a] = sum(diffs) / len(diffs)
         out.append((e["label"], alpha * e["rank"][0], err[0.0], err[alpha]))
     return out

@@ -35,7 +35,6 @@ import math
 
 import matplotlib.pyplot as plt
 import torch
-from torch.distributions import Normal
 
 import romanflow_lite  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)
 from romanflow_lite import series, toy

@@ -45,7 +45,6 @@ import subprocess
 import sys
 import time
 
-import numpy as np
 import torch
 
 import romanflow_lite  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)

@@ -50,7 +50,7 @@ import torch
 from matplotlib.collections import LineCollection
 
 from romanflow_lite import hubl, toy
-from romanflow_lite.nfiql import weight_summary
+from romanflow_lite.nfiql import weight_mass, weight_summary
 
 ALL = "all"
 SUCCESSFUL, FAILED = "successful episodes", "failed episodes"
@@ -170,13 +170,7 @@ def weight_shares(weights, operator, outcome=None) -> dict:
         raise ValueError(f"weights and operator must be equal non-empty 1-D shapes, got {w.shape}, {ops.shape}")
     if not np.all(np.isfinite(w)) or (w < 0).any():
         raise ValueError("weights must be finite and >= 0")
-    total, n = float(w.sum()), w.size
-    ess = total ** 2 / float(np.sum(w * w)) if total > 0 else 0.0
-    per_operator = {name: {"n": int((ops == name).sum()), "sample_share": float((ops == name).mean()),
-                           "mass_share": float(w[ops == name].sum()) / total if total > 0 else math.nan,
-                           "mean_weight": float(w[ops == name].mean())}
-                    for name in dict.fromkeys(ops.tolist())}
-    return {"weights": w, "n": int(n), "ess": ess, "ess_fraction": ess / n, "operators": per_operator,
+    return {"weights": w, **weight_mass(w, ops),
             "success_share": math.nan if outcome is None else success_share(w, outcome)}
 
 

@@ -80,13 +80,9 @@ def same_policy_as_nfiql(run: Mapping, benchmark: str, row: series.Row) -> bool:
     """Notebook 04's no-HUBL row where 03's NF-IQL has alpha 0, or its main-alpha row where that
     is 03's alpha: the same training run as the NF-IQL row, shown once."""
     alpha = nfiql_alpha(run, benchmark)
-    if alpha is None:
+    if alpha is None or row.hubl is None:
         return False
-    if row.sources == (("hubl", series.NO_HUBL),):
-        return alpha == 0
-    if row.sources == (("hubl", series.HUBL_MAIN),):
-        return hubl_main_method(run, benchmark) == series.hubl_row(alpha)
-    return False
+    return alpha == 0 if row.hubl == "none" else hubl_main_method(run, benchmark) == series.hubl_row(alpha)
 
 
 def runs_of(label: str, per_seed: Mapping) -> Mapping:
