@@ -31,6 +31,11 @@ computation as it was before, bit for bit. "auto" picks bf16 where the CPU multi
 matrices in hardware (`cpu_bf16_units`), else fp32; resuming, it keeps the checkpoint's path.
 `fit` prints the path that runs and records it in the settings that resume checks
 ("precision": "bf16" or "fp32").
+
+What training cost is kept beside the checkpoint, not in it (identical weights stay identical
+bytes): `<name>.cost.json` holds the wall and CPU seconds spent on the steps the checkpoint holds,
+summed over every call that resumed it (`cost_path`, `read_cost`); the run's cost table
+(tools/report/costs.py) adds them up per job.
 Evaluation, validation NLL and every inverse stay float32.
 """
 from __future__ import annotations
@@ -38,6 +43,7 @@ from __future__ import annotations
 import functools
 import math
 import os
+import time
 from pathlib import Path
 
 import numpy as np
@@ -45,7 +51,7 @@ import torch
 from torch import nn
 
 from .config import PRECISIONS
-from .base.files import load_checkpoint, save_checkpoint
+from .base.files import load_checkpoint, read_json, save_checkpoint, write_json
 
 # the loop's keys of a checkpoint, and base.files' "format", which save_checkpoint adds
 LOOP_KEYS = ("rng", "noise_rng", "history", "step", "running", "settings", "seed",
@@ -277,6 +283,22 @@ def _stale_reason(saved: dict | None, now: dict) -> str | None:
     return f"input {', '.join(changed)} changed" if changed else None
 
 
+def cost_path(ckpt_path: Path) -> Path:
+    return ckpt_path.with_name(ckpt_path.stem + ".cost.json")
+
+
+def read_cost(ckpt_path: str | Path) -> dict | None:
+    """The training cost recorded beside a checkpoint ({"wall_s", "cpu_s", "steps", "threads"}),
+    or None where none was recorded (a checkpoint from before costs were kept)."""
+    path = cost_path(Path(ckpt_path))
+    if not path.exists():
+        return None
+    cost = read_json(path)
+    if not isinstance(cost, dict) or not {"wall_s", "cpu_s", "steps"} <= set(cost):
+        raise ValueError(f"{path}: not a training cost record (expected keys wall_s, cpu_s, steps)")
+    return cost
+
+
 def _append_row(history: dict, step: int, running: dict, extras: dict) -> None:
     """Add the row of `step`: each logged scalar's mean since the last row, then `extras`.
 
@@ -339,6 +361,11 @@ def fit(learner: Learner, data, ckpt_path: str | Path, seed: int = 0, desc: str 
         noise_gen.set_state(state["noise_rng"])
         history, step, running = state["history"], state["step"], state["running"]
 
+    # the seconds behind the saved steps: those of earlier calls (zero for a fresh run) plus this
+    # call's up to each save, so time lost to a kill after the last save is not counted
+    spent = (read_cost(ckpt_path) if state is not None else None) or dict(wall_s=0.0, cpu_s=0.0)
+    wall0, cpu0 = time.perf_counter(), time.process_time()
+
     def save():
         own = learner.state_dict()
         clash = sorted(set(own) & set(LOOP_KEYS))
@@ -348,6 +375,10 @@ def fit(learner: Learner, data, ckpt_path: str | Path, seed: int = 0, desc: str 
                          "history": history, "step": step, "running": running,
                          "settings": settings, "seed": seed, "model_config": model_config,
                          "inputs": inputs}, ckpt_path)
+        write_json(cost_path(ckpt_path), dict(
+            wall_s=round(spent["wall_s"] + time.perf_counter() - wall0, 2),
+            cpu_s=round(spent["cpu_s"] + time.process_time() - cpu0, 2),
+            steps=step, threads=torch.get_num_threads()))
 
     learner.train(True)
     end = learner.steps if stop_after is None else min(learner.steps, step + stop_after)

@@ -274,7 +274,8 @@ def test_a_changed_input_retrains_and_keeps_the_stale_file(tmp_path, capsys):
     # a further change replaces the older .stale
     fit(make_policy(), train, val, CFG, ckpt, progress=False, inputs=A)
     assert sha256_file(stale) == made_with_b
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["plain.pt", "s.pt", "s.stale.pt"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["plain.cost.json", "plain.pt", "s.cost.json", "s.pt",
+                                                            "s.stale.pt"]
 
 
 def test_a_checkpoint_without_recorded_inputs_is_stale_when_inputs_are_given(tmp_path, capsys):
@@ -468,3 +469,24 @@ def test_bench_train_runs_old_against_new_at_smoke_scale(capsys):
         assert math.isfinite(r[key]), key
     out = capsys.readouterr().out
     assert "new_val_nll_at_budget" in out and "old_samples_per_s" in out
+
+
+def test_training_cost_is_kept_beside_the_checkpoint_and_summed_over_resumes(tmp_path):
+    train, val = toy_data()
+    fit(make_policy(), train, val, CFG, tmp_path / "a.pt", progress=False)
+    straight = trainer.read_cost(tmp_path / "a.pt")
+    assert straight["steps"] == CFG.steps and straight["wall_s"] > 0 and straight["cpu_s"] > 0
+
+    fit(make_policy(), train, val, CFG, tmp_path / "b.pt", stop_after=6, progress=False)
+    first = trainer.read_cost(tmp_path / "b.pt")
+    assert first["steps"] == 6
+    fit(make_policy(), train, val, CFG, tmp_path / "b.pt", progress=False)
+    both = trainer.read_cost(tmp_path / "b.pt")
+    assert both["steps"] == CFG.steps and both["wall_s"] >= first["wall_s"]
+    # the record is a side file: a second run's seconds differ, its checkpoint's bytes do not
+    fit(make_policy(), train, val, CFG, tmp_path / "a2.pt", progress=False)
+    assert sha256_file(tmp_path / "a.pt") == sha256_file(tmp_path / "a2.pt")
+    assert trainer.read_cost(tmp_path / "none.pt") is None
+    (tmp_path / "c.cost.json").write_text('{"wall_s": 1}')
+    with pytest.raises(ValueError, match=r"c\.cost\.json: not a training cost record"):
+        trainer.read_cost(tmp_path / "c.pt")
