@@ -10,7 +10,7 @@
 # the CPU build 2.13.0; see environment.md for a GPU machine) and the package in editable mode.
 # It records a stamp of requirements.txt + pyproject.toml, so a second run installs nothing.
 # `setup` and `test` also install Debian's chromium (as root, when it is missing) for the
-# widget's browser test.
+# widget's browser test, and Debian's Slurm and munge for the Slurm tests.
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")"
 
@@ -58,11 +58,45 @@ setup_chromium() {
     echo "run.sh: chromium installed in $((SECONDS - start)) s" >&2
 }
 
+# The Slurm tests (tests/test_slurm_cluster.py, and the pipeline's Slurm executor) start a real
+# single-node cluster with romanflow_lite.tools.pipeline.slurm_cluster: Debian's Slurm daemons and
+# munge, run as root. Installed, skipped or failed exactly as chromium is above.
+setup_slurm() {
+    local tool missing=0
+    for tool in slurmctld slurmd sbatch munged; do
+        # the daemons live in /usr/sbin, which a non-root PATH may lack
+        PATH="$PATH:/usr/sbin:/sbin" command -v "$tool" >/dev/null 2>&1 || missing=1
+    done
+    [[ $missing -eq 1 ]] || return 0
+    local pkgs=(slurmctld slurmd slurm-client munge)
+    local how="apt-get install -y ${pkgs[*]}"
+    if [[ $(id -u) -ne 0 ]] || ! command -v apt-get >/dev/null 2>&1; then
+        echo "run.sh: Slurm or munge is missing, so the Slurm tests will skip" \
+            "(install them with: sudo $how; they run as root)" >&2
+        [[ "${ROMANFLOW_CI:-}" != 1 ]] || { echo "run.sh: CI needs Slurm" >&2; return 1; }
+        return 0
+    fi
+    local log="${TMPDIR:-/tmp}/romanflow-apt-slurm.log" start=$SECONDS
+    echo "run.sh: installing Debian's Slurm for the Slurm tests ($how, under 1 min;" \
+        "log: $log)" >&2
+    if ! DEBIAN_FRONTEND=noninteractive apt-get install -y -q "${pkgs[@]}" >"$log" 2>&1; then
+        # a fresh image has no package lists yet
+        apt-get update -q >>"$log" 2>&1 &&
+            DEBIAN_FRONTEND=noninteractive apt-get install -y -q "${pkgs[@]}" >>"$log" 2>&1 || {
+            tail -n 5 "$log" >&2
+            echo "run.sh: could not install Slurm; the Slurm tests will skip" >&2
+            [[ "${ROMANFLOW_CI:-}" != 1 ]] || return 1
+            return 0
+        }
+    fi
+    echo "run.sh: Slurm installed in $((SECONDS - start)) s" >&2
+}
+
 setup() {
     local stamp="$VENV/.romanflow-installed"
     local want
     want=$(cat requirements.txt pyproject.toml | sha256sum | cut -d' ' -f1)
-    case "$cmd" in setup | test) setup_chromium ;; esac  # the pipeline and Lab do not need it
+    case "$cmd" in setup | test) setup_chromium; setup_slurm ;; esac  # not for the pipeline or Lab
     if [[ -f "$stamp" && "$(cat "$stamp")" == "$want" ]]; then
         return 0
     fi

@@ -78,9 +78,9 @@ paths = folder.paths
 il_cfg = {name: folder.config(ILConfig, name) for name in folder.names}  # steps differ per benchmark
 temperature = folder.temperature(TEMPERATURE)
 eval_cfg = {name: folder.config(EvalConfig, name) for name in folder.names}
-seeds = {name: folder.seeds(name)[: eval_cfg[name].il_seeds] for name in folder.names}
+seeds = {name: folder.seeds(name) for name in folder.names}  # stage seeds: one training run each
 for name in folder.names:
-    print(f"{name}: {il_cfg[name].steps} steps at batch {il_cfg[name].batch_size}, evaluation seeds "
+    print(f"{name}: {il_cfg[name].steps} steps at batch {il_cfg[name].batch_size}, stage seeds "
           f"{seeds[name]}, {eval_cfg[name].episodes_per_task} episodes per task")
 print(f"scale {SCALE}: evaluation temperature {temperature}, torch threads {torch.get_num_threads()}")
 
@@ -128,30 +128,36 @@ del policy
 # Same windows, same context encoder, same optimiser (Adam, gradient clipping at 1.0, linear
 # warm-up then cosine decay), same number of steps. The flow trains on dataset actions plus
 # Gaussian noise of std 0.05 (it keeps the density from collapsing onto repeated actions).
-# Checkpoints go to `RUN_DIR/checkpoints/`; a finished checkpoint is loaded instead of
-# retrained, and an interrupted one resumes where it stopped, to the same result.
+# Each stage seed $s$ trains its own pair (initialisation, batches and noise from $s$), and
+# NF-IQL of seed $s$ (notebook 03) starts from the AR-NF of seed $s$: a seed is one
+# replication of the whole chain, so differences paired by seed compare trainings, not only
+# sampling noise. Checkpoints go to `RUN_DIR/checkpoints/` (`..._s<seed>.pt`); a finished
+# checkpoint is loaded instead of retrained, and an interrupted one resumes where it stopped,
+# to the same result.
 
 # %%
 trained = {}
 for name in folder.names:
-    data = folder.data(name, il_cfg[name].val_fraction)
-    for kind in il.KINDS:
-        # inputs: what the run consumes; a checkpoint made from other data is trained afresh
-        model, history = il.train_policy(kind, data, folder.flow_config(name), il_cfg[name],
-                                         folder.checkpoint(series.IL_STEMS[kind], name), SEED,
-                                         inputs=folder.inputs(name))
-        trained[(name, kind)] = dict(model=model, history=history, data=data)
-        print(f"{name} {kind}: final val NLL {history['val_nll'][-1]:.3f} nats/dim")
-        assert np.isfinite(history["val_nll"]).all()
+    data = folder.data(name, il_cfg[name].val_fraction)  # one split (seed SEED) for every seed
+    for seed in seeds[name]:
+        for kind in il.KINDS:
+            # inputs: what the run consumes; a checkpoint made from other data is trained afresh
+            model, history = il.train_policy(kind, data, folder.flow_config(name), il_cfg[name],
+                                             folder.checkpoint(series.IL_STEMS[kind], name, seed), seed,
+                                             inputs=folder.inputs(name))
+            trained[(name, kind, seed)] = dict(model=model, history=history, data=data)
+            print(f"{name} {kind} seed {seed}: final val NLL {history['val_nll'][-1]:.3f} nats/dim")
+            assert np.isfinite(history["val_nll"]).all()
+shown = {name: seeds[name][0] for name in folder.names}  # the seed the figures below show
 
 # %%
 fig, axes = plt.subplots(1, len(folder.names), figsize=(5.5 * len(folder.names), 4), squeeze=False)
 for ax, name in zip(axes[0], folder.names):
     for kind, colour in (("flow", "C0"), ("bc", "C1")):
-        h = trained[(name, kind)]["history"]
+        h = trained[(name, kind, shown[name])]["history"]
         ax.plot(h["step"], h["train_nll"], color=colour, alpha=0.5, label=f"{series.IL_ROWS[kind]} train")
         ax.plot(h["val_step"], h["val_nll"], color=colour, ls="--", label=f"{series.IL_ROWS[kind]} val")
-    ax.set(title=f"{name}: NLL of action chunks", xlabel="gradient step",
+    ax.set(title=f"{name}: NLL of action chunks (seed {shown[name]})", xlabel="gradient step",
            ylabel="NLL (nats per action dimension)")
     ax.legend(fontsize=8)
 fig.tight_layout()
@@ -172,7 +178,7 @@ plt.show()
 
 # %%
 mw_name = next((n for n in folder.names if not folder.record(n).per_task), first)  # multitask, if run
-data = trained[(mw_name, "flow")]["data"]
+data = trained[(mw_name, "flow", shown[mw_name])]["data"]
 episodes = data.train_episodes  # ChunkDataset.episode indexes the training episodes
 operators = np.array([episodes[e].attrs.get("operator", "?") for e in data.train.episode])
 clean_steps = np.flatnonzero(operators == "clean")
@@ -201,7 +207,7 @@ for ax, i in zip(axes[0], anchors):
     task = np.repeat(data.train.task[i : i + 1], n_samples, 0)
     gen = torch.Generator().manual_seed(SEED)
     for kind, marker in (("flow", "."), ("bc", "x")):
-        a = trained[(mw_name, kind)]["model"].act(obs, task, temperature=1.0, generator=gen)
+        a = trained[(mw_name, kind, shown[mw_name])]["model"].act(obs, task, temperature=1.0, generator=gen)
         ax.scatter(a[:, 0, 0], a[:, 0, 1], s=6, marker=marker, alpha=0.35,
                    label=f"{series.IL_ROWS[kind]} samples (T=1)")
     task_name = [t for t, k in data.task_index.items() if k == data.train.task[i]][0]
@@ -238,16 +244,15 @@ for name in folder.names:  # the layouts come from the record: these are the ids
 
 # %%
 for name in folder.names:
-    for seed in seeds[name]:
+    for seed in seeds[name]:  # each seed's own networks, sampled (the flow) with that seed
         for kind, temp in (("flow", temperature), ("bc", 0.0)):
-            if kind == "bc" and seed != seeds[name][0]:  # acts with its mean: another seed replays it
-                continue
-            evaluator.evaluate_model(name, series.IL_ROWS[kind], trained[(name, kind)]["model"], temp, seed,
-                                     source=(folder.checkpoint(series.IL_STEMS[kind], name), "policy"))
+            evaluator.evaluate_model(name, series.IL_ROWS[kind], trained[(name, kind, seed)]["model"], temp, seed,
+                                     source=(folder.checkpoint(series.IL_STEMS[kind], name, seed), "policy"))
     record = folder.record(name)
-    if record.expert_policy is not None:  # memoryless experts (MetaWorld) run as a policy
+    first = folder.run_seeds(name)[0]  # the expert acts without noise: one run, under the first seed
+    if record.expert_policy is not None and first in seeds[name]:  # memoryless experts (MetaWorld)
         evaluator.evaluate(name, series.EXPERT, record.expert_policy(folder.dataset(name).tasks),
-                           seeds[name][0], chunk=1)
+                           first, chunk=1)
     evaluator.release(name)
 results = evaluator.save_results()
 
@@ -279,9 +284,11 @@ plt.show()
 summary = {"scale": SCALE, "seed": SEED, "temperature": temperature, "stage_wall_s": folder.wall_s,
            "torch_threads": torch.get_num_threads(),
            "il_config": {name: cfg.to_dict() for name, cfg in il_cfg.items()},
-           "train": {f"{name}/{kind}": dict(final_val_nll=t["history"]["val_nll"][-1],
-                                            final_train_nll=t["history"]["train_nll"][-1])
-                     for (name, kind), t in trained.items()},
+           # IL and BC trained per stage seed (the report's `runs` column reads it: series.seed_kind)
+           "per_seed_training": True,
+           "train": {f"{name}/{kind}/s{seed}": dict(final_val_nll=t["history"]["val_nll"][-1],
+                                                    final_train_nll=t["history"]["train_nll"][-1])
+                     for (name, kind, seed), t in trained.items()},
            "groups": folder.summaries(results), "inputs": folder.consumed}
 summary = folder.save_summary(summary)
 print(json.dumps(summary["train"], indent=1))
@@ -370,7 +377,7 @@ if SCALE != "smoke" and "metaworld" in results:
 # Exercise 2.1: your answer
 answer_2_1 = None
 if answer_2_1 is not None:  # self-check
-    flow_policy, i = trained[(mw_name, "flow")]["model"], anchors[0]
+    flow_policy, i = trained[(mw_name, "flow", shown[mw_name])]["model"], anchors[0]
     obs0, task0 = torch.as_tensor(data.train.obs[i:i + 1]), torch.as_tensor(data.train.task[i:i + 1])
     with torch.no_grad():
         chunk0 = torch.as_tensor(flow_policy.act(obs0, task0, temperature=0.0))
@@ -403,7 +410,7 @@ if answer_2_2 is not None:  # self-check
 # Exercise 2.3: your answer
 answer_2_3 = None
 if answer_2_3 is not None:  # self-check
-    flow_policy, val = trained[(mw_name, "flow")]["model"], data.val
+    flow_policy, val = trained[(mw_name, "flow", shown[mw_name])]["model"], data.val
     val_ops = np.array([data.val_episodes[e].attrs["operator"] for e in val.episode[val.starts]])
     mean_nll = {}
     with torch.no_grad():

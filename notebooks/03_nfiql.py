@@ -120,14 +120,15 @@ print(f"scale {SCALE}: beta {beta} ({'on A / std(A)' if NFIQLConfig.at(SCALE).ad
 
 # %%
 for name in folder.names:  # notebook 02's checkpoints first: a wrong RUN_DIR fails here, at once
-    folder.upstream(series.IL_FLOW, name), folder.upstream(series.IL_BC, name)
+    for seed in folder.seeds(name):
+        folder.upstream(series.IL_FLOW, name, seed), folder.upstream(series.IL_BC, name, seed)
 data_of = {name: folder.data(name, il_cfg[name].val_fraction, gamma=rl_cfg[name].gamma,
                             drop_truncated=True) for name in folder.names}
 for name, data in data_of.items():
     ds = folder.dataset(name)
     ok = sum(ep.succeeded for ep in ds.episodes)
     print(f"{name}: {len(data.train)} training windows, {len(ds.episodes)} episodes, {ok} successful; "
-          f"IL checkpoints {folder.upstream(series.IL_FLOW, name).name}, {folder.upstream(series.IL_BC, name).name}")
+          f"IL checkpoints of seeds {folder.seeds(name)}, e.g. {folder.upstream(series.IL_FLOW, name, folder.seeds(name)[0]).name}")
 
 # %% [markdown]
 # ## 2 · Eq. 8 on a real window, by hand
@@ -192,11 +193,12 @@ assert np.allclose(by_hand, package, atol=1e-9)
 #   batches and noise as the NF-IQL flow of its seed: the two differ only in the weights.
 
 # %%
-def actors_for(name, data):
-    """Fresh copies of notebook 02's IL policies, as the actors of one NF-IQL run."""
+def actors_for(name, data, seed):
+    """Fresh copies of notebook 02's IL policies of stage seed `seed`, as the actors of that
+    seed's NF-IQL run."""
     flow_cfg, clip = folder.flow_config(name), rl_cfg[name].clip
-    flow = il.load_policy("flow", data, flow_cfg, il_cfg[name], folder.upstream(series.IL_FLOW, name))
-    gauss = il.load_policy("bc", data, flow_cfg, il_cfg[name], folder.upstream(series.IL_BC, name))
+    flow = il.load_policy("flow", data, flow_cfg, il_cfg[name], folder.upstream(series.IL_FLOW, name, seed))
+    gauss = il.load_policy("bc", data, flow_cfg, il_cfg[name], folder.upstream(series.IL_BC, name, seed))
     return {"flow": offline_rl.Actor(flow, beta, clip), "gauss": offline_rl.Actor(gauss, beta, clip)}
 
 
@@ -206,10 +208,11 @@ for name, data in data_of.items():
     for seed in folder.seeds(name):
         critics, value = offline_rl.build_critics(data.obs_dim, data.n_tasks, record.chunk, record.action_dim,
                                                   cfg, data.stats, seed=seed)
-        actors = actors_for(name, data)
+        actors = actors_for(name, data, seed)
         agent = offline_rl.NFIQL(critics, value, actors, cfg)
         ckpt = folder.checkpoint(series.NFIQL, name, seed, tag)
-        upstream = dict(il_flow=folder.upstream(series.IL_FLOW, name), il_bc=folder.upstream(series.IL_BC, name))
+        upstream = dict(il_flow=folder.upstream(series.IL_FLOW, name, seed),
+                        il_bc=folder.upstream(series.IL_BC, name, seed))
         h = trainer.fit(agent, data.train, ckpt, seed=seed, desc=f"NF-IQL {name} s{seed}",
                         inputs=folder.inputs(name, **upstream))
         target = offline_rl.load_nfiql(ckpt, critics, value, {k: a.model for k, a in actors.items()})
@@ -222,7 +225,7 @@ for name, data in data_of.items():
         if record.name in folder.options.control_benchmarks and (
                 folder.options.control_seeds is None or seed in folder.options.control_seeds):
             # beta 0 skips the critics but draws the same batches and noise as the run above
-            control = {"control": offline_rl.Actor(actors_for(name, data)["flow"].model, 0.0, cfg.clip)}
+            control = {"control": offline_rl.Actor(actors_for(name, data, seed)["flow"].model, 0.0, cfg.clip)}
             c_hist = trainer.fit(offline_rl.NFIQL(critics, value, control, cfg), data.train,
                                  folder.checkpoint(series.CONTROL, name, seed), seed=seed,
                                  desc=f"control {name} s{seed}",
@@ -514,15 +517,16 @@ if succeeded.any():
 
 # %%
 FILTERED_STEMS = {"bc": series.FILTERED_BC, "flow": series.FILTERED_FLOW}
-filtered = {}  # {(name, kind): policy}; IL's split, successful episodes only (prepare.restrict)
+filtered = {}  # {(name, kind, seed): policy}; IL's split, successful episodes only (prepare.restrict)
 if folder.options.baselines:
     for name, data in data_of.items():
-        for kind, stem in FILTERED_STEMS.items():
-            print(f"{name}:", end=" ")
-            model = il.train_filtered(kind, data, folder.flow_config(name), il_cfg[name],
-                                      folder.checkpoint(stem, name), SEED, inputs=folder.inputs(name))
-            if model is not None:  # tiny data: no success in a part of the split, no row
-                filtered[(name, kind)] = model
+        for seed in folder.seeds(name):  # one training per stage seed, as IL's
+            for kind, stem in FILTERED_STEMS.items():
+                print(f"{name} seed {seed}:", end=" ")
+                model = il.train_filtered(kind, data, folder.flow_config(name), il_cfg[name],
+                                          folder.checkpoint(stem, name, seed), seed, inputs=folder.inputs(name))
+                if model is not None:  # tiny data: no success in a part of the split, no row
+                    filtered[(name, kind, seed)] = model
 
 # %% [markdown]
 # ## 8 · Evaluation on held-out goal variations
@@ -541,22 +545,23 @@ METHOD = {"bc": series.BC, "filtered": series.FILTERED, "filtered_flow": series.
 
 for name, data in data_of.items():
     seeds = folder.seeds(name)
-    il_policies = actors_for(name, data)  # fresh copies of the IL policies (the runs moved theirs)
-    for seed in seeds:
-        if (name, "flow") in filtered:  # trained once, sampled like IL with each seed
-            evaluator.evaluate_model(name, METHOD["filtered_flow"], filtered[(name, "flow")], temperature, seed,
-                                     (folder.checkpoint(series.FILTERED_FLOW, name), "policy"))
+    for seed in seeds:  # every row's network of seed s, sampled (the flows) with seed s
+        il_policies = actors_for(name, data, seed)  # fresh copies of the IL policies (the runs moved theirs)
+        if (name, "flow", seed) in filtered:
+            evaluator.evaluate_model(name, METHOD["filtered_flow"], filtered[(name, "flow", seed)], temperature, seed,
+                                     (folder.checkpoint(series.FILTERED_FLOW, name, seed), "policy"))
         nfiql_ckpt = folder.checkpoint(series.NFIQL, name, seed, tag)
-        evaluator.evaluate_model(name, METHOD["il"], il_policies["flow"].model, temperature, seed, (folder.upstream(series.IL_FLOW, name), "policy"))
+        evaluator.evaluate_model(name, METHOD["il"], il_policies["flow"].model, temperature, seed, (folder.upstream(series.IL_FLOW, name, seed), "policy"))
         evaluator.evaluate_model(name, METHOD["flow"], runs[(name, seed)]["actors"]["flow"].model, temperature, seed, (nfiql_ckpt, "flow"))
         evaluator.evaluate_model(name, METHOD["gauss"], runs[(name, seed)]["actors"]["gauss"].model, 0.0, seed, (nfiql_ckpt, "gauss"))
         if "control" in runs[(name, seed)]["actors"]:
             evaluator.evaluate_model(name, METHOD["control"], runs[(name, seed)]["actors"]["control"].model, temperature, seed)
-    if folder.options.baselines:  # deterministic policies trained once: one evaluation seed
-        evaluator.evaluate_model(name, METHOD["bc"], il_policies["gauss"].model, 0.0, seeds[0], (folder.upstream(series.IL_BC, name), "policy"))
-        if (name, "bc") in filtered:
-            evaluator.evaluate_model(name, METHOD["filtered"], filtered[(name, "bc")], 0.0, seeds[0],
-                                     (folder.checkpoint(series.FILTERED_BC, name), "policy"))
+        if folder.options.baselines:  # the Gaussians act with their mean: one run per trained network
+            evaluator.evaluate_model(name, METHOD["bc"], il_policies["gauss"].model, 0.0, seed,
+                                     (folder.upstream(series.IL_BC, name, seed), "policy"))
+            if (name, "bc", seed) in filtered:
+                evaluator.evaluate_model(name, METHOD["filtered"], filtered[(name, "bc", seed)], 0.0, seed,
+                                         (folder.checkpoint(series.FILTERED_BC, name, seed), "policy"))
     evaluator.release(name)
 results = evaluator.save_results()  # merged with other runs' rows (other seeds)
 
@@ -565,11 +570,12 @@ results = evaluator.save_results()  # merged with other runs' rows (other seeds)
 #
 # Rows as in the paper's Table 1 (MetaWorld, difficulty groups and their unweighted mean)
 # and Table 4 (robosuite). Cells pool the seeds' episodes, with Wilson 95% intervals. The
-# `runs` column says what a row's seeds are: NF-IQL's and Gaussian IQL's are training seeds
-# (one network per seed), IL's and the filtered AR-NF's sampling seeds (one network trained
-# once), and BC and filtered BC are one deterministic run each. The
-# NF-IQL minus IL difference is paired by seed (same goals, same sampling seed), with a
-# Student-t 95% interval over seeds: the seed is the unit of replication.
+# `runs` column says what a row's seeds are: every row here is trained once per stage seed
+# (IL, BC and the filtered baselines of seed $s$ with seed $s$, NF-IQL of seed $s$ from IL of
+# seed $s$), so its seeds are training seeds; the Gaussians act with their mean, so each of
+# their networks is one run. The NF-IQL minus IL difference is paired by seed (same goals,
+# same sampling seed, NF-IQL started from that seed's IL), with a Student-t 95% interval over
+# seeds: the seed, one replication of the whole chain, is the unit of replication.
 
 # %%
 order = [METHOD[m] for m in ("bc", "filtered", "filtered_flow", "gauss", "il", "control", "flow")]

@@ -164,7 +164,8 @@ assert all(0 <= a <= 1 for n in folder.names for a in alphas_for(n))
 
 # %%
 for name in folder.names:  # notebook 02's checkpoints first: a wrong RUN_DIR fails here, at once
-    folder.upstream(series.IL_FLOW, name)
+    for seed in folder.seeds(name):
+        folder.upstream(series.IL_FLOW, name, seed)
 data_of = {name: folder.data(name, il_cfg[name].val_fraction, gamma=rl_cfg[name].gamma,
                             drop_truncated=True) for name in folder.names}
 for name, data in data_of.items():
@@ -308,7 +309,8 @@ def nfiql_of_03(name, seed, critics, value, flow, cfg):
     """Notebook 03's finished NF-IQL run of (name, seed), loaded into these modules (with the
     Gaussian actor 03 trained beside the flow); (agent, history). Never trains or rewrites it."""
     ckpt = folder.upstream(series.NFIQL, name, seed)
-    gauss = il.load_policy("bc", data_of[name], folder.flow_config(name), il_cfg[name], folder.upstream(series.IL_BC, name))
+    gauss = il.load_policy("bc", data_of[name], folder.flow_config(name), il_cfg[name],
+                           folder.upstream(series.IL_BC, name, seed))
     actors = {"flow": offline_rl.Actor(flow, cfg.beta, cfg.clip), "gauss": offline_rl.Actor(gauss, cfg.beta, cfg.clip)}
     agent = offline_rl.NFIQL(critics, value, actors, cfg)
     # stop_after=0: fit loads the run and takes no step; inputs=None: 03 checked its own staleness
@@ -323,11 +325,11 @@ def nfiql_of_03(name, seed, critics, value, flow, cfg):
 runs = {}
 for name, data in data_of.items():
     record = folder.record(name)
-    upstream = dict(il_flow=folder.upstream(series.IL_FLOW, name))
     for alpha in alphas_for(name):
         cfg = folder.config(NFIQLConfig, name, hubl_alpha=alpha)
         in_03 = cfg == rl_cfg[name] and cfg.beta == NFIQLConfig.at(SCALE).beta  # 03's settings exactly
         for seed in folder.seeds(name):
+            upstream = dict(il_flow=folder.upstream(series.IL_FLOW, name, seed))  # seed s starts from IL of seed s
             critics, value = offline_rl.build_critics(data.obs_dim, data.n_tasks, record.chunk,
                                                       record.action_dim, cfg, data.stats, seed=seed)
             flow = il.load_policy("flow", data, folder.flow_config(name), il_cfg[name], upstream["il_flow"])
@@ -547,14 +549,16 @@ plt.show()
 # a success filter does.
 
 # %%
-filtered = {}  # notebook 03's filtered BC, trained here only if 03 has not run
+filtered = {}  # notebook 03's filtered BC of each stage seed, trained here only if 03 has not run
 if folder.options.baselines:
     for name, data in data_of.items():
-        print(f"{name}:", end=" ")
-        model = il.train_filtered("bc", data, folder.flow_config(name), il_cfg[name],
-                                     folder.checkpoint(series.FILTERED_BC, name), SEED, inputs=folder.inputs(name))
-        if model is not None:
-            filtered[name] = model
+        for seed in folder.seeds(name):
+            print(f"{name} seed {seed}:", end=" ")
+            model = il.train_filtered("bc", data, folder.flow_config(name), il_cfg[name],
+                                      folder.checkpoint(series.FILTERED_BC, name, seed), seed,
+                                      inputs=folder.inputs(name))
+            if model is not None:
+                filtered[(name, seed)] = model
 
 # %% [markdown]
 # ## 8 · Evaluation on held-out goal variations
@@ -563,10 +567,9 @@ if folder.options.baselines:
 # step; the flows sample at the stated temperature, filtered BC acts with its mean. Every
 # flow row is evaluated with every stage seed (the same goals per seed), so each seed gives
 # paired differences: between $\alpha$ values (same batches in training) and against IL (same
-# layouts; IL was trained once, so its seeds are sampling seeds). Filtered BC is deterministic:
-# another seed would replay the same episodes, so it is evaluated once, and that one run meets
-# every seed of a row in the paired differences (`results.one_run_as_seeds`). The tables' `runs`
-# column says what each row's seeds count: training seeds, sampling seeds, or one run.
+# layouts; NF-IQL of seed $s$ started from IL of seed $s$). Filtered BC acts with its mean, so
+# each seed's network is evaluated once, with that seed's layouts. The tables' `runs` column
+# says what each row's seeds count: here every row's are training seeds.
 
 # %%
 IL_ROW, FILTERED_ROW = series.IL, series.FILTERED
@@ -574,17 +577,16 @@ row_of = series.hubl_row  # alpha 0: notebook 03's plain targets
 
 
 for name, data in data_of.items():
-    il_flow = policies.load(folder, series.IL_FLOW, name)
     for seed in folder.seeds(name):
         # source: the checkpoint a row's policy is; rows notebook 03 evaluated already are reused
-        evaluator.evaluate_model(name, IL_ROW, il_flow, temperature, seed,
-                                 source=(folder.upstream(series.IL_FLOW, name), "policy"))
+        evaluator.evaluate_model(name, IL_ROW, policies.load(folder, series.IL_FLOW, name, seed), temperature, seed,
+                                 source=(folder.upstream(series.IL_FLOW, name, seed), "policy"))
         for alpha in alphas_for(name):
             evaluator.evaluate_model(name, row_of(alpha), runs[(name, alpha, seed)]["flow"], temperature, seed,
                                      source=(runs[(name, alpha, seed)]["checkpoint"], "flow"), hubl_alpha=alpha)
-        if name in filtered and seed == folder.seeds(name)[0]:  # deterministic: one run
-            evaluator.evaluate_model(name, FILTERED_ROW, filtered[name], 0.0, seed,
-                                     source=(folder.checkpoint(series.FILTERED_BC, name), "policy"))
+        if (name, seed) in filtered:
+            evaluator.evaluate_model(name, FILTERED_ROW, filtered[(name, seed)], 0.0, seed,
+                                     source=(folder.checkpoint(series.FILTERED_BC, name, seed), "policy"))
     evaluator.release(name)
 results = evaluator.save_results()  # merged with other runs' rows (other seeds)
 
@@ -614,7 +616,7 @@ def paired(benchmark, a, b_):
     if a not in results[benchmark] or b_ not in results[benchmark]:
         return None
     b_runs = results[benchmark][b_]
-    if series.seed_kind(b_) == series.DETERMINISTIC:  # filtered BC: one run, met by every seed of a
+    if series.seed_kind(b_) == series.DETERMINISTIC:  # a one-run row meets every seed of a
         b_runs = res.one_run_as_seeds(b_runs, results[benchmark][a])
     return res.seed_difference(results[benchmark][a], b_runs, result_groups(results, benchmark))
 

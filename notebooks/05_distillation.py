@@ -126,9 +126,8 @@ print(f"scale {SCALE}: teacher sampling temperature {temperature}; threads {torc
 
 # %%
 for name in folder.names:  # the upstream checkpoints first: a wrong RUN_DIR fails here, at once
-    folder.upstream(series.IL_FLOW, name)
     for seed in folder.seeds(name):
-        folder.upstream(series.NFIQL, name, seed)
+        folder.upstream(series.IL_FLOW, name, seed), folder.upstream(series.NFIQL, name, seed)
 data_of = {name: folder.data(name, il_cfg[name].val_fraction) for name in folder.names}
 teachers = {(name, seed): policies.load(folder, series.NFIQL, name, seed)
             for name in folder.names for seed in folder.seeds(name)}
@@ -434,10 +433,11 @@ def ablated(benchmark):  # run option ablation_benchmarks: None trains the ablat
 
 runs = {}
 for name, data in data_of.items():
-    for k, seed in enumerate(folder.seeds(name)):
+    for seed in folder.seeds(name):
         teacher, t_ckpt = teachers[(name, seed)], folder.upstream(series.NFIQL, name, seed)
+        ablation_seed = seed in folder.run_seeds(name)[:ABLATION_SEEDS]
         for variant, (stem, changes, denoise, _) in VARIANTS.items():
-            if variant != "main" and (k >= ABLATION_SEEDS or not ablated(folder.record(name).name)):
+            if variant != "main" and (not ablation_seed or not ablated(folder.record(name).name)):
                 continue
             cfg = folder.config(DistillConfig, name, **changes)
             learner = distill.Distiller(teacher, distill.build_student(teacher, cfg, seed), cfg, denoise=denoise)
@@ -599,10 +599,10 @@ T_ROW = series.one_step_at(temperature)
 
 
 for name, data in data_of.items():
-    il_flow = policies.load(folder, series.IL_FLOW, name)
     for seed in folder.seeds(name):
         # IL and the teacher are notebook 03's checkpoints: 03's evaluations of them are reused
-        evaluator.evaluate_model(name, series.IL, il_flow, temperature, seed, (folder.upstream(series.IL_FLOW, name), "policy"))
+        evaluator.evaluate_model(name, series.IL, policies.load(folder, series.IL_FLOW, name, seed), temperature,
+                                 seed, (folder.upstream(series.IL_FLOW, name, seed), "policy"))
         evaluator.evaluate_model(name, series.NF_IQL, teachers[(name, seed)], temperature, seed,
                                  (folder.upstream(series.NFIQL, name, seed), "flow"))
         evaluator.evaluate_model(name, VARIANTS["main"][3], runs[(name, seed, "main")]["policy"], 0.0, seed)

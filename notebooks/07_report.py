@@ -468,16 +468,18 @@ if answer_7_2 is not None:  # self-check
     print("7.2: correct")
 
 # %% [markdown]
-# **Exercise 7.3** Why does `series.ROWS` take IL's row from notebook 03's file rather than
-# 02's? Count, for this run's first benchmark, the stage seeds IL's row has in notebook 02's
-# results and in notebook 03's, and set `answer_7_3 = (seeds in 02's, seeds in 03's)`.
-# (Hint: `EvalConfig.il_seeds`, and what a paired difference needs.)
+# **Exercise 7.3** IL's row is in notebook 02's results and again in notebook 03's, where it
+# is evaluated beside NF-IQL. For this run's first benchmark, on how many stage seeds are the
+# two files' counts of IL (every task's successes and episodes) the same? Set `answer_7_3` to
+# that number. (Hint: the same checkpoint, temperature, seed and layouts; what does the
+# evaluator do with an evaluation it has seen, `Evaluator.policy_key`?)
 
 # %%
-# Exercise 7.3: your answer, (IL's seeds in notebook 02's results, in notebook 03's)
+# Exercise 7.3: your answer, the number of seeds on which 02's and 03's IL counts agree
 answer_7_3 = None
 if answer_7_3 is not None:  # self-check
     bench_7 = report.benchmarks_of(run)[0]
-    expected = tuple(len(run["results"][series.notebook(nb).results][bench_7][series.IL]) for nb in ("02", "03"))
-    assert tuple(answer_7_3) == expected, "count the seeds of IL's row in each file"
+    il_rows = [run["results"][series.notebook(nb).results][bench_7][series.IL] for nb in ("02", "03")]
+    expected = sum(il_rows[0].get(s) == counts for s, counts in il_rows[1].items())
+    assert answer_7_3 == expected, "compare the two files' IL counts seed by seed"
     print("7.3: correct")

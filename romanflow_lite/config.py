@@ -108,14 +108,12 @@ class EvalConfig(_Preset):
 
     Every episode of a task gets its own held-out layout (the benchmark record's `eval_ids`),
     so episode counts are distinct episodes. `seeds` are the stage seeds: each seeds a stage's
-    training run (NF-IQL critics, batches) and its evaluation (policy sampling noise), so IL and
-    NF-IQL evaluated under one seed form a pair. Notebook 02 evaluates IL on the first
-    `il_seeds` of them.
+    training run (IL, BC, NF-IQL of seed s from IL of seed s, the baselines, the students) and
+    its evaluation (policy sampling noise), so two rows evaluated under one seed form a pair.
     """
 
     episodes_per_task: int = 20             # evaluation episodes per task
     seeds: tuple = (0, 1, 2)                # stage seeds (see above)
-    il_seeds: int = 1                       # notebook 02: IL evaluated on seeds[:il_seeds]
     max_envs: int = 50                      # envs stepped together in one batched loop
     max_steps: int | None = None            # episodes end (failed) after this many steps; None: horizon
     video_episodes: int = 1                 # episodes per task recorded as mp4 (notebook 07)
@@ -125,7 +123,7 @@ class EvalConfig(_Preset):
         # (a 500-step robosuite episode of a sampling flow took about 30 s on a loaded machine)
         "smoke": dict(seeds=(0,), max_steps=60),
         "lite": dict(seeds=(0, 1, 2)),
-        "full": dict(seeds=(0, 1, 2), il_seeds=3),
+        "full": dict(seeds=(0, 1, 2)),
     }
 
 

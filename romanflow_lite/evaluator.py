@@ -16,7 +16,7 @@ import json
 
 from . import il
 from .base import results as res
-from .base.files import read_json, sha256_file, write_json
+from .base.files import locked, read_json, sha256_file, write_json
 from .config import EvalConfig
 from .run_folder import RunFolder
 from .sim import rollout
@@ -81,9 +81,13 @@ class Evaluator:
         return counts
 
     def _roll_out(self, name, tasks, policy, seed, chunk) -> tuple[dict, dict]:
+        from .sim.env_processes import eval_workers
+
         cfg = self.folder.config(EvalConfig, name)
-        if name not in self._pools:
-            self._pools[name] = rollout.make_env_pool(tasks, cfg.episodes_per_task, cfg.max_envs)
+        if name not in self._pools:  # the envs step in worker processes; the counts are the same
+            n_envs = len(tasks) * rollout.envs_per_task(len(tasks), cfg.episodes_per_task, cfg.max_envs)
+            self._pools[name] = rollout.make_env_pool(tasks, cfg.episodes_per_task, cfg.max_envs,
+                                                      workers=eval_workers(n_envs))
         run = rollout.evaluate(policy, tasks, cfg.episodes_per_task, seed=seed, chunk=chunk,
                                max_envs=cfg.max_envs, envs=self._pools[name], max_steps=cfg.max_steps)
         return run.counts, dict(env_steps=run.env_steps, wall_s=run.wall_s)
@@ -123,23 +127,24 @@ class Evaluator:
         return None
 
     def release(self, name: str) -> None:
-        """Close dataset `name`'s evaluation envs (robosuite envs hold a simulator each)."""
-        for envs in self._pools.pop(name, {}).values():
-            for env in envs:
-                getattr(env, "close", lambda: None)()
+        """Close dataset `name`'s evaluation envs (robosuite envs hold a simulator each) and the
+        worker processes that hold them."""
+        if name in self._pools:
+            rollout.close_pool(self._pools.pop(name))
 
     def save_results(self) -> dict:
         """Merge `self.results` into the notebook's results file (a row evaluated again replaces
         its counts; rows of other runs, e.g. other seeds, stay), append the evaluation log
         beside it, and return the merged results."""
         path = self.results_path
-        merged = res.load_results(path) if path.exists() else {}
-        for b, methods in self.results.items():
-            for m, per_seed in methods.items():
-                for s, counts in per_seed.items():
-                    res.add_result(merged, b, m, int(s), counts)
-        res.save_results(path, merged)
         log_path = self.folder.paths.results / self.folder.notebook.results_file("eval_log")
-        write_json(log_path, (read_json(log_path) if log_path.exists() else []) + self.eval_log)
+        with locked(path):  # other jobs of this notebook may merge theirs at the same time
+            merged = res.load_results(path) if path.exists() else {}
+            for b, methods in self.results.items():
+                for m, per_seed in methods.items():
+                    for s, counts in per_seed.items():
+                        res.add_result(merged, b, m, int(s), counts)
+            res.save_results(path, merged)
+            write_json(log_path, (read_json(log_path) if log_path.exists() else []) + self.eval_log)
         self.eval_log = []
         return merged

@@ -1,6 +1,6 @@
 """One loader for every trained policy of the series, by checkpoint stem (`series.py`).
 
-    flow = policies.load(folder, series.IL_FLOW, name)               # notebook 02's AR-NF
+    flow = policies.load(folder, series.IL_FLOW, name, seed)         # notebook 02's AR-NF
     teacher = policies.load(folder, series.NFIQL, name, seed)        # notebook 03's actor
     student = policies.load(folder, series.STUDENT, name, seed, teacher=teacher)
 
@@ -75,21 +75,21 @@ def load(folder, stem: str, name: str, seed: int | None = None, tag: str = "",
                      folder.config(DistillConfig, name), teacher)
 
 
-# the policies notebook 07 films, by short label: (stem, per stage seed?)
-FILMED = {"IL": (series.IL_FLOW, False), "NF-IQL": (series.NFIQL, True), "One-Step": (series.STUDENT, True)}
+# the policies notebook 07 films, by short label: their checkpoint stems (each per stage seed)
+FILMED = {"IL": series.IL_FLOW, "NF-IQL": series.NFIQL, "One-Step": series.STUDENT}
 
 
 def trained(folder, name: str, seed: int) -> tuple[dict[str, nn.Module], list[str]]:
     """({label: model} of FILMED whose checkpoints exist in `folder`, [a line per missing one]).
     The student loads onto its teacher, so it needs notebook 03's checkpoint too."""
     found, missing = {}, []
-    for label, (stem, seeded) in FILMED.items():
-        path = folder.checkpoint(stem, name, seed if seeded else None)
+    for label, stem in FILMED.items():
+        path = folder.checkpoint(stem, name, seed)
         if not path.exists():
             missing.append(f"{label}: {path.resolve()} not found; run notebook {series.maker_of(stem).number} first")
         elif label == "One-Step" and "NF-IQL" not in found:
             missing.append(f"One-Step: needs its NF-IQL teacher's checkpoint (notebook "
                            f"{series.maker_of(series.NFIQL).number}) to load")
         else:
-            found[label] = load(folder, stem, name, seed if seeded else None, teacher=found.get("NF-IQL"))
+            found[label] = load(folder, stem, name, seed, teacher=found.get("NF-IQL"))
     return found, missing

@@ -4,7 +4,7 @@ provenance, summaries and tables.
     folder = RunFolder("03", SCALE, SEED, RUN_DIR, DATA_DIR, BENCHMARKS, threads=TORCH_THREADS)
     for name in folder.names:                          # "metaworld", "robosuite/lift", ...
         data = folder.data(name, val_fraction)         # train/val windows D_H (prepare.py)
-        il_ckpt = folder.upstream(series.IL_FLOW, name)  # notebook 02's, or an error naming 02
+        il_ckpt = folder.upstream(series.IL_FLOW, name, seed)  # notebook 02's, or an error naming 02
         ckpt = folder.checkpoint(series.NFIQL, name, seed)
     folder.save_summary(summary)                       # results/nfiql_summary.json
 
@@ -23,7 +23,7 @@ from typing import Callable, Sequence
 import torch
 
 from . import series
-from .base.files import project_path, read_json, run_paths, sha256_file, write_json, write_text
+from .base.files import locked, project_path, read_json, run_paths, sha256_file, write_json, write_text
 from .base import results as res
 from .config import CollectConfig, EvalConfig, FlowConfig, ILConfig, check_scale
 from .datasets import Dataset, load_dataset, manifest_path
@@ -84,11 +84,18 @@ class RunFolder:
         return FlowConfig.at(self.scale, **{"chunk": record.chunk, "action_dim": record.action_dim,
                                             **changes})
 
-    def seeds(self, name: str) -> list[int]:
-        """The stage seeds of dataset `name`: options.seeds, else EvalConfig's for its benchmark."""
+    def run_seeds(self, name: str) -> list[int]:
+        """The run's stage seeds of dataset `name`: options.seeds, else EvalConfig's for its
+        benchmark."""
         if self.options.seeds is not None:
             return [int(s) for s in self.options.seeds]
         return list(self.config(EvalConfig, name).seeds)
+
+    def seeds(self, name: str) -> list[int]:
+        """The stage seeds this invocation trains and evaluates for dataset `name`: the run's
+        (`run_seeds`), less those a cluster job leaves to other jobs (options.job_seeds)."""
+        job = self.options.job_seeds
+        return [s for s in self.run_seeds(name) if job is None or s in job]
 
     def temperature(self, value: float | None = None) -> float:
         """The AR-NF's sampling temperature: `value` (a notebook's TEMPERATURE), else the scale's."""
@@ -156,9 +163,10 @@ class RunFolder:
         `keep` that an earlier run of the notebook recorded there (other seeds or tasks) stays
         unless this run has it too. Returns what was written."""
         path = self.paths.results / self.notebook.results_file("summary")
-        earlier = read_json(path) if path.exists() else {}
-        summary = {**summary, **{k: {**earlier.get(k, {}), **summary[k]} for k in keep}}
-        write_json(path, summary)
+        with locked(path):  # other jobs of this notebook may write theirs at the same time
+            earlier = read_json(path) if path.exists() else {}
+            summary = {**summary, **{k: {**earlier.get(k, {}), **summary[k]} for k in keep}}
+            write_json(path, summary)
         return summary
 
     def write_tables(self, results: dict, header: Callable[[Benchmark], str],

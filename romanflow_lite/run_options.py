@@ -33,6 +33,9 @@ class RunOptions:
     """How a run is operated, not what it teaches (set with `pipeline --option name=value`)."""
 
     seeds: tuple | None = _option(None, "ints", "[0,1,2]")  # stage seeds to run; None: EvalConfig's (per benchmark)
+    # a cluster job's share of a notebook: of the run's stage seeds, train and evaluate only these
+    # (what belongs to the run's first seed, e.g. the expert row, stays with that seed's job)
+    job_seeds: tuple | None = _option(None, "ints", "[1]")
     control_benchmarks: tuple = _option(("metaworld",), "names", '["metaworld"]')  # notebook 03: plain-NLL control
     control_seeds: tuple | None = _option(None, "ints", "[0]")  # ... and its seeds; None: all
     ablation_benchmarks: tuple | None = _option(None, "names", '["metaworld"]')  # notebook 05: the 3 ablation students; None: all

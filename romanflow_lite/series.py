@@ -65,26 +65,34 @@ def one_step_at(temperature: float) -> str:
 # ----------------------------------------------------------------------------- what a seed is
 
 # A results row holds one entry per seed, and a seed means one of three things:
-# - TRAINING: each seed trained its own network (and sampled with it): NF-IQL of stage seed s,
-#   its students, the Gaussian IQL actor, the HUBL runs, the control;
-# - SAMPLING: one network trained once, evaluated with several sampling seeds: IL, filtered AR-NF;
-# - DETERMINISTIC: one network trained once acting with its mean (z = 0 or the Gaussian mean):
-#   another seed replays the same episodes, so the row is one run whatever the file holds.
+# - TRAINING: each seed trained its own network (and sampled with it): every trained row. IL,
+#   BC and the filtered baselines of stage seed s are trained with seed s, and NF-IQL of seed s
+#   starts from IL of seed s, so a paired difference compares two trainings per seed;
+# - SAMPLING: one network trained once, evaluated with several sampling seeds;
+# - DETERMINISTIC: one run of a policy that acts without noise and was not trained per seed
+#   (the scripted expert): another seed replays the same episodes, so the row is one run.
+# Runs made before 02 trained per seed (their il summary records no "per_seed_training") trained
+# IL and the filtered AR-NF once (sampling seeds) and BC and filtered BC once (one run each).
 TRAINING, SAMPLING, DETERMINISTIC = "training", "sampling", "deterministic"
-_TRAINED_ONCE_SAMPLED = (IL, FILTERED_FLOW_ROW)
+_ONE_RUN = (EXPERT,)
+_TRAINED_ONCE_SAMPLED = (IL, FILTERED_FLOW_ROW)   # runs without per-seed training
 _TRAINED_ONCE_DETERMINISTIC = (EXPERT, BC, FILTERED)
 
 
-def seed_kind(label: str) -> str:
-    """What the seeds of results row `label` count (TRAINING, SAMPLING or DETERMINISTIC)."""
+def seed_kind(label: str, per_seed_training: bool = True) -> str:
+    """What the seeds of results row `label` count (TRAINING, SAMPLING or DETERMINISTIC) in a
+    run whose notebook 02 trained per stage seed (`per_seed_training`, the current series) or
+    once (runs made before it did)."""
+    if per_seed_training:
+        return DETERMINISTIC if label in _ONE_RUN else TRAINING
     if label in _TRAINED_ONCE_DETERMINISTIC:
         return DETERMINISTIC
     return SAMPLING if label in _TRAINED_ONCE_SAMPLED else TRAINING
 
 
-def runs_cell(label: str, seeds: str) -> str:
+def runs_cell(label: str, seeds: str, per_seed_training: bool = True) -> str:
     """A table's cell saying what the row's `seeds` (a count, or "lo-hi") are."""
-    kind = seed_kind(label)
+    kind = seed_kind(label, per_seed_training)
     if kind == DETERMINISTIC:
         return "1 run (deterministic)"
     if kind == SAMPLING:
@@ -110,6 +118,9 @@ class Notebook:
     outputs: tuple[str, ...] = ()               # other files it writes that mark it done
     reads_files: tuple[str, ...] = ()           # other files of other notebooks it reads
     times_code: bool = False                    # its tables are wall-clock timings: it runs alone
+    # on a cluster (tools/pipeline/slurm.py): one job per dataset and stage seed, then the whole
+    # notebook once, which reuses their checkpoints and rows and writes the tables
+    split: bool = False
 
     def results_file(self, kind: str = "results") -> str:
         """results/<key>_<kind>.json, kind one of results, summary, eval_log."""
@@ -140,16 +151,17 @@ SERIES = (
     Notebook("01", "01_arnf_likelihood", checkpoints=(TOY_FLOW,),
              outputs=(f"{{run_dir}}/checkpoints/{TOY_FLOW}.pt", "{run_dir}/tables/01_inverse_timing.csv"),
              times_code=True),
-    Notebook("02", "02_imitation_learning", results="il", tables="02_il", checkpoints=(IL_FLOW, IL_BC), reads_data=True),
+    Notebook("02", "02_imitation_learning", results="il", tables="02_il", checkpoints=(IL_FLOW, IL_BC), reads_data=True,
+             split=True),
     Notebook("03", "03_nfiql", results="nfiql", tables="03_nfiql",
              checkpoints=(NFIQL, CONTROL, FILTERED_BC, FILTERED_FLOW),
-             reads=("02_il",), reads_data=True),
+             reads=("02_il",), reads_data=True, split=True),
     # 04: its row at the benchmark's own HUBL strength is 03's NF-IQL run, loaded
     Notebook("04", "04_hubl", results="hubl", tables="04_hubl", checkpoints=(NFIQL_HUBL,),
-             reads=("02_il", FILTERED_BC, NFIQL), reads_data=True),
+             reads=("02_il", FILTERED_BC, NFIQL), reads_data=True, split=True),
     Notebook("05", "05_distillation", results="distill", tables="05_distill",
              checkpoints=(STUDENT, STUDENT_NO_STATE, STUDENT_NO_PRIOR, STUDENT_NO_DENOISE),
-             reads=(IL_FLOW, NFIQL), reads_data=True),
+             reads=(IL_FLOW, NFIQL), reads_data=True, split=True),
     # 06: the timed checkpoints, and the success rates of its speed-performance figure
     Notebook("06", "06_latency", reads=(IL_BC, NFIQL, STUDENT),
              reads_results=("il", "nfiql", "distill"), times_code=True,

@@ -29,7 +29,8 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from .config import DistillConfig, FlowConfig
-from .nets import Layer, SelfAttention
+from .flow import soft_clip
+from .nets import Layer, SelfAttention, Transformer, fp32_linear
 
 
 @dataclass
@@ -182,3 +183,141 @@ def parameter_counts(teacher: nn.Module, student: OneStepStudent) -> dict:
     encoder, flow, stu = (count_parameters(m) for m in (teacher.encoder, teacher.flow, student))
     return {"encoder": encoder, "flow": flow, "student": stu, "teacher": encoder + flow,
             "one_step": encoder + stu, "ratio": stu / flow}
+
+
+# ----------------------------------------------------------------------------- affine student
+
+class AffineStage(nn.Module):
+    """One stage of `AffineStudent`: u_r = u_{r-1} * exp(s_r) + mu_r (the form of the teacher's
+    block inverse), with (mu_r, s_r) read out by a bidirectional transformer over [context
+    tokens ; u_{r-1} tokens]. Its own input projections and position embeddings, as each teacher
+    block has; the log-scale soft clipped at the teacher's log_scale_bound. The read-out head is
+    zero-initialised: mu = s = 0, so a fresh stage is the identity map, exactly."""
+
+    def __init__(self, flow_cfg: FlowConfig, cfg: DistillConfig):
+        super().__init__()
+        W = cfg.width
+        self.n_context, self.bound = flow_cfg.n_context, flow_cfg.log_scale_bound
+        self.context_in = nn.Linear(flow_cfg.context_dim, W)
+        self.latent_in = nn.Linear(flow_cfg.action_dim, W)
+        self.context_pos = nn.Parameter(0.02 * torch.randn(flow_cfg.n_context, W))
+        self.latent_pos = nn.Parameter(0.02 * torch.randn(flow_cfg.chunk, W))
+        self.transformer = Transformer(W, cfg.depth, cfg.heads)
+        self.head = nn.Linear(W, 2 * flow_cfg.action_dim)
+        nn.init.zeros_(self.head.weight)
+        nn.init.zeros_(self.head.bias)
+
+    def _tokens(self, u: Tensor, context: Tensor) -> Tensor:
+        return torch.cat([self.context_in(context) + self.context_pos,
+                          self.latent_in(u) + self.latent_pos], dim=1)
+
+    def _update(self, u: Tensor, out: Tensor) -> Tensor:
+        # mu and s in float32 under bf16 autocast: s goes through exp, and u stays float32
+        mu, s = fp32_linear(self.head, out).chunk(2, dim=-1)
+        return u * torch.exp(soft_clip(s, self.bound)) + mu
+
+    def forward(self, u: Tensor, context: Tensor) -> Tensor:
+        out = self.transformer(self._tokens(u, context))  # mask None: bidirectional
+        return self._update(u, out[:, self.n_context:])
+
+    def fast(self, u: Tensor, context: Tensor) -> Tensor:
+        """`forward`, bit for bit in float32 and float64, as plain functional calls (`_layer`):
+        the deployment path (`AffineStudent.actions`). Under bf16 autocast use `forward`."""
+        x = self._tokens(u, context)
+        for layer in self.transformer.layers:
+            x = _layer(layer, x)
+        out = _layer_norm(self.transformer.ln_out, x[:, self.n_context:])
+        mu, s = F.linear(out, self.head.weight, self.head.bias).chunk(2, dim=-1)
+        return u * torch.exp(soft_clip(s, self.bound)) + mu
+
+
+class AffineStudent(nn.Module):
+    """g_psi (eq. 14) as an affine chain that starts from z and updates it, u^(0) = z,
+
+        u^(r) = u^(r-1) * exp(s_r) + mu_r,   (mu_r, s_r) = stage_r(C, u^(r-1)),   r = 1..L
+
+    u^(r) predicts the teacher's h^(L-r) (eq. 15), so u^(L) predicts h^0, the noised chunk.
+    With `denoise_stage` (the default) one more stage of the same form maps u^(L) to a-hat, the
+    clean chunk: L + 1 stages, as OneStepStudent and the paper's student have, and the two
+    data-branch targets h^0 = a~ and a never pull on one read-out. Without it a-hat = u^(L)
+    (L stages, the match of Distiller(denoise=False), whose a-hat target is h^0).
+
+    Where OneStepStudent embeds z once and must carry it through its residual stream, here z
+    is the running estimate itself: a stage whose transformer has learnt nothing passes u on
+    unchanged, and to forget z a stage must learn to cancel it, shrinking u (s_r is soft
+    clipped at -log_scale_bound, a factor e^-5 per stage) or subtracting mu_r = -u exp(s_r)
+    + f(C). Keeping z is the default, not something to learn; it is not a hard guarantee. At
+    initialisation every head is zero, every stage the identity: the student returns z exactly
+    and d a-hat / dz = I. The read-out ends as the teacher's and OneStepStudent's do: no bound
+    in the pass (the teacher's inverse returns h^0 unbounded too), the clamp to [-1, 1] in
+    `OneStepPolicy.act`, which takes this student as it takes a OneStepStudent.
+
+    Returns the StudentOutput of OneStepStudent (states [u^(1), ..., u^(L)], actions), so
+    distill.Distiller trains it unchanged. Sizes as OneStepStudent: chunk, context and L from
+    the teacher's FlowConfig, width, depth (layers per stage) and heads from the DistillConfig.
+    """
+
+    def __init__(self, flow_cfg: FlowConfig, cfg: DistillConfig, denoise_stage: bool = True):
+        super().__init__()
+        if not isinstance(flow_cfg, FlowConfig) or not isinstance(cfg, DistillConfig):
+            raise TypeError(f"AffineStudent(flow_cfg: FlowConfig, cfg: DistillConfig), got "
+                            f"{type(flow_cfg).__name__}, {type(cfg).__name__}")
+        self.flow_cfg, self.cfg = flow_cfg, cfg
+        self.n_stages = flow_cfg.n_blocks  # L: one state per teacher block
+        self.denoise_stage = bool(denoise_stage)
+        self.stages = nn.ModuleList(AffineStage(flow_cfg, cfg)
+                                    for _ in range(self.n_stages + self.denoise_stage))
+
+    @property
+    def latent_pos(self) -> Tensor:
+        """The first stage's latent position embedding: where OneStepPolicy.act and `generate`
+        read the student's dtype and device, as they do on a OneStepStudent."""
+        return self.stages[0].latent_pos
+
+    def _inputs(self, z: Tensor, context: Tensor) -> tuple[Tensor, Tensor]:
+        c = self.flow_cfg  # OneStepStudent's checks, so the errors read the same
+        z = OneStepStudent._check(self, "z", z, (c.chunk, c.action_dim), "chunk H, action_dim d")
+        context = OneStepStudent._check(self, "context", context, (c.n_context, c.context_dim),
+                                        "n_context, context_dim", z.shape[0])
+        return z, context
+
+    def forward(self, z: Tensor, context: Tensor) -> StudentOutput:
+        """g_psi(z; C) in one parallel pass through the affine chain: every u^(r) and a-hat (eq. 14)."""
+        u, context = self._inputs(z, context)
+        outs = []
+        for stage in self.stages:
+            u = stage(u, context)
+            outs.append(u)
+        return StudentOutput(states=outs[: self.n_stages], actions=outs[-1])
+
+    def actions(self, z: Tensor, context: Tensor) -> Tensor:
+        """a-hat (B, H, d) alone: `forward(z, context).actions`, bit for bit, each stage as
+        functional calls (`AffineStage.fast`); the states are on the way, so nothing is skipped."""
+        u, context = self._inputs(z, context)
+        for stage in self.stages:
+            u = stage.fast(u, context)
+        return u
+
+    def generate(self, context: Tensor, temperature: float = 0.0,
+                 generator: torch.Generator | None = None) -> Tensor:
+        """Actions (B, H, d) from z ~ N(0, temperature^2 I), drawn as OneStepStudent.generate
+        draws it; temperature 0 (the default) gives z = 0."""
+        if not temperature >= 0:
+            raise ValueError(f"temperature must be >= 0, got {temperature}")
+        p = self.latent_pos
+        shape = (context.shape[0], self.flow_cfg.chunk, self.flow_cfg.action_dim)
+        z = temperature * torch.randn(shape, generator=generator, dtype=p.dtype, device=p.device)
+        return self.actions(z, context)
+
+
+STUDENTS = ("one_step", "affine")  # the students `make_student` builds
+
+
+def make_student(flow_cfg: FlowConfig, cfg: DistillConfig, kind: str = "one_step") -> nn.Module:
+    """A fresh student for a teacher of `flow_cfg` (seed torch first for reproducible weights):
+    "one_step" OneStepStudent, "affine" AffineStudent (with its denoising stage)."""
+    if kind == "one_step":
+        return OneStepStudent(flow_cfg, cfg)
+    if kind == "affine":
+        return AffineStudent(flow_cfg, cfg)
+    raise ValueError(f"unknown student kind {kind!r}: choose one of {', '.join(STUDENTS)}")

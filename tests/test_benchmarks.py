@@ -53,7 +53,7 @@ def test_config_applies_the_records_overrides_then_the_callers():
     # the scale's shared preset still applies (smoke batch), and an explicit change wins
     assert ROBOSUITE.config(ILConfig, "smoke").batch_size == ILConfig.at("smoke").batch_size
     assert ROBOSUITE.config(ILConfig, "lite", steps=7).steps == 7
-    assert ROBOSUITE.config(EvalConfig, "lite").seeds == (0,) and METAWORLD.config(EvalConfig, "lite").seeds == (0, 1, 2)
+    assert ROBOSUITE.config(EvalConfig, "lite").episodes_per_task == 50 and METAWORLD.config(EvalConfig, "lite").episodes_per_task == 20
     smoke = METAWORLD.config(CollectConfig, "smoke")
     assert smoke.tasks == ("reach", "drawer-open", "pick-place") and smoke.episodes_per_task == 3
     robo = ROBOSUITE.config(CollectConfig, "lite")

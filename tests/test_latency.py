@@ -119,7 +119,7 @@ def test_checkpoint_files_follow_the_run_folders_naming(tmp_path):
     files = latency.checkpoint_files(folder.paths.checkpoints, "robosuite/lift", 2)
     assert files == {"teacher": folder.checkpoint(series.NFIQL, "robosuite/lift", 2),
                      "student": folder.checkpoint(series.STUDENT, "robosuite/lift", 2),
-                     "bc": folder.checkpoint(series.IL_BC, "robosuite/lift")}
+                     "bc": folder.checkpoint(series.IL_BC, "robosuite/lift", 2)}
     assert files["teacher"].name == "03_nfiql_robosuite_lift_s2.pt"  # the names users see on disk
 
 

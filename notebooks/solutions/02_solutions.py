@@ -55,8 +55,9 @@ il_cfg = folder.config(ILConfig, mw_name)
 eval_cfg = folder.config(EvalConfig, mw_name)
 eval_seed = folder.seeds(mw_name)[0]
 data = folder.data(mw_name, il_cfg.val_fraction)
-trained = {(mw_name, kind): dict(model=il.load_policy(kind, data, folder.flow_config(mw_name), il_cfg,
-                                                      folder.upstream(series.IL_STEMS[kind], mw_name)))
+shown = {mw_name: eval_seed}  # notebook 02's figures and checks show its first stage seed
+trained = {(mw_name, kind, eval_seed): dict(model=il.load_policy(kind, data, folder.flow_config(mw_name), il_cfg,
+                                                      folder.upstream(series.IL_STEMS[kind], mw_name, eval_seed)))
            for kind in il.KINDS}
 
 # notebook 02's anchor states (section 4): clean-expert steps, drawn with the same generator
@@ -84,7 +85,7 @@ print(f"{mw_name}: {len(data.train)} training windows, {len(data.val)} validatio
 # 200 chunks drawn at $T = 1$ at the same state.
 
 # %%
-flow_policy, i = trained[(mw_name, "flow")]["model"], anchors[0]
+flow_policy, i = trained[(mw_name, "flow", shown[mw_name])]["model"], anchors[0]
 obs0, task0 = torch.as_tensor(data.train.obs[i:i + 1]), torch.as_tensor(data.train.task[i:i + 1])
 with torch.no_grad():
     chunk0 = torch.as_tensor(flow_policy.act(obs0, task0, temperature=0.0))
@@ -99,7 +100,7 @@ print(f"log pi per dim: T = 0 chunk {answer_2_1:.3f}; T = 1 samples mean {at_t1.
 
 # Exercise 2.1: the notebook's self-check
 if answer_2_1 is not None:  # self-check
-    flow_policy, i = trained[(mw_name, "flow")]["model"], anchors[0]
+    flow_policy, i = trained[(mw_name, "flow", shown[mw_name])]["model"], anchors[0]
     obs0, task0 = torch.as_tensor(data.train.obs[i:i + 1]), torch.as_tensor(data.train.task[i:i + 1])
     with torch.no_grad():
         chunk0 = torch.as_tensor(flow_policy.act(obs0, task0, temperature=0.0))
@@ -126,7 +127,7 @@ if answer_2_1 is not None:  # self-check
 # %%
 for kind in il.KINDS:
     for temperature in (0.0, 1.0):
-        s, n = success(trained[(mw_name, kind)]["model"], temperature)
+        s, n = success(trained[(mw_name, kind, eval_seed)]["model"], temperature)
         print(f"{series.IL_ROWS[kind]} at T = {temperature}: {s}/{n} held-out episodes")
 
 # %% [markdown]
@@ -177,7 +178,7 @@ with tempfile.TemporaryDirectory() as tmp:
 temperature = folder.temperature()
 print(f"flow on {chosen!r} only: {len(sub.train_episodes)} training episodes, final val NLL "
       f"{history['val_nll'][-1]:.3f} nats/dim")
-for label, model in ((f"{chosen} only", one_op), ("all data (IL)", trained[(mw_name, "flow")]["model"])):
+for label, model in ((f"{chosen} only", one_op), ("all data (IL)", trained[(mw_name, "flow", shown[mw_name])]["model"])):
     s, n = success(model, temperature)
     print(f"  {label} at T = {temperature}: {s}/{n} held-out episodes")
 
@@ -209,7 +210,7 @@ plt.show()
 
 # Exercise 2.3: the notebook's self-check
 if answer_2_3 is not None:  # self-check
-    flow_policy, val = trained[(mw_name, "flow")]["model"], data.val
+    flow_policy, val = trained[(mw_name, "flow", shown[mw_name])]["model"], data.val
     val_ops = np.array([data.val_episodes[e].attrs["operator"] for e in val.episode[val.starts]])
     mean_nll = {}
     with torch.no_grad():

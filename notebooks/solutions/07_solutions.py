@@ -174,21 +174,23 @@ for line in missing:
 # %% [markdown]
 # ## Exercise 7.3
 #
-# Notebook 02 evaluates IL on the first `EvalConfig.il_seeds` stage seeds only (one at lite:
-# IL is trained once, so more seeds only resample it), notebook 03 on every stage seed, beside
-# NF-IQL. A paired difference NF-IQL $-$ IL needs both rows on the same seeds and layouts, and
-# an interval needs several of them: only 03's file has IL on all of NF-IQL's seeds.
+# Both notebooks evaluate IL of stage seed $s$ (its own checkpoint) at temperature $T$ with
+# seed $s$ on the same held-out layouts, so the episodes are the same and so are the counts:
+# notebook 03 does not even roll them out again. The evaluator keys an evaluation by what fixes
+# it (`Evaluator.policy_key`: the checkpoint's bytes, temperature, seed, layouts) and takes an
+# earlier notebook's counts for the same key. Every seed agrees; the report still takes IL's row
+# from 03's file, where it sits beside the NF-IQL row it is paired with.
 
 # %%
-answer_7_3 = tuple(len(run["results"][series.notebook(nb).results][bench][series.IL]) for nb in ("02", "03"))
-preset = folder.config(EvalConfig, name)
-print(f"{bench}: IL's row has {answer_7_3[0]} seed(s) in notebook 02's results and {answer_7_3[1]} in 03's; "
-      f"the {SCALE} preset: il_seeds {preset.il_seeds}, stage seeds {list(preset.seeds)}")
+il_rows = [run["results"][series.notebook(nb).results][bench][series.IL] for nb in ("02", "03")]
+answer_7_3 = sum(il_rows[0].get(s) == counts for s, counts in il_rows[1].items())
+print(f"{bench}: IL's counts agree on {answer_7_3} of the {len(il_rows[1])} seed(s) of notebook 03's row")
 
 # %%
 # Exercise 7.3: the self-check of the notebook
 if answer_7_3 is not None:  # self-check
     bench_7 = report.benchmarks_of(run)[0]
-    expected = tuple(len(run["results"][series.notebook(nb).results][bench_7][series.IL]) for nb in ("02", "03"))
-    assert tuple(answer_7_3) == expected, "count the seeds of IL's row in each file"
+    il_rows = [run["results"][series.notebook(nb).results][bench_7][series.IL] for nb in ("02", "03")]
+    expected = sum(il_rows[0].get(s) == counts for s, counts in il_rows[1].items())
+    assert answer_7_3 == expected, "compare the two files' IL counts seed by seed"
     print("7.3: correct")

@@ -40,6 +40,24 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
             tmp.unlink()
 
 
+@contextmanager
+def locked(path: str | os.PathLike) -> Iterator[None]:
+    """Hold an exclusive lock for `path` (on `.<name>.lock` beside it) while the body runs, so
+    read-merge-write updates of one file by several processes (cluster jobs of one notebook
+    finishing together) happen one after another and none loses the others' rows. The lock is
+    advisory (fcntl.flock): every writer of the file must take it."""
+    import fcntl
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path.parent / f".{path.name}.lock", "a") as handle:
+        fcntl.flock(handle, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(handle, fcntl.LOCK_UN)
+
+
 # The names atomic_path's temporaries get from mkstemp: ".<target name>.<8 random chars>.tmp".
 _TEMP_NAME = re.compile(r"^\..+\.[a-z0-9_]{8}\.tmp$")
 

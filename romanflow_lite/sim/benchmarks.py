@@ -151,8 +151,9 @@ ROBOSUITE = Benchmark(
                       # lite schedule: data/findings.md, "NF-IQL schedule on robosuite"
                       "lite": dict(warmup_steps=2000, steps=3000),
                       "full": dict(warmup_steps=5000, steps=20000)},
-        # 10 envs at a time: data/findings.md, "robosuite evaluation: 10 envs at a time"
-        EvalConfig: {"*": dict(seeds=(0,), max_envs=10), "smoke": dict(episodes_per_task=1),
+        # 10 envs at a time: data/findings.md, "robosuite evaluation: 10 envs at a time"; the
+        # stage seeds are EvalConfig's (lite, full: 0-2), as MetaWorld's
+        EvalConfig: {"*": dict(max_envs=10), "smoke": dict(episodes_per_task=1),
                      "lite": dict(episodes_per_task=50), "full": dict(episodes_per_task=50)},
         CollectConfig: {"*": dict(cal_episodes=6),
                         "smoke": dict(tasks=("lift",), episodes_per_task=2, cal_iters=0),

@@ -18,6 +18,10 @@ the goal id alone, so a repeated id would replay the same episode under a determ
 the call, so a sampling policy that uses them gives the same numbers for the same seed, task
 list and batch layout.
 
+Processes. The envs may live in worker processes (`make_env_pool(..., workers=W)`, an
+`EnvProcesses` of `sim/env_processes.py`) while the policy, the episode queue and the batch stay
+here: the same loop drives both, so the episodes are the same ones with any number of workers.
+
 The per-task counts an evaluation returns go into the results schema of `base/results.py`.
 """
 from __future__ import annotations
@@ -33,6 +37,7 @@ import numpy as np
 
 from . import mt50
 from .benchmarks import METAWORLD, of_task
+from .env_processes import EnvProcesses, LocalEnvs
 from .. import series
 from ..base.files import write_json
 
@@ -62,13 +67,36 @@ class EvalRun:
     policy_calls: int = 0
 
 
+def envs_per_task(n_tasks: int, episodes_per_task: int, max_envs: int) -> int:
+    """Env instances per task of a pool: max(1, min(episodes, max_envs // n_tasks))."""
+    return max(1, min(episodes_per_task, max_envs // n_tasks))
+
+
 def make_env_pool(tasks: Sequence[str], episodes_per_task: int, max_envs: int = 50,
-                  render: bool = False, size: int = 224) -> dict[str, list]:
-    """{task: [TaskEnv, ...]}: max(1, min(episodes, max_envs // n_tasks)) envs per task, which
-    play that task's episodes in turn. Build it once to reuse across methods and seeds."""
-    per_task = max(1, min(episodes_per_task, max_envs // len(tasks)))
-    return {of_task(t).canonical(t): [of_task(t).make_env(t, render=render, size=size)
-                                      for _ in range(per_task)] for t in tasks}
+                  render: bool = False, size: int = 224, workers: int = 1):
+    """`envs_per_task` envs of each task, which play that task's episodes in turn. Build it
+    once to reuse across methods and seeds.
+
+    workers <= 1: {task: [TaskEnv, ...]} in this process; workers > 1: an `EnvProcesses` whose
+    min(workers, envs) worker processes hold them (no rendering; close it when done)."""
+    per_task = envs_per_task(len(tasks), episodes_per_task, max_envs)
+    names = [of_task(t).canonical(t) for t in tasks]
+    if min(workers, per_task * len(names)) > 1:
+        if render:
+            raise ValueError(f"make_env_pool: render=True needs in-process envs (workers=1), "
+                             f"got workers={workers}")
+        return EnvProcesses({t: per_task for t in names}, workers)
+    return {t: [of_task(t).make_env(t, render=render, size=size) for _ in range(per_task)] for t in names}
+
+
+def close_pool(envs) -> None:
+    """Close a pool of `make_env_pool`: the workers of an EnvProcesses, or each env of a dict."""
+    if isinstance(envs, EnvProcesses):
+        envs.close()
+        return
+    for task_envs in envs.values():
+        for env in task_envs:
+            getattr(env, "close", lambda: None)()
 
 
 def seed_everything(seed: int) -> None:
@@ -90,8 +118,8 @@ def _check_chunk(actions, n: int, chunk: int, action_dim: int) -> np.ndarray:
 
 def evaluate(policy: Policy, tasks: Sequence[str], episodes_per_task: int, goal_ids=None,
              seed: int = 0, chunk: int = 5, max_envs: int = 50, render: bool = False,
-             render_episodes: int = 1, size: int = 224, envs: Mapping[str, list] | None = None,
-             progress: bool = True, max_steps: int | None = None) -> EvalRun:
+             render_episodes: int = 1, size: int = 224, envs: Mapping[str, list] | EnvProcesses | None = None,
+             progress: bool = True, max_steps: int | None = None, workers: int = 1) -> EvalRun:
     """Roll `policy` out on every task for `episodes_per_task` episodes, many envs at once.
 
     goal_ids: None -> the benchmark record's `eval_ids(episodes_per_task)`; or a list used for
@@ -100,13 +128,14 @@ def evaluate(policy: Policy, tasks: Sequence[str], episodes_per_task: int, goal_
         max(1, min(episodes, max_envs // n_tasks)) env instances that play its episodes in turn.
     render: record the first `render_episodes` episodes of each task (frame after reset and
         after every step) into `EvalRun.frames`.
-    envs: optional pre-built {task: [TaskEnv, ...]} to reuse (e.g. across seeds); they must be
-        built with render=True when render is requested.
+    envs: optional pre-built pool to reuse (e.g. across seeds): {task: [TaskEnv, ...]}, or the
+        `EnvProcesses` of `make_env_pool(..., workers=W)`, which steps its envs in W processes
+        to exactly the same episodes (no rendering). Envs must be built with render=True when
+        render is requested.
     max_steps: end episodes after this many steps (a failure, like the env's own horizon,
         whichever comes first); None: the env's horizon. Only the smoke scale shortens them.
+    workers: processes of the pool built here when `envs` is None (closed at the end).
     """
-    from tqdm.auto import tqdm
-
     if not tasks:
         raise ValueError("evaluate: tasks is empty")
     if max_steps is not None and not (isinstance(max_steps, int) and max_steps >= 1):
@@ -126,16 +155,37 @@ def evaluate(policy: Policy, tasks: Sequence[str], episodes_per_task: int, goal_
         raise ValueError("evaluate: goal_ids is empty")
     if len(goal_ids) < episodes_per_task:
         goal_ids = [goal_ids[i % len(goal_ids)] for i in range(episodes_per_task)]
+    if render and isinstance(envs, EnvProcesses):
+        raise ValueError("evaluate: render=True renders in this process only; pass envs built with "
+                         "make_env_pool(..., render=True, workers=1)")
 
-    if envs is None:
-        envs = make_env_pool(tasks, episodes_per_task, max_envs, render, size)
-    missing = [t for t in tasks if not envs.get(t)]
+    own = envs is None
+    if own:
+        envs = make_env_pool(tasks, episodes_per_task, max_envs, render, size, workers)
+    try:
+        return _run(policy, benchmark, tasks, episodes_per_task, goal_ids, seed, chunk, render,
+                    render_episodes, envs if isinstance(envs, EnvProcesses) else LocalEnvs(envs),
+                    progress, max_steps)
+    finally:
+        if own:
+            close_pool(envs)
+
+
+def _run(policy, benchmark, tasks, episodes_per_task, goal_ids, seed, chunk, render, render_episodes,
+         envs: LocalEnvs | EnvProcesses, progress, max_steps) -> EvalRun:
+    """`evaluate`'s loop on a checked setup: the same for envs in this process or in workers."""
+    from tqdm.auto import tqdm
+
+    missing = [t for t in tasks if not envs.sizes.get(t)]
     if missing:
-        raise ValueError(f"evaluate: the envs pool has no env for task(s) {missing}; it covers {sorted(envs)}")
-    if render and not all(getattr(e, "render_enabled", True) for t in tasks for e in envs[t]):
+        raise ValueError(f"evaluate: the envs pool has no env for task(s) {missing}; "
+                         f"it covers {sorted(envs.sizes)}")
+    pool = [(t, k) for t in tasks for k in range(envs.sizes[t])]  # slots, in batch order
+    info = [envs.info(slot) for slot in pool]
+    if render and not all(i.render_enabled for i in info):
         raise ValueError("evaluate: render=True needs envs built with render=True")
-    pool = [(t, e) for t in tasks for e in envs[t]]
-    action_dim = pool[0][1].action_dim
+    action_dim = info[0].action_dim
+    last = [min(i.horizon, max_steps or i.horizon) for i in info]  # an episode's final step
     queue = {t: list(range(episodes_per_task)) for t in tasks}  # episode indices still to play
     ids = {t: benchmark.task_id(t) for t in tasks}
 
@@ -147,12 +197,17 @@ def evaluate(policy: Policy, tasks: Sequence[str], episodes_per_task: int, goal_
     t0 = time.perf_counter()
     while True:
         # Chunk boundary: idle envs take the next episode of their task.
-        for i, (task, env) in enumerate(pool):
+        starts = []
+        for i, (task, _) in enumerate(pool):
             if state[i] is None and queue[task]:
                 k = queue[task].pop(0)
-                obs = env.reset(goal_ids[k])
-                rec = render and k < render_episodes
-                state[i] = dict(k=k, obs=obs, t=0, frames=[env.render()] if rec else None)
+                state[i] = dict(k=k, obs=None, t=0, frames=[] if render and k < render_episodes else None)
+                starts.append(i)
+        if starts:
+            first = envs.reset([(pool[i], goal_ids[state[i]["k"]]) for i in starts],
+                               _recorded(pool, state, starts))
+            for i, obs in zip(starts, first):
+                state[i]["obs"] = obs
         live = [i for i in range(len(pool)) if state[i] is not None]
         if not live:
             break
@@ -160,24 +215,27 @@ def evaluate(policy: Policy, tasks: Sequence[str], episodes_per_task: int, goal_
         task_ids = np.array([ids[pool[i][0]] for i in live], dtype=np.int64)
         actions = _check_chunk(policy(obs, task_ids), len(live), chunk, action_dim)
         run.policy_calls += 1
-        for row, i in enumerate(live):
-            task, env = pool[i]
+        # the whole chunk, unless the episode ends inside it
+        played = envs.play([(pool[i], actions[row], last[i] - state[i]["t"]) for row, i in enumerate(live)],
+                           _recorded(pool, state, live))
+        for i, p in zip(live, played):
             st = state[i]
-            for j in range(chunk):  # the whole chunk, unless the episode ends inside it
-                st["obs"], _, success = env.step(actions[row, j])
-                st["t"] += 1
-                run.env_steps += 1
-                if st["frames"] is not None:
-                    st["frames"].append(env.render())
-                if success or st["t"] >= min(env.horizon, max_steps or env.horizon):
-                    _finish(run, task, goal_ids[st["k"]], st, success, st["t"])
-                    state[i] = None
-                    bar.update(1)
-                    break
+            st["obs"] = p.obs
+            st["t"] += p.steps
+            run.env_steps += p.steps
+            if p.success or st["t"] >= last[i]:
+                _finish(run, pool[i][0], goal_ids[st["k"]], st, p.success, st["t"])
+                state[i] = None
+                bar.update(1)
     run.wall_s = time.perf_counter() - t0
     bar.close()
     run.episodes.sort(key=lambda r: (tasks.index(r["task"]), r["episode"]))
     return run
+
+
+def _recorded(pool: list, state: list, rows: list) -> dict:
+    """{slot: its episode's frame list} for the envs among `rows` that record their episode."""
+    return {pool[i]: state[i]["frames"] for i in rows if state[i]["frames"] is not None}
 
 
 def _finish(run: EvalRun, task: str, goal_id: int, st: dict, success: bool, steps: int) -> None:

@@ -110,11 +110,11 @@ class Policies:
 
 def checkpoint_files(checkpoints: str | os.PathLike, name: str, seed: int) -> dict[str, Path]:
     """The files notebooks 03, 05 and 02 write for dataset `name` (the series manifest's names):
-    the NF-IQL teacher and the student of stage seed `seed`, and the BC baseline."""
+    the NF-IQL teacher, the student and the BC baseline of stage seed `seed`."""
     folder = Path(checkpoints)
     return {"teacher": folder / series.checkpoint_name(series.NFIQL, name, seed),
             "student": folder / series.checkpoint_name(series.STUDENT, name, seed),
-            "bc": folder / series.checkpoint_name(series.IL_BC, name)}
+            "bc": folder / series.checkpoint_name(series.IL_BC, name, seed)}
 
 
 def _randomise_heads(flow: nn.Module, seed: int) -> None:

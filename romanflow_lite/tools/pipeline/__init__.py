@@ -9,7 +9,10 @@ declared in the series manifest, romanflow_lite/series.py. One module per idea:
     stamps.py    what a finished notebook depended on, and the done/skip decision
     execute.py   one notebook on the runner's side: skip or run, timings.json, its executed copy
     worker.py    the worker process: papermill, the kernel, signals, how a run ended
-    schedule.py  run_pipeline: the order, --jobs and what waits for what
+    graph.py     what waits for what (the manifest's declared inputs against outputs)
+    schedule.py  run_pipeline: the order and --jobs
+    slurm.py     --executor slurm: the series as Slurm jobs (submitit), their dependencies and logs
+    slurm_cluster.py  a single-node Slurm in a scratch folder, for tests and trying it out
     cli.py       the command line (argparse, exit statuses); __main__.py its early signals
     errors.py    PipelineError and the exit statuses
 
@@ -19,14 +22,15 @@ papermill out of the modules' top-level imports all the same.
 """
 import importlib
 
-_SUBMODULES = ("cli", "errors", "execute", "request", "schedule", "stamps", "worker")
+_SUBMODULES = ("cli", "errors", "execute", "graph", "request", "schedule", "slurm", "slurm_cluster", "stamps", "worker")
 _EXPORTS = {
     "cli": ("EPILOG", "main"),
     "errors": ("EXIT_DISK_FULL", "EXIT_INTERRUPTED", "EXIT_KERNEL_DIED", "EXIT_NOTEBOOK", "EXIT_OK",
                "EXIT_REQUEST", "STATUS_EXIT", "PipelineError"),
     "request": ("NOTEBOOKS_DIR", "REPO_ROOT", "NotebookFile", "Run", "check_options",
                 "check_parameters_cell", "discover", "manifest_of", "parse_options", "select"),
-    "schedule": ("prerequisites", "run_pipeline"),
+    "graph": ("depends_on", "prerequisites"),
+    "schedule": ("run_pipeline",),
     "stamps": ("file_sha256", "is_done", "preset_configs", "source_sha256", "stamp_for"),
 }
 _HOME = {name: module for module, names in _EXPORTS.items() for name in names}

@@ -3,6 +3,8 @@
     python -m romanflow_lite.tools.pipeline --scale smoke|lite|full [--only 00,01] [--run-dir DIR]
                                             [--data-dir DIR] [--seed N] [--force | --fresh]
                                             [--jobs N] [--option NAME=VALUE ...]
+                                            [--executor local|slurm] [--partition P] [--cpus N]
+                                            [--mem-gb G] [--time-min M]
 
 `--option` sets the run options (`run_options.RunOptions`: which seeds, baselines on or
 off, keep already evaluated rows), the operations knobs that are not notebook parameters. Each
@@ -68,6 +70,15 @@ def parser() -> argparse.ArgumentParser:
                    help="notebooks run at once, each once the notebooks it reads from are done "
                         "(e.g. 04 and 05 together after 03; 01 and 06 time code and run alone); "
                         "each then gets its share of the CPU as TORCH_THREADS (default 1)")
+    p.add_argument("--executor", choices=("local", "slurm"), default="local",
+                   help="local: run the notebooks here (default); slurm: submit them as jobs to a Slurm "
+                        "cluster through submitit, one per notebook, dataset and stage seed, with the "
+                        "series' dependencies (tools/pipeline/slurm.py)")
+    p.add_argument("--partition", help="slurm: the partition (default: the cluster's default)")
+    p.add_argument("--cpus", type=int, default=2, help="slurm: CPUs per job (its torch threads and "
+                   "evaluation workers; default 2)")
+    p.add_argument("--mem-gb", type=float, default=8.0, help="slurm: memory per job in GB (default 8)")
+    p.add_argument("--time-min", type=int, default=240, help="slurm: time limit per job in minutes (default 240)")
     p.add_argument("--option", action="append", metavar="NAME=VALUE",
                    help="a run option (romanflow_lite.run_options.RunOptions), e.g. "
                         "seeds=[1,2], baselines=false, skip_evaluated=true, tasks=[\"lift\"], "
@@ -86,9 +97,14 @@ def main(argv: list[str] | None = None) -> int:
         options = parse_options(args.option)  # imports the simulators: still under the early handler
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, _interrupt)
+        slurm = None
+        if args.executor == "slurm":
+            from .slurm import SlurmSettings
+            slurm = SlurmSettings(partition=args.partition, cpus=args.cpus, mem_gb=args.mem_gb,
+                                  time_min=args.time_min)
         run_pipeline(scale=args.scale, only=args.only, run_dir=args.run_dir,
                      data_dir=args.data_dir, seed=args.seed, force=args.force, fresh=args.fresh,
-                     options=options, jobs=args.jobs)
+                     options=options, jobs=args.jobs, slurm=slurm)
     except PipelineError as e:
         print("pipeline: error: " + " ".join(str(e).split("\n")), file=sys.stderr)
         return e.code

@@ -59,9 +59,12 @@ def open_record(run: Run) -> dict:
     return record
 
 
-def run_notebook(run: Run, record: dict, nb: NotebookFile, threads: int | None = None) -> None:
+def run_notebook(run: Run, record: dict, nb: NotebookFile, threads: int | None = None,
+                 kernel_options: dict | None = None) -> None:
     """Skip `nb` if done, else run it and record the outcome; raise PipelineError on a fault.
-    threads: TORCH_THREADS for a notebook that declares it (a parallel run's share of the CPU)."""
+    threads: TORCH_THREADS for a notebook that declares it (a parallel run's share of the CPU).
+    kernel_options: the run options the kernel gets, if not run.options (the stamp keeps
+    run.options): a cluster run's whole-notebook job keeps its jobs' rows (skip_evaluated)."""
     with RECORD_LOCK:
         attempt = _prepare(run, record, nb, threads)
     if attempt is None:
@@ -70,7 +73,8 @@ def run_notebook(run: Run, record: dict, nb: NotebookFile, threads: int | None =
                   "DATA_DIR": str(run.data_dir)}
     if threads is not None and declares(nb.path, "TORCH_THREADS"):
         parameters["TORCH_THREADS"] = threads
-    result = run_one(nb.path, attempt.tmp, parameters, run.cwd, run.options)
+    result = run_one(nb.path, attempt.tmp, parameters, run.cwd,
+                     run.options if kernel_options is None else kernel_options)
     with RECORD_LOCK:
         _finish(run, record, attempt, result)
 

@@ -72,6 +72,7 @@ class Run:
     fresh: bool = False                  # delete the selected notebooks' checkpoints first
     jobs: int = 1                        # notebooks at once (schedule.py)
     started: float = 0.0                 # time.time() at the request: orphaned temporaries' age
+    timings_file: Path | None = None     # where this process records timings (a cluster job: its own)
 
     @property
     def paths(self) -> RunPaths:
@@ -79,7 +80,7 @@ class Run:
 
     @property
     def timings_path(self) -> Path:
-        return self.run_dir / "timings.json"
+        return self.timings_file or self.run_dir / "timings.json"
 
     def declared(self, nb: NotebookFile) -> series.Notebook:
         """The manifest's entry for `nb`: what it writes (its outputs) and reads (its inputs)."""

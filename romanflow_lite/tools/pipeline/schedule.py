@@ -11,15 +11,13 @@ from __future__ import annotations
 
 import os
 import time
-from collections.abc import Mapping
 from concurrent import futures
-from fnmatch import fnmatch
 from pathlib import Path
 
-from ... import series
 from ...config import check_scale
 from .errors import EXIT_INTERRUPTED, PipelineError, save_json
 from .execute import open_record, record_interrupted, run_notebook
+from .graph import prerequisites
 from .request import (REPO_ROOT, NotebookFile, Run, check_request, discover, lock_run_dir, manifest_of,
                       open_run_dir, release_run_dir, resolve, select)
 from .worker import stop_live_workers
@@ -29,7 +27,7 @@ def run_pipeline(scale: str = "lite", only: str | None = None, run_dir: str | Pa
                  data_dir: str | Path = "data", seed: int = 0, force: bool = False,
                  notebooks_dir: Path | None = None, cwd: Path = REPO_ROOT,
                  options: dict | None = None, fresh: bool = False, jobs: int = 1,
-                 manifest=None) -> dict:
+                 manifest=None, slurm=None) -> dict:
     """Run (part of) the series; return the timings record. Raises PipelineError on failure
     (its `code` is the exit status).
 
@@ -38,7 +36,9 @@ def run_pipeline(scale: str = "lite", only: str | None = None, run_dir: str | Pa
     force: re-execute the selected notebooks even if done. fresh: also delete their checkpoints
     first (implies force). jobs: notebooks run at once, each once those it reads from are done
     (`prerequisites`; 1: one after another). manifest: the notebooks' declarations
-    (`romanflow_lite.series.Notebook`s; default: `series.SERIES` as it is when called)."""
+    (`romanflow_lite.series.Notebook`s; default: `series.SERIES` as it is when called).
+    slurm: a slurm.SlurmSettings to run the notebooks as jobs on a Slurm cluster (slurm.py)
+    instead of here; the runner then follows the jobs and returns {job: how it ended}."""
     started = time.time()
     check_scale(scale)
     if not (isinstance(jobs, int) and jobs >= 1):
@@ -52,6 +52,9 @@ def run_pipeline(scale: str = "lite", only: str | None = None, run_dir: str | Pa
     lock = lock_run_dir(run.run_dir)
     try:
         open_run_dir(run)
+        if slurm is not None:
+            from .slurm import run_on_slurm
+            return run_on_slurm(run, slurm)
         return run_series(run)
     finally:
         release_run_dir(lock)
@@ -80,27 +83,6 @@ def run_series(run: Run) -> dict:
                                     f"{nb.path.name}, outside its cells", EXIT_INTERRUPTED) from None
     save_json(run.timings_path, record, "at the end of the run")
     return record
-
-
-def depends_on(later: NotebookFile, earlier: NotebookFile, manifest: Mapping[str, series.Notebook]) -> bool:
-    """`later` reads what `earlier` makes: a checkpoint named by `earlier`'s number
-    (checkpoints/NN_*), or a file one of `earlier`'s declared outputs names."""
-    reads, makes = manifest.get(later.number), manifest.get(earlier.number)
-    made = makes.declared_outputs if makes else []
-    for wanted in (reads.declared_inputs if reads else []):
-        if f"/checkpoints/{earlier.number}_" in wanted:
-            return True
-        if any(fnmatch(m, wanted) or fnmatch(wanted, m) for m in made):
-            return True
-    return False
-
-
-def prerequisites(notebooks: list[NotebookFile], manifest=None) -> dict[str, list[str]]:
-    """For each selected notebook, the earlier selected notebooks it must wait for (one not
-    selected is taken as done, as in a sequential run). manifest: as run_pipeline's."""
-    manifest = manifest if isinstance(manifest, Mapping) else manifest_of(manifest)
-    return {b.name: [a.name for a in notebooks if a.number < b.number and depends_on(b, a, manifest)]
-            for b in notebooks}
 
 
 def _run_parallel(run: Run, record: dict, bar) -> None:

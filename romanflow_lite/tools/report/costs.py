@@ -2,7 +2,7 @@
 time per action chunk of each policy (notebook 06's latency.json)."""
 from __future__ import annotations
 
-from typing import Mapping
+from typing import Mapping, Sequence
 
 from .markdown import md_table
 
@@ -76,3 +76,44 @@ def latency_table(latency: Mapping | None) -> str:
                   f"({paper.get('speedup', paper['teacher_ms'] / paper['student_ms'])}x) on "
                   f"{paper.get('benchmark', '?')}, H={paper.get('H', '?')}, hardware {paper.get('hardware', '?')}.\n")
     return table
+
+
+# ----------------------------------------------------------------------------- a run's jobs
+
+def job_costs(records: Sequence[Mapping]) -> dict:
+    """What a run's jobs cost (their records: RUN_DIR/notebooks/jobs/<job>.json, written by the
+    Slurm executor, tools/pipeline/slurm.py): per job its wall and CPU seconds and CPUs; the
+    total CPU seconds; and the critical path, the chain of jobs (each waiting for the one
+    before: its `deps`) with the largest summed wall time, which no number of nodes can beat.
+    Only jobs that ended well count; a dependency without a record (skipped as done) adds 0."""
+    ok = {r["job"]: r for r in records if r.get("status") == "ok"}
+    longest: dict[str, tuple[float, list[str]]] = {}
+
+    def path_to(name: str) -> tuple[float, list[str]]:  # the longest chain ending with `name`
+        if name not in longest:
+            before = max((path_to(d) for d in ok[name].get("deps", []) if d in ok), default=(0.0, []))
+            longest[name] = (before[0] + float(ok[name]["wall_s"]), before[1] + [name])
+        return longest[name]
+
+    critical = max((path_to(n) for n in ok), default=(0.0, []))
+    return {"jobs": {n: dict(notebook=r.get("notebook"), wall_s=float(r["wall_s"]), cpu_s=float(r.get("cpu_s", 0.0)),
+                              cpus=int(r.get("cpus", 1)), deps=list(r.get("deps", []))) for n, r in ok.items()},
+            "total_cpu_s": sum(float(r.get("cpu_s", 0.0)) for r in ok.values()),
+            "total_wall_s": sum(float(r["wall_s"]) for r in ok.values()),
+            "critical_path_s": critical[0], "critical_path": critical[1]}
+
+
+def job_costs_table(costs: Mapping, cores: int) -> str:
+    """Markdown: each job's wall and CPU minutes, then the total CPU time, what that is on one
+    machine of `cores` cores (the CPU time spread over them, a lower bound), and the critical
+    path (the least wall time on any number of nodes)."""
+    if not costs.get("jobs"):
+        return ""
+    lines = [[name, j["notebook"] or "?", str(j["cpus"]), f"{j['wall_s'] / 60:.1f}", f"{j['cpu_s'] / 60:.1f}"]
+             for name, j in costs["jobs"].items()]
+    table = md_table(["job", "notebook", "CPUs", "wall (min)", "CPU time (min)"], lines)
+    hours = costs["total_cpu_s"] / 3600
+    return (table + f"\nTotal: {hours:.1f} CPU-hours over {len(costs['jobs'])} jobs "
+            f"({costs['total_wall_s'] / 3600:.1f} job-hours of wall time); on one machine of {cores} cores at "
+            f"least {hours / cores:.1f} h. Critical path: {costs['critical_path_s'] / 3600:.1f} h "
+            f"({' -> '.join(costs['critical_path'])}): the least wall time on any number of nodes.\n")

@@ -40,6 +40,14 @@ def load_run(folder: str | os.PathLike) -> dict:
     return run
 
 
+def per_seed_training(run: Mapping) -> bool:
+    """Whether the run's notebook 02 trained IL and BC per stage seed (its il summary says so);
+    a run made before it did trained them once (series.seed_kind). A run without notebook 02's
+    summary is taken to be of the current series."""
+    il = run["summaries"].get("il")
+    return True if il is None else bool(il.get("per_seed_training", False))
+
+
 def missing_stages(run: Mapping) -> list[str]:
     """One line per missing stage file: which notebook to run (the report shows the rest)."""
     return [f"{file}: not found; run notebook {nb} first (same RUN_DIR and SCALE)"

@@ -11,6 +11,7 @@ from ...base import results as res
 from ...sim.benchmarks import benchmark as _benchmark
 from .markdown import interval, md_table
 from .paper import paper_claim
+from .load import per_seed_training
 from .rows import column_names, resolve_method
 
 
@@ -28,10 +29,11 @@ def claims(run: Mapping, benchmark: str) -> list[dict]:
         groups = _benchmark(benchmark).groups_of(tasks)
         fn = res.seed_difference if c.kind == "difference" else res.seed_ratio
         b_runs = table[c.b]
-        if series.seed_kind(c.b) == series.DETERMINISTIC:  # one run, met by each seed of a
+        if series.seed_kind(c.b, per_seed_training(run)) == series.DETERMINISTIC:  # one run, met by each seed of a
             b_runs = res.one_run_as_seeds(b_runs, table[a])
         columns = {col: fn(table[a], b_runs, groups, col) for col in list(groups) + ["Mean"]}
         out.append(dict(label=c.label, kind=c.kind, file=c.file, a=a, b=c.b, columns=columns,
+                        per_seed_training=per_seed_training(run),
                         paper=paper_claim(c, benchmark, tasks)))
     return out
 
@@ -77,5 +79,5 @@ def paired_seeds_cell(found: Mapping) -> str:
     """How many seeds a claim pairs, and what a seed is on each side (series.seed_kind), e.g.
     "3: training vs sampling" for NF-IQL (one network per seed) against IL (trained once)."""
     n = len(next(iter(found["columns"].values()))["seeds"])
-    kinds = [series.seed_kind(found[side]) for side in ("a", "b")]
+    kinds = [series.seed_kind(found[side], found.get("per_seed_training", True)) for side in ("a", "b")]
     return f"{n}: {kinds[0]} vs {kinds[1]}"

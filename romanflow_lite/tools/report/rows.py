@@ -11,7 +11,7 @@ import numpy as np
 from ... import series
 from ...base import results as res
 from ...sim.benchmarks import benchmark as _benchmark
-from .load import STAGE_FILES
+from .load import STAGE_FILES, per_seed_training
 
 # notebook 05 names its temperature row after T, so the row is found by the label's fixed part
 _ONE_STEP_AT_PREFIX = series.one_step_at(0)[: -len("0")]
@@ -85,10 +85,10 @@ def same_policy_as_nfiql(run: Mapping, benchmark: str, row: series.Row) -> bool:
     return alpha == 0 if row.hubl == "none" else hubl_main_method(run, benchmark) == series.hubl_row(alpha)
 
 
-def runs_of(label: str, per_seed: Mapping) -> Mapping:
+def runs_of(label: str, per_seed: Mapping, per_seed_training: bool = True) -> Mapping:
     """The seeds a row counts: all of them, or the first one of a deterministic policy (every
     seed replays the same episodes, so pooling them would count one run several times)."""
-    if series.seed_kind(label) == series.DETERMINISTIC and len(per_seed) > 1:
+    if series.seed_kind(label, per_seed_training) == series.DETERMINISTIC and len(per_seed) > 1:
         first = min(per_seed, key=int)
         return {first: per_seed[first]}
     return per_seed
@@ -104,11 +104,11 @@ def table_rows(run: Mapping, benchmark: str) -> list[dict]:
         if found is None or same_policy_as_nfiql(run, benchmark, row):
             continue
         key, method = found
-        per_seed = runs_of(method, run["results"][key][benchmark][method])
+        per_seed = runs_of(method, run["results"][key][benchmark][method], per_seed_training(run))
         tasks = sorted({t for counts in per_seed.values() for t in counts})
         groups = _benchmark(benchmark).groups_of(tasks)
         summary = res.method_summary(per_seed, groups)
-        runs = series.runs_cell(method, res.seeds_cell(summary, list(groups) + ["Mean"]))
+        runs = series.runs_cell(method, res.seeds_cell(summary, list(groups) + ["Mean"]), per_seed_training(run))
         rows.append(dict(label=row.label, file=key, method=method, notebook=STAGE_FILES[key], groups=groups,
                          summary=summary, evaluations=sum(len(c) for c in per_seed.values()), runs=runs,
                          se={c: column_se(per_seed, groups, c, summary[c]["seed_std"]) for c in summary}))
