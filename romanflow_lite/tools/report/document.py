@@ -6,7 +6,7 @@ from typing import Mapping
 
 from ...sim.benchmarks import benchmark as _benchmark
 from .paired import claims_table
-from .costs import latency_table, timings_note, timings_table
+from .costs import job_costs, job_costs_table, latency_table, timings_note, timings_table
 from .load import benchmarks_of, missing_stages
 from .tables import success_table, table_notes
 
@@ -33,4 +33,8 @@ def run_report(run: Mapping, heading: str = "###") -> str:
     tt = timings_table(run.get("timings"))
     if tt:
         parts.append(f"{heading} Cost per notebook ({timings_note(run.get('timings'))})\n\n{tt}")
+    jt = job_costs_table(job_costs(run.get("jobs") or []), (run.get("timings") or {}).get("cpu_count") or 1)
+    if jt:
+        parts.append(f"{heading} Cost per job (the Slurm executor's job records; each job's wall and CPU time, "
+                     f"and what the run takes on one machine and on many nodes)\n\n{jt}")
     return "\n".join(parts)

@@ -18,7 +18,8 @@ STAGE_FILES = {key: nb.name for key, nb in series.BY_RESULTS.items()}
 def load_run(folder: str | os.PathLike) -> dict:
     """What a run folder (runs/<scale>/, or a reference folder: the same layout) holds for the
     report: {"folder", "results": {key: results}, "summaries": {key: summary}, "latency",
-    "timings", "provenance", "missing": {file: notebook that writes it}}. Absent files are
+    "timings", "provenance", "jobs": [a Slurm run's job records], "missing": {file: notebook that
+    writes it}}. Absent files are
     listed in "missing", never an error; a damaged one is (its path is named)."""
     folder = Path(folder)
     run = {"folder": str(folder), "results": {}, "summaries": {}, "latency": None, "timings": None,
@@ -30,6 +31,9 @@ def load_run(folder: str | os.PathLike) -> dict:
                 run["results" if kind == "results" else "summaries"][key] = loader(path)
             else:
                 run["missing"][f"results/{path.name}"] = notebook
+    # a Slurm run's job records (tools/pipeline/slurm.py), for the cost of its jobs
+    run["jobs"] = [read_json(p) for p in sorted((folder / "notebooks" / "jobs").glob("*.json"))
+                   if not p.name.endswith(".timings.json")]
     for name, path, notebook in (("latency", folder / "results" / "latency.json", "06"),
                                  ("timings", folder / "timings.json", "the pipeline runner"),
                                  ("provenance", folder / "provenance.json", None)):

@@ -19,7 +19,8 @@ from ...config import SCALES, check_scale
 from .load import benchmarks_of, load_run
 
 REFERENCE_ROOT = PROJECT_ROOT / "data" / "reference"
-REFERENCE_GLOBS = ("results/*_results.json", "results/*_summary.json", "results/latency.json", "timings.json")
+REFERENCE_GLOBS = ("results/*_results.json", "results/*_summary.json", "results/latency.json", "timings.json",
+                   "notebooks/jobs/*.json")  # the last: a Slurm run's job records (their costs)
 
 
 def reference_dir(scale: str, root: str | os.PathLike = REFERENCE_ROOT) -> Path:
