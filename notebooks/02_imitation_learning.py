@@ -290,7 +290,7 @@ summary = {"scale": SCALE, "seed": SEED, "temperature": temperature, "stage_wall
                                                     final_train_nll=t["history"]["train_nll"][-1])
                      for (name, kind, seed), t in trained.items()},
            "groups": folder.summaries(results), "inputs": folder.consumed}
-summary = folder.save_summary(summary)
+summary = folder.save_summary(summary, keep=("train",))  # other seeds' entries (a job's share) stay
 print(json.dumps(summary["train"], indent=1))
 print(f"stage wall time {summary['stage_wall_s'] / 60:.1f} min")
 

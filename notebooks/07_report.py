@@ -208,9 +208,9 @@ if show_table("metaworld"):
 # The paper's Table 4 reports mean $\pm$ standard deviation over 4 training seeds (100 rollouts
 # each) on RoboMimic's human multi-operator data; our cells give the mean $\pm$ the standard
 # deviation over seeds (– with one seed) and, in brackets, the Wilson interval of the pooled
-# episodes. robosuite episodes are long, which is why its preset may run fewer stage seeds than
-# MetaWorld's (the cell below prints each benchmark's from its record); a run can add seeds with
-# `pipeline --option seeds`, and the table's seeds column says what each row has. Where a row
+# episodes. Both presets run stage seeds 0-2 at lite (the cell below prints each benchmark's from
+# its record); a run can narrow them with `pipeline --option seeds`, and the table's seeds
+# column says what each row has. Where a row
 # has one seed, the spread over seeds is unknown, and the bracket is all the uncertainty we can
 # state.
 

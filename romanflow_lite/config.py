@@ -288,6 +288,10 @@ class DistillConfig(_Preset):
     # bf16 step measured no faster (147 against 146 ms of CPU time): the teacher's fp32 targets
     # and the small student's per-op costs dominate, so bf16 would change results for nothing
     precision: str = "fp32"
+    # which student (student.STUDENTS): "one_step", eq. 14's transformer over [C; z]; "affine",
+    # one stage per teacher block updating its estimate as u * exp(s) + mu from u_0 = z, which
+    # starts as the identity of z (student.AffineStudent)
+    student: str = "one_step"
 
     PRESETS: ClassVar[dict[str, dict]] = {
         "smoke": dict(width=16, depth=1, heads=2, steps=20, batch_size=16, warmup=2,

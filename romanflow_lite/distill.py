@@ -35,7 +35,7 @@ from torch import Tensor, nn
 
 from .config import DistillConfig, FlowConfig, ILConfig
 from .il import build_policy, policy_config
-from .student import OneStepPolicy, OneStepStudent, StudentOutput
+from .student import OneStepPolicy, OneStepStudent, StudentOutput, make_student
 from .base.files import load_checkpoint
 from .trainer import Learner, check_model_config, gradient_step, load_error, lr_factor
 
@@ -275,8 +275,10 @@ class Distiller(Learner):
 def student_config(teacher: nn.Module, cfg: DistillConfig) -> dict:
     """What shapes a student's weights: its teacher's policy_config and the student's sizes
     (recorded in a distillation checkpoint, checked by `load_student`)."""
-    return {"teacher": policy_config(teacher),
-            "DistillConfig": {k: getattr(cfg, k) for k in ("width", "depth", "heads")}}
+    sizes = {k: getattr(cfg, k) for k in ("width", "depth", "heads")}
+    if cfg.student != "one_step":  # recorded only for the other kinds: older checkpoints lack it
+        sizes["student"] = cfg.student
+    return {"teacher": policy_config(teacher), "DistillConfig": sizes}
 
 
 def load_teacher(ckpt_path: str | Path, data: TrainingData, flow_cfg: FlowConfig, il_cfg: ILConfig,
@@ -302,10 +304,10 @@ def load_teacher(ckpt_path: str | Path, data: TrainingData, flow_cfg: FlowConfig
     return model.eval().requires_grad_(False)
 
 
-def build_student(teacher: nn.Module, cfg: DistillConfig, seed: int = 0) -> OneStepStudent:
-    """A fresh student for `teacher` (one stage per teacher block), initialised from `seed`."""
+def build_student(teacher: nn.Module, cfg: DistillConfig, seed: int = 0) -> nn.Module:
+    """A fresh student of kind `cfg.student` for `teacher`, initialised from `seed`."""
     torch.manual_seed(seed)
-    return OneStepStudent(teacher.flow_cfg, cfg)
+    return make_student(teacher.flow_cfg, cfg, cfg.student)
 
 
 def load_student(ckpt_path: str | Path, teacher: nn.Module, cfg: DistillConfig,
@@ -315,7 +317,7 @@ def load_student(ckpt_path: str | Path, teacher: nn.Module, cfg: DistillConfig,
     "student" (the online weights). Refuses a checkpoint made for another teacher or size."""
     if weights not in ("ema", "student"):
         raise ValueError(f"load_student: weights must be 'ema' or 'student', got {weights!r}")
-    student = OneStepStudent(teacher.flow_cfg, cfg)
+    student = make_student(teacher.flow_cfg, cfg, cfg.student)
     state = load_checkpoint(ckpt_path)
     if weights not in state:
         raise KeyError(f"{ckpt_path}: no {weights!r} weights (not a distillation checkpoint?); "

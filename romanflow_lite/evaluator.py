@@ -88,8 +88,12 @@ class Evaluator:
             n_envs = len(tasks) * rollout.envs_per_task(len(tasks), cfg.episodes_per_task, cfg.max_envs)
             self._pools[name] = rollout.make_env_pool(tasks, cfg.episodes_per_task, cfg.max_envs,
                                                       workers=eval_workers(n_envs))
-        run = rollout.evaluate(policy, tasks, cfg.episodes_per_task, seed=seed, chunk=chunk,
-                               max_envs=cfg.max_envs, envs=self._pools[name], max_steps=cfg.max_steps)
+        try:
+            run = rollout.evaluate(policy, tasks, cfg.episodes_per_task, seed=seed, chunk=chunk,
+                                   max_envs=cfg.max_envs, envs=self._pools[name], max_steps=cfg.max_steps)
+        except BaseException:  # a policy error or Ctrl-C mid-episode: the next call builds fresh envs
+            self.release(name)
+            raise
         return run.counts, dict(env_steps=run.env_steps, wall_s=run.wall_s)
 
     def policy_key(self, name: str, source: tuple, seed: int, chunk: int, temperature) -> str:

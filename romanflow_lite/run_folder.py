@@ -94,8 +94,11 @@ class RunFolder:
     def seeds(self, name: str) -> list[int]:
         """The stage seeds this invocation trains and evaluates for dataset `name`: the run's
         (`run_seeds`), less those a cluster job leaves to other jobs (options.job_seeds)."""
-        job = self.options.job_seeds
-        return [s for s in self.run_seeds(name) if job is None or s in job]
+        job, run = self.options.job_seeds, self.run_seeds(name)
+        if job is not None and not set(job) <= set(run):
+            raise ValueError(f"run option job_seeds={list(job)}: {name}'s stage seeds are {run}; "
+                             "a job's seeds must be among them")
+        return [s for s in run if job is None or s in job]
 
     def temperature(self, value: float | None = None) -> float:
         """The AR-NF's sampling temperature: `value` (a notebook's TEMPERATURE), else the scale's."""

@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 # ----------------------------------------------------------------------------- checkpoint stems
 
 TOY_FLOW = "01_toy_flow"
-IL_FLOW = "02_il_flow"            # the AR-NF of Stage I (eq. 6); one per dataset (no seed)
+IL_FLOW = "02_il_flow"            # the AR-NF of Stage I (eq. 6), per dataset and stage seed
 IL_BC = "02_il_bc"                # the Gaussian-MLP BC baseline
 NFIQL = "03_nfiql"                # Stage II: the AR-NF actor and its critics, per stage seed
 CONTROL = "03_control"            # the plain-NLL control: the same extra steps without critics

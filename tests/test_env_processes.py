@@ -21,7 +21,8 @@ from romanflow_lite.config import EvalConfig
 from romanflow_lite.sim import mt50
 from romanflow_lite.sim import robosuite_tasks as rt
 from romanflow_lite.sim import rollout as ev
-from romanflow_lite.sim.env_processes import EnvProcesses, EnvWorkerError, WORKERS_VAR, eval_workers
+from romanflow_lite.sim.env_processes import (EnvProcesses, EnvWorkerError, WORKERS_PER_CPU, WORKERS_VAR,
+                                             eval_workers)
 from romanflow_lite.tools import bench
 
 pytestmark = pytest.mark.usefixtures("one_thread")
@@ -219,7 +220,8 @@ def test_workers_die_with_a_killed_parent():
 def test_eval_workers_from_the_environment(monkeypatch):
     monkeypatch.delenv(WORKERS_VAR, raising=False)
     cpus = len(os.sched_getaffinity(0))
-    assert eval_workers() == cpus and eval_workers(1) == 1 and eval_workers(1000) == cpus
+    per = WORKERS_PER_CPU * cpus  # more workers than cores: the kernel balances lockstep envs
+    assert eval_workers() == per and eval_workers(1) == 1 and eval_workers(1000) == per and eval_workers(3) == min(3, per)
     for text, want, n_envs in (("3", 3, None), (" 4 ", 4, 10), ("3", 2, 2), ("1", 1, 50)):
         monkeypatch.setenv(WORKERS_VAR, text)
         assert eval_workers(n_envs) == want

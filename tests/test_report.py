@@ -99,7 +99,7 @@ def test_rows_come_from_the_file_that_evaluated_them_on_every_seed(tmp_path):
     rows = {r["label"]: r for r in report.table_rows(run, "metaworld")}
     assert list(rows) == ["BC", "filtered BC", "Gaussian IQL", "IL", "NF-IQL", "NF-IQL + HUBL", "One-Step"]
     # 03's NF-IQL has alpha 0 on MetaWorld: 04's no-HUBL row is that same run, not repeated
-    assert (rows["IL"]["file"], rows["IL"]["summary"]["Mean"]["seeds"]) == ("nfiql", 3)    # not 02's one seed
+    assert (rows["IL"]["file"], rows["IL"]["summary"]["Mean"]["seeds"]) == ("nfiql", 3)    # beside NF-IQL, on its seeds
     # filtered BC acts with its mean: one run, though 04's file holds it at two seeds
     assert (rows["filtered BC"]["file"], rows["filtered BC"]["summary"]["Mean"]["seeds"]) == ("nfiql", 1)
     assert rows["filtered BC"]["runs"] == "1 run (deterministic)"

@@ -53,3 +53,10 @@ def test_job_seeds_narrow_the_seeds_a_notebook_runs_not_the_runs(tmp_path):
     assert folder.seeds("metaworld") == [1]
     whole = RunFolder("05", "lite", 0, tmp_path / "run", tmp_path / "data", ["metaworld"], options=RunOptions())
     assert whole.seeds("metaworld") == whole.run_seeds("metaworld") == [0, 1, 2]
+
+
+def test_job_seeds_outside_the_runs_seeds_are_refused(tmp_path):
+    folder = RunFolder("02", "lite", 0, tmp_path / "run", tmp_path / "data", ["metaworld"],
+                       options=RunOptions.make(job_seeds=[3]))
+    with pytest.raises(ValueError, match=r"job_seeds=\[3\]: metaworld's stage seeds are \[0, 1, 2\]"):
+        folder.seeds("metaworld")

@@ -173,3 +173,17 @@ def test_bad_inputs_raise_clear_errors():
         make_student(FLOW, CFG, "gauss")
     assert STUDENTS == ("one_step", "affine")
     assert type(make_student(FLOW, CFG)) is OneStepStudent
+
+
+def test_the_distillation_builds_and_reloads_the_student_its_config_names(tmp_path):
+    from romanflow_lite import distill
+    from romanflow_lite.config import DistillConfig, FlowConfig
+    from romanflow_lite.student import AffineStudent, OneStepStudent
+
+    class Teacher:  # build_student reads only the teacher's flow config
+        flow_cfg = FlowConfig.at("smoke")
+    cfg = DistillConfig.at("smoke", student="affine")
+    assert isinstance(distill.build_student(Teacher(), cfg), AffineStudent)
+    assert isinstance(distill.build_student(Teacher(), DistillConfig.at("smoke")), OneStepStudent)
+    with pytest.raises(ValueError, match=r"unknown student kind 'other'"):
+        distill.build_student(Teacher(), DistillConfig.at("smoke", student="other"))

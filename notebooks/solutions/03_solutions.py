@@ -87,8 +87,8 @@ eval_cfg0 = folder.config(EvalConfig, name0)
 def train_at(b, kinds=("flow", "gauss")):
     """NF-IQL at beta `b` from notebook 02's IL policies, in a temporary checkpoint: {kind: actor}."""
     flow_cfg = folder.flow_config(name0)
-    models = {"flow": lambda: il.load_policy("flow", data0, flow_cfg, il_cfg0, folder.upstream(series.IL_FLOW, name0)),
-              "gauss": lambda: il.load_policy("bc", data0, flow_cfg, il_cfg0, folder.upstream(series.IL_BC, name0))}
+    models = {"flow": lambda: il.load_policy("flow", data0, flow_cfg, il_cfg0, folder.upstream(series.IL_FLOW, name0, seed0)),
+              "gauss": lambda: il.load_policy("bc", data0, flow_cfg, il_cfg0, folder.upstream(series.IL_BC, name0, seed0))}
     actors = {k: offline_rl.Actor(models[k](), b, clip0) for k in kinds}
     critics, value = offline_rl.build_critics(data0.obs_dim, data0.n_tasks, record0.chunk, record0.action_dim,
                                               rl_cfg0, data0.stats, seed=seed0)

@@ -154,7 +154,7 @@ if answer_4_1 is not None:  # self-check
 # %%
 seed = folder.seeds(first)[0]
 cfg_1 = folder.config(NFIQLConfig, first, hubl_alpha=1.0)
-il_ckpt = folder.upstream(series.IL_FLOW, first)
+il_ckpt = folder.upstream(series.IL_FLOW, first, seed)
 critics, value = offline_rl.build_critics(data.obs_dim, data.n_tasks, folder.record(first).chunk,
                                           folder.record(first).action_dim, cfg_1, data.stats, seed=seed)
 flow = il.load_policy("flow", data, folder.flow_config(first), il_cfg[first], il_ckpt)

@@ -133,7 +133,7 @@ METAWORLD = Benchmark(
 
 # robosuite: one network per task (Lift, Can and Square observe objects of different sizes, as in
 # RoboMimic's per-task training), ~30x less data than MT50, so far fewer steps; evaluation episodes
-# are 500 steps long, so one evaluation seed.
+# are 500 steps long, so 10 envs step together (EvalConfig's max_envs below).
 ROBOSUITE = Benchmark(
     name="robosuite", title="robosuite Lift/Can/Square", code=1, tasks=tuple(rt.ROBOSUITE_TASKS),
     groups=None, chunk=10, action_dim=rt.ACTION_DIM, obs_label="low-dim state (robomimic keys; Square adds its grasp geometry)",

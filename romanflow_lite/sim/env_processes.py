@@ -25,8 +25,11 @@ and closes them), and Linux's PR_SET_PDEATHSIG sends them SIGTERM when the threa
 them dies, however it dies, so none outlives its parent. An env that raises comes back as an
 `EnvWorkerError` naming the task and the worker.
 
-    with rollout.make_env_pool(tasks, episodes, max_envs, workers=eval_workers()) as envs:
+    envs = rollout.make_env_pool(tasks, episodes, max_envs, workers=eval_workers())
+    try:
         run = rollout.evaluate(policy, tasks, episodes, envs=envs)
+    finally:
+        rollout.close_pool(envs)   # a dict of in-process envs for one worker, else EnvProcesses
 
 `eval_workers` gives the evaluator's worker count: $ROMANFLOW_EVAL_WORKERS, else the CPUs this
 process may use, never more than the envs.
@@ -69,12 +72,22 @@ class EnvWorkerError(RuntimeError):
     """An env raised inside a worker process (the message names the task and the worker)."""
 
 
+# Workers per CPU by default. The envs of one round step in lockstep (the policy needs every
+# env's observation), and their step costs differ (contacts), so with one worker per core the
+# round waits for the slowest worker's envs; more workers than cores let the kernel balance
+# them. robosuite Lift at lite (10 envs, 50 episodes of 500 steps, an untrained lite AR-NF), 2
+# cores: 1.57x one process's episodes per second with 2 workers, 1.72x with 8, 1.82x with 10
+# (README, "Evaluation over worker processes"); so by default one worker per env up to 5 per CPU.
+WORKERS_PER_CPU = 5
+
+
 def eval_workers(n_envs: int | None = None) -> int:
     """Worker processes for an evaluation of `n_envs` envs: $ROMANFLOW_EVAL_WORKERS (a whole
-    number >= 1) if set, else the CPUs this process may use; never more than `n_envs`."""
+    number >= 1) if set, else WORKERS_PER_CPU per CPU this process may use; never more than
+    `n_envs`."""
     text = os.environ.get(WORKERS_VAR)
     if text is None:
-        workers = usable_cpus()
+        workers = WORKERS_PER_CPU * usable_cpus()
     elif re.fullmatch(r"\s*[0-9]+\s*", text) and int(text) >= 1:
         workers = int(text)
     else:

@@ -25,7 +25,9 @@ Resume. Submitting again skips every notebook whose stamp says done (as the loca
 and every part whose record says it ended well under the same settings, unless a job it waits
 for runs again; a part that does run again reuses its finished checkpoints.
 
-A job gets `--cpus` CPUs: its TORCH_THREADS and its evaluation workers (ROMANFLOW_EVAL_WORKERS).
+A job gets `--cpus` CPUs: its TORCH_THREADS, and WORKERS_PER_CPU evaluation workers per CPU
+(ROMANFLOW_EVAL_WORKERS; sim/env_processes.py).
+A notebook that times code (01, 06: `Notebook.times_code`) gets a node to itself (--exclusive).
 """
 from __future__ import annotations
 
@@ -75,6 +77,8 @@ class Job:
     nb: NotebookFile
     options: dict | None = None     # a part's run options; None: the whole notebook
     deps: list[str] = field(default_factory=list)
+    dataset: str | None = None      # a part's dataset and stage seed
+    seed: int | None = None
 
     @property
     def whole(self) -> bool:
@@ -113,7 +117,7 @@ def plan(run: Run) -> list[Job]:
                         for u in ups]
                 name = _part_name(nb, dataset, seed)
                 parts[nb.name][(dataset, seed)] = name
-                jobs.append(Job(name, nb, options, deps))
+                jobs.append(Job(name, nb, options, deps, dataset, seed))
         jobs.append(Job(nb.number, nb, deps=list(parts[nb.name].values())))
     return jobs
 
@@ -129,14 +133,27 @@ def _spec(run: Run, job: Job, settings: SlurmSettings) -> dict:
     return {"job": job.name, "notebook": str(job.nb.path), "number": job.nb.number, "scale": run.scale,
             "seed": run.seed, "run_dir": str(run.run_dir), "data_dir": str(run.data_dir), "cwd": str(run.cwd),
             "run_options": run.options, "options": job.options, "force": run.force, "cpus": settings.cpus,
-            "deps": list(job.deps),
-            "stamp": _part_stamp(run, job) if not job.whole else None}
+            "deps": list(job.deps), "dataset": job.dataset, "stage_seed": job.seed,
+            "exclusive": run.declared(job.nb).times_code}
 
 
-def _part_stamp(run: Run, job: Job) -> dict:
-    """What a part depended on, as far as the runner can tell at submission (its inputs are
-    other jobs' outputs, checked by the trainer's recorded inputs when it runs)."""
-    return stamp_for(replace(run, options=job.options), job.nb)
+def part_inputs(run: Run, job: Job) -> dict:
+    """sha256 of what a part reads: its dataset and the upstream checkpoints of its dataset and
+    stage seed (checkpoints/NN_<stem>_<dataset>_s<seed>*.pt of the notebooks it reads)."""
+    from ... import series
+    from ...sim import collect
+
+    files = {"dataset": collect.dataset_path(run.data_dir, run.scale, job.dataset)}
+    tail = series.checkpoint_name("X", job.dataset, job.seed)[2:-3]  # "_<dataset>_s<seed>"
+    for stem in run.declared(job.nb).reads:
+        for path in sorted(run.paths.checkpoints.glob(f"{stem}*{tail}*.pt")):
+            files[path.name] = path
+    return identities({k: [p] for k, p in files.items()})
+
+
+def part_stamp(run: Run, job: Job) -> dict:
+    """What a part depended on: the notebook, settings, presets, its options and its inputs."""
+    return stamp_for(replace(run, options=job.options), job.nb, part_inputs(run, job))
 
 
 def execute_job(spec: dict) -> dict:
@@ -144,11 +161,19 @@ def execute_job(spec: dict) -> dict:
     naming the notebook, cell and cause when it fails, so Slurm marks the job failed."""
     from .worker import run_one
 
-    os.environ["ROMANFLOW_EVAL_WORKERS"] = str(spec["cpus"])
+    from ...sim.env_processes import WORKERS_PER_CPU, WORKERS_VAR
+
+    # the job's CPUs, not the node's (under task/none a job may run on every CPU of its node)
+    os.environ[WORKERS_VAR] = str(WORKERS_PER_CPU * spec["cpus"])
     folder = job_folder(Path(spec["run_dir"]))
     folder.mkdir(parents=True, exist_ok=True)
     nb = NotebookFile(spec["number"], Path(spec["notebook"]))
-    threads = spec["cpus"] if declares(nb.path, "TORCH_THREADS") else None
+    # a notebook with a node to itself sets its own threads (06 times at 1 and at all cores)
+    threads = spec["cpus"] if declares(nb.path, "TORCH_THREADS") and not spec.get("exclusive") else None
+    run = _job_run(spec, nb, folder)
+    # a part's stamp is taken here, where the jobs it waits for are done: the inputs it runs on
+    stamp = None if spec["options"] is None else part_stamp(
+        run, Job(spec["job"], nb, spec["options"], dataset=spec["dataset"], seed=spec["stage_seed"]))
     record = {"job": spec["job"], "notebook": nb.name, "options": spec["options"], "deps": spec.get("deps", []),
               "node": socket.gethostname(), "slurm_job_id": os.environ.get("SLURM_JOB_ID"),
               "cpus": spec["cpus"], "started": time.strftime("%Y-%m-%dT%H:%M:%S"), "status": "running"}
@@ -156,7 +181,7 @@ def execute_job(spec: dict) -> dict:
     cpu0 = _children_cpu_s()
     start = time.perf_counter()
     if spec["options"] is None:
-        status, error, extra = _run_whole(spec, nb, threads, folder)
+        status, error, extra = _run_whole(spec, run, nb, threads)
     else:
         parameters = {"SCALE": spec["scale"], "SEED": spec["seed"], "RUN_DIR": spec["run_dir"],
                       "DATA_DIR": spec["data_dir"]}
@@ -172,7 +197,7 @@ def execute_job(spec: dict) -> dict:
                       status == "ok")
     record.update({"status": status, "wall_s": round(time.perf_counter() - start, 2),
                    "cpu_s": round(_children_cpu_s() - cpu0, 2), "finished": time.strftime("%Y-%m-%dT%H:%M:%S"),
-                   "stamp": spec["stamp"], **{k: v for k, v in extra.items() if v is not None}})
+                   "stamp": stamp, **{k: v for k, v in extra.items() if v is not None}})
     if error:
         record["error"] = error
     write_json(folder / f"{spec['job']}.json", record)
@@ -186,12 +211,16 @@ def _children_cpu_s() -> float:
     return use.ru_utime + use.ru_stime
 
 
-def _run_whole(spec: dict, nb: NotebookFile, threads: int | None, folder: Path) -> tuple[str, str | None, dict]:
+def _job_run(spec: dict, nb: NotebookFile, folder: Path) -> Run:
+    """The request as the job sees it: the run's settings, this notebook, its own timings file."""
+    return Run(scale=spec["scale"], seed=spec["seed"], run_dir=Path(spec["run_dir"]),
+               data_dir=Path(spec["data_dir"]), cwd=Path(spec["cwd"]), notebooks=(nb,), manifest=manifest_of(),
+               options=spec["run_options"], force=spec["force"], timings_file=folder / f"{spec['job']}.timings.json")
+
+
+def _run_whole(spec: dict, run: Run, nb: NotebookFile, threads: int | None) -> tuple[str, str | None, dict]:
     """The whole notebook, through the local runner's run_notebook (stamp, executed copy,
     timings): its own timings file, then its entry merged into the run's timings.json."""
-    run = Run(scale=spec["scale"], seed=spec["seed"], run_dir=Path(spec["run_dir"]),
-              data_dir=Path(spec["data_dir"]), cwd=Path(spec["cwd"]), notebooks=(nb,), manifest=manifest_of(),
-              options=spec["run_options"], force=spec["force"], timings_file=folder / f"{spec['job']}.timings.json")
     record = open_record(run)
     kernel_options = {**(spec["run_options"] or {}), "skip_evaluated": True}  # the parts' rows stay
     status, error = "ok", None
@@ -228,7 +257,7 @@ def skipped(run: Run, jobs: list[Job]) -> set[str]:
         elif not job.whole and not run.force and all(d in skip for d in job.deps):
             path = job_folder(run.run_dir) / f"{job.name}.json"
             rec = read_json(path) if path.exists() else {}
-            if rec.get("status") == "ok" and rec.get("stamp") == _part_stamp(run, job):
+            if rec.get("status") == "ok" and rec.get("stamp") == part_stamp(run, job):
                 skip.add(job.name)
     return skip
 
@@ -251,6 +280,13 @@ def run_on_slurm(run: Run, settings: SlurmSettings) -> dict:
     if executor.cluster != "slurm":
         raise PipelineError("--executor slurm: no Slurm cluster here (sbatch not found or not answering); "
                             "run without --executor for the local runner")
+    ledger = run.run_dir / "slurm" / "submitted.json"  # {job: Slurm id} of the last submission
+    earlier = read_json(ledger) if ledger.exists() else {}
+    alive = _queued([str(i) for i in earlier.values()])
+    if alive:
+        raise PipelineError(f"jobs of an earlier submission to {run.run_dir} are still queued or running "
+                            f"(Slurm ids {', '.join(sorted(alive))}): wait for them, or cancel them "
+                            f"(scancel {' '.join(sorted(alive))}) and submit again")
     submitted: dict[str, object] = {}
     try:
         for job in jobs:
@@ -258,6 +294,8 @@ def run_on_slurm(run: Run, settings: SlurmSettings) -> dict:
                 continue
             ids = [submitted[d].job_id for d in job.deps if d in submitted]
             extra = {"kill_on_invalid_dep": "yes"}
+            if run.declared(job.nb).times_code:  # its tables are timings: a node of its own
+                extra["exclusive"] = True
             if ids:
                 extra["dependency"] = "afterok:" + ":".join(ids)
             executor.update_parameters(name=f"romanflow-{job.name}", timeout_min=settings.time_min,
@@ -265,6 +303,7 @@ def run_on_slurm(run: Run, settings: SlurmSettings) -> dict:
                                        tasks_per_node=1, slurm_partition=settings.partition,
                                        slurm_additional_parameters=extra)
             submitted[job.name] = executor.submit(execute_job, _spec(run, job, settings))
+            write_json(ledger, {n: j.job_id for n, j in submitted.items()})
             tqdm.write(f"submitted job {job.name}: Slurm job {submitted[job.name].job_id}"
                        + (f", after {', '.join(d for d in job.deps if d in submitted)}" if ids else ""),
                        file=sys.stderr)
@@ -273,6 +312,9 @@ def run_on_slurm(run: Run, settings: SlurmSettings) -> dict:
         _cancel(submitted)
         raise PipelineError(f"interrupted by the user ({e or 'SIGINT'}): cancelled the submitted jobs "
                             f"{', '.join(submitted) or '(none)'}", EXIT_INTERRUPTED) from None
+    except BaseException:  # a failed submission or squeue: no job goes on without its runner
+        _cancel(submitted)
+        raise
     failed = {n: s for n, s in states.items() if s != "ok"}
     if failed:
         lines = [f"{n} {s} (log {_log_of(submitted[n])})" for n, s in failed.items()]

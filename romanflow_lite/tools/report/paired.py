@@ -77,7 +77,8 @@ def claims_table(run: Mapping, benchmark: str) -> str:
 
 def paired_seeds_cell(found: Mapping) -> str:
     """How many seeds a claim pairs, and what a seed is on each side (series.seed_kind), e.g.
-    "3: training vs sampling" for NF-IQL (one network per seed) against IL (trained once)."""
+    "3: training vs training" for NF-IQL against IL (one network per seed each), "3: training vs
+    sampling" where IL was trained once (runs made before per-seed training)."""
     n = len(next(iter(found["columns"].values()))["seeds"])
     kinds = [series.seed_kind(found[side], found.get("per_seed_training", True)) for side in ("a", "b")]
     return f"{n}: {kinds[0]} vs {kinds[1]}"
