@@ -29,67 +29,50 @@ find_python() {
     return 1
 }
 
-# The browser test of the widget (tests/test_browser_widget.py) drives Debian's chromium through
-# the playwright package (requirements.txt); Playwright's own browser download is not used.
-# `./run.sh setup` and `./run.sh test` install it when it is missing and we are root; otherwise
-# the test skips and says how (in CI, ROMANFLOW_CI=1, a missing chromium fails set-up instead).
-setup_chromium() {
-    command -v "${ROMANFLOW_CHROMIUM:-chromium}" >/dev/null 2>&1 && return 0
-    local how="apt-get install -y chromium"
+# Debian packages some tests need: installed when missing and we are root; otherwise the tests
+# skip and say how (in CI, ROMANFLOW_CI=1, a missing package fails set-up instead).
+#   apt_install NAME LOGNAME "PURPOSE" PACKAGE...
+apt_install() {
+    local name=$1 logname=$2 purpose=$3
+    shift 3
+    local how="apt-get install -y $*"
     if [[ $(id -u) -ne 0 ]] || ! command -v apt-get >/dev/null 2>&1; then
-        echo "run.sh: chromium is missing, so the widget's browser test will skip" \
-            "(install it with: sudo $how)" >&2
-        [[ "${ROMANFLOW_CI:-}" != 1 ]] || { echo "run.sh: CI needs chromium" >&2; return 1; }
+        echo "run.sh: $name is missing, so $purpose will skip (install it with: sudo $how)" >&2
+        [[ "${ROMANFLOW_CI:-}" != 1 ]] || { echo "run.sh: CI needs $name" >&2; return 1; }
         return 0
     fi
-    local log="${TMPDIR:-/tmp}/romanflow-apt-chromium.log" start=$SECONDS
-    echo "run.sh: installing Debian's chromium for the widget's browser test ($how, 1-2 min;" \
-        "log: $log)" >&2
-    if ! DEBIAN_FRONTEND=noninteractive apt-get install -y -q chromium >"$log" 2>&1; then
+    local log="${TMPDIR:-/tmp}/romanflow-apt-$logname.log" start=$SECONDS
+    echo "run.sh: installing Debian's $name for $purpose ($how; log: $log)" >&2
+    if ! DEBIAN_FRONTEND=noninteractive apt-get install -y -q "$@" >"$log" 2>&1; then
         # a fresh image has no package lists yet
         apt-get update -q >>"$log" 2>&1 &&
-            DEBIAN_FRONTEND=noninteractive apt-get install -y -q chromium >>"$log" 2>&1 || {
+            DEBIAN_FRONTEND=noninteractive apt-get install -y -q "$@" >>"$log" 2>&1 || {
             tail -n 5 "$log" >&2
-            echo "run.sh: could not install chromium; the widget's browser test will skip" >&2
+            echo "run.sh: could not install $name; $purpose will skip" >&2
             [[ "${ROMANFLOW_CI:-}" != 1 ]] || return 1
             return 0
         }
     fi
-    echo "run.sh: chromium installed in $((SECONDS - start)) s" >&2
+    echo "run.sh: $name installed in $((SECONDS - start)) s" >&2
 }
 
-# The Slurm tests (tests/test_slurm_cluster.py, and the pipeline's Slurm executor) start a real
-# single-node cluster with romanflow_lite.tools.pipeline.slurm_cluster: Debian's Slurm daemons and
-# munge, run as root. Installed, skipped or failed exactly as chromium is above.
+# The browser test of the widget (tests/test_browser_widget.py) drives Debian's chromium through
+# the playwright package (requirements.txt); Playwright's own browser download is not used.
+setup_chromium() {
+    command -v "${ROMANFLOW_CHROMIUM:-chromium}" >/dev/null 2>&1 && return 0
+    apt_install chromium chromium "the widget's browser test" chromium
+}
+
+# The Slurm tests (tests/test_slurm_cluster.py, tests/test_slurm_pipeline.py) start a real
+# single-node cluster with romanflow_lite.tools.pipeline.slurm_cluster: Debian's Slurm daemons
+# and munge, run as root.
 setup_slurm() {
-    local tool missing=0
+    local tool
     for tool in slurmctld slurmd sbatch munged; do
         # the daemons live in /usr/sbin, which a non-root PATH may lack
-        PATH="$PATH:/usr/sbin:/sbin" command -v "$tool" >/dev/null 2>&1 || missing=1
+        PATH="$PATH:/usr/sbin:/sbin" command -v "$tool" >/dev/null 2>&1 ||
+            { apt_install Slurm slurm "the Slurm tests" slurmctld slurmd slurm-client munge; return; }
     done
-    [[ $missing -eq 1 ]] || return 0
-    local pkgs=(slurmctld slurmd slurm-client munge)
-    local how="apt-get install -y ${pkgs[*]}"
-    if [[ $(id -u) -ne 0 ]] || ! command -v apt-get >/dev/null 2>&1; then
-        echo "run.sh: Slurm or munge is missing, so the Slurm tests will skip" \
-            "(install them with: sudo $how; they run as root)" >&2
-        [[ "${ROMANFLOW_CI:-}" != 1 ]] || { echo "run.sh: CI needs Slurm" >&2; return 1; }
-        return 0
-    fi
-    local log="${TMPDIR:-/tmp}/romanflow-apt-slurm.log" start=$SECONDS
-    echo "run.sh: installing Debian's Slurm for the Slurm tests ($how, under 1 min;" \
-        "log: $log)" >&2
-    if ! DEBIAN_FRONTEND=noninteractive apt-get install -y -q "${pkgs[@]}" >"$log" 2>&1; then
-        # a fresh image has no package lists yet
-        apt-get update -q >>"$log" 2>&1 &&
-            DEBIAN_FRONTEND=noninteractive apt-get install -y -q "${pkgs[@]}" >>"$log" 2>&1 || {
-            tail -n 5 "$log" >&2
-            echo "run.sh: could not install Slurm; the Slurm tests will skip" >&2
-            [[ "${ROMANFLOW_CI:-}" != 1 ]] || return 1
-            return 0
-        }
-    fi
-    echo "run.sh: Slurm installed in $((SECONDS - start)) s" >&2
 }
 
 setup() {

@@ -41,6 +41,17 @@ class StudentOutput:
     actions: Tensor       # (B, H, d) a-hat, the clean action chunk
 
 
+def sample_latent(student: nn.Module, context: Tensor, temperature: float,
+                  generator: torch.Generator | None = None) -> Tensor:
+    """z ~ N(0, temperature^2 I) of shape (B, H, d) for a student's `generate`, in its dtype and
+    device (those of its `latent_pos`); temperature 0 gives z = 0."""
+    if not temperature >= 0:
+        raise ValueError(f"temperature must be >= 0, got {temperature}")
+    p = student.latent_pos
+    shape = (context.shape[0], student.flow_cfg.chunk, student.flow_cfg.action_dim)
+    return temperature * torch.randn(shape, generator=generator, dtype=p.dtype, device=p.device)
+
+
 class OneStepStudent(nn.Module):
     """g_psi: (z (B, H, d), context C (B, n_context, context_dim)) -> StudentOutput.
 
@@ -102,12 +113,7 @@ class OneStepStudent(nn.Module):
                  generator: torch.Generator | None = None) -> Tensor:
         """Actions (B, H, d) from z ~ N(0, temperature^2 I) in one pass; temperature 0 (the
         default) gives z = 0, the chunk the student is evaluated with."""
-        if not temperature >= 0:
-            raise ValueError(f"temperature must be >= 0, got {temperature}")
-        p = self.latent_pos
-        shape = (context.shape[0], self.flow_cfg.chunk, self.flow_cfg.action_dim)
-        z = temperature * torch.randn(shape, generator=generator, dtype=p.dtype, device=p.device)
-        return self.actions(z, context)
+        return self.actions(sample_latent(self, context, temperature, generator), context)
 
     def actions(self, z: Tensor, context: Tensor) -> Tensor:
         """a-hat (B, H, d) alone: `forward(z, context).actions`, bit for bit, by the same
@@ -302,12 +308,7 @@ class AffineStudent(nn.Module):
                  generator: torch.Generator | None = None) -> Tensor:
         """Actions (B, H, d) from z ~ N(0, temperature^2 I), drawn as OneStepStudent.generate
         draws it; temperature 0 (the default) gives z = 0."""
-        if not temperature >= 0:
-            raise ValueError(f"temperature must be >= 0, got {temperature}")
-        p = self.latent_pos
-        shape = (context.shape[0], self.flow_cfg.chunk, self.flow_cfg.action_dim)
-        z = temperature * torch.randn(shape, generator=generator, dtype=p.dtype, device=p.device)
-        return self.actions(z, context)
+        return self.actions(sample_latent(self, context, temperature, generator), context)
 
 
 STUDENTS = ("one_step", "affine")  # the students `make_student` builds
