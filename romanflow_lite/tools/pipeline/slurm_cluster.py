@@ -152,29 +152,29 @@ def _alive(pid: int, marker: str) -> bool:
     return marker in cmdline and stat.rsplit(")", 1)[1].split()[0] != "Z"
 
 
-def _step_sessions(conf: str) -> set[int]:
-    """The sessions of the live slurmstepd processes that this cluster's slurmd started (their
-    environment names its slurm.conf)."""
-    sessions = set()
+def _step_sids(conf: str) -> set[int]:
+    """The sids (os.getsid) of the live slurmstepd processes that this cluster's
+    slurmd started (their environment names its slurm.conf)."""
+    sids = set()
     for d in Path("/proc").iterdir():
         try:
             if (not d.name.isdigit() or not _alive(int(d.name), "slurmstepd")
                     or not (d / "cmdline").read_bytes().startswith(b"slurmstepd")):
                 continue
             if f"SLURM_CONF={conf}".encode() in (d / "environ").read_bytes().split(b"\0"):
-                sessions.add(os.getsid(int(d.name)))
+                sids.add(os.getsid(int(d.name)))
         except OSError:
             continue
-    return sessions
+    return sids
 
 
 def _kill_steps(conf: str) -> None:
     """SIGKILL what jobs left after their cluster stopped: slurmstepd setsid()s and outlives
-    slurmd, and a job's processes share its session."""
-    sessions = _step_sessions(conf)
-    for d in Path("/proc").iterdir() if sessions else ():
+    slurmd, and a job's processes share its sid."""
+    sids = _step_sids(conf)
+    for d in Path("/proc").iterdir() if sids else ():
         try:
-            if d.name.isdigit() and os.getsid(int(d.name)) in sessions:
+            if d.name.isdigit() and os.getsid(int(d.name)) in sids:
                 os.kill(int(d.name), signal.SIGKILL)
         except OSError:
             pass
@@ -311,7 +311,7 @@ class LocalCluster:
         self._wait("slurmctld has scheduled once", self._scheduler_ran)
 
     def _spawn(self, name: str, argv: list[str], marker: str) -> None:
-        # a session of its own: Ctrl-C in the caller's terminal does not reach the daemon
+        # setsid: Ctrl-C in the caller's terminal does not reach the daemon
         with open(self.folder / f"{name}.stderr", "wb") as err:
             proc = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
                                     stderr=err, start_new_session=True, env=self._daemon_env())

@@ -85,7 +85,8 @@ def job_costs(records: Sequence[Mapping]) -> dict:
     Slurm executor, tools/pipeline/slurm.py): per job its wall and CPU seconds and CPUs; the
     total CPU seconds; and the critical path, the chain of jobs (each waiting for the one
     before: its `deps`) with the largest summed wall time, which no number of nodes can beat.
-    Only jobs that ended well count; a dependency without a record (skipped as done) adds 0."""
+    Only jobs that ended well count, each with its last record (a job skipped as done keeps its
+    earlier run's); a dependency without an ok record adds 0."""
     ok = {r["job"]: r for r in records if r.get("status") == "ok"}
     longest: dict[str, tuple[float, list[str]]] = {}
 
