@@ -74,8 +74,10 @@ class Evaluator:
                 how = f"in {cost['wall_s']:.0f} s"
             s, n = (sum(c[k] for c in counts.values()) for k in ("successes", "episodes"))
             keyed = {} if key is None else {"policy_key": key}
+            outcomes = cost.pop("outcomes", None)  # last: the log's per-episode record
             self.eval_log.append(dict(dataset=name, method=method, seed=seed, successes=s, episodes=n,
-                                      **cost, **keyed, **log))
+                                      **cost, **keyed, **log,
+                                      **({} if outcomes is None else {"outcomes": outcomes})))
             print(f"{name} {method} seed {seed}: {s}/{n} {how}")
         res.add_result(self.results, record.name, method, seed, counts)
         return counts
@@ -94,7 +96,7 @@ class Evaluator:
         except BaseException:  # a policy error or Ctrl-C mid-episode: the next call builds fresh envs
             self.release(name)
             raise
-        return run.counts, dict(env_steps=run.env_steps, wall_s=run.wall_s)
+        return run.counts, dict(env_steps=run.env_steps, wall_s=run.wall_s, outcomes=rollout.outcomes(run))
 
     def policy_key(self, name: str, source: tuple, seed: int, chunk: int, temperature) -> str:
         """What fixes an evaluation's counts, hashed: the checkpoint's bytes and which policy in it
@@ -105,7 +107,8 @@ class Evaluator:
         what = dict(file_sha256=sha256_file(path), part=str(part), dataset=name, scale=self.folder.scale,
                     seed=int(seed), chunk=int(chunk), temperature=temperature,
                     episodes_per_task=cfg.episodes_per_task, max_steps=cfg.max_steps,
-                    max_envs=cfg.max_envs)  # the pool size decides which noise draw meets which episode
+                    max_envs=cfg.max_envs,  # kept although keyed noise makes episodes batch-free
+                    noise="episode")  # noise.EpisodeNoise: keys of an earlier batch-wide draw never match
         return hashlib.sha256(json.dumps(what, sort_keys=True).encode()).hexdigest()[:20]
 
     def reusable(self, name: str, key: str) -> tuple[dict, str] | None:

@@ -36,6 +36,7 @@ from torch import Tensor, nn
 from .config import FlowConfig
 from .decode import FastCache
 from .nets import KVCache, Transformer, fp32_linear, prefix_causal_mask
+from .noise import standard_normal
 
 DECODES = ("fast", "reference", "naive")  # how ARFlow.inverse runs each block's transformer
 
@@ -275,5 +276,5 @@ class ARFlow(nn.Module):
         context = self._check_context(context)
         p = self._param()
         shape = (context.shape[0], self.cfg.chunk, self.cfg.action_dim)
-        z = temperature * torch.randn(shape, generator=generator, dtype=p.dtype, device=p.device)
+        z = temperature * standard_normal(shape, generator, p.dtype, p.device)
         return self.inverse(z, context, decode).actions

@@ -18,6 +18,7 @@ import torch
 from .base.files import load_checkpoint
 from .chunks import ChunkDataset
 from .config import FlowConfig, ILConfig
+from .noise import EpisodeNoise
 from .policy import FlowPolicy, GaussianBC
 from .prepare import TrainingData, restrict
 from .trainer import (Learner, check_model_config, fit, gradient_step, load_error, lr_factor,
@@ -163,11 +164,18 @@ def load_policy(kind: str, data: TrainingData, flow_cfg: FlowConfig, il_cfg: ILC
 
 
 def policy_fn(model: torch.nn.Module, temperature: float, seed: int = 0):
-    """The rollout harness's policy callable (sim/rollout.py): (obs (N, D), task ids (N,)) -> chunks (N, H, d)."""
+    """The rollout harness's policy callable (sim/rollout.py): (obs (N, D), task ids (N,)) -> chunks (N, H, d).
+
+    The harness passes each row's (episode, chunk) index as `keys`, and the noise of a row is
+    drawn from its own generator seeded by (seed, task, episode, chunk) (noise.EpisodeNoise):
+    an episode's actions do not depend on the batch it is evaluated in. Called without keys,
+    it draws from one generator seeded by `seed`."""
     generator = torch.Generator().manual_seed(seed)
 
-    def policy(obs, task_ids):
-        return model.act(obs, task_ids, temperature=temperature, generator=generator)
+    def policy(obs, task_ids, keys=None):
+        noise = generator if keys is None else EpisodeNoise(seed, task_ids, keys)
+        return model.act(obs, task_ids, temperature=temperature, generator=noise)
+    policy.episode_keys = True  # rollout.evaluate passes keys to a policy that says it takes them
     return policy
 
 

@@ -30,6 +30,7 @@ import torch
 from torch import Tensor, nn
 
 from .flow import ARBlock, ARFlow, InverseOutput
+from .noise import standard_normal
 
 
 def check_sweeps(sweeps, chunk: int) -> int:
@@ -80,7 +81,7 @@ def jacobi_sample(flow: ARFlow, context: Tensor, sweeps: int | None = None,
     context = flow._check_context(context)
     p = flow.blocks[0].start
     shape = (context.shape[0], flow.cfg.chunk, flow.cfg.action_dim)
-    z = temperature * torch.randn(shape, generator=generator, dtype=p.dtype, device=p.device)
+    z = temperature * standard_normal(shape, generator, p.dtype, p.device)
     return jacobi_inverse(flow, z, context, sweeps).actions
 
 

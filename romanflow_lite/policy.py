@@ -21,6 +21,7 @@ from torch import Tensor, nn
 from .config import FlowConfig
 from .flow import ARFlow, diagonal_gaussian_log_prob
 from .nets import fp32_linear
+from .noise import standard_normal
 
 
 class ContextEncoder(nn.Module):
@@ -138,5 +139,5 @@ class GaussianBC(nn.Module):
         `decode` is accepted for a common interface with FlowPolicy and ignored."""
         obs, task = _as_tensors(self, obs, task)
         mu, log_std = self.mean_log_std(obs, task)
-        eps = torch.randn(mu.shape, generator=generator, dtype=mu.dtype, device=mu.device)
+        eps = standard_normal(mu.shape, generator, mu.dtype, mu.device)
         return (mu + temperature * torch.exp(log_std) * eps).clamp(-1, 1).cpu().numpy()

@@ -31,6 +31,7 @@ from torch import Tensor, nn
 from .config import DistillConfig, FlowConfig
 from .flow import soft_clip
 from .nets import Layer, SelfAttention, Transformer, fp32_linear
+from .noise import standard_normal
 
 
 @dataclass
@@ -49,7 +50,7 @@ def sample_latent(student: nn.Module, context: Tensor, temperature: float,
         raise ValueError(f"temperature must be >= 0, got {temperature}")
     p = student.latent_pos
     shape = (context.shape[0], student.flow_cfg.chunk, student.flow_cfg.action_dim)
-    return temperature * torch.randn(shape, generator=generator, dtype=p.dtype, device=p.device)
+    return temperature * standard_normal(shape, generator, p.dtype, p.device)
 
 
 class OneStepStudent(nn.Module):

@@ -14,9 +14,13 @@ Layouts. Every episode gets its own held-out layout from the record's `eval_ids`
 goal variations 40, 41, ..., never the training ids 0-39; robosuite: placements 40 + k, below
 the training placements from 10000), one distinct id per episode: MetaWorld resets are fixed by
 the goal id alone, so a repeated id would replay the same episode under a deterministic policy.
-`seed` seeds Python's, numpy's and (if imported) torch's global generators once at the start of
-the call, so a sampling policy that uses them gives the same numbers for the same seed, task
-list and batch layout.
+Noise. A policy with `episode_keys = True` (il.policy_fn's) is called as
+`policy(obs, task_ids, keys=keys)`, keys (N, 2) the [episode index, chunk index within the
+episode] of each row; it draws each row's noise from a generator of (seed, task, episode, chunk)
+(`noise.EpisodeNoise`), so an episode gets the same actions in any batch: alone, with a subset
+of its tasks, or with another number of envs. `seed` also seeds Python's, numpy's and (if
+imported) torch's global generators once at the start of the call, so a policy that uses them
+gives the same numbers for the same seed, task list and batch layout.
 
 Processes. The envs may live in worker processes (`make_env_pool(..., workers=W)`, an
 `EnvProcesses` of `sim/env_processes.py`) while the policy, the episode queue and the batch stay
@@ -188,6 +192,7 @@ def _run(policy, benchmark, tasks, episodes_per_task, goal_ids, seed, chunk, ren
     last = [min(i.horizon, max_steps or i.horizon) for i in info]  # an episode's final step
     queue = {t: list(range(episodes_per_task)) for t in tasks}  # episode indices still to play
     ids = {t: benchmark.task_id(t) for t in tasks}
+    keyed = bool(getattr(policy, "episode_keys", False))
 
     seed_everything(seed)
     run = EvalRun(benchmark=benchmark.name, seed=seed, chunk=chunk,
@@ -201,7 +206,8 @@ def _run(policy, benchmark, tasks, episodes_per_task, goal_ids, seed, chunk, ren
         for i, (task, _) in enumerate(pool):
             if state[i] is None and queue[task]:
                 k = queue[task].pop(0)
-                state[i] = dict(k=k, obs=None, t=0, frames=[] if render and k < render_episodes else None)
+                state[i] = dict(k=k, obs=None, t=0, calls=0,
+                                frames=[] if render and k < render_episodes else None)
                 starts.append(i)
         if starts:
             first = envs.reset([(pool[i], goal_ids[state[i]["k"]]) for i in starts],
@@ -213,8 +219,15 @@ def _run(policy, benchmark, tasks, episodes_per_task, goal_ids, seed, chunk, ren
             break
         obs = np.stack([state[i]["obs"] for i in live]).astype(np.float32)
         task_ids = np.array([ids[pool[i][0]] for i in live], dtype=np.int64)
-        actions = _check_chunk(policy(obs, task_ids), len(live), chunk, action_dim)
+        if keyed:  # (episode, chunk) of each row: its noise does not depend on the batch
+            keys = np.array([[state[i]["k"], state[i]["calls"]] for i in live], dtype=np.int64)
+            actions = policy(obs, task_ids, keys=keys)
+        else:
+            actions = policy(obs, task_ids)
+        actions = _check_chunk(actions, len(live), chunk, action_dim)
         run.policy_calls += 1
+        for i in live:
+            state[i]["calls"] += 1
         # the whole chunk, unless the episode ends inside it
         played = envs.play([(pool[i], actions[row], last[i] - state[i]["t"]) for row, i in enumerate(live)],
                            _recorded(pool, state, live))
@@ -245,6 +258,15 @@ def _finish(run: EvalRun, task: str, goal_id: int, st: dict, success: bool, step
                              first_success_step=steps if success else None, steps=steps))
     if st["frames"] is not None:
         run.frames[(task, st["k"])] = np.stack(st["frames"])
+
+
+def outcomes(run: EvalRun) -> dict[str, str]:
+    """{task: one character per episode in episode order, "1" a success, "0" a failure}: the
+    evaluation log's per-episode record, compared episode by episode by the reference check."""
+    out: dict[str, list[str]] = {}
+    for r in sorted(run.episodes, key=lambda r: r["episode"]):
+        out.setdefault(r["task"], []).append("1" if r["success"] else "0")
+    return {t: "".join(v) for t, v in out.items()}
 
 
 # ----------------------------------------------------------------------------- sanity policies
