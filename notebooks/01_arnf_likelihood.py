@@ -21,7 +21,7 @@
 # **Prerequisites:** none in the series (the toy data is made here); probability densities
 # and the Gaussian, the chain rule, PyTorch tensors and autograd.
 #
-# **Time:** smoke about 1 min, lite about 2 min on the 2-core CPU
+# **Time:** smoke under 1 min, lite about 1.9 min, reference mode not measured yet on the 2-core CPU
 #
 # RoMAN-Flow's policy is an **autoregressive normalizing flow** (AR-NF): an invertible map
 # $F_\theta$ from an action chunk $\mathbf a \in \mathbb R^{H\times d}$ to a Gaussian latent

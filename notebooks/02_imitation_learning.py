@@ -21,7 +21,7 @@
 # **Prerequisites:** notebook 00 (the datasets it writes, the operators) and notebook 01 (the
 # AR-NF likelihood, eq. 2-5); maximum likelihood, train/validation splits.
 #
-# **Time:** smoke about 1 min, lite about 44 min on the 2-core CPU
+# **Time:** smoke under 1 min, lite about 44 min, reference mode not measured yet on the 2-core CPU
 #
 # Stage I of RoMAN-Flow's Algorithm 1 fits the conditional AR-NF of notebook 01 to the offline
 # chunks of notebook 00 by maximum likelihood, then measures the policy in the simulators.
@@ -54,6 +54,7 @@ DATA_DIR = "data"
 BENCHMARKS = ["metaworld", "robosuite"]   # which benchmarks this run trains and evaluates
 TEMPERATURE = None                        # AR-NF sampling temperature; None: ILConfig default
 TORCH_THREADS = 2
+REFERENCE = False        # True: the reference's shipped models, not trained here (romanflow_lite/shipped.py)
 
 # %%
 import json
@@ -68,11 +69,12 @@ from romanflow_lite.config import EvalConfig, ILConfig
 from romanflow_lite.evaluator import Evaluator
 from romanflow_lite.flow import standard_normal_log_prob
 from romanflow_lite.run_folder import RunFolder
+from romanflow_lite.tools.report import replay
 from romanflow_lite.tools import plots
 from romanflow_lite.tools.plots import save_figure
 from romanflow_lite.trainer import nll_per_dim
 
-folder = RunFolder("02", SCALE, SEED, RUN_DIR, DATA_DIR, BENCHMARKS, threads=TORCH_THREADS)
+folder = RunFolder("02", SCALE, SEED, RUN_DIR, DATA_DIR, BENCHMARKS, threads=TORCH_THREADS, reference=REFERENCE)
 evaluator = Evaluator(folder)
 paths = folder.paths
 il_cfg = {name: folder.config(ILConfig, name) for name in folder.names}  # steps differ per benchmark
@@ -255,6 +257,8 @@ for name in folder.names:
                            first, chunk=1)
     evaluator.release(name)
 results = evaluator.save_results()
+if folder.reference:  # a replay of the reference's first episodes: how many outcomes match
+    replayed = replay.check_run_folder(folder)
 
 # %% [markdown]
 # ## 6 · The tables

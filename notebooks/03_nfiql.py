@@ -22,7 +22,7 @@
 # checkpoints this stage starts from); TD targets, Q and V functions, and the idea of
 # advantage-weighted regression (Spinning Up's introduction to RL covers them).
 #
-# **Time:** smoke about 2 min, lite about 40 min on the 2-core CPU
+# **Time:** smoke under 1 min, lite about 40 min, reference mode not measured yet on the 2-core CPU
 #
 # Stage II of RoMAN-Flow's Algorithm 1 improves the imitation policy of notebook 02 from the
 # rewards in the offline data, **without ever sampling from the autoregressive policy**. It
@@ -73,6 +73,7 @@ BENCHMARKS = ["metaworld", "robosuite"]  # which benchmarks this run post-trains
 BETA = None              # an ablation: another beta (own checkpoints and table rows); None: config
 TEMPERATURE = None       # AR-NF sampling temperature; None: ILConfig default (same as notebook 02)
 TORCH_THREADS = 2
+REFERENCE = False        # True: the reference's shipped models, not trained here (romanflow_lite/shipped.py)
 
 # %%
 import math
@@ -89,13 +90,14 @@ from romanflow_lite.config import ILConfig, NFIQLConfig
 from romanflow_lite.evaluator import Evaluator
 from romanflow_lite.nfiql import prefix_targets, weight_summary
 from romanflow_lite.run_folder import RunFolder
+from romanflow_lite.tools.report import replay
 from romanflow_lite.sim.benchmarks import result_groups
 from romanflow_lite.tools import plots, widgets
 from romanflow_lite.tools.plots import save_figure
 
 # Operations knobs (which seeds, baselines on or off, keep rows already evaluated) are run
 # options, set with `pipeline --option`; see romanflow_lite/run_options.py.
-folder = RunFolder("03", SCALE, SEED, RUN_DIR, DATA_DIR, BENCHMARKS, threads=TORCH_THREADS)
+folder = RunFolder("03", SCALE, SEED, RUN_DIR, DATA_DIR, BENCHMARKS, threads=TORCH_THREADS, reference=REFERENCE)
 evaluator = Evaluator(folder)
 paths = folder.paths
 rl_cfg = {name: folder.config(NFIQLConfig, name) for name in folder.names}  # gamma, clip, steps per benchmark
@@ -564,6 +566,8 @@ for name, data in data_of.items():
                                          (folder.checkpoint(series.FILTERED_BC, name, seed), "policy"))
     evaluator.release(name)
 results = evaluator.save_results()  # merged with other runs' rows (other seeds)
+if folder.reference:  # a replay of the reference's first episodes: how many outcomes match
+    replayed = replay.check_run_folder(folder)
 
 # %% [markdown]
 # ## 9 · Tables and the paired difference

@@ -22,8 +22,7 @@
 # and its weights), discounted returns; the run folder of notebooks 00-02 (this notebook
 # starts from notebook 02's IL flow and reuses notebook 03's runs where they exist).
 #
-# **Time:** smoke about 2 min, lite about 191 min on the 2-core CPU (the MetaWorld run's 66 min
-# and the robosuite run's 124 min).
+# **Time:** smoke under 1 min, lite about 191 min, reference mode not measured yet on the 2-core CPU
 #
 # Notebook 03's critics learn from **bootstrapped** targets: the value of a chunk is its reward
 # plus the discounted value the critic itself predicts for the next context. With the data's
@@ -95,6 +94,7 @@ BENCHMARKS = ["metaworld", "robosuite"]  # which benchmarks this run post-trains
 ALPHAS = None            # HUBL strengths to train, e.g. [0, 0.1, 0.3]; None: the scale's default list
 TEMPERATURE = None       # AR-NF sampling temperature; None: ILConfig default (same as notebooks 02-03)
 TORCH_THREADS = 2
+REFERENCE = False        # True: the reference's shipped models, not trained here (romanflow_lite/shipped.py)
 
 # %%
 import math
@@ -110,13 +110,14 @@ from romanflow_lite.config import ILConfig, NFIQLConfig
 from romanflow_lite.evaluator import Evaluator
 from romanflow_lite.nfiql import prefix_targets
 from romanflow_lite.run_folder import RunFolder
+from romanflow_lite.tools.report import replay
 from romanflow_lite.sim.benchmarks import result_groups
 from romanflow_lite.tools import plots
 from romanflow_lite.tools.plots import save_figure
 
 # Operations knobs (which seeds, baselines on or off, keep rows already evaluated) are run
 # options, set with `pipeline --option`; see romanflow_lite/run_options.py.
-folder = RunFolder("04", SCALE, SEED, RUN_DIR, DATA_DIR, BENCHMARKS, threads=TORCH_THREADS)
+folder = RunFolder("04", SCALE, SEED, RUN_DIR, DATA_DIR, BENCHMARKS, threads=TORCH_THREADS, reference=REFERENCE)
 evaluator = Evaluator(folder)
 paths = folder.paths
 rl_cfg = {name: folder.config(NFIQLConfig, name) for name in folder.names}  # the record's settings
@@ -137,6 +138,8 @@ def record_alpha(name):
 
 def alphas_for(name):
     chosen = DEFAULT_ALPHAS[SCALE] if ALPHAS is None else ALPHAS
+    if folder.reference and ALPHAS is None:  # reference mode: 03's shipped run and one HUBL run
+        chosen = (0.0, "record")
     values = [record_alpha(name) if a == "record" else float(a) for a in chosen]
     return sorted({0.0, *values})
 
@@ -589,6 +592,8 @@ for name, data in data_of.items():
                                      source=(folder.checkpoint(series.FILTERED_BC, name, seed), "policy"))
     evaluator.release(name)
 results = evaluator.save_results()  # merged with other runs' rows (other seeds)
+if folder.reference:  # a replay of the reference's first episodes: how many outcomes match
+    replayed = replay.check_run_folder(folder)
 
 # %% [markdown]
 # ## 9 · Tables and paired differences

@@ -22,8 +22,7 @@
 # notebook 03 (NF-IQL, whose flow is the teacher here); a transformer layer (self-attention,
 # pre-LN); the run folder of notebooks 00-03 at the same scale.
 #
-# **Time:** smoke about 2 min, lite about 101 min on the 2-core CPU (the MetaWorld run's 35 min
-# and the robosuite run's 66 min).
+# **Time:** smoke under 1 min, lite about 101 min, reference mode not measured yet on the 2-core CPU
 #
 # Stage III of RoMAN-Flow's Algorithm 1 makes the NF-IQL policy of notebook 03 fast to run.
 # The AR-NF computes its likelihood in one parallel pass, but **sampling is sequential**: the
@@ -78,6 +77,7 @@ DATA_DIR = "data"
 BENCHMARKS = ["metaworld", "robosuite"]  # which benchmarks this run distils and evaluates
 TEMPERATURE = None       # AR-NF sampling temperature; None: ILConfig default (same as notebooks 02-03)
 TORCH_THREADS = 2
+REFERENCE = False        # True: the reference's shipped models, not trained here (romanflow_lite/shipped.py)
 
 # %%
 import copy
@@ -95,6 +95,7 @@ from romanflow_lite.base.timer import time_calls
 from romanflow_lite.config import DistillConfig, ILConfig
 from romanflow_lite.evaluator import Evaluator
 from romanflow_lite.run_folder import RunFolder
+from romanflow_lite.tools.report import replay
 from romanflow_lite.sim.benchmarks import result_groups
 from romanflow_lite.student import parameter_counts
 from romanflow_lite.tools import plots
@@ -102,7 +103,7 @@ from romanflow_lite.tools.plots import save_figure
 
 # Operations knobs (which seeds, keep rows already evaluated) are run options of the stage
 # layer, set with `pipeline --option`; see romanflow_lite/stages.py.
-folder = RunFolder("05", SCALE, SEED, RUN_DIR, DATA_DIR, BENCHMARKS, threads=TORCH_THREADS)
+folder = RunFolder("05", SCALE, SEED, RUN_DIR, DATA_DIR, BENCHMARKS, threads=TORCH_THREADS, reference=REFERENCE)
 evaluator = Evaluator(folder)
 paths = folder.paths
 d_cfg = {name: folder.config(DistillConfig, name) for name in folder.names}
@@ -613,6 +614,8 @@ for name, data in data_of.items():
     evaluator.release(name)
 eval_log = list(evaluator.eval_log)  # save_results empties it
 results = evaluator.save_results()  # merged with other runs' rows (other seeds)
+if folder.reference:  # a replay of the reference's first episodes: how many outcomes match
+    replayed = replay.check_run_folder(folder)
 
 # %% [markdown]
 # ## 8 · Tables, and the student against its teacher

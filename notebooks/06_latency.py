@@ -22,8 +22,7 @@
 # one-step student); the checkpoints of notebooks 02, 03 and 05 in the run folder (without
 # them the policies are timed with random weights of the same sizes, and the table says so).
 #
-# **Time:** smoke about 1 min, lite about 2.5 min on the 2-core CPU (the MetaWorld run's 1 min and
-# the robosuite run's 1.5 min).
+# **Time:** smoke under 1 min, lite about 2.5 min, reference mode not measured yet on the 2-core CPU
 #
 # RoMAN-Flow's deployment claim is a latency claim: on LIBERO-Long at chunk length $H = 16$
 # the one-step student generates an action chunk in about 81.5 ms where its NF-IQL teacher
@@ -66,6 +65,7 @@ BENCHMARKS = ["metaworld", "robosuite"]  # whose policies to time (their checkpo
 TEMPERATURE = None       # the teacher's sampling temperature; None: ILConfig default (notebooks 02-05)
 THREADS = None           # torch thread counts to time at; None: 1 and torch's default
 REPEATS = None           # timed rounds per figure; None: by scale
+REFERENCE = False        # True: the reference's shipped models, not trained here (romanflow_lite/shipped.py)
 
 # %%
 import math
@@ -87,7 +87,7 @@ from romanflow_lite.sim.benchmarks import result_groups
 from romanflow_lite.tools import latency as lt
 from romanflow_lite.tools.plots import save_figure
 
-folder = RunFolder("06", SCALE, SEED, RUN_DIR, DATA_DIR, BENCHMARKS)
+folder = RunFolder("06", SCALE, SEED, RUN_DIR, DATA_DIR, BENCHMARKS, reference=REFERENCE)
 paths = folder.paths
 DEFAULT_THREADS = torch.get_num_threads()
 threads = sorted({1, DEFAULT_THREADS}) if THREADS is None else list(THREADS)

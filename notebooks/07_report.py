@@ -22,8 +22,7 @@
 # summary files and films their checkpoints; a stage that has not run is reported missing);
 # binomial success rates and confidence intervals.
 #
-# **Time:** smoke about 1 min, lite about 4 min on the 2-core CPU (the MetaWorld run's 1 min and the
-# robosuite run's 3 min).
+# **Time:** smoke under 1 min, lite about 4.1 min, reference mode not measured yet on the 2-core CPU
 #
 # The series ends where a reader wants to look: **what the policies do**, and **every stage's
 # numbers in one place**, beside the paper's. Nothing here trains or re-evaluates a table: the
@@ -66,6 +65,7 @@ VIDEO_FPS = 30
 TEMPERATURE = None       # AR-NF sampling temperature; None: ILConfig default (as in notebooks 02-05)
 REFERENCE_ROOT = None    # None: the committed data/reference/; a folder with <scale>/<benchmarks>/ runs
 TORCH_THREADS = 2
+REFERENCE = False        # True: the reference's shipped models, not trained here (romanflow_lite/shipped.py)
 
 # %%
 import time
@@ -84,7 +84,7 @@ from romanflow_lite.run_folder import RunFolder
 from romanflow_lite.tools import report, video
 from romanflow_lite.tools.plots import save_figure
 
-folder = RunFolder("07", SCALE, SEED, RUN_DIR, DATA_DIR, BENCHMARKS, threads=TORCH_THREADS)
+folder = RunFolder("07", SCALE, SEED, RUN_DIR, DATA_DIR, BENCHMARKS, threads=TORCH_THREADS, reference=REFERENCE)
 paths = folder.paths
 temperature = folder.temperature(TEMPERATURE)
 run = report.load_run(paths.root)

@@ -195,6 +195,7 @@ class Distiller(Learner):
     RESUME_FIELDS = ("steps", "batch_size", "lr", "warmup", "lr_floor", "grad_clip", "lambda_s",
                      "lambda_a", "lambda_p", "prior_fraction", "prior_temperature", "ema_horizon")
     postfix = {"loss": "loss", "data": "data/loss", "prior": "prior/loss"}
+    optimizer_keys = ("optimizer", "schedule")
 
     def __init__(self, teacher: nn.Module, student: OneStepStudent, cfg: DistillConfig,
                  decode: str = "fast", denoise: bool = True):

@@ -75,6 +75,7 @@ class NLLLearner(Learner):
     # the settings that shape the optimisation trajectory (checked on resume)
     RESUME_FIELDS = ("steps", "batch_size", "lr", "warmup", "lr_floor", "grad_clip")
     postfix = {"train": "train_nll", "val": "val_nll"}
+    optimizer_keys = ("optimizer", "schedule")
 
     def __init__(self, model: torch.nn.Module, cfg: ILConfig, val: ChunkDataset, val_seed: int = 0):
         self.model, self.cfg, self.val, self.val_seed = model, cfg, val, val_seed

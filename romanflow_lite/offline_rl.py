@@ -127,6 +127,7 @@ class NFIQL(Learner):
                      "gamma", "tau", "polyak", "adv_norm", "adv_norm_decay", "reward_scale",
                      "grad_clip", "hubl_alpha")
     postfix = {"q": "q_loss", "v": "v_mean"}
+    optimizer_keys = ("q_opt", "v_opt", "a_opt")
 
     def __init__(self, critics: CriticEnsemble, value: ValueNet, actors: dict[str, Actor],
                  cfg: NFIQLConfig):

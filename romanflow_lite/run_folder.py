@@ -16,13 +16,14 @@ per-benchmark number (chunk length, steps, discount, evaluation episodes) comes 
 """
 from __future__ import annotations
 
+import dataclasses
 import time
 from pathlib import Path
 from typing import Callable, Sequence
 
 import torch
 
-from . import series
+from . import series, shipped
 from .base.files import locked, project_path, read_json, run_paths, sha256_file, write_json, write_text
 from .base import results as res
 from .config import CollectConfig, EvalConfig, FlowConfig, ILConfig, check_scale
@@ -33,12 +34,29 @@ from .sim import collect
 from .sim.benchmarks import BENCHMARKS, Benchmark, benchmark, of_dataset, result_groups
 
 
+REFERENCE_MODES = (False, True, "upstream")
+
+
+def check_reference(reference) -> bool | str:
+    """A notebook's REFERENCE parameter: False (train and read the run folder's own), True (the
+    reference's shipped models, upstream and this stage's own) or "upstream" (shipped upstream
+    models, this stage trained)."""
+    if reference not in REFERENCE_MODES or isinstance(reference, (int, float)) and not isinstance(reference, bool):
+        raise ValueError(f"REFERENCE must be one of {REFERENCE_MODES}, got {reference!r}")
+    return reference
+
+
+def reference_sample(episodes_per_task: int) -> int:
+    """Episodes per task a reference-mode notebook replays: the first tenth (at least one)."""
+    return max(1, episodes_per_task // 10)
+
+
 class RunFolder:
     """One notebook's view of a run: scale, seed, folders, datasets and the files it writes."""
 
     def __init__(self, notebook: str, scale: str, seed: int, run_dir, data_dir,
                  benchmarks: Sequence[str] | None = None, options: RunOptions | None = None,
-                 threads: int | None = None):
+                 threads: int | None = None, reference: bool | str = False):
         if threads is not None:
             torch.set_num_threads(int(threads))
         self.notebook = series.notebook(notebook)
@@ -46,6 +64,11 @@ class RunFolder:
         self.paths = run_paths(run_dir)
         self.data_dir = project_path(data_dir)  # relative: from the project root, in Lab too
         self.options = RunOptions.from_env() if options is None else options
+        self.reference = check_reference(reference)
+        self.installed: list[str] = []  # shipped checkpoints this notebook copied into the run
+        if self.reference:  # the shipped models only: no row whose network is not shipped
+            self.options = dataclasses.replace(self.options, baselines=False, control_benchmarks=(),
+                                               ablation_benchmarks=())
         self.benchmarks = [benchmark(b) for b in (benchmarks or list(BENCHMARKS))]
         if self.options.benchmarks is not None:  # e.g. a MetaWorld-only run of the whole series
             keep = {benchmark(b).name for b in self.options.benchmarks}
@@ -54,6 +77,11 @@ class RunFolder:
             raise ValueError(f"RunFolder: no benchmark selected (notebook: {list(benchmarks or BENCHMARKS)}, "
                              f"run option benchmarks: {self.options.benchmarks})")
         self.names = [n for b in self.benchmarks for n in self._dataset_names(b)]
+        if self.reference:
+            self.names = [n for n in self.names if n in shipped.SHIPPED]
+            if not self.names:
+                raise ValueError(f"RunFolder: reference mode, but none of {[b.name for b in self.benchmarks]} "
+                                 f"has shipped models (shipped.SHIPPED: {sorted(shipped.SHIPPED)})")
         self.consumed: dict[str, str] = {}  # what this run read, by sha256 (for the summaries)
         self.started = time.perf_counter()
         self._datasets: dict[str, Dataset] = {}
@@ -76,7 +104,11 @@ class RunFolder:
         """`cls` at this scale with the record's overrides for dataset `name` (and its task, for
         a per-task benchmark) applied."""
         record, task = of_dataset(name)
-        return record.config(cls, self.scale, task=task, **changes)
+        cfg = record.config(cls, self.scale, task=task, **changes)
+        if cls is EvalConfig and self.reference and "episodes_per_task" not in changes:
+            # a sample of the reference's episodes: the first tenth of each task's
+            cfg = dataclasses.replace(cfg, episodes_per_task=reference_sample(cfg.episodes_per_task))
+        return cfg
 
     def flow_config(self, name: str, **changes) -> FlowConfig:
         """The scale's AR-NF with the benchmark's chunk length H and action size d."""
@@ -94,6 +126,8 @@ class RunFolder:
     def seeds(self, name: str) -> list[int]:
         """The stage seeds this invocation trains and evaluates for dataset `name`: the run's
         (`run_seeds`), less those a cluster job leaves to other jobs (options.job_seeds)."""
+        if self.reference:
+            return [shipped.SEED]  # the shipped models' stage seed
         job, run = self.options.job_seeds, self.run_seeds(name)
         if job is not None and not set(job) <= set(run):
             raise ValueError(f"run option job_seeds={list(job)}: {name}'s stage seeds are {run}; "
@@ -149,8 +183,18 @@ class RunFolder:
 
     # -- files ---------------------------------------------------------------------------------
     def checkpoint(self, stem: str, name: str, seed: int | None = None, tag: str = "") -> Path:
-        """checkpoints/<stem>_<name with / as _>[_s<seed>]<tag>.pt (series.checkpoint_name)"""
-        return self.paths.checkpoints / series.checkpoint_name(stem, name, seed, tag)
+        """checkpoints/<stem>_<name with / as _>[_s<seed>]<tag>.pt (series.checkpoint_name).
+
+        In reference mode a missing checkpoint that the reference ships is copied in first
+        (shipped.install): another notebook's always, this notebook's own unless reference is
+        "upstream" (then this stage trains)."""
+        path = self.paths.checkpoints / series.checkpoint_name(stem, name, seed, tag)
+        own = stem in self.notebook.checkpoints
+        if self.reference and not path.exists() and (self.reference is True or not own):
+            if shipped.install(self.scale, path.name, path):
+                self.installed.append(path.name)
+                print(f"{path.name}: the reference's shipped checkpoint")
+        return path
 
     def upstream(self, stem: str, name: str, seed: int | None = None, tag: str = "") -> Path:
         """Another notebook's checkpoint if it exists, else a FileNotFoundError saying which

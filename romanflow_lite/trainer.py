@@ -134,6 +134,9 @@ class Learner:
     log_at: tuple = ()
     postfix: dict = {}
     precision: str = "fp32"
+    # keys of state_dict that only resuming needs (optimiser moments, schedules): a shipped
+    # checkpoint (shipped.py) leaves them out, and a finished run loads without them
+    optimizer_keys: tuple = ()
 
     def autocast(self):
         """The context for this learner's training passes (forward; backward follows it)."""
@@ -262,6 +265,8 @@ def load_error(e: Exception) -> str:
 
 
 def _load(learner: Learner, state: dict, ckpt_path: Path) -> None:
+    if state.get("weights_only"):  # the optimiser state it lacks is never used: the run is finished
+        state = {**learner.state_dict(), **state}
     try:
         learner.load_state_dict(state)
     except (RuntimeError, KeyError) as e:
@@ -351,6 +356,10 @@ def fit(learner: Learner, data, ckpt_path: str | Path, seed: int = 0, desc: str 
     resumed = None if state is None else state["settings"].get("precision")
     learner.precision = resolve_precision(learner.precision, resumed)
     settings = {**learner.settings(), "precision": learner.precision, "seed": seed}
+    if state is not None and state.get("weights_only") and state["step"] < learner.steps:
+        raise ValueError(f"{ckpt_path}: a weights-only checkpoint (shipped.py) stopped at step "
+                         f"{state['step']} of {learner.steps} cannot be resumed (it has no optimiser "
+                         "state); delete it to train afresh")
     if state is not None:
         check_resumable(state["settings"], settings, ckpt_path)
         check_model_config(state["model_config"], model_config, ckpt_path)

@@ -107,3 +107,43 @@ def test_report_notebook_films_every_stage_and_writes_its_report(smoke_run):
         assert set(v["success"]) == {"scripted expert", "IL", "NF-IQL", "One-Step"}, v["path"]
     text = (run_dir / "tables" / "07_report.md").read_text()
     assert "shaped like the paper's Table 1" in text and "NF-IQL - IL" in text
+
+
+@pytest.mark.notebook
+def test_reference_mode_replays_the_shipped_models_episode_by_episode(smoke_run, tmp_path, monkeypatch):
+    """The smoke series made a reference (in a folder of its own, with its stage-seed-0 models
+    shipped weights only); notebooks 02-07 in reference mode then train nothing, start from
+    the shipped files byte for byte, and replay the first episodes of each evaluation with the
+    outcomes the reference's evaluation log recorded."""
+    from romanflow_lite import series, shipped
+    from romanflow_lite.base.files import read_json, sha256_file
+    from romanflow_lite.tools.report import replay
+    from romanflow_lite.tools.report.reference import save_reference
+
+    timings, error, run_dir = smoke_run
+    if not all(e.get("ok") for e in timings["notebooks"].values()):
+        pytest.fail(f"the smoke series did not finish, so it cannot be a reference: {error}")
+    root = tmp_path / "reference"
+    part = save_reference(run_dir, root)
+    ship = sorted(p.name for p in (part / "checkpoints").glob("*.pt"))
+    assert ship == sorted(f for _, f in shipped.shipped_files(list(shipped.SHIPPED)))
+    provenance = read_json(part / "provenance.json")
+    assert all(provenance["files"][f"checkpoints/{f}"] == sha256_file(part / "checkpoints" / f) for f in ship)
+
+    monkeypatch.setenv("ROMANFLOW_REFERENCE_ROOT", str(root))
+    ref_run = tmp_path / "run"
+    pipeline.run_pipeline(scale="smoke", only="02,03,05,06,07", run_dir=ref_run,
+                          data_dir=run_dir.parent / "data", reference=True)
+    done = json.loads((ref_run / "timings.json").read_text())["notebooks"]
+    assert all(e["ok"] for e in done.values()), done
+    for f in ship:  # installed as shipped, never retrained or rewritten
+        assert sha256_file(ref_run / "checkpoints" / f) == sha256_file(part / "checkpoints" / f), f
+    trained = {p.name for p in (ref_run / "checkpoints").glob("0[2-5]_*.pt")} - set(ship)
+    assert not trained, f"reference mode trained {sorted(trained)}"
+    for key in ("il", "nfiql", "distill"):
+        check = read_json(ref_run / "results" / f"{key}_replay.json")
+        assert check["compared"] > 0 and check["equal"] == check["compared"], (key, check["line"])
+        again = replay.episode_identity(read_json(ref_run / "results" / f"{key}_eval_log.json"),
+                                        read_json(part / "results" / f"{key}_eval_log.json"))
+        assert (again["compared"], again["equal"]) == (check["compared"], check["equal"])
+    assert series.STUDENT in " ".join(ship)

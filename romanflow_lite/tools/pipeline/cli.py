@@ -70,6 +70,11 @@ def parser() -> argparse.ArgumentParser:
                    help="notebooks run at once, each once the notebooks it reads from are done "
                         "(e.g. 04 and 05 together after 03; 01 and 06 time code and run alone); "
                         "each then gets its share of the CPU as TORCH_THREADS (default 1)")
+    p.add_argument("--reference", action="store_true",
+                   help="reference mode: notebooks read the committed reference's shipped models "
+                        "(data/reference/<scale>/*/checkpoints) instead of training them, replay a "
+                        "sample of its episodes and say how many outcomes match (default run dir "
+                        "runs/<scale>-reference)")
     p.add_argument("--executor", choices=("local", "slurm"), default="local",
                    help="local: run the notebooks here (default); slurm: submit them as jobs to a Slurm "
                         "cluster through submitit, one per notebook, dataset and stage seed, with the "
@@ -104,7 +109,7 @@ def main(argv: list[str] | None = None) -> int:
                                   time_min=args.time_min)
         run_pipeline(scale=args.scale, only=args.only, run_dir=args.run_dir,
                      data_dir=args.data_dir, seed=args.seed, force=args.force, fresh=args.fresh,
-                     options=options, jobs=args.jobs, slurm=slurm)
+                     options=options, jobs=args.jobs, slurm=slurm, reference=args.reference)
     except PipelineError as e:
         print("pipeline: error: " + " ".join(str(e).split("\n")), file=sys.stderr)
         return e.code

@@ -73,6 +73,8 @@ def run_notebook(run: Run, record: dict, nb: NotebookFile, threads: int | None =
                   "DATA_DIR": str(run.data_dir)}
     if threads is not None and declares(nb.path, "TORCH_THREADS"):
         parameters["TORCH_THREADS"] = threads
+    if run.reference and declares(nb.path, "REFERENCE"):
+        parameters["REFERENCE"] = True
     result = run_one(nb.path, attempt.tmp, parameters, run.cwd,
                      run.options if kernel_options is None else kernel_options)
     with RECORD_LOCK:

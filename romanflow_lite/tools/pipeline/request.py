@@ -73,6 +73,7 @@ class Run:
     jobs: int = 1                        # notebooks at once (schedule.py)
     started: float = 0.0                 # time.time() at the request: orphaned temporaries' age
     timings_file: Path | None = None     # where this process records timings (a cluster job: its own)
+    reference: bool = False              # notebooks get REFERENCE=True: the shipped models (shipped.py)
 
     @property
     def paths(self) -> RunPaths:

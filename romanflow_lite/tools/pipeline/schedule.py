@@ -27,7 +27,7 @@ def run_pipeline(scale: str = "lite", only: str | None = None, run_dir: str | Pa
                  data_dir: str | Path = "data", seed: int = 0, force: bool = False,
                  notebooks_dir: Path | None = None, cwd: Path = REPO_ROOT,
                  options: dict | None = None, fresh: bool = False, jobs: int = 1,
-                 manifest=None, slurm=None) -> dict:
+                 manifest=None, slurm=None, reference: bool = False) -> dict:
     """Run (part of) the series; return the timings record. Raises PipelineError on failure
     (its `code` is the exit status).
 
@@ -37,17 +37,22 @@ def run_pipeline(scale: str = "lite", only: str | None = None, run_dir: str | Pa
     first (implies force). jobs: notebooks run at once, each once those it reads from are done
     (`prerequisites`; 1: one after another). manifest: the notebooks' declarations
     (`romanflow_lite.series.Notebook`s; default: `series.SERIES` as it is when called).
+    reference: every notebook that declares REFERENCE runs with REFERENCE=True (the reference's
+    shipped models; run_dir defaults to runs/<scale>-reference).
     slurm: a slurm.SlurmSettings to run the notebooks as jobs on a Slurm cluster (slurm.py)
     instead of here; the runner then follows the jobs and returns {job: how it ended}."""
     started = time.time()
     check_scale(scale)
     if not (isinstance(jobs, int) and jobs >= 1):
         raise PipelineError(f"--jobs must be a whole number >= 1, got {jobs!r}")
+    if reference and slurm is not None:  # a class period on one machine: nothing to spread
+        raise PipelineError("--reference runs the series here from the shipped models; drop --executor slurm")
     run = Run(scale=scale, seed=seed, cwd=cwd,
-              run_dir=resolve(run_dir if run_dir is not None else Path("runs") / scale, cwd),
+              run_dir=resolve(run_dir if run_dir is not None else
+                              Path("runs") / (f"{scale}-reference" if reference else scale), cwd),
               data_dir=resolve(data_dir, cwd), notebooks=tuple(select(discover(notebooks_dir), only)),
               manifest=manifest_of(manifest), options=options, force=force or fresh, fresh=fresh,
-              jobs=jobs, started=started)
+              jobs=jobs, started=started, reference=bool(reference))
     check_request(run)
     lock = lock_run_dir(run.run_dir)
     try:

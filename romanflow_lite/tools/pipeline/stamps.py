@@ -111,6 +111,8 @@ def stamp_for(run: Run, nb: NotebookFile, inputs: dict | None = None) -> dict:
              "configs": preset_configs(run.scale)}
     if run.options:
         stamp["options"] = run.options
+    if run.reference:
+        stamp["reference"] = True
     return stamp
 
 

@@ -1,4 +1,4 @@
-"""`python -m romanflow_lite.tools.report {reference,readme,tables,compare}`."""
+"""`python -m romanflow_lite.tools.report {reference,readme,tables,compare,times}`."""
 from __future__ import annotations
 
 import argparse
@@ -29,7 +29,41 @@ def parser() -> argparse.ArgumentParser:
     c = sub.add_parser("compare", help="a run's cells against the reference of its scale")
     c.add_argument("--run-dir", required=True)
     c.add_argument("--root", default=str(REFERENCE_ROOT))
+    w = sub.add_parser("times", help="rewrite each notebook's Time line and the README's time column from "
+                                     "the recorded runs (data/reference/)")
+    w.add_argument("--record", choices=("smoke", "reference"),
+                   help="first store this run's wall times: a smoke run, or a lite run in reference mode")
+    w.add_argument("--run-dir", help="the run folder --record reads")
+    w.add_argument("--check", action="store_true", help="exit 1 if a Time line or the README column is stale")
+    w.add_argument("--root", default=str(REFERENCE_ROOT))
+    w.add_argument("--readme", default=str(README))
     return ap
+
+
+def _times(args) -> int:
+    from pathlib import Path
+
+    from . import times as tm
+    if args.record:
+        if not args.run_dir:
+            raise ValueError("times --record needs --run-dir")
+        print(f"recorded {args.record}: {tm.record(args.record, args.run_dir, args.root)['notebooks']}")
+    recorded = tm.recorded_times(args.root)
+    readme = Path(args.readme)
+    new_readme = tm.readme_table(readme.read_text(), recorded)
+    if args.check:
+        stale = tm.stale_notebooks(recorded) + (["README.md"] if new_readme != readme.read_text() else [])
+        if stale:
+            print(f"stale Time lines: {', '.join(stale)}; run python -m romanflow_lite.tools.report times")
+            return 1
+        print("Time lines up to date")
+        return 0
+    changed = tm.update_notebooks(recorded)
+    if new_readme != readme.read_text():
+        readme.write_text(new_readme)
+        changed.append("README.md")
+    print(f"rewritten: {', '.join(changed) or 'nothing (up to date)'}")
+    return 0
 
 
 def _readme(args) -> int:
@@ -52,7 +86,25 @@ def _compare(args) -> int:
     print("".join(f"- {n}\n" for n in comparison["notes"]), end="")
     flagged = sum(r["outside"] for r in comparison["rows"])
     print(f"{flagged} of {len(comparison['rows'])} cells outside their 95% interval")
+    print(episode_identity_report(args.run_dir, scale, args.root))
     return 0
+
+
+def episode_identity_report(run_dir, scale: str, root) -> str:
+    """Episode by episode, each results key's evaluation log against the reference's."""
+    from pathlib import Path
+
+    from ...base.files import read_json
+    from . import replay
+    from .reference import reference_parts
+    parts, lines = reference_parts(scale, root), []
+    for log_path in sorted((Path(run_dir) / "results").glob("*_eval_log.json")):
+        key = log_path.name[: -len("_eval_log.json")]
+        check = replay.episode_identity(read_json(log_path), replay.reference_eval_log(parts, key))
+        if check["compared"]:
+            lines.append(f"- {key}: {replay.identity_line(check)}")
+    return ("episodes against the reference's evaluation logs:\n" + "\n".join(lines)) if lines else \
+        "episodes: no evaluation of this run has per-episode outcomes the reference also has"
 
 
 def main(argv=None) -> int:
@@ -64,6 +116,8 @@ def main(argv=None) -> int:
             print(f"reference: {folder}; {args.readme} regenerated. Commit both.")
         elif args.cmd == "readme":
             return _readme(args)
+        elif args.cmd == "times":
+            return _times(args)
         elif args.cmd == "tables":
             print(run_report(load_run(args.run_dir)))
         else:

@@ -16,10 +16,14 @@ from typing import Mapping, Sequence
 
 from ...base.files import PROJECT_ROOT, read_json, sha256_file, write_json, write_text
 from ...config import SCALES, check_scale
+from ... import shipped
+from ...sim.benchmarks import of_dataset
 from .load import benchmarks_of, load_run
 
-REFERENCE_ROOT = PROJECT_ROOT / "data" / "reference"
-REFERENCE_GLOBS = ("results/*_results.json", "results/*_summary.json", "results/latency.json", "timings.json",
+# another folder for a test's own reference (the kernels of a pipeline run read it too)
+REFERENCE_ROOT = Path(os.environ.get("ROMANFLOW_REFERENCE_ROOT") or PROJECT_ROOT / "data" / "reference")
+REFERENCE_GLOBS = ("results/*_results.json", "results/*_summary.json", "results/*_eval_log.json",
+                   "results/latency.json", "timings.json",
                    "notebooks/jobs/*.json")  # the last: a Slurm run's job records (their costs)
 
 
@@ -145,6 +149,11 @@ def save_reference(run_dir: str | os.PathLike, root: str | os.PathLike = REFEREN
         dest = target / rel
         write_text(dest, src.read_text())
         copied[str(rel)] = sha256_file(dest)
+    # the stage-seed-0 models of its datasets, weights only (a run without them ships none)
+    names = [n for n in shipped.SHIPPED if of_dataset(n)[0].name in benchmarks
+             and (run_dir / "checkpoints" / shipped.shipped_files([n])[0][1]).exists()]
+    for file, sha in shipped.ship(run_dir / "checkpoints", target / "checkpoints", names).items():
+        copied[f"checkpoints/{file}"] = sha
     write_json(target / "provenance.json", {
         "scale": scale, "benchmarks": benchmarks, "copied": time.strftime("%Y-%m-%d"), "run_dir": run_dir.name,
         "versions": timings.get("versions", {}), "torch_threads": timings.get("torch_threads"),
