@@ -23,6 +23,11 @@
 #
 # **Time:** smoke under 1 min, lite about 44 min, reference mode not measured yet on the 2-core CPU
 #
+# **Reference mode** (`REFERENCE = True`, or `pipeline --reference`): the notebook starts from the
+# committed reference's shipped IL and BC models (`data/reference/`) instead of training them,
+# replays the first tenth of each evaluation's episodes at stage seed 0 and says how many outcomes
+# equal the reference's evaluation log.
+#
 # Stage I of RoMAN-Flow's Algorithm 1 fits the conditional AR-NF of notebook 01 to the offline
 # chunks of notebook 00 by maximum likelihood, then measures the policy in the simulators.
 #

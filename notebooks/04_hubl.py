@@ -24,6 +24,12 @@
 #
 # **Time:** smoke under 1 min, lite about 191 min, reference mode not measured yet on the 2-core CPU
 #
+# **Reference mode** (`REFERENCE = True`, or `pipeline --reference`): the notebook reads the
+# committed reference's shipped IL and NF-IQL models (`data/reference/`) and trains one HUBL run,
+# at the main alpha (HUBL models are not shipped: the reference folder keeps to 40 MB); it replays
+# the first tenth of each evaluation's episodes at stage seed 0 and says how many outcomes equal
+# the reference's evaluation log.
+#
 # Notebook 03's critics learn from **bootstrapped** targets: the value of a chunk is its reward
 # plus the discounted value the critic itself predicts for the next context. With the data's
 # reward (1 at a success, 0 everywhere else) and $\gamma \approx 0.995$, that is a weak signal.

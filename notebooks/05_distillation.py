@@ -24,6 +24,11 @@
 #
 # **Time:** smoke under 1 min, lite about 101 min, reference mode not measured yet on the 2-core CPU
 #
+# **Reference mode** (`REFERENCE = True`, or `pipeline --reference`): the notebook starts from the
+# committed reference's shipped teacher and student (`data/reference/`) instead of distilling,
+# without the ablations, replays the first tenth of each evaluation's episodes at stage seed 0 and
+# says how many outcomes equal the reference's evaluation log.
+#
 # Stage III of RoMAN-Flow's Algorithm 1 makes the NF-IQL policy of notebook 03 fast to run.
 # The AR-NF computes its likelihood in one parallel pass, but **sampling is sequential**: the
 # inverse undoes the blocks one after another ($f_L^{-1}$ first), and inside each block the

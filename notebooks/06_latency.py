@@ -24,6 +24,9 @@
 #
 # **Time:** smoke under 1 min, lite about 2.5 min, reference mode not measured yet on the 2-core CPU
 #
+# **Reference mode** (`REFERENCE = True`, or `pipeline --reference`): the notebook times the
+# committed reference's shipped teacher, student and BC (`data/reference/`).
+#
 # RoMAN-Flow's deployment claim is a latency claim: on LIBERO-Long at chunk length $H = 16$
 # the one-step student generates an action chunk in about 81.5 ms where its NF-IQL teacher
 # needs about 697 ms ($8.55\times$), at the teacher's success. The paper does not state the

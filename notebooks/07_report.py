@@ -24,6 +24,9 @@
 #
 # **Time:** smoke under 1 min, lite about 4.1 min, reference mode not measured yet on the 2-core CPU
 #
+# **Reference mode** (`REFERENCE = True`, or `pipeline --reference`): the notebook films the
+# committed reference's shipped IL, NF-IQL and One-Step policies (`data/reference/`).
+#
 # The series ends where a reader wants to look: **what the policies do**, and **every stage's
 # numbers in one place**, beside the paper's. Nothing here trains or re-evaluates a table: the
 # tables come from the results files the stages wrote (`results/*_results.json` and

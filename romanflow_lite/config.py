@@ -292,6 +292,12 @@ class DistillConfig(_Preset):
     # one stage per teacher block updating its estimate as u * exp(s) + mu from u_0 = z, which
     # starts as the identity of z (student.AffineStudent)
     student: str = "one_step"
+    # the prior branch with K latents per context (the contexts are repeated K times), and a
+    # term on each sample's deviation from its context's mean over the K, student against
+    # teacher: the z-dependent part of the actions, which a mean-squared loss on whole chunks
+    # barely weighs where the context explains most of the action (distill.deviation_error)
+    prior_latents: int = 1
+    lambda_dev: float = 0.0
 
     PRESETS: ClassVar[dict[str, dict]] = {
         "smoke": dict(width=16, depth=1, heads=2, steps=20, batch_size=16, warmup=2,
@@ -304,7 +310,12 @@ class DistillConfig(_Preset):
     def __post_init__(self):
         self._require_sizes("width", "depth", "heads", "steps", "batch_size", "log_every", "ckpt_every")
         self._require_precision()
-        for name in ("lambda_s", "lambda_a", "lambda_p", "prior_temperature", "warmup"):
+        if not (isinstance(self.prior_latents, int) and self.prior_latents >= 1):
+            raise ValueError(f"DistillConfig.prior_latents must be an integer >= 1, got {self.prior_latents!r}")
+        if self.lambda_dev > 0 and self.prior_latents < 2:
+            raise ValueError("DistillConfig.lambda_dev > 0 needs prior_latents >= 2 (a deviation from the "
+                             "mean over one latent is zero)")
+        for name in ("lambda_s", "lambda_a", "lambda_p", "prior_temperature", "warmup", "lambda_dev"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"DistillConfig.{name} must be >= 0, got {getattr(self, name)}")
         if not 0 < self.prior_fraction <= 1:

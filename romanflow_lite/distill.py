@@ -7,6 +7,9 @@ the student g_psi (student.py), as short pure functions and a learner for `train
                       targets u^(r) <- h^p,(L-r), a-hat <- a^p
     trajectory_loss   lambda_s / L sum_r ||u^(r) - h^(L-r)||^2 + lambda_a ||a-hat - a||^2  eq. 15
     distill_objective L = L_data + lambda_p L_prior                                       eq. 17
+    deviation_error   with K latents per prior context (prior_latents), lambda_dev times the
+                      error of each sample's deviation from its context's mean, student against
+                      teacher, joins L_prior (not in the paper: it weighs the response to z)
     ema_update        psi_ema <- decay psi_ema + (1 - decay) psi, decay = ema_decay(steps, horizon)
     z_response        a diagnostic: how much of the teacher's dependence on z the student keeps
 
@@ -111,6 +114,18 @@ def trajectory_loss(out: StudentOutput, target: Trajectory, lambda_s: float,
     errors = alignment_errors(out.states, target.states)
     act = action_error(out.actions, target.actions)
     return lambda_s * errors.mean() + lambda_a * act, errors, act
+
+
+def deviation_error(pred: Tensor, target: Tensor, latents: int) -> Tensor:
+    """||(a_s - mean_K a_s) - (a_t - mean_K a_t)||^2 (mean over entries): rows come as
+    `latents` consecutive samples per context, and each model's z-dependent part is its
+    deviation from its own mean over them (as `z_response` measures it)."""
+    _check_pair("action chunk", pred, target)
+    if latents < 2 or pred.shape[0] % latents:
+        raise ValueError(f"deviation_error: {pred.shape[0]} rows are not groups of {latents} >= 2 latents")
+    shape = (-1, latents, *pred.shape[1:])
+    dev_s, dev_t = (x.reshape(shape) - x.reshape(shape).mean(1, keepdim=True) for x in (pred, target))
+    return (dev_s - dev_t).pow(2).mean()
 
 
 def distill_objective(data_loss: Tensor, prior_loss: Tensor | float, lambda_p: float) -> Tensor:
@@ -220,18 +235,27 @@ class Distiller(Learner):
             self.optimizer, lambda n: lr_factor(n, cfg.warmup, cfg.steps, cfg.lr_floor))
 
     def settings(self) -> dict:
-        return {**{k: getattr(self.cfg, k) for k in self.RESUME_FIELDS}, "decode": self.decode,
+        # the multi-latent prior only where it is on, so runs made before it existed still resume
+        extra = {k: getattr(self.cfg, k) for k in ("prior_latents", "lambda_dev")
+                 if getattr(self.cfg, k) != getattr(DistillConfig, k)}
+        return {**{k: getattr(self.cfg, k) for k in self.RESUME_FIELDS}, **extra, "decode": self.decode,
                 "denoise": self.denoise}
 
     def model_config(self) -> dict:
         return student_config(self.teacher, self.cfg)
 
-    def branch(self, name: str, target: Trajectory, context: Tensor) -> tuple[Tensor, dict]:
-        """One branch's loss (eq. 15 form) and its logged terms under `name`/."""
+    def branch(self, name: str, target: Trajectory, context: Tensor, latents: int = 1) -> tuple[Tensor, dict]:
+        """One branch's loss (eq. 15 form, plus lambda_dev times `deviation_error` where each
+        context comes with `latents` > 1 samples) and its logged terms under `name`/."""
         with self.autocast():
             out = self.student(target.z, context)
         loss, errors, act = trajectory_loss(out, target, self.cfg.lambda_s, self.cfg.lambda_a)
-        logged = {f"{name}/loss": loss.detach(), f"{name}/action": act.detach()}
+        logged = {f"{name}/action": act.detach()}
+        if latents > 1:
+            dev = deviation_error(out.actions, target.actions, latents)
+            loss = loss + self.cfg.lambda_dev * dev
+            logged[f"{name}/deviation"] = dev.detach()
+        logged[f"{name}/loss"] = loss.detach()
         logged.update({f"{name}/u{r}": e for r, e in enumerate(errors.detach(), start=1)})
         return loss, logged
 
@@ -246,9 +270,10 @@ class Distiller(Learner):
         prior_loss = 0.0
         if cfg.lambda_p > 0:
             c = context[: prior_count(len(context), cfg.prior_fraction)]
+            c = c.repeat_interleave(cfg.prior_latents, 0)  # K latents per context, side by side
             prior = prior_trajectory(self.teacher.flow, c, cfg.prior_temperature, noise_gen,
                                      self.decode)
-            prior_loss, prior_logged = self.branch("prior", prior, c)
+            prior_loss, prior_logged = self.branch("prior", prior, c, cfg.prior_latents)
             logged.update(prior_logged)
         loss = distill_objective(data_loss, prior_loss, cfg.lambda_p)
         gradient_step(loss, self.optimizer, cfg.grad_clip, step, "the distillation loss")

@@ -78,6 +78,11 @@ class RunFolder:
                              f"run option benchmarks: {self.options.benchmarks})")
         self.names = [n for b in self.benchmarks for n in self._dataset_names(b)]
         if self.reference:
+            if not shipped.available(self.scale):
+                raise FileNotFoundError(
+                    f"RunFolder: reference mode, but the {self.scale} reference ships no checkpoints "
+                    f"(none under {shipped.reference_root()}/{self.scale}/*/checkpoints/); run with "
+                    "REFERENCE = False to train")
             self.names = [n for n in self.names if n in shipped.SHIPPED]
             if not self.names:
                 raise ValueError(f"RunFolder: reference mode, but none of {[b.name for b in self.benchmarks]} "

@@ -162,10 +162,21 @@ def _installed_sha256(state: dict) -> str:
         return sha256_file(Path(tmp) / "c.pt")
 
 
+def reference_root(root=None) -> Path:
+    from .tools.report.reference import REFERENCE_ROOT
+    return Path(REFERENCE_ROOT if root is None else root)
+
+
+def available(scale: str, root=None) -> bool:
+    """Whether the scale's reference ships any checkpoint."""
+    from .tools.report.reference import reference_parts
+    return any(any((part / "checkpoints").glob("*.pt")) for part in reference_parts(scale, reference_root(root)))
+
+
 def find(scale: str, file: str, root=None) -> Path | None:
     """The shipped copy of checkpoint `file` in the scale's reference, or None."""
-    from .tools.report.reference import REFERENCE_ROOT, reference_parts
-    for part in reference_parts(scale, REFERENCE_ROOT if root is None else root):
+    from .tools.report.reference import reference_parts
+    for part in reference_parts(scale, reference_root(root)):
         path = part / "checkpoints" / file
         if path.exists():
             return path

@@ -440,3 +440,27 @@ def test_resume_through_fit_is_exact_under_bf16(tmp_path):
         assert all(torch.equal(p, q)
                    for p, q in zip(a.state_dict().values(), b.state_dict().values()))
     assert torch.load(tmp_path / "cut.pt")["settings"]["precision"] == "bf16"
+
+
+def test_deviation_error_by_hand_and_the_multi_latent_prior_branch():
+    g = torch.Generator().manual_seed(0)
+    C, K, H, d = 3, 4, 3, 2
+    teacher = torch.randn(C * K, H, d, generator=g)
+    shift = torch.randn(C, 1, H, d, generator=g).expand(C, K, H, d).reshape(C * K, H, d)
+    # a per-context shift is no error (it is not z-dependent); a scaled response is
+    assert float(distill.deviation_error(teacher + shift, teacher, K)) == pytest.approx(0.0, abs=1e-12)
+    t = teacher.reshape(C, K, H, d)
+    by_hand = sum(float(((0.5 * (t[c, j] - t[c].mean(0))) ** 2).sum()) for c in range(C) for j in range(K))
+    assert float(distill.deviation_error(1.5 * teacher, teacher, K)) == pytest.approx(by_hand / teacher.numel(),
+                                                                                        rel=1e-5)
+    with pytest.raises(ValueError, match="groups of 5"):
+        distill.deviation_error(teacher, teacher, 5)
+    with pytest.raises(ValueError, match="prior_latents >= 2"):
+        DistillConfig.at("smoke", lambda_dev=1.0)
+    cfg = DistillConfig.at("smoke", width=16, heads=2, prior_latents=4, lambda_dev=2.0, prior_fraction=0.5)
+    dist = make_distiller(cfg)
+    logged = dist.update(Batches().sample(6, np.random.default_rng(0)), 0, torch.Generator())
+    assert np.isfinite(float(logged["prior/deviation"])) and float(logged["prior/deviation"]) > 0
+    # the prior branch's loss holds eq. 15's terms plus lambda_dev times the deviation term
+    assert float(logged["prior/loss"]) > 2.0 * float(logged["prior/deviation"])
+    assert dist.settings()["prior_latents"] == 4 and "prior_latents" not in make_distiller().settings()

@@ -134,6 +134,9 @@ def test_reference_mode_of_a_run_folder(tmp_path, monkeypatch):
     own = RunFolder("02", "smoke", 0, tmp_path / "run2", tmp_path / "data", reference="upstream")
     assert not own.checkpoint(series.IL_FLOW, "metaworld", 0).exists()
     plain = RunFolder("03", "smoke", 0, tmp_path / "run3", tmp_path / "data")
+    monkeypatch.setattr(ref, "REFERENCE_ROOT", tmp_path / "nothing")
+    with pytest.raises(FileNotFoundError, match="the smoke reference ships no checkpoints"):
+        RunFolder("03", "smoke", 0, tmp_path / "run4", tmp_path / "data", reference=True)
     assert not plain.checkpoint(series.IL_FLOW, "metaworld", 0).exists()
     with pytest.raises(ValueError, match="REFERENCE must be one of"):
         check_reference("yes")
