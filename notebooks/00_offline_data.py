@@ -20,7 +20,7 @@
 # **Prerequisites:** none in the series; Python and NumPy, and the words of an MDP (state,
 # action, reward, episode, discount).
 #
-# **Time:** smoke under 1 min, lite about 11 min on the 2-core CPU
+# **Time:** smoke under 1 min, lite about 10 min on the 2-core CPU
 #
 # RoMAN-Flow is an **offline** RL method: it never interacts with the simulator while it learns.
 # Everything it knows comes from a fixed dataset of trajectories, and what it can learn depends

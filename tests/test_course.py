@@ -27,15 +27,11 @@ SOLUTIONS_DIR = pipeline.NOTEBOOKS_DIR / "solutions"
 REFERENCE_TIMINGS = sorted((pipeline.REPO_ROOT / "data" / "reference" / "lite").glob("*/timings.json"))
 
 PREREQUISITES = re.compile(r"^\*\*Prerequisites:\*\* +\S", re.M)
-TIME = re.compile(r"^\*\*Time:\*\* smoke about (\d+(?:\.\d+)?) min, lite about (\d+(?:\.\d+)?) min "
-                  r"on the 2-core CPU", re.M)
+TIME = re.compile(r"^\*\*Time:\*\* smoke .+, lite .+ on the 2-core CPU", re.M)
 EXERCISE = re.compile(r"\*\*Exercise (\d+)\.(\d+)\*\*")
 ANSWER_CELL = re.compile(r"^answer_(\d+)_(\d+) = None$", re.M)
 DETAILS = re.compile(r"<details><summary>Answer</summary>(.*?)</details>", re.S)
 CHECK_HEADER = "**Check your understanding**"
-# "within 10% or rounding": a stated whole number of minutes may be off by half a minute
-LITE_TOLERANCE = 0.10
-ROUNDING_MIN = 0.5
 
 
 def read(path: Path):
@@ -70,38 +66,17 @@ def self_check(source: str, number: int, k: int) -> str:
     return "\n".join(block).rstrip()
 
 
-def reference_lite_minutes(nb_py: Path) -> float:
-    """What one lite run of the series spends in this notebook, from the reference runs.
-
-    The lite reference is one run per benchmark (data/reference/README.md). A notebook with a
-    BENCHMARKS parameter does a part of its work in each, so its minutes are the sum; one without
-    (00, 01) repeats the same work in each run, so its minutes are the longest run's."""
-    name = nb_py.stem
-    walls = [json.loads(p.read_text())["notebooks"][name]["wall_s"] for p in REFERENCE_TIMINGS
-             if name in json.loads(p.read_text()).get("notebooks", {})]
-    assert walls, f"no reference timings.json under data/reference/lite/ records {name}"
-    per_benchmark = pipeline.request.declares(nb_py.with_suffix(".ipynb"), "BENCHMARKS")
-    return (sum(walls) if per_benchmark else max(walls)) / 60
-
-
 def test_reference_timings_exist():
     assert REFERENCE_TIMINGS, "no data/reference/lite/*/timings.json"
 
 
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)
 def test_first_cell_states_prerequisites_and_time(path):
+    """The time line's numbers are generated and checked by tests/test_times.py."""
     first = read(path).cells[0]
     assert first.cell_type == "markdown", f"{path.name}: the first cell should be the markdown title"
     assert PREREQUISITES.search(first.source), f"{path.name}: no '**Prerequisites:** ...' line in its first cell"
-    time = TIME.search(first.source)
-    assert time, (f"{path.name}: no '**Time:** smoke about A min, lite about B min on the 2-core CPU' "
-                  "line in its first cell")
-    smoke, lite = (float(x) for x in time.groups())
-    assert 0 < smoke <= 3, f"{path.name}: smoke about {smoke} min, outside the series' 3-minute convention"
-    expected = reference_lite_minutes(path)
-    assert abs(lite - expected) <= max(LITE_TOLERANCE * expected, ROUNDING_MIN), (
-        f"{path.name} says lite about {lite:g} min; the reference timings say {expected:.1f} min "
-        f"(update the Time line)")
+    assert TIME.search(first.source), f"{path.name}: no '**Time:** smoke ..., lite ...' line in its first cell"
 
 
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)

@@ -15,6 +15,12 @@ def test_every_notebooks_time_line_is_generated_from_the_recorded_runs():
         "README's time column is stale: run python -m romanflow_lite.tools.report times"
 
 
+def test_smoke_times_keep_the_series_three_minute_convention():
+    smoke = tm.recorded_times()["smoke"]
+    assert smoke, "no smoke run recorded in data/reference/times.json"
+    assert all(0 < s <= 180 for s in smoke.values()), smoke
+
+
 def test_minutes_and_lines_by_hand():
     assert [tm.minutes(s) for s in (None, 20, 60, 150, 599, 2400)] == [
         "not measured yet", "under 1 min", "about 1 min", "about 2.5 min", "about 10 min", "about 40 min"]

@@ -53,12 +53,12 @@ def part_times(part: Path) -> dict[str, float]:
 
 
 def _per_benchmark(name: str) -> bool:
-    from ... import series
-    try:
-        nb = series.notebook(name[:2])
-    except ValueError:
-        return True
-    return nb.number == "00" or nb.reads_data or bool(nb.results) or bool(nb.reads_results)
+    """Whether a notebook does a part of its work per benchmark (it has a BENCHMARKS parameter):
+    in a reference of one run per benchmark its times add up; one without (00, 01) repeated the
+    same work in each run, so its time is the longest run's."""
+    from ..pipeline.request import declares
+    path = PROJECT_ROOT / "notebooks" / f"{name}.ipynb"
+    return not path.exists() or declares(path, "BENCHMARKS")
 
 
 def recorded_times(root=None) -> dict[str, dict[str, float]]:
@@ -67,8 +67,6 @@ def recorded_times(root=None) -> dict[str, dict[str, float]]:
     lite: dict[str, float] = {}
     for part in reference_parts("lite", REFERENCE_ROOT if root is None else root):
         for name, s in part_times(part).items():
-            # a part per benchmark: a notebook that reads no benchmark's data or results (01)
-            # ran the same in each part, so it counts once
             lite[name] = lite.get(name, 0.0) + s if _per_benchmark(name) else max(lite.get(name, 0.0), s)
     recorded = read_json(times_path(root)) if times_path(root).exists() else {}
     return {"smoke": dict(recorded.get("smoke", {}).get("notebooks", {})), "lite": lite,
