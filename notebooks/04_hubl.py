@@ -25,10 +25,11 @@
 # **Time:** smoke under 1 min, lite about 191 min, reference mode not measured yet on the 2-core CPU
 #
 # **Reference mode** (`REFERENCE = True`, or `pipeline --reference`): the notebook reads the
-# committed reference's shipped IL and NF-IQL models (`data/reference/`) and trains one HUBL run,
-# at the main alpha (HUBL models are not shipped: the reference folder keeps to 40 MB); it replays
-# the first tenth of each evaluation's episodes at stage seed 0 and says how many outcomes equal
-# the reference's evaluation log.
+# committed reference's shipped IL and NF-IQL models (`data/reference/`) and trains one NF-IQL run
+# of its own, the one of alpha 0 and the main alpha that notebook 03's is not (MetaWorld: the main
+# alpha 0.2; robosuite, whose 03 run has its main alpha: alpha 0), since the 04 models are not
+# shipped (the reference folder keeps to 40 MB); it replays the first tenth of each evaluation's
+# episodes at stage seed 0 and says how many outcomes equal the reference's evaluation log.
 #
 # Notebook 03's critics learn from **bootstrapped** targets: the value of a chunk is its reward
 # plus the discounted value the critic itself predicts for the next context. With the data's
@@ -144,8 +145,8 @@ def record_alpha(name):
 
 def alphas_for(name):
     chosen = DEFAULT_ALPHAS[SCALE] if ALPHAS is None else ALPHAS
-    if folder.reference and ALPHAS is None:  # reference mode: 03's shipped run and one HUBL run
-        chosen = (0.0, "record")
+    if folder.reference and ALPHAS is None:  # reference mode: 03's shipped run and the one alpha
+        chosen = (0.0, "record")              # of {0, main} it is not (MetaWorld 0.2, robosuite 0)
     values = [record_alpha(name) if a == "record" else float(a) for a in chosen]
     return sorted({0.0, *values})
 

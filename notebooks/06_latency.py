@@ -135,6 +135,8 @@ print({k: time.get_clock_info(k).resolution for k in ("perf_counter", "time")}, 
 
 # %%
 def load(name):
+    for stem in (series.NFIQL, series.STUDENT, series.IL_BC):  # reference mode: the shipped ones
+        folder.checkpoint(stem, name, folder.seeds(name)[0])
     files = lt.checkpoint_files(paths.checkpoints, name, folder.seeds(name)[0])
     return lt.load_policies(folder.flow_config(name), folder.config(ILConfig, name),
                             folder.config(DistillConfig, name), files, len(folder.record(name).tasks), SEED)

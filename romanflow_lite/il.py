@@ -169,7 +169,9 @@ def policy_fn(model: torch.nn.Module, temperature: float, seed: int = 0):
 
     The harness passes each row's (episode, chunk) index as `keys`, and the noise of a row is
     drawn from its own generator seeded by (seed, task, episode, chunk) (noise.EpisodeNoise):
-    an episode's actions do not depend on the batch it is evaluated in. Called without keys,
+    an episode's noise does not depend on the batch it is evaluated in (its actions only by a
+    matrix product's rounding at another batch size). A wrapper of this callable must pass
+    `keys` on and copy `episode_keys`, or it falls back to one generator for the batch. Called without keys,
     it draws from one generator seeded by `seed`."""
     generator = torch.Generator().manual_seed(seed)
 

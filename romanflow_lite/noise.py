@@ -8,9 +8,10 @@ order episodes finish. `EpisodeNoise` draws each row from its own generator, see
 
     (stage seed, task id, episode index, chunk index within the episode),
 
-so an episode plays the same actions whether it is evaluated alone, with a few others or in
-the full lockstep batch of its evaluation: a sample of a committed evaluation can be replayed
-episode by episode (the reference check of `tools/report/reference.py`).
+so an episode meets the same noise whether it is evaluated alone, with a few others or in the
+full lockstep batch of its evaluation, and its actions are the same up to the rounding of a
+matrix product at another batch size (1e-7 at most where measured): a sample of a committed
+evaluation can be replayed episode by episode (`tools/report/replay.py`).
 
     noise = EpisodeNoise(seed, task_ids, keys)      # keys: (N, 2) [episode, chunk] per row
     z = temperature * standard_normal((N, H, d), noise, dtype, device)

@@ -24,7 +24,8 @@ from typing import Callable, Sequence
 import torch
 
 from . import series, shipped
-from .base.files import locked, project_path, read_json, run_paths, sha256_file, write_json, write_text
+from .base.files import (load_checkpoint, locked, project_path, read_json, run_paths, sha256_file, write_json,
+                         write_text)
 from .base import results as res
 from .config import CollectConfig, EvalConfig, FlowConfig, ILConfig, check_scale
 from .datasets import Dataset, load_dataset, manifest_path
@@ -41,6 +42,8 @@ def check_reference(reference) -> bool | str:
     """A notebook's REFERENCE parameter: False (train and read the run folder's own), True (the
     reference's shipped models, upstream and this stage's own) or "upstream" (shipped upstream
     models, this stage trained)."""
+    if type(reference).__name__ == "bool_":  # numpy's, from a widget or an array
+        reference = bool(reference)
     if reference not in REFERENCE_MODES or isinstance(reference, (int, float)) and not isinstance(reference, bool):
         raise ValueError(f"REFERENCE must be one of {REFERENCE_MODES}, got {reference!r}")
     return reference
@@ -66,6 +69,10 @@ class RunFolder:
         self.options = RunOptions.from_env() if options is None else options
         self.reference = check_reference(reference)
         self.installed: list[str] = []  # shipped checkpoints this notebook copied into the run
+        if self.reference and self.seed != shipped.SEED:
+            raise ValueError(f"RunFolder: reference mode replays the reference's runs, made with SEED "
+                             f"{shipped.SEED} (its data split); got SEED {self.seed}")
+        self._check_mode()
         if self.reference:  # the shipped models only: no row whose network is not shipped
             self.options = dataclasses.replace(self.options, baselines=False, control_benchmarks=(),
                                                ablation_benchmarks=())
@@ -91,6 +98,22 @@ class RunFolder:
         self.started = time.perf_counter()
         self._datasets: dict[str, Dataset] = {}
         self._data: dict = {}
+
+    def _check_mode(self) -> None:
+        """A run folder holds one mode: reference-mode rows (a tenth of the episodes, shipped
+        models) never merge into a run's own, nor the other way round. The first notebook to
+        write results marks the folder (reference_mode.json)."""
+        marker = self.paths.root / "reference_mode.json"
+        mode = read_json(marker)["reference"] if marker.exists() else None
+        if mode is None and any(self.paths.results.glob("*_results.json")):
+            mode = False  # a folder from before the marker: a run's own
+        if mode is not None and mode != self.reference:
+            want = "runs/<scale>-reference" if self.reference else "runs/<scale>"
+            raise ValueError(f"{self.paths.root}: a run folder of REFERENCE = {mode!r}, asked for REFERENCE = "
+                             f"{self.reference!r}; use another RUN_DIR (e.g. {want}) so that the rows "
+                             "of the two modes do not mix")
+        if mode is None:
+            write_json(marker, {"reference": self.reference})
 
     def _dataset_names(self, record: Benchmark) -> list[str]:
         """The datasets notebook 00 makes for `record` at this scale (less any not in options.tasks)."""
@@ -197,9 +220,24 @@ class RunFolder:
         own = stem in self.notebook.checkpoints
         if self.reference and not path.exists() and (self.reference is True or not own):
             if shipped.install(self.scale, path.name, path):
+                self._check_installed(path, name)
                 self.installed.append(path.name)
                 print(f"{path.name}: the reference's shipped checkpoint")
+            elif not tag and seed == shipped.SEED and stem in shipped.SHIPPED.get(name, ()):
+                raise FileNotFoundError(f"{path.name}: reference mode, but the {self.scale} reference does "
+                                        f"not ship it (under {shipped.reference_root()}/{self.scale}/*/checkpoints/)")
         return path
+
+    def _check_installed(self, path: Path, name: str) -> None:
+        """A shipped model fits only the reference's dataset: another one (notebook 00 made other
+        bytes here) would make trainer.fit set it aside as stale and train for an hour."""
+        recorded = (load_checkpoint(path).get("inputs") or {}).get("dataset")
+        here = self.dataset_id(name)
+        if recorded is not None and recorded != here:
+            path.unlink()
+            raise ValueError(f"{path.name}: the reference trained it on dataset sha256 {recorded[:12]}..., but "
+                             f"{self.dataset_path(name)} is {here[:12]}...: make the data with notebook 00 of "
+                             "this repository at this scale (same seed) to use the shipped models")
 
     def upstream(self, stem: str, name: str, seed: int | None = None, tag: str = "") -> Path:
         """Another notebook's checkpoint if it exists, else a FileNotFoundError saying which

@@ -42,11 +42,11 @@ def optimizer_keys(stem: str) -> tuple[str, ...]:
     """The learner state that only resuming needs, of checkpoints named `stem` (trainer.Learner's
     `optimizer_keys` of the learner that wrote them)."""
     from . import distill, il, offline_rl
-    if stem in (series.NFIQL, series.NFIQL_HUBL):
+    if stem in (series.NFIQL, series.NFIQL_HUBL, series.CONTROL):  # the control: NFIQL at beta 0
         return offline_rl.NFIQL.optimizer_keys
     if stem in (series.STUDENT, series.STUDENT_NO_STATE, series.STUDENT_NO_PRIOR, series.STUDENT_NO_DENOISE):
         return distill.Distiller.optimizer_keys
-    if stem in (series.IL_FLOW, series.IL_BC, series.FILTERED_BC, series.FILTERED_FLOW, series.CONTROL):
+    if stem in (series.IL_FLOW, series.IL_BC, series.FILTERED_BC, series.FILTERED_FLOW):
         return il.NLLLearner.optimizer_keys
     raise ValueError(f"no learner writes checkpoints named {stem!r}")
 
@@ -97,9 +97,8 @@ def pack(state: dict) -> dict:
     structure = _split(state, tensors)
     planes = []
     for t in tensors:
-        raw = np.frombuffer(t.numpy().tobytes() if t.dtype != torch.bfloat16 else
-                            t.view(torch.int16).numpy().tobytes(), dtype=np.uint8)
-        planes.append(raw.reshape(-1, max(t.element_size(), 1)).T.tobytes())
+        raw = t.reshape(-1).view(torch.uint8).numpy()  # any dtype's bytes, bf16 included
+        planes.append(raw.reshape(-1, t.element_size()).T.tobytes())
     blob = lzma.compress(b"".join(planes), preset=9)
     return {"packed": 1, "structure": structure,
             "tensors": [{"dtype": str(t.dtype).removeprefix("torch."), "shape": list(t.shape)} for t in tensors],
@@ -115,8 +114,8 @@ def unpack(packed: dict) -> dict:
         n = int(np.prod(spec["shape"], dtype=np.int64)) * size
         plane = np.frombuffer(raw[at:at + n], dtype=np.uint8).reshape(size, -1).T.copy()
         at += n
-        t = torch.frombuffer(bytearray(plane.tobytes()), dtype=torch.int16 if dtype == torch.bfloat16 else dtype)
-        tensors.append((t.view(torch.bfloat16) if dtype == torch.bfloat16 else t).reshape(spec["shape"]).clone())
+        flat = torch.from_numpy(plane.reshape(-1)).view(dtype) if n else torch.empty(0, dtype=dtype)
+        tensors.append(flat.reshape(spec["shape"]).clone())
     if at != len(raw):
         raise ValueError(f"a packed checkpoint's tensors take {at} bytes of its {len(raw)}")
     return _join(packed["structure"], tensors)
@@ -195,10 +194,14 @@ def install(scale: str, file: str, target: Path, root=None) -> bool:
         return False
     recorded = read_json(src.parent.parent / "provenance.json").get("files", {}).get(f"checkpoints/{file}")
     sha = sha256_file(src)
-    if recorded is not None and recorded != sha:
+    if recorded is None:
+        raise ValueError(f"{src}: not recorded in its part's provenance.json: not shipped by `report reference`")
+    if recorded != sha:
         raise ValueError(f"{src}: sha256 {sha[:12]}... is not the {recorded[:12]}... its provenance.json "
                          "records: the shipped file is damaged or was replaced by hand")
     packed = load_checkpoint(src)
+    if not {"blob", "installed_sha256"} <= set(packed):
+        raise ValueError(f"{src}: not a packed shipped checkpoint (shipped.pack); it holds {sorted(packed)}")
     save_checkpoint(unpack(packed), target)  # atomic (base.files): a half copy never looks like a checkpoint
     if sha256_file(target) != packed["installed_sha256"]:
         print(f"{target.name}: the installed file's bytes differ from the reference's (another torch "

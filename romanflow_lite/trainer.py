@@ -356,12 +356,12 @@ def fit(learner: Learner, data, ckpt_path: str | Path, seed: int = 0, desc: str 
     resumed = None if state is None else state["settings"].get("precision")
     learner.precision = resolve_precision(learner.precision, resumed)
     settings = {**learner.settings(), "precision": learner.precision, "seed": seed}
-    if state is not None and state.get("weights_only") and state["step"] < learner.steps:
-        raise ValueError(f"{ckpt_path}: a weights-only checkpoint (shipped.py) stopped at step "
-                         f"{state['step']} of {learner.steps} cannot be resumed (it has no optimiser "
-                         "state); delete it to train afresh")
     if state is not None:
         check_resumable(state["settings"], settings, ckpt_path)
+        if state.get("weights_only") and state["step"] < learner.steps:
+            raise ValueError(f"{ckpt_path}: a weights-only checkpoint (shipped.py) stopped at step "
+                             f"{state['step']} of {learner.steps} cannot be resumed (it has no optimiser "
+                             "state); delete it to train afresh")
         check_model_config(state["model_config"], model_config, ckpt_path)
         if inputs is None:
             inputs = state["inputs"]

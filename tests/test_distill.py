@@ -461,6 +461,8 @@ def test_deviation_error_by_hand_and_the_multi_latent_prior_branch():
     dist = make_distiller(cfg)
     logged = dist.update(Batches().sample(6, np.random.default_rng(0)), 0, torch.Generator())
     assert np.isfinite(float(logged["prior/deviation"])) and float(logged["prior/deviation"]) > 0
-    # the prior branch's loss holds eq. 15's terms plus lambda_dev times the deviation term
-    assert float(logged["prior/loss"]) > 2.0 * float(logged["prior/deviation"])
+    # the prior branch's loss is eq. 15's terms plus lambda_dev times the deviation term
+    eq15 = cfg.lambda_s * np.mean([float(logged[f"prior/u{r}"]) for r in range(1, FLOW.n_blocks + 1)]) + \
+        cfg.lambda_a * float(logged["prior/action"])
+    assert float(logged["prior/loss"]) == pytest.approx(eq15 + 2.0 * float(logged["prior/deviation"]), rel=1e-5)
     assert dist.settings()["prior_latents"] == 4 and "prior_latents" not in make_distiller().settings()

@@ -116,7 +116,7 @@ def test_reference_mode_replays_the_shipped_models_episode_by_episode(smoke_run,
     the shipped files byte for byte, and replay the first episodes of each evaluation with the
     outcomes the reference's evaluation log recorded."""
     from romanflow_lite import series, shipped
-    from romanflow_lite.base.files import read_json, sha256_file
+    from romanflow_lite.base.files import load_checkpoint, read_json, sha256_file
     from romanflow_lite.tools.report import replay
     from romanflow_lite.tools.report.reference import save_reference
 
@@ -136,8 +136,9 @@ def test_reference_mode_replays_the_shipped_models_episode_by_episode(smoke_run,
                           data_dir=run_dir.parent / "data", reference=True)
     done = json.loads((ref_run / "timings.json").read_text())["notebooks"]
     assert all(e["ok"] for e in done.values()), done
-    for f in ship:  # installed as shipped, never retrained or rewritten
-        assert sha256_file(ref_run / "checkpoints" / f) == sha256_file(part / "checkpoints" / f), f
+    for f in ship:  # unpacked as shipped, never retrained or rewritten
+        assert sha256_file(ref_run / "checkpoints" / f) == load_checkpoint(part / "checkpoints" / f)[
+            "installed_sha256"], f
     trained = {p.name for p in (ref_run / "checkpoints").glob("0[2-5]_*.pt")} - set(ship)
     assert not trained, f"reference mode trained {sorted(trained)}"
     for key in ("il", "nfiql", "distill"):

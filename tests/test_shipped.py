@@ -70,18 +70,20 @@ def test_ship_points_inputs_at_the_shipped_copies(tmp_path, monkeypatch):
         shipped.ship(run, tmp_path / "out3", ["metaworld"])
 
 
-STATE = {"model": {"w": torch.arange(6.0).reshape(2, 3)}, "step": 12, "weights_only": True}
+STATE = {"model": {"w": torch.arange(6.0).reshape(2, 3)}, "step": 12, "weights_only": True,
+         "inputs": {"dataset": "d" * 64}}
 
 
-def fake_reference(tmp_path, file="02_il_flow_metaworld_s0.pt"):
-    """A reference part shipping one packed checkpoint of STATE."""
+def fake_reference(tmp_path, files=("02_il_flow_metaworld_s0.pt",)):
+    """A reference part shipping packed checkpoints of STATE."""
     part = tmp_path / "ref" / "smoke" / "metaworld"
     (part / "checkpoints").mkdir(parents=True)
     packed = shipped.pack(STATE)
-    save_checkpoint({**packed, "installed_sha256": shipped._installed_sha256(shipped.unpack(packed))},
-                    part / "checkpoints" / file)
+    for file in files:
+        save_checkpoint({**packed, "installed_sha256": shipped._installed_sha256(shipped.unpack(packed))},
+                        part / "checkpoints" / file)
     (part / "provenance.json").write_text(json.dumps(
-        {"files": {f"checkpoints/{file}": sha256_file(part / "checkpoints" / file)}}))
+        {"files": {f"checkpoints/{f}": sha256_file(part / "checkpoints" / f) for f in files}}))
     return tmp_path / "ref", part
 
 
@@ -125,6 +127,7 @@ def test_install_copies_the_recorded_file_once(tmp_path):
 def test_reference_mode_of_a_run_folder(tmp_path, monkeypatch):
     root, _ = fake_reference(tmp_path)
     monkeypatch.setattr(ref, "REFERENCE_ROOT", root)
+    monkeypatch.setattr(RunFolder, "dataset_id", lambda self, name: "d" * 64)  # the reference's data
     folder = RunFolder("03", "smoke", 0, tmp_path / "run", tmp_path / "data", reference=True)
     assert folder.names == [n for n in folder.names if n in shipped.SHIPPED] and folder.seeds("metaworld") == [0]
     assert not folder.options.baselines and folder.options.ablation_benchmarks == ()
@@ -138,11 +141,50 @@ def test_reference_mode_of_a_run_folder(tmp_path, monkeypatch):
     with pytest.raises(FileNotFoundError, match="the smoke reference ships no checkpoints"):
         RunFolder("03", "smoke", 0, tmp_path / "run4", tmp_path / "data", reference=True)
     assert not plain.checkpoint(series.IL_FLOW, "metaworld", 0).exists()
+    # a shipped model that the reference lists but this reference lacks is an error, not an hour of training
+    with pytest.raises(FileNotFoundError, match="02_il_bc_metaworld_s0.pt: reference mode, but the smoke "
+                                                "reference does not ship it"):
+        folder.upstream(series.IL_BC, "metaworld", 0)
+    # a run folder holds one mode
+    with pytest.raises(ValueError, match="a run folder of REFERENCE = True, asked for REFERENCE = False"):
+        RunFolder("03", "smoke", 0, tmp_path / "run", tmp_path / "data")
+    with pytest.raises(ValueError, match="made with SEED 0"):
+        RunFolder("03", "smoke", 1, tmp_path / "run5", tmp_path / "data", reference=True)
     with pytest.raises(ValueError, match="REFERENCE must be one of"):
         check_reference("yes")
     with pytest.raises(ValueError, match="REFERENCE must be one of"):
         check_reference(1)
     assert [reference_sample(n) for n in (1, 9, 20, 50)] == [1, 1, 2, 5]
+
+
+def test_a_shipped_model_of_other_data_is_refused_and_removed(tmp_path, monkeypatch):
+    root, _ = fake_reference(tmp_path)
+    monkeypatch.setattr(ref, "REFERENCE_ROOT", root)
+    monkeypatch.setattr(RunFolder, "dataset_id", lambda self, name: "e" * 64)  # notebook 00 made other bytes
+    monkeypatch.setattr(RunFolder, "dataset_path", lambda self, name: tmp_path / "data" / "mt50.hdf5")
+    folder = RunFolder("03", "smoke", 0, tmp_path / "run", tmp_path / "data", reference=True)
+    with pytest.raises(ValueError, match=r"dataset sha256 dddddddddddd\.\.\., but .*mt50.hdf5 is eeeeeeeeeeee"):
+        folder.upstream(series.IL_FLOW, "metaworld", 0)
+    assert not folder.checkpoint(series.IL_FLOW, "metaworld", 0, tag="_x").exists()
+    assert not (tmp_path / "run" / "checkpoints" / "02_il_flow_metaworld_s0.pt").exists()
+
+
+def test_each_stems_learner_state_that_only_resuming_needs():
+    from romanflow_lite import distill, il, offline_rl
+    assert shipped.optimizer_keys(series.IL_FLOW) == shipped.optimizer_keys(series.FILTERED_BC) == il.NLLLearner.optimizer_keys
+    for stem in (series.NFIQL, series.NFIQL_HUBL, series.CONTROL):  # the control is an NFIQL run at beta 0
+        assert shipped.optimizer_keys(stem) == offline_rl.NFIQL.optimizer_keys == ("q_opt", "v_opt", "a_opt")
+    assert shipped.optimizer_keys(series.STUDENT) == distill.Distiller.optimizer_keys
+    with pytest.raises(ValueError, match="no learner writes checkpoints named '01_toy_flow'"):
+        shipped.optimizer_keys(series.TOY_FLOW)
+
+
+def test_pack_keeps_empty_and_odd_tensors():
+    state = {"e": torch.zeros(0, 3), "s": torch.tensor(2.5), "b": torch.tensor([True, False]),
+             "h": torch.arange(4, dtype=torch.float16), "t": torch.arange(6.0).reshape(2, 3).T}
+    back = shipped.unpack(shipped.pack(state))
+    for k, t in state.items():
+        assert back[k].dtype == t.dtype and back[k].shape == t.shape and torch.equal(back[k], t), k
 
 
 @pytest.mark.parametrize("scale", ref.reference_scales())

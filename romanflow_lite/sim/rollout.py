@@ -17,8 +17,9 @@ the goal id alone, so a repeated id would replay the same episode under a determ
 Noise. A policy with `episode_keys = True` (il.policy_fn's) is called as
 `policy(obs, task_ids, keys=keys)`, keys (N, 2) the [episode index, chunk index within the
 episode] of each row; it draws each row's noise from a generator of (seed, task, episode, chunk)
-(`noise.EpisodeNoise`), so an episode gets the same actions in any batch: alone, with a subset
-of its tasks, or with another number of envs. `seed` also seeds Python's, numpy's and (if
+(`noise.EpisodeNoise`), so an episode gets the same noise in any batch (alone, with a subset of
+its tasks, or with another number of envs) and the same actions up to a matrix product's
+rounding at another batch size. `seed` also seeds Python's, numpy's and (if
 imported) torch's global generators once at the start of the call, so a policy that uses them
 gives the same numbers for the same seed, task list and batch layout.
 

@@ -10,6 +10,7 @@ import platform
 import re
 import shutil
 import subprocess
+import tempfile
 import time
 from pathlib import Path
 from typing import Mapping, Sequence
@@ -138,6 +139,17 @@ def save_reference(run_dir: str | os.PathLike, root: str | os.PathLike = REFEREN
     files = sorted({p for pattern in REFERENCE_GLOBS for p in run_dir.glob(pattern)})
     git = git_state()  # before the copy: replacing a tracked reference is no local change of the code
     target = reference_dir(scale, root) / part_name(benchmarks)
+    # the stage-seed-0 models of its datasets, weights only, packed first, so that a run that
+    # cannot ship them (a file missing, an upstream not shipped) leaves the old reference as it was
+    names = [n for n in shipped.SHIPPED if of_dataset(n)[0].name in benchmarks
+             and (run_dir / "checkpoints" / shipped.shipped_files([n])[0][1]).exists()]
+    Path(root).mkdir(parents=True, exist_ok=True)
+    staging = Path(tempfile.mkdtemp(prefix=".shipping-", dir=root))  # same filesystem: one rename
+    try:
+        packed = shipped.ship(run_dir / "checkpoints", staging, names)
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
     for old in reference_parts(scale, root) + [target]:
         # a benchmark's reference is one run: a part sharing a benchmark with this run goes,
         # with everything in it
@@ -149,11 +161,11 @@ def save_reference(run_dir: str | os.PathLike, root: str | os.PathLike = REFEREN
         dest = target / rel
         write_text(dest, src.read_text())
         copied[str(rel)] = sha256_file(dest)
-    # the stage-seed-0 models of its datasets, weights only (a run without them ships none)
-    names = [n for n in shipped.SHIPPED if of_dataset(n)[0].name in benchmarks
-             and (run_dir / "checkpoints" / shipped.shipped_files([n])[0][1]).exists()]
-    for file, sha in shipped.ship(run_dir / "checkpoints", target / "checkpoints", names).items():
-        copied[f"checkpoints/{file}"] = sha
+    if packed:
+        os.replace(staging, target / "checkpoints")
+        copied.update({f"checkpoints/{file}": sha for file, sha in packed.items()})
+    else:
+        shutil.rmtree(staging, ignore_errors=True)
     write_json(target / "provenance.json", {
         "scale": scale, "benchmarks": benchmarks, "copied": time.strftime("%Y-%m-%d"), "run_dir": run_dir.name,
         "versions": timings.get("versions", {}), "torch_threads": timings.get("torch_threads"),

@@ -3,9 +3,10 @@
 Every evaluation log entry records each episode's outcome (`outcomes`: per task, one "1" or "0"
 per episode in episode order) and episodes draw their noise from their own keys
 (`noise.EpisodeNoise`), so replaying the first episodes of a committed evaluation with the same
-checkpoint, temperature and seed gives the same outcomes unless the arithmetic differs (another
-thread count, torch or MuJoCo version or CPU can change a float, and a float can change a
-contact). A reference-mode notebook replays a sample and reports the count here;
+checkpoint, temperature and seed gives the same outcomes unless the arithmetic differs (the
+sample's smaller batch rounds a matrix product differently, by 1e-7 at most where measured;
+another thread count, torch or MuJoCo version or CPU can change a float too; and a float can
+change a contact). A reference-mode notebook replays a sample and reports the count here;
 `python -m romanflow_lite.tools.report compare --run-dir RUN` does it for a whole run.
 
     check = episode_identity(run_log, reference_log)   # {"compared", "equal", "differ", ...}
@@ -83,8 +84,10 @@ def identity_line(check: Mapping, notes: Iterable[str] = ()) -> str:
         more = len(check["differ"]) - 5
         text += f"; differ: {shown}" + (f" and {more} more" if more > 0 else "")
         notes = list(notes)
-        text += (f" (settings that differ: {'; '.join(notes)})" if notes else
-                 " (no recorded setting differs: the CPU or a library underneath may)")
+        text += (f" (settings that differ: {'; '.join(notes)}; and the replay's smaller batch "
+                 "rounds matrix products differently)" if notes else
+                 " (no recorded setting differs: the replay's smaller batch rounds matrix products "
+                 "differently, and a float can change a contact; or the CPU differs)")
     return text
 
 
@@ -104,10 +107,11 @@ def check_run_folder(folder) -> dict:
     results/<key>_replay.json and returned with the notes."""
     import torch
 
+    from ... import shipped
     from ..pipeline.stamps import package_versions
     from .reference import reference_parts
 
-    parts = reference_parts(folder.scale)
+    parts = reference_parts(folder.scale, shipped.reference_root())
     log_path = folder.paths.results / folder.notebook.results_file("eval_log")
     run_log = read_json(log_path) if log_path.exists() else []
     check = episode_identity(run_log, reference_eval_log(parts, folder.notebook.results))

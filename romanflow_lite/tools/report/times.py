@@ -85,6 +85,11 @@ def record(mode: str, run_dir: str | Path, root=None) -> dict:
     want = "smoke" if mode == "smoke" else "lite"
     if timings.get("scale") != want:
         raise ValueError(f"{path}: scale {timings.get('scale')!r}; a {mode} record needs a {want} run")
+    if mode == "reference":  # the pipeline's stamps say whether its notebooks ran in reference mode
+        stamps = sorted((Path(run_dir) / "notebooks").glob("*.done.json"))
+        if not stamps or not all(read_json(s).get("reference") for s in stamps):
+            raise ValueError(f"{run_dir}: not a reference-mode run (its notebooks' stamps lack "
+                             "reference: true); make one with pipeline --reference")
     notebooks = {n: round(float(e["wall_s"]), 1) for n, e in (timings.get("notebooks") or {}).items()
                  if e.get("ok") and not e.get("skipped_last_run") and e.get("wall_s") is not None}
     if not notebooks:
