@@ -25,8 +25,11 @@ import numpy as np
 import torch
 
 from . import series
-from .base.files import load_checkpoint, read_json, save_checkpoint, sha256_file
+from .base.files import PROJECT_ROOT, load_checkpoint, read_json, save_checkpoint, sha256_file
 
+# the committed reference (tools/report/reference.py); another folder for a test's own reference
+# (the kernels of a pipeline run read the variable too)
+REFERENCE_ROOT = Path(os.environ.get("ROMANFLOW_REFERENCE_ROOT") or PROJECT_ROOT / "data" / "reference")
 SEED = 0  # the stage seed whose models are shipped
 BUDGET_BYTES = 40_000_000  # the whole reference folder of a scale (tests/test_shipped.py)
 
@@ -162,20 +165,24 @@ def _installed_sha256(state: dict) -> str:
 
 
 def reference_root(root=None) -> Path:
-    from .tools.report.reference import REFERENCE_ROOT
+    """`root`, else REFERENCE_ROOT as it is now (a test may point it elsewhere)."""
     return Path(REFERENCE_ROOT if root is None else root)
+
+
+def reference_parts(scale: str, root=None) -> list[Path]:
+    """The parts of a scale's reference: its subfolders holding provenance.json, by name."""
+    folder = reference_root(root) / scale
+    return sorted(p.parent for p in folder.glob("*/provenance.json")) if folder.is_dir() else []
 
 
 def available(scale: str, root=None) -> bool:
     """Whether the scale's reference ships any checkpoint."""
-    from .tools.report.reference import reference_parts
-    return any(any((part / "checkpoints").glob("*.pt")) for part in reference_parts(scale, reference_root(root)))
+    return any(any((part / "checkpoints").glob("*.pt")) for part in reference_parts(scale, root))
 
 
 def find(scale: str, file: str, root=None) -> Path | None:
     """The shipped copy of checkpoint `file` in the scale's reference, or None."""
-    from .tools.report.reference import reference_parts
-    for part in reference_parts(scale, reference_root(root)):
+    for part in reference_parts(scale, root):
         path = part / "checkpoints" / file
         if path.exists():
             return path

@@ -126,7 +126,7 @@ def test_install_copies_the_recorded_file_once(tmp_path):
 
 def test_reference_mode_of_a_run_folder(tmp_path, monkeypatch):
     root, _ = fake_reference(tmp_path)
-    monkeypatch.setattr(ref, "REFERENCE_ROOT", root)
+    monkeypatch.setattr(shipped, "REFERENCE_ROOT", root)
     monkeypatch.setattr(RunFolder, "dataset_id", lambda self, name: "d" * 64)  # the reference's data
     folder = RunFolder("03", "smoke", 0, tmp_path / "run", tmp_path / "data", reference=True)
     assert folder.names == [n for n in folder.names if n in shipped.SHIPPED] and folder.seeds("metaworld") == [0]
@@ -137,7 +137,7 @@ def test_reference_mode_of_a_run_folder(tmp_path, monkeypatch):
     own = RunFolder("02", "smoke", 0, tmp_path / "run2", tmp_path / "data", reference="upstream")
     assert not own.checkpoint(series.IL_FLOW, "metaworld", 0).exists()
     plain = RunFolder("03", "smoke", 0, tmp_path / "run3", tmp_path / "data")
-    monkeypatch.setattr(ref, "REFERENCE_ROOT", tmp_path / "nothing")
+    monkeypatch.setattr(shipped, "REFERENCE_ROOT", tmp_path / "nothing")
     with pytest.raises(FileNotFoundError, match="the smoke reference ships no checkpoints"):
         RunFolder("03", "smoke", 0, tmp_path / "run4", tmp_path / "data", reference=True)
     assert not plain.checkpoint(series.IL_FLOW, "metaworld", 0).exists()
@@ -159,7 +159,7 @@ def test_reference_mode_of_a_run_folder(tmp_path, monkeypatch):
 
 def test_a_shipped_model_of_other_data_is_refused_and_removed(tmp_path, monkeypatch):
     root, _ = fake_reference(tmp_path)
-    monkeypatch.setattr(ref, "REFERENCE_ROOT", root)
+    monkeypatch.setattr(shipped, "REFERENCE_ROOT", root)
     monkeypatch.setattr(RunFolder, "dataset_id", lambda self, name: "e" * 64)  # notebook 00 made other bytes
     monkeypatch.setattr(RunFolder, "dataset_path", lambda self, name: tmp_path / "data" / "mt50.hdf5")
     folder = RunFolder("03", "smoke", 0, tmp_path / "run", tmp_path / "data", reference=True)

@@ -21,8 +21,7 @@ from ... import shipped
 from ...sim.benchmarks import of_dataset
 from .load import benchmarks_of, load_run
 
-# another folder for a test's own reference (the kernels of a pipeline run read it too)
-REFERENCE_ROOT = Path(os.environ.get("ROMANFLOW_REFERENCE_ROOT") or PROJECT_ROOT / "data" / "reference")
+REFERENCE_ROOT = shipped.REFERENCE_ROOT
 REFERENCE_GLOBS = ("results/*_results.json", "results/*_summary.json", "results/*_eval_log.json",
                    "results/latency.json", "timings.json",
                    "notebooks/jobs/*.json")  # the last: a Slurm run's job records (their costs)
