@@ -307,7 +307,8 @@ for benchmark in results:
     for method, per_seed in results[benchmark].items():
         for counts in per_seed.values():
             assert all(c["episodes"] > 0 for c in counts.values()), (benchmark, method)
-if SCALE != "smoke" and "metaworld" in results:
+# (a cluster job of stage seed 1 or 2 has no expert row, which is seed 0's: the whole notebook checks)
+if SCALE != "smoke" and "metaworld" in results and series.EXPERT in summary["groups"]["metaworld"]:
     s = summary["groups"]["metaworld"]
     flow_mean = s[series.IL]["Mean"]["mean"]
     expert_mean = s[series.EXPERT]["Mean"]["mean"]
