@@ -43,8 +43,9 @@ def parse_sweeps(text: str, chunk: int) -> list[int]:
     return sorted(set(out))
 
 
-def z_response_of(teacher, sweeps: int, obs, task, temperature: float, latents: int, seed: int) -> dict:
-    """z_response of Jacobi-`sweeps` against the exact inverse, same contexts and latents."""
+def response_against_teacher(teacher, decode, obs, task, temperature: float, latents: int, seed: int) -> dict:
+    """distill.z_response of `decode(z, context) -> actions` against the teacher's exact inverse,
+    both on the same contexts (obs, task) repeated `latents` times and the same z ~ N(0, T^2 I)."""
     f = teacher.flow_cfg
     g = torch.Generator().manual_seed(seed)
     with torch.no_grad():
@@ -52,8 +53,14 @@ def z_response_of(teacher, sweeps: int, obs, task, temperature: float, latents: 
         z = temperature * torch.randn(len(ctx), f.chunk, f.action_dim, generator=g)
         shape = (-1, latents, f.chunk, f.action_dim)
         exact = teacher.flow.inverse(z, ctx).actions.reshape(shape)
-        approx = jacobi.jacobi_inverse(teacher.flow, z, ctx, sweeps).actions.reshape(shape)
+        approx = decode(z, ctx).reshape(shape)
     return {k: [round(float(x), 4) for x in v] for k, v in distill.z_response(exact, approx).items()}
+
+
+def z_response_of(teacher, sweeps: int, obs, task, temperature: float, latents: int, seed: int) -> dict:
+    """z_response of Jacobi-`sweeps` against the exact inverse, same contexts and latents."""
+    return response_against_teacher(teacher, lambda z, c: jacobi.jacobi_inverse(teacher.flow, z, c, sweeps).actions,
+                                    obs, task, temperature, latents, seed)
 
 
 def latency(teacher, sweeps: list[int], batches: list[int], repeats: int, temperature: float) -> list[dict]:

@@ -18,13 +18,13 @@ import json
 from pathlib import Path
 
 import numpy as np
-import torch
 
 from .. import distill, il, policies, series, trainer
 from ..base.files import write_json
 from ..config import DistillConfig, EvalConfig, ILConfig
 from ..run_folder import RunFolder
 from ..sim import rollout
+from .jacobi_table import response_against_teacher
 
 
 def parse_changes(items: list[str]) -> dict:
@@ -47,18 +47,6 @@ def score(policy_fn, tasks, episodes, goal_ids, seed, cfg, chunk) -> dict:
                            max_envs=cfg.max_envs, max_steps=cfg.max_steps)
     s, n = (sum(c[k] for c in run.counts.values()) for k in ("successes", "episodes"))
     return {"successes": s, "episodes": n, "per_task": run.counts, "outcomes": rollout.outcomes(run)}
-
-
-def student_response(teacher, student_policy, obs, task, temperature: float, latents: int, seed: int) -> dict:
-    f = teacher.flow_cfg
-    g = torch.Generator().manual_seed(seed)
-    with torch.no_grad():
-        ctx = teacher.encoder(obs, task).repeat_interleave(latents, 0)
-        z = temperature * torch.randn(len(ctx), f.chunk, f.action_dim, generator=g)
-        shape = (-1, latents, f.chunk, f.action_dim)
-        out = distill.z_response(teacher.flow.inverse(z, ctx).actions.reshape(shape),
-                                 student_policy.student(z, ctx).actions.reshape(shape))
-    return {k: [round(float(x), 4) for x in v] for k, v in out.items()}
 
 
 def main(argv=None) -> dict:
@@ -98,7 +86,8 @@ def main(argv=None) -> dict:
     result = {"dataset": name, "seed": args.seed, "changes": parse_changes(args.set), "temperature": temperature,
               "layouts": "held-out" if args.first_layout is None else f"from {args.first_layout}",
               "final_loss": {k: float(history[k][-1]) for k in history if k != "step" and history[k]},
-              "z_response": student_response(teacher, student, vb["obs"], vb["task"], temperature, 16, args.seed + 2),
+              "z_response": response_against_teacher(teacher, lambda z, c: student.student(z, c).actions,
+                                                     vb["obs"], vb["task"], temperature, 16, args.seed + 2),
               "rows": {}}
     rows = {"teacher": (teacher, temperature), "student z=0": (student, 0.0),
             f"student T={temperature:g}": (student, temperature)}

@@ -120,7 +120,8 @@ def check_run_folder(folder) -> dict:
                  "versions": {k: v for r in recorded for k, v in (r.get("versions") or {}).items()}}
     notes = setting_differences(reference, {"torch_threads": torch.get_num_threads(),
                                             "versions": package_versions()})
-    print(identity_line(check, notes))
-    out = {**check, "notes": notes, "line": identity_line(check, notes)}
+    line = identity_line(check, notes)
+    print(line)
+    out = {**check, "notes": notes, "line": line}
     write_json(folder.paths.results / f"{folder.notebook.results}_replay.json", out)
     return out
