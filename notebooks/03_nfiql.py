@@ -25,9 +25,10 @@
 # **Time:** smoke under 1 min, lite about 40 min, reference mode not measured yet on the 2-core CPU
 #
 # **Reference mode** (`REFERENCE = True`, or `pipeline --reference`): the notebook starts from the
-# committed reference's shipped IL and NF-IQL models, critics and value included
+# committed reference's shipped IL and NF-IQL models, target critics and value included
 # (`data/reference/`), instead of training them, so the widget below works on the reference's
-# critics; it replays the first tenth of each evaluation's episodes at stage seed 0 and says how
+# critics (a shipped file leaves out the online critics, which only training reads: loaded, they
+# equal the target critics, so the eq. 9 check below runs on those); it replays the first tenth of each evaluation's episodes at stage seed 0 and says how
 # many outcomes equal the reference's evaluation log.
 #
 # Stage II of RoMAN-Flow's Algorithm 1 improves the imitation policy of notebook 02 from the

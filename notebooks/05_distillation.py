@@ -71,7 +71,7 @@
 #                  data:  F(a + eps; C) -> z, states; g_psi(z; C) vs states and a   (eq. 15)
 #                  prior: z^p ~ N(0, T^2 I); F^{-1}(z^p; C) -> a^p, states; the same (eq. 16)
 #                  Adam step on eq. 17; EMA of psi
-# deploy: a = g_psi_ema(z = 0; encoder(c)) in one pass
+# deploy: a = g_psi_ema(z; encoder(c)), z ~ N(0, T^2 I), in one pass (and z = 0 as a second row)
 # ```
 
 # %% tags=["parameters"]
@@ -421,15 +421,19 @@ assert math.isclose(*hand_check["eq17"], rel_tol=1e-5)
 # - **no learned denoising**: the data branch's last target is the teacher's $h^0 = \tilde a$
 #   (the noised chunk) instead of the clean $a$ (`Distiller(..., denoise=False)`).
 #
+# The ablations are evaluated as the main student is, sampled at the teacher's temperature.
+#
 # Checkpoints resume; a finished run is loaded instead of retrained. The trained student is
 # read back with `distill.load_student` (its EMA weights), the same call later notebooks use.
 
 # %%
 VARIANTS = {  # key: (checkpoint stem, DistillConfig changes, denoise, row name)
-    "main": (series.STUDENT, {}, True, series.ONE_STEP),
-    "no_state": (series.STUDENT_NO_STATE, dict(lambda_s=0.0), True, series.ONE_STEP_NO_STATE),
-    "no_prior": (series.STUDENT_NO_PRIOR, dict(lambda_p=0.0), True, series.ONE_STEP_NO_PRIOR),
-    "no_denoise": (series.STUDENT_NO_DENOISE, {}, False, series.ONE_STEP_NO_DENOISE),
+    "main": (series.STUDENT, {}, True, series.one_step_at(temperature)),
+    "no_state": (series.STUDENT_NO_STATE, dict(lambda_s=0.0), True,
+                 series.one_step_at(temperature, series.ONE_STEP_NO_STATE)),
+    "no_prior": (series.STUDENT_NO_PRIOR, dict(lambda_p=0.0), True,
+                 series.one_step_at(temperature, series.ONE_STEP_NO_PRIOR)),
+    "no_denoise": (series.STUDENT_NO_DENOISE, {}, False, series.one_step_at(temperature, series.ONE_STEP_NO_DENOISE)),
 }
 
 
@@ -592,16 +596,83 @@ for name in folder.names:
     assert all(np.isfinite(v).all() for v in z_resp[f"{name}/s{seed}"].values()), name
 
 # %% [markdown]
+# ### The bound a parallel decoder can reach without training: Jacobi sweeps
+#
+# The student replaces the teacher's sequential inverse by one pass. There is a decoder of the
+# teacher itself that is parallel too and needs no training (`romanflow_lite/jacobi.py`): in each
+# block, start from $x^{(0)} = h_\text{out}$ and update every position at once from the previous
+# estimate,
+#
+# $$x^{(n+1)}_j = h_{\text{out},j}\, e^{s_j(C,\, x^{(n)}_{<j})} + \mu_j(C,\, x^{(n)}_{<j}),$$
+#
+# one masked pass of the block per sweep, the pass its likelihood uses. Position $j$ reads only
+# positions before it, so after $k$ sweeps the first $k$ positions of each block's order are
+# exact, and after $H$ sweeps the whole block is the sequential inverse (eq. 7). $k$ sweeps cost
+# $kL$ passes against the student's one; a student is worth training only where it beats
+# Jacobi-$k$ on the speed-success plane (notebook 06's figure). Below, every decoder gets the
+# same contexts and latents as above, and its slope per action dimension is that of its
+# $z$-dependent part on the exact inverse's; the teacher is slope 1 by definition. Section 7
+# evaluates Jacobi-$k$ on the held-out episodes of the first seed.
+
+# %%
+from romanflow_lite import jacobi  # noqa: E402  (the training-free decoder)
+from romanflow_lite.tools.jacobi_table import response_against_teacher  # noqa: E402
+
+# k below H: k = H is the teacher itself (jacobi's test checks it to 1e-10 in float64)
+jacobi_sweeps = {name: [k for k in (1, 2, 4) if k < teachers[(name, folder.seeds(name)[0])].flow_cfg.chunk]
+                 for name in folder.names}
+decoder_resp = {}
+for name in folder.names:
+    seed = folder.seeds(name)[0]
+    teacher = teachers[(name, seed)]
+    vb = data_of[name].val.sample(min(len(data_of[name].val), N_CONTEXTS), np.random.default_rng(SEED + 2))
+    decoders = {f"Jacobi-{k}": (lambda z, c, k=k: jacobi.jacobi_inverse(teacher.flow, z, c, k).actions)
+                for k in jacobi_sweeps[name]}
+    for variant in VARIANTS:
+        if (name, seed, variant) in runs:
+            decoders[f"student ({variant})"] = (lambda z, c, v=variant: runs[(name, seed, v)]["policy"].student(z, c).actions)
+    decoder_resp[f"{name}/s{seed}"] = {
+        label: response_against_teacher(teacher, decode, vb["obs"], vb["task"], temperature, K_LATENTS, SEED + 2)["slope"]
+        for label, decode in decoders.items()}
+    if (name, seed, "main") in runs:  # the same contexts and latents as the cell above
+        assert np.allclose(decoder_resp[f"{name}/s{seed}"]["student (main)"], z_resp[f"{name}/s{seed}"]["slope"], atol=1e-3)
+
+fig, axes = plt.subplots(1, len(decoder_resp), figsize=(6.2 * len(decoder_resp), 3.8), squeeze=False)
+for ax, (key, slopes) in zip(axes[0], decoder_resp.items()):
+    width = max(len(v) for v in slopes.values())
+    ax.axhline(1.0, color="k", lw=1.2, label="teacher (exact inverse)")
+    for label, v in slopes.items():
+        ax.plot(range(len(v)), v, "s--" if label.startswith("Jacobi") else "o-", label=label)
+    ax.set_xticks(range(width))
+    ax.set(title=f"{key}: response to z, per action dimension", xlabel="action dimension",
+           ylabel="slope on the teacher's z-dependent part")
+    ax.legend(fontsize=7)
+fig.suptitle(f"how much of the teacher's response to z each decoder keeps (z ~ N(0, {temperature:g}² I), "
+             f"{N_CONTEXTS} held-out contexts x {K_LATENTS} latents)", fontsize=10)
+fig.tight_layout()
+save_figure(fig, paths.figures / "05_z_response.png")
+plt.show()
+for key, slopes in decoder_resp.items():
+    for label, v in slopes.items():
+        print(f"{key} {label:22s} slope per dim " + " ".join(f"{x:+.3f}" for x in v))
+        assert np.isfinite(v).all(), (key, label)
+
+# %% [markdown]
 # ## 7 · Evaluation on held-out goal variations
 #
 # The same protocol, layouts and seeds as notebooks 02-03: the IL flow (notebook 02) and the
-# teacher (NF-IQL, notebook 03) sample at the temperature $T$; the student acts at its default
-# $z = 0$, and once more at $T$ to separate "what the student learned" from "how it is
-# decoded". The ablations act at $z = 0$. The evaluation log records each row's wall time
-# (most of it is the simulator, the same for every policy).
+# teacher (NF-IQL, notebook 03) sample at the temperature $T$, and so does the student's main
+# row (`One-Step, T=...`): $z \sim \mathcal N(0, T^2 I)$, the teacher's own sampling, so that the
+# student is judged doing what its teacher does. A second row acts at $z = 0$ (`One-Step,
+# z = 0`), the student's mode, to separate "what the student learned" from "how it is
+# decoded". Both are this project's choices: the paper samples its flows from $\mathcal N(0, I)$
+# and names no temperature for the student. The ablations sample at $T$ as the main row does.
+# On the first seed, the teacher decoded by $k$ Jacobi sweeps per block (section 6's
+# training-free decoder, `NF-IQL, Jacobi decoder k=...`) samples at $T$ too. The evaluation log
+# records each row's wall time (most of it is the simulator, the same for every policy).
 
 # %%
-T_ROW = series.one_step_at(temperature)
+Z0_ROW = series.ONE_STEP_Z0
 
 
 for name, data in data_of.items():
@@ -611,11 +682,15 @@ for name, data in data_of.items():
                                  seed, (folder.upstream(series.IL_FLOW, name, seed), "policy"))
         evaluator.evaluate_model(name, series.NF_IQL, teachers[(name, seed)], temperature, seed,
                                  (folder.upstream(series.NFIQL, name, seed), "flow"))
-        evaluator.evaluate_model(name, VARIANTS["main"][3], runs[(name, seed, "main")]["policy"], 0.0, seed)
-        evaluator.evaluate_model(name, T_ROW, runs[(name, seed, "main")]["policy"], temperature, seed)
+        evaluator.evaluate_model(name, VARIANTS["main"][3], runs[(name, seed, "main")]["policy"], temperature, seed)
+        evaluator.evaluate_model(name, Z0_ROW, runs[(name, seed, "main")]["policy"], 0.0, seed)
         for variant, (_, _, _, method) in VARIANTS.items():
             if variant != "main" and (name, seed, variant) in runs:
-                evaluator.evaluate_model(name, method, runs[(name, seed, variant)]["policy"], 0.0, seed)
+                evaluator.evaluate_model(name, method, runs[(name, seed, variant)]["policy"], temperature, seed)
+        if seed == folder.seeds(name)[0]:
+            for k in jacobi_sweeps[name]:
+                evaluator.evaluate_model(name, series.jacobi_row(k), jacobi.JacobiPolicy(teachers[(name, seed)], k),
+                                         temperature, seed)
     evaluator.release(name)
 eval_log = list(evaluator.eval_log)  # save_results empties it
 results = evaluator.save_results()  # merged with other runs' rows (other seeds)
@@ -633,10 +708,11 @@ if folder.reference:  # a replay of the reference's first episodes: how many out
 
 # %%
 TEACHER, STUDENT = series.NF_IQL, VARIANTS["main"][3]
-order = [series.IL, TEACHER, STUDENT, T_ROW] + [VARIANTS[v][3] for v in VARIANTS if v != "main"]
+order = ([series.IL, TEACHER, STUDENT, Z0_ROW] + [VARIANTS[v][3] for v in VARIANTS if v != "main"]
+         + [series.jacobi_row(k) for k in sorted({k for ks in jacobi_sweeps.values() for k in ks})])
 folder.write_tables(results, lambda b: (
     f"One-step distillation, {b.title}, scale {SCALE}: flows sample at temperature {temperature}, the "
-    f"one-step students act at z = 0 (row 'T=...': at that temperature); student {d_cfg[folder.names[0]].steps} "
+    f"one-step students too (row 'z = 0': the student's mode); student {d_cfg[folder.names[0]].steps} "
     f"steps, " + (f"ablations on the first {ABLATION_SEEDS} seed(s)" if ablated(b.name)
                   else "no ablations (run option ablation_benchmarks)")), order)
 
@@ -645,7 +721,8 @@ summary = {"scale": SCALE, "seed": SEED, "seeds": {name: folder.seeds(name) for 
            "temperature": temperature, "ablation_seeds": ABLATION_SEEDS,
            "distill_config": {name: cfg.to_dict() for name, cfg in d_cfg.items()},
            "parameter_counts": counts_of, "timing": timing, "branches": {name0: branch_stats},
-           "agreement": agreement, "z_response": z_resp, "benchmarks": folder.summaries(results),
+           "agreement": agreement, "z_response": z_resp, "z_response_decoders": decoder_resp,
+           "jacobi_sweeps": jacobi_sweeps, "benchmarks": folder.summaries(results),
            "inputs": folder.consumed}
 for benchmark, entry in summary["benchmarks"].items():
     if not {TEACHER, STUDENT} <= set(results[benchmark]):
@@ -691,7 +768,8 @@ summary["checkpoints"] = {f"{n}/s{s}": str(folder.checkpoint(series.STUDENT, n, 
                           for (n, s, v) in runs if v == "main"}
 # keep what a parallel run (other seeds) recorded
 summary = folder.save_summary(summary,
-                             keep=("train", "agreement", "z_response", "eval_wall_s"))
+                             keep=("train", "agreement", "z_response", "z_response_decoders", "jacobi_sweeps", "timing",
+                                   "parameter_counts", "eval_wall_s"))
 print(f"stage wall time {summary['stage_wall_s'] / 60:.1f} min")
 for key, t in teachers.items():
     assert state_sha256(t) == teacher_hash[key], f"{key}: the teacher changed"
@@ -767,7 +845,7 @@ if shown:
 #   its sampling.
 # - The last data target is the clean chunk, so the student learns to remove the training
 #   noise; whether that (or acting at $z = 0$ instead of sampling) changes success is what the
-#   no-denoising row and the "T=..." row of section 7 measure.
+#   no-denoising row and the "z = 0" row of section 7 measure.
 # - Eq. 14-17 rebuilt by hand on a real batch (the student's pass in numpy, the teacher's
 #   inverse position by position, both losses and their sum written out) give the package's
 #   numbers (section 3).
@@ -799,7 +877,7 @@ if shown:
 #
 # </details>
 #
-# 3. The deployed student acts at $z = 0$. Which branch of eq. 17 trains it there, and why
+# 3. The student's second row acts at $z = 0$. Which branch of eq. 17 trains it there, and why
 #    would the data branch alone not?
 #
 # <details><summary>Answer</summary>

@@ -237,7 +237,7 @@ for name in TIMED:
 # ## 3 · Chunk latency at batch 1 and at the evaluation batch
 #
 # Batch 1 is a robot asking for its next chunk; the evaluation batch is what the rollout
-# harness sends (`sim/rollout.py`: every env of the pool at once). All four policies are
+# harness sends (`sim/rollout.py`: every env of the pool at once). All the policies are
 # timed interleaved at each batch, at each thread count.
 
 # %%
@@ -497,14 +497,21 @@ else:
 # Success (unweighted mean over groups, or over tasks, with its 95% interval) from the stage
 # results files, against the batch-1 latency at 1 thread of section 3; the marker area is
 # proportional to the inference-time parameters (encoder included). The IL flow is the same
-# network and decode as the NF-IQL teacher, so it shares the cached teacher's latency.
+# network and decode as the NF-IQL teacher, so it shares the cached teacher's latency. The
+# teacher decoded by $k$ Jacobi sweeps per block (notebook 05 evaluates it on the first seed,
+# $k < H$) is the training-free parallel decoder: a student earns its training where it sits
+# above and to the left of those points. Students and Jacobi-$k$ sample at the teacher's
+# temperature; the student's $z = 0$ row costs the same pass.
 
 # %%
 SOURCES = {  # row: (the notebook whose results file holds it, method in it, timed policy)
     "IL (AR-NF)": (series.notebook("02"), series.IL, "teacher_cached"),
     "NF-IQL teacher, cached inverse": (series.notebook("03"), series.NF_IQL, "teacher_cached"),
     "NF-IQL teacher, naive inverse": (series.notebook("03"), series.NF_IQL, "teacher_naive"),
-    "One-Step student": (series.notebook("05"), series.ONE_STEP, "student"),
+    **{f"NF-IQL teacher, Jacobi k={k}": (series.notebook("05"), series.jacobi_row(k), f"jacobi_{k}")
+       for k in lt.JACOBI_SWEEPS},
+    "One-Step student": (series.notebook("05"), series.one_step_at(temperature), "student"),
+    "One-Step student, z = 0": (series.notebook("05"), series.ONE_STEP_Z0, "student"),
     series.BC: (series.notebook("02"), series.BC, "bc"),
 }
 loaded, missing = {}, []

@@ -103,8 +103,8 @@ for line in report.missing_stages(run):
 # NF-IQL (notebook 03) and One-Step (notebook 05), left to right, each playing the **same
 # held-out layout** (MetaWorld goal variation 40 onwards, robosuite placement 40 onwards: never
 # a training layout) with the evaluation harness, so chunks are executed whole and success
-# counts at any step, as in every table. The flows sample at temperature $T$ with the stage
-# seed, One-Step acts at $z = 0$, as in notebook 05's main row. Each panel is titled with its
+# counts at any step, as in every table. The flows and One-Step sample at temperature $T$ with
+# the stage seed, as in notebook 05's main row. Each panel is titled with its
 # stage and outcome; a finished episode holds its last frame. MetaWorld gets one task per
 # difficulty group (the paper's examples, door-open, bin-picking, assembly and shelf-place, when
 # the run has them), robosuite each task. One episode is an anecdote, not a rate: the tables
@@ -128,10 +128,10 @@ def video_tasks(name, tasks):
 
 def filmed_policies(name, seed):
     """{label: (policy, chunk)} of the trained policies whose checkpoints exist; [missing lines].
-    The flows sample at `temperature`, the student acts at z = 0."""
+    The flows and the student sample at `temperature` (notebook 05's main row)."""
     models, missing = policies.trained(folder, name, seed)
     chunk = folder.record(name).chunk
-    temps = {"IL": temperature, "NF-IQL": temperature, "One-Step": 0.0}
+    temps = {"IL": temperature, "NF-IQL": temperature, "One-Step": temperature}
     return {label: (il.policy_fn(m, temps[label], seed), chunk) for label, m in models.items()}, missing
 
 
@@ -157,7 +157,7 @@ for name in folder.names:
                 episodes[label] = video.record_episode(policy, task, layout, chunk, env, seed, eval_cfg.max_steps)
             where = f"{record.group_of(task)}, " if record.groups is not None else ""
             title = (f"{record.title}: {task} ({where}held-out layout {layout}), stage seed {seed}, "
-                     f"flows at T={temperature:g}, One-Step at z=0")
+                     f"flows and One-Step at T={temperature:g}")
             path = paths.videos / f"07_{record.name}_{record.short(task)}_layout{layout}.mp4"
             info = video.write_comparison(path, episodes, VIDEO_FPS, title)
             videos.append(info)

@@ -211,6 +211,7 @@ class Distiller(Learner):
                      "lambda_a", "lambda_p", "prior_fraction", "prior_temperature", "ema_horizon")
     postfix = {"loss": "loss", "data": "data/loss", "prior": "prior/loss"}
     optimizer_keys = ("optimizer", "schedule")
+    stand_ins = {"student": "ema"}  # the EMA is the student deployed (load_student)
 
     def __init__(self, teacher: nn.Module, student: OneStepStudent, cfg: DistillConfig,
                  decode: str = "fast", denoise: bool = True):

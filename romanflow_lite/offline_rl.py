@@ -128,6 +128,7 @@ class NFIQL(Learner):
                      "grad_clip", "hubl_alpha")
     postfix = {"q": "q_loss", "v": "v_mean"}
     optimizer_keys = ("q_opt", "v_opt", "a_opt")
+    stand_ins = {"critics": "target"}  # eq. 10-12 and every later notebook read the target critics
 
     def __init__(self, critics: CriticEnsemble, value: ValueNet, actors: dict[str, Actor],
                  cfg: NFIQLConfig):

@@ -41,7 +41,8 @@ GAUSSIAN_IQL = "IQL (Gaussian MLP)"
 NF_IQL = "RoMAN-Flow NF-IQL"
 CONTROL_ROW = "AR-NF plain NLL, same extra steps (control)"
 NO_HUBL = "RoMAN-Flow NF-IQL (no HUBL)"
-ONE_STEP = "RoMAN-Flow One-Step"
+ONE_STEP_Z0 = "One-Step, z = 0"    # notebook 05's second row: the student at z = 0
+ONE_STEP_Z0_BEFORE = "RoMAN-Flow One-Step"  # that row's label in results written when z = 0 was the main row
 ONE_STEP_NO_STATE = "One-Step, no state alignment (lambda_s 0)"
 ONE_STEP_NO_PRIOR = "One-Step, no prior branch (lambda_p 0)"
 ONE_STEP_NO_DENOISE = "One-Step, no denoising (a-hat -> h^0)"
@@ -57,9 +58,17 @@ def hubl_row(alpha: float) -> str:
     return NO_HUBL if alpha == 0 else f"{NF_IQL} + HUBL, alpha {alpha:g}"
 
 
-def one_step_at(temperature: float) -> str:
-    """Notebook 05's row of the student sampled with z ~ N(0, T^2 I)."""
-    return f"One-Step, T={temperature:g}"
+def one_step_at(temperature: float, ablation: str | None = None) -> str:
+    """Notebook 05's main row, the student sampled with z ~ N(0, T^2 I) at its teacher's T (the
+    paper names no temperature for the student: this is the project's choice); with `ablation`
+    (e.g. ONE_STEP_NO_STATE), that ablation's row at T."""
+    return f"{ablation or 'One-Step'}, T={temperature:g}"
+
+
+def jacobi_row(sweeps: int) -> str:
+    """Notebook 05's row of the NF-IQL teacher decoded by `sweeps` Jacobi sweeps per block
+    (jacobi.JacobiPolicy), sampled at the teacher's temperature."""
+    return f"NF-IQL, Jacobi decoder k={sweeps}"
 
 
 # ----------------------------------------------------------------------------- what a seed is
@@ -201,7 +210,7 @@ def checkpoint_name(stem: str, dataset: str, seed: int | None = None, tag: str =
 
 # placeholders the report resolves per benchmark from the notebook's summary
 HUBL_MAIN = "<NF-IQL + HUBL at notebook 04's main alpha>"
-ONE_STEP_AT_T = "<One-Step at the teacher's sampling temperature>"
+ONE_STEP = "<One-Step at the teacher's sampling temperature>"  # notebook 05's main row
 
 
 @dataclass(frozen=True)
@@ -228,6 +237,7 @@ ROWS = (
     Row("NF-IQL, no HUBL", (("hubl", NO_HUBL),), hubl="none"),
     Row("NF-IQL + HUBL", (("hubl", HUBL_MAIN),), hubl="main"),
     Row("One-Step", (("distill", ONE_STEP),)),
+    Row("One-Step, z = 0", (("distill", ONE_STEP_Z0), ("distill", ONE_STEP_Z0_BEFORE))),
 )
 
 
@@ -253,9 +263,9 @@ CLAIMS = (
           "one_step_minus_teacher"),
     Claim("One-Step / NF-IQL", "distill", ONE_STEP, NF_IQL, "ratio", ("One-Step", "NF-IQL"), "one_step_over_teacher"),
     # beyond the paper: how far HUBL leaves NF-IQL from filtered BC (notebook 04's question), and
-    # the student sampled at its teacher's temperature instead of z = 0
+    # the student at z = 0 instead of sampled at its teacher's temperature
     Claim("NF-IQL + HUBL - filtered BC", "hubl", HUBL_MAIN, FILTERED, "difference"),
-    Claim("One-Step (z ~ N(0, T^2 I)) / NF-IQL", "distill", ONE_STEP_AT_T, NF_IQL, "ratio"),
+    Claim("One-Step (z = 0) / NF-IQL", "distill", ONE_STEP_Z0, NF_IQL, "ratio"),
 )
 
 # notebook 02's two policies by kind (il.KINDS): checkpoint stem and row

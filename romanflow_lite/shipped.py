@@ -8,7 +8,10 @@ reference`); a run folder in reference mode (`RunFolder(..., reference=True)`, a
 REFERENCE parameter) `install`s one into its checkpoints/ folder the first time it asks for it,
 byte for byte, and `trainer.fit` finds the run finished there and trains nothing.
 
-What is shipped (`SHIPPED`): per dataset, the models notebooks 02-07 read. A shipped checkpoint
+What is shipped (`SHIPPED`): per dataset, the models notebooks 02-07 read, less the training
+state that deployment never reads: the optimiser (`optimizer_keys`), and the online critics of
+NF-IQL and the online student of distillation, whose places the target critics and the EMA student
+take (`stand_ins`: an NF-IQL file read back has critics equal to its target critics). A shipped checkpoint
 records the sha256 of the shipped upstream files it was trained from (its `inputs` are
 rewritten from the run's full checkpoints to the shipped copies), so the staleness check of
 `trainer.fit` passes exactly when the dataset and the upstream files are the reference's.
@@ -41,25 +44,44 @@ SHIPPED: dict[str, tuple[str, ...]] = {
 }
 
 
-def optimizer_keys(stem: str) -> tuple[str, ...]:
-    """The learner state that only resuming needs, of checkpoints named `stem` (trainer.Learner's
-    `optimizer_keys` of the learner that wrote them)."""
+def learner_of(stem: str) -> type:
+    """The trainer.Learner class that writes checkpoints named `stem`."""
     from . import distill, il, offline_rl
     if stem in (series.NFIQL, series.NFIQL_HUBL, series.CONTROL):  # the control: NFIQL at beta 0
-        return offline_rl.NFIQL.optimizer_keys
+        return offline_rl.NFIQL
     if stem in (series.STUDENT, series.STUDENT_NO_STATE, series.STUDENT_NO_PRIOR, series.STUDENT_NO_DENOISE):
-        return distill.Distiller.optimizer_keys
+        return distill.Distiller
     if stem in (series.IL_FLOW, series.IL_BC, series.FILTERED_BC, series.FILTERED_FLOW):
-        return il.NLLLearner.optimizer_keys
+        return il.NLLLearner
     raise ValueError(f"no learner writes checkpoints named {stem!r}")
 
 
+def optimizer_keys(stem: str) -> tuple[str, ...]:
+    """The learner state that only resuming needs, of checkpoints named `stem` (trainer.Learner's
+    `optimizer_keys` of the learner that wrote them)."""
+    return learner_of(stem).optimizer_keys
+
+
+def stand_ins(stem: str) -> dict[str, str]:
+    """{key: stand-in} of checkpoints named `stem`: training state a shipped copy leaves out,
+    read back as the stand-in's weights (trainer.Learner's `stand_ins`)."""
+    return dict(learner_of(stem).stand_ins)
+
+
 def weights_only(state: dict, stem: str, renamed_inputs: dict[str, str] | None = None) -> dict:
-    """A finished trainer.fit checkpoint less its optimiser state, marked `weights_only`, its
-    recorded inputs' sha256 mapped through `renamed_inputs` (full file's sha -> shipped copy's)."""
-    drop = optimizer_keys(stem)
+    """A finished trainer.fit checkpoint less its optimiser state and the training state that
+    deployment never reads (`stand_ins`, recorded so that load_checkpoint reads the stand-in in its
+    place), marked `weights_only`, its recorded inputs' sha256 mapped through `renamed_inputs`
+    (full file's sha -> shipped copy's)."""
+    swaps = stand_ins(stem)
+    missing = sorted(set(swaps.values()) - set(state))
+    if missing:
+        raise KeyError(f"weights_only: a {stem} checkpoint without {missing}; it holds {sorted(state)}")
+    drop = set(optimizer_keys(stem)) | set(swaps)
     out = {k: v for k, v in state.items() if k not in drop}
     out["weights_only"] = True
+    if swaps:
+        out["stand_ins"] = swaps
     inputs = state.get("inputs")
     if isinstance(inputs, dict) and renamed_inputs:
         out["inputs"] = {k: renamed_inputs.get(v, v) if isinstance(v, str) else v for k, v in inputs.items()}

@@ -137,6 +137,10 @@ class Learner:
     # keys of state_dict that only resuming needs (optimiser moments, schedules): a shipped
     # checkpoint (shipped.py) leaves them out, and a finished run loads without them
     optimizer_keys: tuple = ()
+    # {key: stand-in}: training state that deployment never reads because another key holds the
+    # weights it uses (the target critics, the EMA student); a shipped checkpoint leaves the key
+    # out and load_checkpoint reads the stand-in in its place
+    stand_ins: dict = {}
 
     def autocast(self):
         """The context for this learner's training passes (forward; backward follows it)."""

@@ -188,9 +188,18 @@ def test_policy_calls_are_the_policies_acts():
     calls = latency.policy_calls(p, obs, task, temperature=0.5, seed=2)
     g = torch.Generator().manual_seed(2)
     np.testing.assert_array_equal(calls["teacher_cached"](), p.teacher.act(obs, task, 0.5, g))
-    np.testing.assert_array_equal(calls["student"](), p.student.act(obs, task))
+    # the student samples at the teacher's temperature, as notebook 05's main row
+    np.testing.assert_array_equal(calls["student"](), p.student.act(obs, task, 0.5, torch.Generator().manual_seed(2)))
+    assert not np.array_equal(calls["student"](), p.student.act(obs, task))  # not z = 0
     np.testing.assert_array_equal(calls["bc"](), p.bc.act(obs, task))
     assert calls["teacher_naive"]().shape == (5, FLOW.chunk, FLOW.action_dim)
+    # Jacobi-k with k >= H is the exact inverse: the cached teacher's chunk for the same draw
+    from romanflow_lite.jacobi import JacobiPolicy
+    for k in latency.JACOBI_SWEEPS:
+        got = calls[f"jacobi_{k}"]()
+        np.testing.assert_array_equal(got, JacobiPolicy(p.teacher, k).act(obs, task, 0.5, torch.Generator().manual_seed(2)))
+        if k >= FLOW.chunk:
+            np.testing.assert_allclose(got, p.teacher.act(obs, task, 0.5, torch.Generator().manual_seed(2)), atol=1e-4)
 
 
 # -- the cost model counts what the code does ------------------------------------------------

@@ -148,3 +148,10 @@ def test_reference_mode_replays_the_shipped_models_episode_by_episode(smoke_run,
                                         read_json(part / "results" / f"{key}_eval_log.json"))
         assert (again["compared"], again["equal"]) == (check["compared"], check["equal"])
     assert series.STUDENT in " ".join(ship)
+    # over the budget, a new reference is refused and the old one stays whole
+    before = {f.name: sha256_file(f) for f in (part / "checkpoints").iterdir()}
+    monkeypatch.setattr(shipped, "BUDGET_BYTES", shipped.folder_bytes(part) // 2)
+    with pytest.raises(ValueError, match="over the .* MB budget"):
+        save_reference(run_dir, root)
+    assert {f.name: sha256_file(f) for f in (part / "checkpoints").iterdir()} == before
+    assert not list(root.rglob(".shipping-*"))

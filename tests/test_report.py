@@ -97,7 +97,11 @@ def test_paper_tables_are_transcribed_consistently():
 def test_rows_come_from_the_file_that_evaluated_them_on_every_seed(tmp_path):
     run = report.load_run(hand_run(tmp_path))
     rows = {r["label"]: r for r in report.table_rows(run, "metaworld")}
-    assert list(rows) == ["BC", "filtered BC", "Gaussian IQL", "IL", "NF-IQL", "NF-IQL + HUBL", "One-Step"]
+    assert list(rows) == ["BC", "filtered BC", "Gaussian IQL", "IL", "NF-IQL", "NF-IQL + HUBL", "One-Step",
+                          "One-Step, z = 0"]
+    # the student's main row samples at the teacher's temperature; its z = 0 row is found under
+    # the label it had when it was the main row
+    assert (rows["One-Step"]["method"], rows["One-Step, z = 0"]["method"]) == ("One-Step, T=0.5", "RoMAN-Flow One-Step")
     # 03's NF-IQL has alpha 0 on MetaWorld: 04's no-HUBL row is that same run, not repeated
     assert (rows["IL"]["file"], rows["IL"]["summary"]["Mean"]["seeds"]) == ("nfiql", 3)    # beside NF-IQL, on its seeds
     # filtered BC acts with its mean: one run, though 04's file holds it at two seeds
@@ -115,7 +119,8 @@ def test_rows_come_from_the_file_that_evaluated_them_on_every_seed(tmp_path):
     assert rows["IL"]["summary"]["Mean"]["mean"] == pytest.approx(mw_mean(pooled))
     assert [a.split(" (")[0] for a in report.absent_rows(run, "metaworld")] == ["filtered AR-NF", "NF-IQL, no HUBL"]
     assert [a.split(" (")[0] for a in report.absent_rows(run, "robosuite")] == [
-        "BC", "filtered BC", "filtered AR-NF", "Gaussian IQL", "NF-IQL, no HUBL", "NF-IQL + HUBL", "One-Step"]
+        "BC", "filtered BC", "filtered AR-NF", "Gaussian IQL", "NF-IQL, no HUBL", "NF-IQL + HUBL", "One-Step",
+        "One-Step, z = 0"]
 
 
 def test_success_tables_have_the_papers_shapes_and_rows(tmp_path):
@@ -168,21 +173,29 @@ def test_claims_pair_rows_of_one_file_by_seed(tmp_path):
     run = report.load_run(hand_run(tmp_path))
     found = {c["label"]: c for c in report.claims(run, "metaworld")}
     assert set(found) == {"NF-IQL - IL", "NF-IQL + HUBL - IL", "One-Step - NF-IQL", "One-Step / NF-IQL",
-                          "NF-IQL + HUBL - filtered BC", "One-Step (z ~ N(0, T^2 I)) / NF-IQL"}
+                          "NF-IQL + HUBL - filtered BC", "One-Step (z = 0) / NF-IQL"}
     d = found["NF-IQL - IL"]["columns"]["Mean"]
     m, ci = t_interval([mw_mean(NFIQL[s]) - mw_mean(IL[s]) for s in range(3)])
     assert d["mean"] == pytest.approx(m) and d["ci"] == pytest.approx(ci)
+    # the student's main row is the one sampled at the teacher's temperature (found by its
+    # name's prefix, whatever T was)
     r = found["One-Step / NF-IQL"]["columns"]["Mean"]
-    m, ci = t_interval([mw_mean(STUDENT[s]) / mw_mean(NFIQL[s]) for s in range(3)])
+    m, ci = t_interval([mw_mean(STUDENT_T[s]) / mw_mean(NFIQL[s]) for s in range(3)])
     assert r["mean"] == pytest.approx(m) and r["ci"] == pytest.approx(ci)
+    assert found["One-Step / NF-IQL"]["a"] == "One-Step, T=0.5"
     # beyond the paper: HUBL's main alpha (0.2, here NFIQL's rates) against filtered BC, whose one
-    # deterministic run meets every seed of HUBL's row, and the student sampled at the teacher's
-    # temperature (its row is found by its name's prefix, whatever T was)
+    # deterministic run meets every seed of HUBL's row, and the student at z = 0 (here under the
+    # label results had when z = 0 was the main row)
     d = found["NF-IQL + HUBL - filtered BC"]["columns"]["Mean"]
     assert d["seeds"] == ["0", "1", "2"] and d["diffs"] == pytest.approx([mw_mean(NFIQL[s]) - 0.4 for s in range(3)])
-    r = found["One-Step (z ~ N(0, T^2 I)) / NF-IQL"]["columns"]["Mean"]
-    assert r["values"] == pytest.approx([mw_mean(STUDENT_T[s]) / mw_mean(NFIQL[s]) for s in range(3)])
-    assert found["One-Step (z ~ N(0, T^2 I)) / NF-IQL"]["a"] == "One-Step, T=0.5"
+    r = found["One-Step (z = 0) / NF-IQL"]["columns"]["Mean"]
+    assert r["values"] == pytest.approx([mw_mean(STUDENT[s]) / mw_mean(NFIQL[s]) for s in range(3)])
+    assert found["One-Step (z = 0) / NF-IQL"]["a"] == "RoMAN-Flow One-Step"
+    (folder := tmp_path / "new").mkdir()
+    renamed = report.load_run(hand_run(folder))
+    rows = renamed["results"]["distill"]["metaworld"]
+    rows["One-Step, z = 0"] = rows.pop("RoMAN-Flow One-Step")
+    assert {c["label"]: c for c in report.claims(renamed, "metaworld")}["One-Step (z = 0) / NF-IQL"]["a"] == "One-Step, z = 0"
     assert found["NF-IQL - IL"]["paper"]["Mean"] == pytest.approx(8.3)
     table = report.claims_table(run, "metaworld")
     assert f"| {100 * found['NF-IQL - IL']['columns']['Hard']['mean']:+.1f} [" in table
@@ -484,9 +497,10 @@ def test_findings_follow_the_numbers(tmp_path):
     # the distillation claims, with the paper's ratio beside ours
     distill = " ".join(report.stage_findings(run, "metaworld", "distill", {}))
     ratio = report.claims(run, "metaworld")
-    z0 = next(c for c in ratio if c["label"] == "One-Step / NF-IQL")["columns"]["Mean"]
-    assert f"keeps {z0['mean']:.2f} [{z0['ci'][0]:.2f}, {z0['ci'][1]:.2f}] of NF-IQL's success at z = 0 " \
-           f"(the paper: {78.5 / 81.1:.2f})" in distill
+    at_t = next(c for c in ratio if c["label"] == "One-Step / NF-IQL")["columns"]["Mean"]
+    z0 = next(c for c in ratio if c["label"] == "One-Step (z = 0) / NF-IQL")["columns"]["Mean"]
+    assert f"keeps {at_t['mean']:.2f} [{at_t['ci'][0]:.2f}, {at_t['ci'][1]:.2f}] of NF-IQL's success sampled " \
+           f"at the teacher's temperature (the paper: {78.5 / 81.1:.2f}), and {z0['mean']:.2f} [" in distill
     with pytest.raises(ValueError, match="choose one of"):
         report.stage_findings(run, "metaworld", "latency", {})
 

@@ -15,8 +15,8 @@ ROOT = Path(__file__).resolve().parents[1]
 STEMS = [v for k, v in vars(series).items() if k.isupper() and isinstance(v, str) and re.fullmatch(r"\d\d_\w+", v)
          and k not in ("IL_STEMS",)]
 LABELS = [series.EXPERT, series.BC, series.IL, series.FILTERED, series.GAUSSIAN_IQL, series.NF_IQL,
-          series.CONTROL_ROW, series.NO_HUBL, series.ONE_STEP, series.ONE_STEP_NO_STATE,
-          series.ONE_STEP_NO_PRIOR, series.ONE_STEP_NO_DENOISE, "RoMAN-Flow NF-IQL + HUBL", "One-Step, T="]
+          series.CONTROL_ROW, series.NO_HUBL, series.ONE_STEP_Z0, series.ONE_STEP_Z0_BEFORE, series.ONE_STEP_NO_STATE,
+          series.ONE_STEP_NO_PRIOR, series.ONE_STEP_NO_DENOISE, "RoMAN-Flow NF-IQL + HUBL", "One-Step, T=", "Jacobi decoder k="]
 SOURCES = sorted(p for p in (ROOT / "romanflow_lite").rglob("*.py") if p.name != "series.py") \
     + sorted((ROOT / "notebooks").glob("[0-9][0-9]_*.py"))
 

@@ -2,6 +2,7 @@
 byte into a reference-mode run folder, inside the reference folder's 40 MB budget."""
 import json
 
+import numpy as np
 import pytest
 import torch
 
@@ -177,6 +178,42 @@ def test_each_stems_learner_state_that_only_resuming_needs():
     assert shipped.optimizer_keys(series.STUDENT) == distill.Distiller.optimizer_keys
     with pytest.raises(ValueError, match="no learner writes checkpoints named '01_toy_flow'"):
         shipped.optimizer_keys(series.TOY_FLOW)
+
+
+def test_shipped_nfiql_and_student_keep_only_what_deployment_reads(tmp_path):
+    """The online critics and the online student are left out; read back, the target critics and
+    the EMA take their places, and both files load as finished runs."""
+    import test_distill as td
+    import test_nfiql as tn
+    from romanflow_lite import distill, offline_rl
+
+    data, critics, value, actors = tn.build()
+    tn.fit(critics, value, actors, data, tn.CFG, tmp_path / "q.pt", progress=False)
+    full = load_checkpoint(tmp_path / "q.pt")
+    assert not all(torch.equal(a, b) for a, b in zip(full["critics"].values(), full["target"].values()))
+    save_checkpoint(shipped.weights_only(full, series.NFIQL), tmp_path / "q_ship.pt")
+    assert (tmp_path / "q_ship.pt").stat().st_size < 0.7 * (tmp_path / "q.pt").stat().st_size
+    raw = torch.load(tmp_path / "q_ship.pt", weights_only=True)
+    assert "critics" not in raw and raw["stand_ins"] == {"critics": "target"}
+    data, critics2, value2, actors2 = tn.build(seed=1)
+    target = offline_rl.load_nfiql(tmp_path / "q_ship.pt", critics2, value2, {n: a.model for n, a in actors2.items()})
+    for net, key in ((critics2, "target"), (target, "target"), (value2, "value")):
+        assert all(torch.equal(a, b) for a, b in zip(net.state_dict().values(), full[key].values())), key
+    again = tn.fit(critics2, value2, actors2, data, tn.CFG, tmp_path / "q_ship.pt", progress=False)
+    assert again.keys() == full["history"].keys()
+    for k, v in again.items():  # the warm-up rows hold NaN for the actor's terms
+        np.testing.assert_array_equal(np.asarray(v), np.asarray(full["history"][k]), err_msg=k)
+
+    d = td.make_distiller()
+    trainer.fit(d, td.Batches(), tmp_path / "s.pt", progress=False)
+    save_checkpoint(shipped.weights_only(load_checkpoint(tmp_path / "s.pt"), series.STUDENT), tmp_path / "s_ship.pt")
+    assert "student" not in torch.load(tmp_path / "s_ship.pt", weights_only=True)
+    online = distill.load_student(tmp_path / "s_ship.pt", d.teacher, td.CFG, weights="student")
+    assert all(torch.equal(p, q) for p, q in zip(online.student.parameters(), d.ema.parameters()))
+    # a file whose stand-in is missing is refused by name
+    save_checkpoint({**raw, "stand_ins": {"critics": "nowhere"}}, tmp_path / "bad.pt")
+    with pytest.raises(ValueError, match=r"bad.pt: reads 'critics' from 'nowhere'"):
+        load_checkpoint(tmp_path / "bad.pt")
 
 
 def test_pack_keeps_empty_and_odd_tensors():

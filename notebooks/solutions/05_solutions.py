@@ -139,7 +139,7 @@ results = res.load_results(folder.paths.results / folder.notebook.results_file("
 benchmark = folder.record(name0).name
 rows = {**results[benchmark], **evaluator.results[benchmark]}
 groups = result_groups({benchmark: rows}, benchmark)
-for method in (series.NF_IQL, "NF-IQL, z=0", series.ONE_STEP):
+for method in (series.NF_IQL, "NF-IQL, z=0", series.ONE_STEP_Z0):
     mean = res.method_summary({str(seed0): rows[method][str(seed0)]}, groups)["Mean"]
     print(f"{method:28s} seed {seed0}: success {mean['mean']:.3f} over {mean['episodes']} episodes")
 evaluator.release(name0)

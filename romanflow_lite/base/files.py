@@ -219,6 +219,12 @@ def load_checkpoint(path: str | os.PathLike, map_location: str = "cpu") -> dict:
         else:
             what = f"has checkpoint format {found!r}; this version reads format {CHECKPOINT_FORMAT}"
         raise ValueError(f"{path}: {what}; {regenerate_hint(path)}")
+    # a shipped checkpoint (shipped.weights_only) left out training state that deployment never
+    # reads: the key reads its stand-in's weights (the online critics the target's, ...)
+    for key, kept in (state.get("stand_ins") or {}).items():
+        if kept not in state:
+            raise ValueError(f"{path}: reads {key!r} from {kept!r} (its stand_ins), which it does not hold")
+        state.setdefault(key, state[kept])
     return state
 
 

@@ -92,8 +92,8 @@ def main(argv=None) -> dict:
     ap.add_argument("--episodes", type=int, help="episodes per task (default: the preset's)")
     ap.add_argument("--first-layout", type=int,
                     help="layouts first..first+episodes-1 for every task instead of the held-out ones "
-                         "(robosuite: ids of 10000 and up that no dataset episode uses, e.g. 10500, to choose "
-                         "settings without touching the evaluation placements)")
+                         "(robosuite: ids that no dataset episode uses, e.g. 20000 (the lite datasets use 10000 "
+                         "to 10599), to choose settings without touching the evaluation placements)")
     ap.add_argument("--contexts", type=int, default=64)
     ap.add_argument("--latents", type=int, default=16)
     ap.add_argument("--repeats", type=int, default=30)

@@ -10,7 +10,10 @@ the context encoder, the conversions and the clamp are inside the time. The poli
     teacher_naive    the NF-IQL AR-NF, its inverse recomputing the prefix at every position
     teacher_cached   the same flow through the key-value cached inverse (decode.FastCache): the
                      fastest correct teacher, the one every speed-up here is measured against
-    student          the one-step student with the teacher's encoder (acts at z = 0)
+    jacobi_k         the same flow decoded by k parallel Jacobi sweeps per block (jacobi.py), k in
+                     JACOBI_SWEEPS: the training-free parallel decoder a student has to beat
+    student          the one-step student with the teacher's encoder, sampled at the teacher's
+                     temperature as notebook 05's main row (z = 0 costs the same pass)
     bc               the Gaussian-BC baseline (one MLP pass): the floor
 
 How. `base/timer.time_calls`: untimed warm-up calls, then rounds in which every policy is called once,
@@ -66,11 +69,14 @@ from .. import policies, series
 from ..base.files import load_checkpoint
 from ..base.timer import time_calls
 from ..config import DistillConfig, FlowConfig, ILConfig
+from ..jacobi import JacobiPolicy
 from ..student import OneStepPolicy, count_parameters
 
-POLICIES = ("teacher_naive", "teacher_cached", "student", "bc")
+JACOBI_SWEEPS = (1, 2, 4)  # notebook 05 evaluates the same k (those below H)
+POLICIES = ("teacher_naive", "teacher_cached", *(f"jacobi_{k}" for k in JACOBI_SWEEPS), "student", "bc")
 LABELS = {"teacher_naive": "NF-IQL teacher, naive inverse",
           "teacher_cached": "NF-IQL teacher, cached inverse",
+          **{f"jacobi_{k}": f"NF-IQL teacher, Jacobi k={k}" for k in JACOBI_SWEEPS},
           "student": "One-Step student", "bc": "Gaussian BC"}
 RANDOM_OBS_DIM = 39  # random-weight policies see MetaWorld's 39-dim state (only the encoder's first layer)
 
@@ -105,6 +111,7 @@ class Policies:
         """Inference-time parameters of each policy (the encoder counted in each)."""
         teacher = count_parameters(self.teacher)
         return {"teacher_naive": teacher, "teacher_cached": teacher,
+                **{f"jacobi_{k}": teacher for k in JACOBI_SWEEPS},
                 "student": count_parameters(self.student), "bc": count_parameters(self.bc)}
 
 
@@ -174,14 +181,15 @@ def observation_batch(encoder: nn.Module, batch: int, seed: int = 0) -> tuple[np
 def policy_calls(policies: Policies, obs: np.ndarray, task: np.ndarray, temperature: float,
                  seed: int = 0) -> dict[str, Callable[[], np.ndarray]]:
     """One zero-argument call per timed policy: the rollout harness's call on this batch, each
-    sampling policy with its own generator (il.policy_fn's), the teacher at `temperature`, the
-    student and BC at their deployment setting (z = 0, the mean)."""
+    sampling policy with its own generator (il.policy_fn's), the teacher, its Jacobi decodes and
+    the student at `temperature`, BC at its mean."""
     def call(model, temp, decode):
         gen = torch.Generator().manual_seed(seed)
         return lambda: model.act(obs, task, temperature=temp, generator=gen, decode=decode)
     return {"teacher_naive": call(policies.teacher, temperature, "naive"),
             "teacher_cached": call(policies.teacher, temperature, "fast"),
-            "student": call(policies.student, 0.0, None),
+            **{f"jacobi_{k}": call(JacobiPolicy(policies.teacher, k), temperature, None) for k in JACOBI_SWEEPS},
+            "student": call(policies.student, temperature, None),
             "bc": call(policies.bc, 0.0, "fast")}
 
 
@@ -405,7 +413,7 @@ def add_arguments(parser) -> None:
 
 
 def bench(args) -> dict:
-    """`bench latency` at the current thread count: the four policies at each --batch, with the
+    """`bench latency` at the current thread count: the POLICIES at each --batch, with the
     checks, the speed-ups, per-control-step figures and the cost model's counts."""
     from ..sim.benchmarks import of_dataset
     from ..base.files import project_path
@@ -428,7 +436,8 @@ def bench(args) -> dict:
     r = {"scale": scale, "dataset": args.dataset, "chunk": flow_cfg.chunk, "threads": torch.get_num_threads(),
          "repeats": args.repeats, "load_avg_1min": os.getloadavg()[0] if hasattr(os, "getloadavg") else None,
          "weights": ", ".join(f"{k} {v}" for k, v in policies.weights.items()),
-         "run_dir": str(run_dir), **{f"params_{k}": v for k, v in policies.parameters().items() if k != "teacher_naive"},
+         "run_dir": str(run_dir), **{f"params_{k}": v for k, v in policies.parameters().items()
+                                       if k != "teacher_naive" and not k.startswith("jacobi")},
          "max_abs_diff_cached_naive": diff,
          "student_matches_checkpoint": student_ok["matches_checkpoint"] or "no checkpoint (random)"}
     rows = measure(policies, args.batch, args.repeats, args.warmup, il_cfg.temperature, args.seed)

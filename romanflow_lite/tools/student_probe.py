@@ -4,7 +4,7 @@ the z-response per action dimension; for choosing a student design on training-r
 without touching the evaluation's.
 
     python -m romanflow_lite.tools.student_probe --run-dir runs/lite --dataset robosuite/can \\
-        --seed 0 --set student=affine prior_latents=4 lambda_dev=1 --episodes 40 --first-layout 10500 \\
+        --seed 0 --set student=affine prior_latents=4 lambda_dev=1 --episodes 40 --first-layout 20000 \\
         --out probes/can_affine
 
 The student's checkpoint goes to OUT/student.pt (a rerun with the same settings resumes or

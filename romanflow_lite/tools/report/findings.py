@@ -323,12 +323,13 @@ def _temperature_sentence(probe: Mapping) -> str | None:
 
 def _distill_sentences(run: Mapping, benchmark: str, probes: Mapping) -> list[str]:
     out = []
-    z0 = claim(run, benchmark, "One-Step / NF-IQL")
-    at_t = claim(run, benchmark, "One-Step (z ~ N(0, T^2 I)) / NF-IQL")
-    if z0:
-        paper = f" (the paper: {z0['paper']:.2f})" if z0.get("paper") is not None else ""
-        text = f"The one-step student keeps {_ratio(z0)} of NF-IQL's success at z = 0{paper}"
-        out.append(text + (f", and {_ratio(at_t)} when sampled at the teacher's temperature." if at_t else "."))
+    at_t = claim(run, benchmark, "One-Step / NF-IQL")
+    z0 = claim(run, benchmark, "One-Step (z = 0) / NF-IQL")
+    if at_t:
+        paper = f" (the paper: {at_t['paper']:.2f})" if at_t.get("paper") is not None else ""
+        text = (f"The one-step student keeps {_ratio(at_t)} of NF-IQL's success sampled at the teacher's "
+                f"temperature{paper}")
+        out.append(text + (f", and {_ratio(z0)} at z = 0." if z0 else "."))
     z = z_response(run, benchmark, probes)
     if z is not None:
         out.append(_z_sentence(z, benchmark))

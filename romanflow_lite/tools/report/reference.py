@@ -146,6 +146,16 @@ def save_reference(run_dir: str | os.PathLike, root: str | os.PathLike = REFEREN
     staging = Path(tempfile.mkdtemp(prefix=".shipping-", dir=root))  # same filesystem: one rename
     try:
         packed = shipped.ship(run_dir / "checkpoints", staging, names)
+        kept = [old for old in reference_parts(scale, root) if old != target
+                and not set(benchmarks) & set(benchmarks_of(load_run(old)))]
+        size = (shipped.folder_bytes(staging) + sum(p.stat().st_size for p in files)
+                + sum(shipped.folder_bytes(old) for old in kept))
+        if size > shipped.BUDGET_BYTES:
+            largest = sorted(((f.stat().st_size, f.name) for f in staging.iterdir()), reverse=True)[:4]
+            raise ValueError(f"{run_dir}: its reference would hold {size / 1e6:.1f} MB in "
+                             f"{reference_dir(scale, root)}, over the {shipped.BUDGET_BYTES / 1e6:.0f} MB budget "
+                             f"(largest shipped: {', '.join(f'{n} {b / 1e6:.1f} MB' for b, n in largest)}); "
+                             "ship fewer or smaller checkpoints (shipped.SHIPPED)")
     except BaseException:
         shutil.rmtree(staging, ignore_errors=True)
         raise

@@ -1,6 +1,6 @@
 """The report's rows of one run: each of `series.ROWS` found in its best source file, the
 placeholder rows (notebook 04's main alpha, notebook 05's student at its teacher's temperature)
-resolved to the method they stand for, and per-column summaries with standard errors."""
+resolved to the method they stand for (and the student's z = 0 row under its older label), and per-column summaries with standard errors."""
 from __future__ import annotations
 
 import math
@@ -35,9 +35,12 @@ def hubl_main_method(run: Mapping, benchmark: str) -> str | None:
 def resolve_method(run: Mapping, benchmark: str, method: str) -> str | None:
     """The method label a row or claim names in this run: itself, or what a placeholder stands
     for (None: the run has nothing for it)."""
-    if method == series.ONE_STEP_AT_T:
+    if method == series.ONE_STEP:
         rows = run["results"].get("distill", {}).get(benchmark, {})
         return next((m for m in sorted(rows) if m.startswith(_ONE_STEP_AT_PREFIX)), None)
+    if method == series.ONE_STEP_Z0:
+        rows = run["results"].get("distill", {}).get(benchmark, {})
+        return method if method in rows or series.ONE_STEP_Z0_BEFORE not in rows else series.ONE_STEP_Z0_BEFORE
     return hubl_main_method(run, benchmark) if method == series.HUBL_MAIN else method
 
 
