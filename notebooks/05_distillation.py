@@ -199,7 +199,7 @@ for name, data in data_of.items():
 # \mathcal N(0, T^2 I)$ and the teacher's own samples. They cover different regions: if the
 # teacher fits the data, data latents look like $\mathcal N(0, I)$, and in $H d$ dimensions
 # their norm concentrates near $\sqrt{Hd}$ (an RMS entry near 1). The deployed student runs
-# at $z = 0$ (RMS 0) or at the teacher's temperature (RMS near $T$): regions no data latent
+# at the teacher's temperature (RMS near $T$) or at $z = 0$ (RMS 0): regions no data latent
 # visits. The prior branch is what supervises the student there.
 
 # %%
@@ -222,7 +222,7 @@ fig, axes = plt.subplots(1, 2, figsize=(12, 4.5))
 axes[0].scatter(z_data[:, 0, 0], z_data[:, 0, 1], s=4, alpha=0.4, label="z of dataset chunks (data branch)")
 axes[0].scatter(z_prior[:, 0, 0], z_prior[:, 0, 1], s=4, alpha=0.4,
                 label=f"z ~ N(0, {cfg0.prior_temperature}² I) (prior branch)")
-axes[0].scatter([0], [0], marker="x", color="k", s=80, label="z = 0 (the student's default)")
+axes[0].scatter([0], [0], marker="x", color="k", s=80, label="z = 0 (the student's mode)")
 axes[0].set(title=f"{name0}: latents, first step, action dims 0 and 1", xlabel="z[0, 0] (latent units)",
             ylabel="z[0, 1] (latent units)")
 axes[0].legend(fontsize=8)
@@ -574,22 +574,20 @@ for key, v in agreement.items():
 # the teacher needs its sampling (robosuite Can: the teacher at $z = 0$ fails) cannot work.
 
 # %%
+from romanflow_lite.tools.jacobi_table import response_against_teacher  # noqa: E402
+
 K_LATENTS, N_CONTEXTS = 16, 64
 z_resp = {}
 for name in folder.names:
     seed = folder.seeds(name)[0]
     if (name, seed, "main") not in runs:
         continue
-    teacher, f = teachers[(name, seed)], teachers[(name, seed)].flow_cfg
     vb = data_of[name].val.sample(min(len(data_of[name].val), N_CONTEXTS), np.random.default_rng(SEED + 2))
-    g = torch.Generator().manual_seed(SEED + 2)
-    with torch.no_grad():
-        ctx = teacher.encoder(vb["obs"], vb["task"]).repeat_interleave(K_LATENTS, 0)
-        z = temperature * torch.randn(len(ctx), f.chunk, f.action_dim, generator=g)
-        shape = (-1, K_LATENTS, f.chunk, f.action_dim)
-        out = distill.z_response(teacher.flow.inverse(z, ctx).actions.reshape(shape),
-                                 runs[(name, seed, "main")]["policy"].student(z, ctx).actions.reshape(shape))
-    z_resp[f"{name}/s{seed}"] = {k: [round(float(x), 4) for x in v] for k, v in out.items()}
+    # each context repeated K times, the same z ~ N(0, T^2 I) for the teacher's exact inverse and
+    # the student, then distill.z_response on the (contexts, K, H, d) actions of both
+    z_resp[f"{name}/s{seed}"] = response_against_teacher(
+        teachers[(name, seed)], lambda z, c: runs[(name, seed, "main")]["policy"].student(z, c).actions,
+        vb["obs"], vb["task"], temperature, K_LATENTS, SEED + 2)
     print(f"{name} s{seed}, z ~ N(0, {temperature}² I), per action dim:")
     for k, v in z_resp[f"{name}/s{seed}"].items():
         print(f"  {k:15s} " + " ".join(f"{x:+.3f}" for x in v))
@@ -616,10 +614,9 @@ for name in folder.names:
 
 # %%
 from romanflow_lite import jacobi  # noqa: E402  (the training-free decoder)
-from romanflow_lite.tools.jacobi_table import response_against_teacher  # noqa: E402
 
 # k below H: k = H is the teacher itself (jacobi's test checks it to 1e-10 in float64)
-jacobi_sweeps = {name: [k for k in (1, 2, 4) if k < teachers[(name, folder.seeds(name)[0])].flow_cfg.chunk]
+jacobi_sweeps = {name: [k for k in jacobi.SWEEPS if k < teachers[(name, folder.seeds(name)[0])].flow_cfg.chunk]
                  for name in folder.names}
 decoder_resp = {}
 for name in folder.names:
@@ -635,7 +632,7 @@ for name in folder.names:
         label: response_against_teacher(teacher, decode, vb["obs"], vb["task"], temperature, K_LATENTS, SEED + 2)["slope"]
         for label, decode in decoders.items()}
     if (name, seed, "main") in runs:  # the same contexts and latents as the cell above
-        assert np.allclose(decoder_resp[f"{name}/s{seed}"]["student (main)"], z_resp[f"{name}/s{seed}"]["slope"], atol=1e-3)
+        assert decoder_resp[f"{name}/s{seed}"]["student (main)"] == z_resp[f"{name}/s{seed}"]["slope"]
 
 fig, axes = plt.subplots(1, len(decoder_resp), figsize=(6.2 * len(decoder_resp), 3.8), squeeze=False)
 for ax, (key, slopes) in zip(axes[0], decoder_resp.items()):
@@ -788,8 +785,9 @@ assert all(folder.checkpoint(series.STUDENT, n, s).exists() for n in folder.name
 # reference's `distill_summary.json` where notebook 05 recorded it there, and from the probe
 # otherwise; the printout says which. How to read them:
 #
-# - **The student's share of its teacher's success**, at $z = 0$ (the student's default) and
-#   sampled at the teacher's temperature, is a ratio per seed, set beside the paper's.
+# - **The student's share of its teacher's success**, sampled at the teacher's temperature (the
+#   main row) and at $z = 0$, is a ratio per seed, set beside the paper's. (A reference written
+#   before the main row sampled at $T$ holds the same two rows; the report reads both.)
 # - **A slope well below 1** means the student moves with $z$ less than its teacher does: sampled
 #   at $T$ it acts like its teacher sampled at a lower temperature, and at $z = 0$ like the
 #   teacher's mode. That costs success exactly where the teacher needs its sampling, which the

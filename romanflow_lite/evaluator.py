@@ -14,7 +14,7 @@ from __future__ import annotations
 import hashlib
 import json
 
-from . import il
+from . import il, series
 from .base import results as res
 from .base.files import locked, read_json, sha256_file, write_json
 from .config import EvalConfig
@@ -53,6 +53,9 @@ class Evaluator:
         policy. The evaluation is then keyed (`policy_key`) and, if an earlier notebook of this
         run already evaluated the same key (same file bytes, policy, temperature, seed, layouts),
         its counts are reused instead of rolling out again."""
+        if method in series.PLACEHOLDERS:  # the report resolves these; no results row is named so
+            raise ValueError(f"evaluate: {method!r} is a report placeholder, not a method label; name the "
+                             "row it stands for (e.g. series.one_step_at(T))")
         folder = self.folder
         record = folder.record(name)
         tasks = folder.dataset(name).tasks

@@ -32,6 +32,9 @@ from torch import Tensor, nn
 from .flow import ARBlock, ARFlow, InverseOutput
 from .noise import standard_normal
 
+# the sweeps notebook 05 evaluates (those below H) and the latency harness times
+SWEEPS = (1, 2, 4)
+
 
 def check_sweeps(sweeps, chunk: int) -> int:
     """`sweeps` as an integer >= 1 (None: the chunk length H, the exact decode)."""

@@ -211,6 +211,7 @@ def checkpoint_name(stem: str, dataset: str, seed: int | None = None, tag: str =
 # placeholders the report resolves per benchmark from the notebook's summary
 HUBL_MAIN = "<NF-IQL + HUBL at notebook 04's main alpha>"
 ONE_STEP = "<One-Step at the teacher's sampling temperature>"  # notebook 05's main row
+PLACEHOLDERS = (HUBL_MAIN, ONE_STEP)
 
 
 @dataclass(frozen=True)

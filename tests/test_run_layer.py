@@ -102,6 +102,8 @@ def test_evaluate_on_held_out_layouts_and_merge_results(tmp_path):
     assert len(json.loads((tmp_path / "run" / "results" / "nfiql_eval_log.json").read_text())) == 2
     tables = folder.write_tables(merged, lambda b: f"# {b.title}", ["zero"])
     assert "| zero |" in tables["metaworld"] and (tmp_path / "run" / "tables" / "03_nfiql_metaworld.md").exists()
+    with pytest.raises(ValueError, match="is a report placeholder"):  # the report resolves those
+        again.evaluate("metaworld", series.ONE_STEP, zero_policy(4, 5), seed=0)
 
 
 def test_an_evaluation_of_the_same_checkpoint_is_reused_by_later_notebooks(tmp_path):

@@ -69,10 +69,10 @@ from .. import policies, series
 from ..base.files import load_checkpoint
 from ..base.timer import time_calls
 from ..config import DistillConfig, FlowConfig, ILConfig
-from ..jacobi import JacobiPolicy
+from ..jacobi import SWEEPS, JacobiPolicy
 from ..student import OneStepPolicy, count_parameters
 
-JACOBI_SWEEPS = (1, 2, 4)  # notebook 05 evaluates the same k (those below H)
+JACOBI_SWEEPS = SWEEPS  # jacobi.SWEEPS: the k notebook 05 evaluates
 POLICIES = ("teacher_naive", "teacher_cached", *(f"jacobi_{k}" for k in JACOBI_SWEEPS), "student", "bc")
 LABELS = {"teacher_naive": "NF-IQL teacher, naive inverse",
           "teacher_cached": "NF-IQL teacher, cached inverse",
