@@ -53,11 +53,13 @@
 # |---|---|---|
 # | naive inverse | $L H\,\mathrm{depth}$ | $L\,\mathrm{depth}\,(H n_c + H(H+1)/2)$ |
 # | cached inverse | $L H\,\mathrm{depth}$ | $L\,\mathrm{depth}\,(n_c + H)$ |
+# | Jacobi, $k$ sweeps per block | $L k\,\mathrm{depth}$ | $L k\,\mathrm{depth}\,(n_c + H)$ |
 # | one-step student | $(L+1)\,\mathrm{depth}_s$ | $(L+1)\,\mathrm{depth}_s\,(n_c + H)$ |
 #
 # A token-layer is one token through one transformer layer, $12W^2$ multiply-adds at width
 # $W$. The cache removes the teacher's recomputation but not its sequence: $H L$ positions
-# still wait for each other. The student removes the sequence.
+# still wait for each other. The Jacobi decoder (notebook 05) shortens the sequence to $k$
+# full passes per block without training, exact at $k = H$; the student removes it.
 
 # %% tags=["parameters"]
 SCALE = "lite"

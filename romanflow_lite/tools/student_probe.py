@@ -9,7 +9,9 @@ without touching the evaluation's.
 
 The student's checkpoint goes to OUT/student.pt (a rerun with the same settings resumes or
 returns at once), the scores to OUT/probe.json. The teacher is scored in the same run on the
-same layouts, so each row is a student/teacher pair.
+same layouts, so each row is a student/teacher pair. `--teacher il` distils notebook 02's IL flow
+instead (the network NF-IQL starts from, there before notebook 03 has run); `--no-rollouts`
+keeps the z-response only.
 """
 from __future__ import annotations
 
@@ -61,13 +63,17 @@ def main(argv=None) -> dict:
     ap.add_argument("--first-layout", type=int, help="layouts first.. for every task (see jacobi_table)")
     ap.add_argument("--out", required=True, help="folder for the student's checkpoint and probe.json")
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--teacher", choices=("nfiql", "il"), default="nfiql",
+                    help="notebook 03's NF-IQL actor (default) or notebook 02's IL flow")
+    ap.add_argument("--no-rollouts", action="store_true", help="the z-response only")
     args = ap.parse_args(argv)
 
     name = args.dataset
     folder = RunFolder("05", args.scale, args.seed, args.run_dir, args.data_dir, [name.split("/")[0]],
                        threads=args.threads)
     cfg = folder.config(DistillConfig, name, **parse_changes(args.set))
-    teacher = policies.load(folder, series.NFIQL, name, args.seed)
+    stem = {"nfiql": series.NFIQL, "il": series.IL_FLOW}[args.teacher]
+    teacher = policies.load(folder, stem, name, args.seed)
     il_cfg = folder.config(ILConfig, name)
     temperature = il_cfg.temperature
     data = folder.data(name, il_cfg.val_fraction)
@@ -75,7 +81,7 @@ def main(argv=None) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     learner = distill.Distiller(teacher, distill.build_student(teacher, cfg, args.seed), cfg)
     history = trainer.fit(learner, data.train, out / "student.pt", seed=args.seed, desc=f"probe {name}",
-                          inputs=folder.inputs(name, nfiql=folder.upstream(series.NFIQL, name, args.seed)))
+                          inputs=folder.inputs(name, teacher=folder.upstream(stem, name, args.seed)))
     student = distill.load_student(out / "student.pt", teacher, cfg)
 
     ev = folder.config(EvalConfig, name)
@@ -83,7 +89,8 @@ def main(argv=None) -> dict:
     goal_ids = None if args.first_layout is None else list(range(args.first_layout, args.first_layout + episodes))
     tasks, H = folder.dataset(name).tasks, teacher.flow_cfg.chunk
     vb = data.val.sample(min(len(data.val), 64), np.random.default_rng(args.seed + 2))
-    result = {"dataset": name, "seed": args.seed, "changes": parse_changes(args.set), "temperature": temperature,
+    result = {"dataset": name, "seed": args.seed, "teacher": stem, "changes": parse_changes(args.set),
+              "temperature": temperature,
               "layouts": "held-out" if args.first_layout is None else f"from {args.first_layout}",
               "final_loss": {k: float(history[k][-1]) for k in history if k != "step" and history[k]},
               "z_response": response_against_teacher(teacher, lambda z, c: student.student(z, c).actions,
@@ -91,13 +98,13 @@ def main(argv=None) -> dict:
               "rows": {}}
     rows = {"teacher": (teacher, temperature), "student z=0": (student, 0.0),
             f"student T={temperature:g}": (student, temperature)}
-    for label, (model, temp) in rows.items():
+    for label, (model, temp) in ({} if args.no_rollouts else rows).items():
         result["rows"][label] = score(il.policy_fn(model, temp, args.seed), tasks, episodes, goal_ids,
                                       args.seed, ev, H)
         r = result["rows"][label]
         print(f"{name} {label}: {r['successes']}/{r['episodes']}", flush=True)
-    t = result["rows"]["teacher"]["successes"]
-    for label in list(rows)[1:]:
+    t = result["rows"].get("teacher", {}).get("successes")
+    for label in list(result["rows"])[1:]:
         result["rows"][label]["ratio_to_teacher"] = (result["rows"][label]["successes"] / t) if t else None
     print("z-response slope per dim:", result["z_response"]["slope"])
     write_json(out / "probe.json", result)
