@@ -253,7 +253,8 @@ for name, data in data_of.items():
 # `offline_rl.NFIQL.update`), and compared with that function's output:
 #
 # - eq. 9, the prefix critic loss $\frac{1}{MH}\sum_{m,j}(Q^{(j)}_{\omega_m} - y_{t,j})^2$
-#   averaged over the batch (`critic_loss`), on the online critics and eq. 8's targets;
+#   averaged over the batch (`critic_loss`), on the online critics and eq. 8's targets (in
+#   reference mode the target critics, which a shipped checkpoint holds in their place);
 # - eq. 10, the chunk value $\bar Q$: the mean of the *target* critics over critics and
 #   prefixes (`chunk_q`);
 # - eq. 11, the expectile value loss $\rho_\tau(\bar Q - V)$ (`expectile_loss`);

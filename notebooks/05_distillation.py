@@ -509,8 +509,8 @@ plt.show()
 # ## 6 · Teacher against student on the same $z$ and context
 #
 # On contexts of held-out (validation) episodes, give the teacher's inverse and the student the
-# same $z$: $z = 0$ (the student's deployment) and $z \sim \mathcal N(0, T^2 I)$ at the
-# teacher's temperature. A perfect student puts every point on the diagonal. The numbers are
+# same $z$: $z = 0$ (the student's mode) and $z \sim \mathcal N(0, T^2 I)$ at the teacher's
+# temperature (how the student is deployed). A perfect student puts every point on the diagonal. The numbers are
 # the mean squared and mean absolute differences per action entry, before the clamp to
 # $[-1, 1]$ that both policies apply when they act.
 
@@ -579,7 +579,7 @@ from romanflow_lite.tools.jacobi_table import response_against_teacher  # noqa: 
 K_LATENTS, N_CONTEXTS = 16, 64
 z_resp = {}
 for name in folder.names:
-    seed = folder.seeds(name)[0]
+    seed = folder.run_seeds(name)[0]  # the run's first seed (a cluster job of another seed skips this)
     if (name, seed, "main") not in runs:
         continue
     vb = data_of[name].val.sample(min(len(data_of[name].val), N_CONTEXTS), np.random.default_rng(SEED + 2))
@@ -616,11 +616,12 @@ for name in folder.names:
 from romanflow_lite import jacobi  # noqa: E402  (the training-free decoder)
 
 # k below H: k = H is the teacher itself (jacobi's test checks it to 1e-10 in float64)
-jacobi_sweeps = {name: [k for k in jacobi.SWEEPS if k < teachers[(name, folder.seeds(name)[0])].flow_cfg.chunk]
-                 for name in folder.names}
+jacobi_sweeps = {name: [k for k in jacobi.SWEEPS if k < folder.flow_config(name).chunk] for name in folder.names}
 decoder_resp = {}
 for name in folder.names:
-    seed = folder.seeds(name)[0]
+    seed = folder.run_seeds(name)[0]
+    if (name, seed) not in teachers:  # a cluster job of another seed: the first seed's job measures it
+        continue
     teacher = teachers[(name, seed)]
     vb = data_of[name].val.sample(min(len(data_of[name].val), N_CONTEXTS), np.random.default_rng(SEED + 2))
     decoders = {f"Jacobi-{k}": (lambda z, c, k=k: jacobi.jacobi_inverse(teacher.flow, z, c, k).actions)
@@ -634,7 +635,9 @@ for name in folder.names:
     if (name, seed, "main") in runs:  # the same contexts and latents as the cell above
         assert decoder_resp[f"{name}/s{seed}"]["student (main)"] == z_resp[f"{name}/s{seed}"]["slope"]
 
-fig, axes = plt.subplots(1, len(decoder_resp), figsize=(6.2 * len(decoder_resp), 3.8), squeeze=False)
+fig, axes = plt.subplots(1, max(1, len(decoder_resp)), figsize=(6.2 * max(1, len(decoder_resp)), 3.8), squeeze=False)
+if not decoder_resp:
+    axes[0, 0].text(0.5, 0.5, "measured by the run's first stage seed", ha="center", transform=axes[0, 0].transAxes)
 for ax, (key, slopes) in zip(axes[0], decoder_resp.items()):
     width = max(len(v) for v in slopes.values())
     ax.axhline(1.0, color="k", lw=1.2, label="teacher (exact inverse)")
@@ -684,7 +687,7 @@ for name, data in data_of.items():
         for variant, (_, _, _, method) in VARIANTS.items():
             if variant != "main" and (name, seed, variant) in runs:
                 evaluator.evaluate_model(name, method, runs[(name, seed, variant)]["policy"], temperature, seed)
-        if seed == folder.seeds(name)[0]:
+        if seed == folder.run_seeds(name)[0]:  # the run's first seed, as the ablations
             for k in jacobi_sweeps[name]:
                 evaluator.evaluate_model(name, series.jacobi_row(k), jacobi.JacobiPolicy(teachers[(name, seed)], k),
                                          temperature, seed)
@@ -707,11 +710,21 @@ if folder.reference:  # a replay of the reference's first episodes: how many out
 TEACHER, STUDENT = series.NF_IQL, VARIANTS["main"][3]
 order = ([series.IL, TEACHER, STUDENT, Z0_ROW] + [VARIANTS[v][3] for v in VARIANTS if v != "main"]
          + [series.jacobi_row(k) for k in sorted({k for ks in jacobi_sweeps.values() for k in ks})])
-folder.write_tables(results, lambda b: (
-    f"One-step distillation, {b.title}, scale {SCALE}: flows sample at temperature {temperature}, the "
-    f"one-step students too (row 'z = 0': the student's mode); student {d_cfg[folder.names[0]].steps} "
-    f"steps, " + (f"ablations on the first {ABLATION_SEEDS} seed(s)" if ablated(b.name)
-                  else "no ablations (run option ablation_benchmarks)")), order)
+# rows an older version of this notebook wrote into the same run folder acted at z = 0
+OLDER_Z0 = (series.ONE_STEP_Z0_BEFORE, series.ONE_STEP_NO_STATE, series.ONE_STEP_NO_PRIOR, series.ONE_STEP_NO_DENOISE)
+
+
+def table_header(b):
+    older = [m for m in results.get(b.name, {}) if m in OLDER_Z0]
+    return (f"One-step distillation, {b.title}, scale {SCALE}: flows sample at temperature {temperature}, the "
+            f"one-step students too (row 'z = 0': the student's mode); student {d_cfg[folder.names[0]].steps} "
+            f"steps, " + (f"ablations on the first {ABLATION_SEEDS} seed(s)" if ablated(b.name)
+                          else "no ablations (run option ablation_benchmarks)")
+            + (f"; rows {', '.join(repr(m) for m in older)} come from an older version and acted at z = 0"
+               if older else ""))
+
+
+folder.write_tables(results, table_header, order)
 
 
 summary = {"scale": SCALE, "seed": SEED, "seeds": {name: folder.seeds(name) for name in folder.names},
@@ -746,9 +759,10 @@ plt.show()
 #   the sequential step counts ($H L$ against $L + 1$ stages);
 # - **fidelity**: the per-stage alignment errors (section 5), the teacher-student action
 #   difference on held-out contexts at $z = 0$ and at $T$, and how much of the teacher's
-#   response to $z$ the student keeps (section 6);
-# - **behaviour**: success of IL, the teacher, the student at $z = 0$ and at $T$, and the
-#   ablations, on the same held-out layouts and seeds; the student/teacher ratio per seed.
+#   response to $z$ the student, its ablations and the Jacobi-$k$ decoders keep (section 6);
+# - **behaviour**: success of IL, the teacher, the student at $T$ (the main row) and at $z = 0$,
+#   the ablations and the teacher's Jacobi-$k$ decodes, on the same held-out layouts and seeds;
+#   the student/teacher ratio per seed.
 #
 # At smoke the models train for a few steps: every number above only proves the code path.
 # The ablation rows come from the first seed(s) only: compare them with the main student's

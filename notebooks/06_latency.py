@@ -251,7 +251,7 @@ for n in threads:
 torch.set_num_threads(DEFAULT_THREADS)
 speed = {name: lt.speedups(r) for name, r in rows.items()}
 lines = ["| dataset | threads | batch | " + " | ".join(lt.LABELS[p] for p in lt.POLICIES)
-         + " | student / cached | per control step: cached, student |", "|---" * (6 + len(lt.POLICIES)) + "|"]
+         + " | student / cached | per control step: cached, student |", "|---" * (5 + len(lt.POLICIES)) + "|"]
 for name, rs in rows.items():
     H = policies[name].teacher.flow_cfg.chunk
     for n in threads:
@@ -317,7 +317,7 @@ for k, v in pieces.items():
     print(f"{k:32s} {v['median_ms']:7.3f} ms [{v['q1_ms']:.3f}, {v['q3_ms']:.3f}]")
 rest = pieces["student act (whole chunk)"]["median_ms"] - pieces["context encoder"]["median_ms"] \
     - pieces["student pass (actions only)"]["median_ms"]
-print(f"conversions, checks and clamp (the rest of the student's act): {rest:.3f} ms")
+print(f"the draw of z, conversions, checks and clamp (the rest of the student's act): {rest:.3f} ms")
 
 
 OP_GROUPS = {"matmul (addmm)": ("addmm", "mm", "bmm"), "GELU": ("gelu",), "fused attention (SDPA)": ("attention",),
@@ -535,7 +535,11 @@ for bench_name, name in first_of.items():
     for row, (notebook, method, policy) in SOURCES.items():
         file = notebook.results_file()
         table_ = loaded.get(file, {}).get(bench_name, {})
+        if method == series.ONE_STEP_Z0 and method not in table_:
+            method = series.ONE_STEP_Z0_BEFORE  # the same row in a results file of an older version
         if method not in table_:
+            if file in loaded:
+                print(f"{bench_name}: no row {method!r} in results/{file}: its point is left out")
             continue
         s = res.method_summary(table_[method], result_groups(loaded[file], bench_name))["Mean"]
         points_of.setdefault(bench_name, []).append(dict(row=row, latency_ms=ms[policy], success=s["mean"], ci=s["ci"],

@@ -261,8 +261,8 @@ CLAIMS = (
     Claim("NF-IQL - IL", "nfiql", NF_IQL, IL, "difference", ("NF-IQL", "IL"), "nfiql_minus_il"),
     Claim("NF-IQL + HUBL - IL", "hubl", HUBL_MAIN, IL, "difference"),
     Claim("One-Step - NF-IQL", "distill", ONE_STEP, NF_IQL, "difference", ("One-Step", "NF-IQL"),
-          "one_step_minus_teacher"),
-    Claim("One-Step / NF-IQL", "distill", ONE_STEP, NF_IQL, "ratio", ("One-Step", "NF-IQL"), "one_step_over_teacher"),
+          "one_step_at_t_minus_teacher"),
+    Claim("One-Step / NF-IQL", "distill", ONE_STEP, NF_IQL, "ratio", ("One-Step", "NF-IQL"), "one_step_at_t_over_teacher"),
     # beyond the paper: how far HUBL leaves NF-IQL from filtered BC (notebook 04's question), and
     # the student at z = 0 instead of sampled at its teacher's temperature
     Claim("NF-IQL + HUBL - filtered BC", "hubl", HUBL_MAIN, FILTERED, "difference"),

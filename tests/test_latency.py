@@ -193,13 +193,15 @@ def test_policy_calls_are_the_policies_acts():
     assert not np.array_equal(calls["student"](), p.student.act(obs, task))  # not z = 0
     np.testing.assert_array_equal(calls["bc"](), p.bc.act(obs, task))
     assert calls["teacher_naive"]().shape == (5, FLOW.chunk, FLOW.action_dim)
-    # Jacobi-k with k >= H is the exact inverse: the cached teacher's chunk for the same draw
+    # Jacobi-k draws z as the teacher does: with k = H sweeps it is the cached teacher's chunk,
+    # with one sweep (on these random weights) another
     from romanflow_lite.jacobi import JacobiPolicy
+    def fresh(policy):  # each call in `calls` keeps its generator: compare first draws only
+        return policy.act(obs, task, 0.5, torch.Generator().manual_seed(2))
     for k in latency.JACOBI_SWEEPS:
-        got = calls[f"jacobi_{k}"]()
-        np.testing.assert_array_equal(got, JacobiPolicy(p.teacher, k).act(obs, task, 0.5, torch.Generator().manual_seed(2)))
-        if k >= FLOW.chunk:
-            np.testing.assert_allclose(got, p.teacher.act(obs, task, 0.5, torch.Generator().manual_seed(2)), atol=1e-4)
+        np.testing.assert_array_equal(calls[f"jacobi_{k}"](), fresh(JacobiPolicy(p.teacher, k)))
+    np.testing.assert_allclose(fresh(JacobiPolicy(p.teacher, FLOW.chunk)), fresh(p.teacher), atol=1e-4)
+    assert np.abs(fresh(JacobiPolicy(p.teacher, 1)) - fresh(p.teacher)).max() > 1e-3
 
 
 # -- the cost model counts what the code does ------------------------------------------------

@@ -149,8 +149,8 @@ evaluator.release(name0)
 #
 # At $T_p = 1$ the prior latents have the data latents' scale (an RMS entry near 1 each, so a
 # ratio near 1): section 3's two histograms overlap. The prior branch then supervises the
-# student where the data branch already does, and nowhere near $z = 0$, where it is deployed,
-# or near the temperature $T$: the agreement with the teacher at $z = 0$ is the one that
+# student where the data branch already does, and nowhere near $z = 0$, its second row, or
+# near the temperature $T$, where it is deployed: the agreement with the teacher at $z = 0$ is the one that
 # should suffer, the one at $z \sim \mathcal N(0, T^2 I)$ less so. Below, the ratio, then the
 # student trained with $T_p = 1$ (same seed, steps and batches as the main one) against the
 # main student on section 6's contexts.

@@ -221,7 +221,10 @@ def load_checkpoint(path: str | os.PathLike, map_location: str = "cpu") -> dict:
         raise ValueError(f"{path}: {what}; {regenerate_hint(path)}")
     # a shipped checkpoint (shipped.weights_only) left out training state that deployment never
     # reads: the key reads its stand-in's weights (the online critics the target's, ...)
-    for key, kept in (state.get("stand_ins") or {}).items():
+    swaps = state.get("stand_ins") or {}
+    if not isinstance(swaps, dict):
+        raise ValueError(f"{path}: its 'stand_ins' is a {type(swaps).__name__}, not a dict of key -> stand-in")
+    for key, kept in swaps.items():
         if kept not in state:
             raise ValueError(f"{path}: reads {key!r} from {kept!r} (its stand_ins), which it does not hold")
         state.setdefault(key, state[kept])

@@ -221,15 +221,17 @@ def check_cached_inverse(teacher: nn.Module, obs: np.ndarray, task: np.ndarray, 
 def check_student(student: OneStepPolicy, obs: np.ndarray, task: np.ndarray,
                   checkpoint: Path | None = None) -> dict:
     """The timed student path (OneStepStudent.actions, what `act` runs) equals the student's
-    full forward pass bit for bit, and, for a student loaded from `checkpoint`, every weight
+    full forward pass bit for bit, at z = 0 and at a drawn z (the timed call samples), and, for a
+    student loaded from `checkpoint`, every weight
     equals the file's EMA weights (what distill.load_student deploys). Raises otherwise."""
     net = student.student
     ctx = student.encoder(torch.as_tensor(obs, dtype=torch.float32),
                           torch.as_tensor(task, dtype=torch.long))
-    z = torch.zeros(len(ctx), net.flow_cfg.chunk, net.flow_cfg.action_dim)
-    if not torch.equal(net.actions(z, ctx), net(z, ctx).actions):
-        raise AssertionError("the student's deployment path (OneStepStudent.actions) differs from "
-                             "its forward pass")
+    shape = (len(ctx), net.flow_cfg.chunk, net.flow_cfg.action_dim)
+    for z in (torch.zeros(shape), torch.randn(shape, generator=torch.Generator().manual_seed(0))):
+        if not torch.equal(net.actions(z, ctx), net(z, ctx).actions):
+            raise AssertionError("the student's deployment path (OneStepStudent.actions) differs from "
+                                 "its forward pass")
     out = {"deploy_path_equals_forward": True, "matches_checkpoint": None}
     if checkpoint is not None:
         saved = load_checkpoint(checkpoint)["ema"]

@@ -53,7 +53,7 @@ def score(policy_fn, tasks, episodes, goal_ids, seed, cfg, chunk) -> dict:
 
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(prog="python -m romanflow_lite.tools.student_probe", description=__doc__.split("\n")[0])
-    ap.add_argument("--run-dir", required=True, help="the run folder holding notebook 03's teacher")
+    ap.add_argument("--run-dir", required=True, help="the run folder holding the teacher (notebook 03's, or 02's with --teacher il)")
     ap.add_argument("--data-dir", default="data")
     ap.add_argument("--scale", default="lite")
     ap.add_argument("--dataset", required=True)

@@ -126,6 +126,9 @@ def _finished_run(run_dir: Path, root: str | os.PathLike, notebooks: Sequence[st
     return timings, scale, benchmarks
 
 
+PROVENANCE_MARGIN = 100_000  # bytes held back for the provenance.json written last (a lite one: 3-4 kB)
+
+
 def save_reference(run_dir: str | os.PathLike, root: str | os.PathLike = REFERENCE_ROOT,
                    notebooks: Sequence[str] | None = None) -> Path:
     """Copy the small JSON files of a finished run into root/<scale>/<its benchmarks>/, removing
@@ -146,10 +149,14 @@ def save_reference(run_dir: str | os.PathLike, root: str | os.PathLike = REFEREN
     staging = Path(tempfile.mkdtemp(prefix=".shipping-", dir=root))  # same filesystem: one rename
     try:
         packed = shipped.ship(run_dir / "checkpoints", staging, names)
-        kept = [old for old in reference_parts(scale, root) if old != target
-                and not set(benchmarks) & set(benchmarks_of(load_run(old)))]
-        size = (shipped.folder_bytes(staging) + sum(p.stat().st_size for p in files)
-                + sum(shipped.folder_bytes(old) for old in kept))
+        # the scale's folder as it will be: what stays (other parts, findings.json), the new
+        # part's files, and a margin for the provenance.json not written yet
+        scale_dir = reference_dir(scale, root)
+        removed = [old for old in reference_parts(scale, root)
+                   if old == target or set(benchmarks) & set(benchmarks_of(load_run(old)))]
+        size = ((shipped.folder_bytes(scale_dir) if scale_dir.exists() else 0)
+                - sum(shipped.folder_bytes(old) for old in removed)
+                + shipped.folder_bytes(staging) + sum(p.stat().st_size for p in files) + PROVENANCE_MARGIN)
         if size > shipped.BUDGET_BYTES:
             largest = sorted(((f.stat().st_size, f.name) for f in staging.iterdir()), reverse=True)[:4]
             raise ValueError(f"{run_dir}: its reference would hold {size / 1e6:.1f} MB in "

@@ -37,6 +37,9 @@ def resolve_method(run: Mapping, benchmark: str, method: str) -> str | None:
     for (None: the run has nothing for it)."""
     if method == series.ONE_STEP:
         rows = run["results"].get("distill", {}).get(benchmark, {})
+        t = run["summaries"].get("distill", {}).get("temperature")
+        if t is not None and series.one_step_at(t) in rows:  # the temperature notebook 05 sampled at
+            return series.one_step_at(t)
         return next((m for m in sorted(rows) if m.startswith(_ONE_STEP_AT_PREFIX)), None)
     if method == series.ONE_STEP_Z0:
         rows = run["results"].get("distill", {}).get(benchmark, {})
