@@ -17,7 +17,9 @@ the others go on; the runner names each failed job with its log.
 
 Files. submitit's logs: RUN_DIR/slurm/<job id>_0_log.out and .err; each job's executed notebook
 RUN_DIR/notebooks/jobs/<job>.ipynb and its record <job>.json (status, wall and CPU seconds, peak
-memory, node, Slurm job id). Several jobs of one notebook merge their rows into one results
+memory, node, Slurm job id; rewritten every HEARTBEAT_S while the job runs, so a job killed with
+its node still says what it had spent; and `attempts`, what every earlier run of the job spent:
+the cost of a run resumed across interruptions and reruns is the sum, tools/report/costs.py). Several jobs of one notebook merge their rows into one results
 file under a lock (base.files.locked), and a whole-notebook job adds its entry to timings.json
 under one too.
 
@@ -37,7 +39,9 @@ import socket
 import subprocess
 import sys
 import tempfile
+import threading
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -159,8 +163,6 @@ def part_stamp(run: Run, job: Job) -> dict:
 def execute_job(spec: dict) -> dict:
     """Run one job on its node (submitit calls this); return its record. Raises RuntimeError
     naming the notebook, cell and cause when it fails, so Slurm marks the job failed."""
-    from .worker import run_one
-
     from ...sim.env_processes import WORKERS_PER_CPU, WORKERS_VAR
 
     # the job's CPUs, not the node's (under task/none a job may run on every CPU of its node)
@@ -174,36 +176,97 @@ def execute_job(spec: dict) -> dict:
     # a part's stamp is taken here, where the jobs it waits for are done: the inputs it runs on
     stamp = None if spec["options"] is None else part_stamp(
         run, Job(spec["job"], nb, spec["options"], dataset=spec["dataset"], seed=spec["stage_seed"]))
+    path = folder / f"{spec['job']}.json"
     record = {"job": spec["job"], "notebook": nb.name, "options": spec["options"], "deps": spec.get("deps", []),
               "node": socket.gethostname(), "slurm_job_id": os.environ.get("SLURM_JOB_ID"),
-              "cpus": spec["cpus"], "started": time.strftime("%Y-%m-%dT%H:%M:%S"), "status": "running"}
-    write_json(folder / f"{spec['job']}.json", record)
+              "cpus": spec["cpus"], "started": time.strftime("%Y-%m-%dT%H:%M:%S"), "status": "running",
+              "attempts": earlier_attempts(path)}
+    write_json(path, record)
     cpu0 = _children_cpu_s()
     start = time.perf_counter()
-    if spec["options"] is None:
-        status, error, extra = _run_whole(spec, run, nb, threads)
-    else:
-        parameters = {"SCALE": spec["scale"], "SEED": spec["seed"], "RUN_DIR": spec["run_dir"],
-                      "DATA_DIR": spec["data_dir"]}
-        if threads is not None:
-            parameters["TORCH_THREADS"] = threads
-        fd, tmp = tempfile.mkstemp(prefix=f".{spec['job']}.ipynb.", suffix=".tmp", dir=folder)
-        os.close(fd)
-        result = run_one(nb.path, Path(tmp), parameters, Path(spec["cwd"]), spec["options"])
-        status, error = result["status"], result.get("error")
-        extra = {"peak_rss_mb": result.get("peak_rss_mb"), "cell_index": result.get("cell_index"),
-                 "cell_first_line": result.get("cell_first_line")}
-        keep_executed(Path(tmp), folder / f"{spec['job']}.ipynb", folder / f"{spec['job']}.failed.ipynb",
-                      status == "ok")
+    with heartbeat(path, record, start, cpu0):
+        status, error, extra = _run_job(spec, run, nb, threads, folder)
     record.update({"status": status, "wall_s": round(time.perf_counter() - start, 2),
                    "cpu_s": round(_children_cpu_s() - cpu0, 2), "finished": time.strftime("%Y-%m-%dT%H:%M:%S"),
                    "stamp": stamp, **{k: v for k, v in extra.items() if v is not None}})
     if error:
         record["error"] = error
-    write_json(folder / f"{spec['job']}.json", record)
+    write_json(path, record)
     if status != "ok":
         raise RuntimeError(f"job {spec['job']} ({nb.path.name}) {status}: {error}")
     return record
+
+
+HEARTBEAT_S = 60.0  # how often a running job's record is rewritten with what it has spent
+
+
+def earlier_attempts(path: Path) -> list[dict]:
+    """What the earlier runs of a job spent, from its record at `path` (none: a first run): its
+    own `attempts` and its last run, "interrupted" if that never wrote its end (a killed node)."""
+    if not path.exists():
+        return []
+    prev = read_json(path)
+    if not isinstance(prev.get("wall_s"), (int, float)):  # killed before its first heartbeat
+        return list(prev.get("attempts", []))
+    last = {k: prev.get(k) for k in ("slurm_job_id", "started", "status", "wall_s", "cpu_s")}
+    if last["status"] == "running":
+        last["status"] = "interrupted"
+    return list(prev.get("attempts", [])) + [last]
+
+
+def _tree_cpu_s() -> float:
+    """CPU seconds of this process's live descendants (each with the children it reaped)."""
+    import psutil
+
+    total = 0.0
+    for child in psutil.Process().children(recursive=True):
+        try:
+            t = child.cpu_times()
+        except psutil.Error:  # it ended meanwhile: its time moves to the reaped children's
+            continue
+        total += t.user + t.system + getattr(t, "children_user", 0.0) + getattr(t, "children_system", 0.0)
+    return total
+
+
+@contextmanager
+def heartbeat(path: Path, record: dict, start: float, cpu0: float, every: float = HEARTBEAT_S):
+    """Rewrite the running job's record every `every` seconds with its wall and CPU seconds so
+    far, from a background thread that stops when the block ends."""
+    stop = threading.Event()
+
+    def beat():
+        while not stop.wait(every):
+            write_json(path, {**record, "wall_s": round(time.perf_counter() - start, 2),
+                              "cpu_s": round(_children_cpu_s() - cpu0 + _tree_cpu_s(), 2)})
+
+    thread = threading.Thread(target=beat, daemon=True)
+    thread.start()
+    try:
+        yield
+    finally:
+        stop.set()
+        thread.join()
+
+
+def _run_job(spec: dict, run: Run, nb: NotebookFile, threads: int | None, folder: Path) -> tuple[str, str | None, dict]:
+    """Execute the job's notebook (whole, or a part narrowed by its options): (status, error, extra)."""
+    if spec["options"] is None:
+        return _run_whole(spec, run, nb, threads)
+    from .worker import run_one
+
+    parameters = {"SCALE": spec["scale"], "SEED": spec["seed"], "RUN_DIR": spec["run_dir"],
+                  "DATA_DIR": spec["data_dir"]}
+    if threads is not None:
+        parameters["TORCH_THREADS"] = threads
+    fd, tmp = tempfile.mkstemp(prefix=f".{spec['job']}.ipynb.", suffix=".tmp", dir=folder)
+    os.close(fd)
+    result = run_one(nb.path, Path(tmp), parameters, Path(spec["cwd"]), spec["options"])
+    status = result["status"]
+    extra = {"peak_rss_mb": result.get("peak_rss_mb"), "cell_index": result.get("cell_index"),
+             "cell_first_line": result.get("cell_first_line")}
+    keep_executed(Path(tmp), folder / f"{spec['job']}.ipynb", folder / f"{spec['job']}.failed.ipynb",
+                  status == "ok")
+    return status, result.get("error"), extra
 
 
 def _children_cpu_s() -> float:

@@ -86,21 +86,29 @@ def job_costs(records: Sequence[Mapping]) -> dict:
     total CPU seconds; and the critical path, the chain of jobs (each waiting for the one
     before: its `deps`) with the largest summed wall time, which no number of nodes can beat.
     Only jobs that ended well count, each with its last record (a job skipped as done keeps its
-    earlier run's); a dependency without an ok record adds 0."""
+    earlier run's); a dependency without an ok record adds 0. A job's seconds are those of its
+    last run plus its earlier `attempts` (runs a node's end interrupted, or that ended before a
+    rerun): a resumed training continues from its last checkpoint, so this is at most the
+    checkpoints' interval and a rerun's loading more than one uninterrupted run, and never less."""
     ok = {r["job"]: r for r in records if r.get("status") == "ok"}
+
+    def spent(r: Mapping, key: str) -> float:
+        return float(r.get(key) or 0.0) + sum(float(a.get(key) or 0.0) for a in r.get("attempts", []))
+
     longest: dict[str, tuple[float, list[str]]] = {}
 
     def path_to(name: str) -> tuple[float, list[str]]:  # the longest chain ending with `name`
         if name not in longest:
             before = max((path_to(d) for d in ok[name].get("deps", []) if d in ok), default=(0.0, []))
-            longest[name] = (before[0] + float(ok[name]["wall_s"]), before[1] + [name])
+            longest[name] = (before[0] + spent(ok[name], "wall_s"), before[1] + [name])
         return longest[name]
 
     critical = max((path_to(n) for n in ok), default=(0.0, []))
-    return {"jobs": {n: dict(notebook=r.get("notebook"), wall_s=float(r["wall_s"]), cpu_s=float(r.get("cpu_s", 0.0)),
-                              cpus=int(r.get("cpus", 1)), deps=list(r.get("deps", []))) for n, r in ok.items()},
-            "total_cpu_s": sum(float(r.get("cpu_s", 0.0)) for r in ok.values()),
-            "total_wall_s": sum(float(r["wall_s"]) for r in ok.values()),
+    return {"jobs": {n: dict(notebook=r.get("notebook"), wall_s=spent(r, "wall_s"), cpu_s=spent(r, "cpu_s"),
+                              cpus=int(r.get("cpus", 1)), deps=list(r.get("deps", [])),
+                              attempts=1 + len(r.get("attempts", []))) for n, r in ok.items()},
+            "total_cpu_s": sum(spent(r, "cpu_s") for r in ok.values()),
+            "total_wall_s": sum(spent(r, "wall_s") for r in ok.values()),
             "critical_path_s": critical[0], "critical_path": critical[1]}
 
 
@@ -110,11 +118,14 @@ def job_costs_table(costs: Mapping, cores: int) -> str:
     path (the least wall time on any number of nodes)."""
     if not costs.get("jobs"):
         return ""
-    lines = [[name, j["notebook"] or "?", str(j["cpus"]), f"{j['wall_s'] / 60:.1f}", f"{j['cpu_s'] / 60:.1f}"]
-             for name, j in costs["jobs"].items()]
-    table = md_table(["job", "notebook", "CPUs", "wall (min)", "CPU time (min)"], lines)
+    lines = [[name, j["notebook"] or "?", str(j["cpus"]), f"{j['wall_s'] / 60:.1f}", f"{j['cpu_s'] / 60:.1f}",
+              str(j.get("attempts", 1))] for name, j in costs["jobs"].items()]
+    table = md_table(["job", "notebook", "CPUs", "wall (min)", "CPU time (min)", "runs"], lines)
     hours = costs["total_cpu_s"] / 3600
     return (table + f"\nTotal: {hours:.1f} CPU-hours over {len(costs['jobs'])} jobs "
             f"({costs['total_wall_s'] / 3600:.1f} job-hours of wall time); on one machine of {cores} cores at "
             f"least {hours / cores:.1f} h. Critical path: {costs['critical_path_s'] / 3600:.1f} h "
-            f"({' -> '.join(costs['critical_path'])}): the least wall time on any number of nodes.\n")
+            f"({' -> '.join(costs['critical_path'])}): the least wall time on any number of nodes. A job run "
+            "more than once (interrupted, or rerun after a change) counts every run: a resumed training "
+            "continues from its last checkpoint, so that overstates one uninterrupted run by at most a "
+            "checkpoint interval and the rerun's loading.\n")
