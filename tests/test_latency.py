@@ -300,6 +300,17 @@ def test_bench_latency_runs_and_writes_its_figures(tmp_path, capsys):
     assert "student_over_cached_b3" in capsys.readouterr().out
 
 
+@pytest.mark.parametrize("design", ["one_step", "affine"])
+def test_bench_latency_times_the_student_design_asked_for(tmp_path, design):
+    (r,) = bench.main(["latency", "--scale", "smoke", "--repeats", "1", "--warmup", "0",
+                       "--threads", "1", "--batch", "1", "--run-dir", str(tmp_path), "--student", design])
+    assert r["student_design"] == design and r["student_ms_b1"] > 0
+    kinds = {"one_step": "OneStepStudent", "affine": "AffineStudent"}
+    cfg = DistillConfig.at("smoke", student=design)
+    built = latency.load_policies(FLOW, IL, cfg, latency.checkpoint_files(tmp_path, "metaworld", 0), n_tasks=3)
+    assert type(built.student.student).__name__ == kinds[design]
+
+
 def test_bench_latency_times_the_run_folders_checkpoints(tmp_path):
     teacher = build_policy("flow", sizes(39, 50), FLOW, IL, seed=1)  # MetaWorld's smoke shapes
     save_teacher(teacher, latency.checkpoint_files(tmp_path / "checkpoints", "metaworld", 0)["teacher"])

@@ -70,7 +70,7 @@ from ..base.files import load_checkpoint
 from ..base.timer import time_calls
 from ..config import DistillConfig, FlowConfig, ILConfig
 from ..jacobi import SWEEPS, JacobiPolicy
-from ..student import OneStepPolicy, count_parameters
+from ..student import STUDENTS, OneStepPolicy, count_parameters
 
 JACOBI_SWEEPS = SWEEPS  # jacobi.SWEEPS: the k notebook 05 evaluates
 POLICIES = ("teacher_naive", "teacher_cached", *(f"jacobi_{k}" for k in JACOBI_SWEEPS), "student", "bc")
@@ -412,6 +412,11 @@ def add_arguments(parser) -> None:
                         help="stage seed of the teacher and student checkpoints")
     parser.add_argument("--warmup", type=_option(_non_negative, "--warmup"), default=3,
                         help="untimed rounds before the timed ones")
+    parser.add_argument("--student", choices=STUDENTS, default=None,
+                        help="which student design to time (student.STUDENTS; default: the "
+                             "preset's DistillConfig.student); a checkpoint of another design is "
+                             "refused, so time a design other than the run's with random weights "
+                             "(--run-dir of a folder without its checkpoint)")
 
 
 def bench(args) -> dict:
@@ -427,7 +432,8 @@ def bench(args) -> dict:
     resized = {k: v for k, v in (("chunk", getattr(args, "chunk", None)),
                                  ("action_dim", getattr(args, "action_dim", None))) if v is not None}
     flow_cfg = FlowConfig.at(scale, **{"chunk": record.chunk, "action_dim": record.action_dim, **resized})
-    il_cfg, d_cfg = record.config(ILConfig, scale), record.config(DistillConfig, scale)
+    chosen = {"student": args.student} if getattr(args, "student", None) else {}
+    il_cfg, d_cfg = record.config(ILConfig, scale), record.config(DistillConfig, scale, **chosen)
     run_dir = args.run_dir if args.run_dir is not None else project_path(f"runs/{scale}")
     folder = Path(run_dir) / "checkpoints"
     files = checkpoint_files(folder / "(resized: none fit)" if resized else folder, args.dataset, args.seed)
@@ -437,7 +443,7 @@ def bench(args) -> dict:
     student_ok = check_student(policies.student, obs, task, policies.checkpoints.get("student"))
     r = {"scale": scale, "dataset": args.dataset, "chunk": flow_cfg.chunk, "threads": torch.get_num_threads(),
          "repeats": args.repeats, "load_avg_1min": os.getloadavg()[0] if hasattr(os, "getloadavg") else None,
-         "weights": ", ".join(f"{k} {v}" for k, v in policies.weights.items()),
+         "student_design": d_cfg.student, "weights": ", ".join(f"{k} {v}" for k, v in policies.weights.items()),
          "run_dir": str(run_dir), **{f"params_{k}": v for k, v in policies.parameters().items()
                                        if k != "teacher_naive" and not k.startswith("jacobi")},
          "max_abs_diff_cached_naive": diff,
