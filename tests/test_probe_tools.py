@@ -32,3 +32,5 @@ def test_jacobi_table_markdown():
     assert "| 1 | 3/40 | 0.50 0.25 (0.25) | 6.0 |" in text
     assert "| 10 (exact) | 30/40 | 1.00 1.00 (1.00) | 58.0 |" in text
     assert "| cached teacher | | | 28.7 |" in text
+    assert text.startswith("Jacobi decoder of the NF-IQL teacher, robosuite/can seed 0")
+    assert jacobi_table.markdown({**table, "teacher": "02_il_flow"}).startswith("Jacobi decoder of the IL flow,")

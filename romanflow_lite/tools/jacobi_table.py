@@ -1,4 +1,5 @@
-"""The Jacobi decoder of a trained NF-IQL teacher against its sweeps k: success, z-response and
+"""The Jacobi decoder of a trained NF-IQL teacher (or, with --teacher il, notebook 02's IL flow)
+against its sweeps k: success, z-response and
 latency, the training-free points a student has to beat on the speed-success plane.
 
     python -m romanflow_lite.tools.jacobi_table --run-dir runs/lite --dataset metaworld --seed 0 \\
@@ -98,18 +99,21 @@ def main(argv=None) -> dict:
     ap.add_argument("--latents", type=int, default=16)
     ap.add_argument("--repeats", type=int, default=30)
     ap.add_argument("--no-rollouts", action="store_true", help="z-response and latency only")
+    ap.add_argument("--teacher", choices=("nfiql", "il"), default="nfiql",
+                    help="notebook 03's NF-IQL actor (default) or notebook 02's IL flow (there before 03 has run)")
     args = ap.parse_args(argv)
 
     folder = RunFolder("05", args.scale, args.seed, args.run_dir, args.data_dir,
                        [args.dataset.split("/")[0]], threads=1)
     name = args.dataset
-    teacher = policies.load(folder, series.NFIQL, name, args.seed)
+    stem = {"nfiql": series.NFIQL, "il": series.IL_FLOW}[args.teacher]
+    teacher = policies.load(folder, stem, name, args.seed)
     H = teacher.flow_cfg.chunk
     sweeps = parse_sweeps(args.sweeps, H)
     temperature = folder.config(ILConfig, name).temperature
     data = folder.data(name, folder.config(ILConfig, name).val_fraction)
     vb = data.val.sample(min(len(data.val), args.contexts), np.random.default_rng(args.seed + 2))
-    table = {"dataset": name, "seed": args.seed, "scale": args.scale, "temperature": temperature, "H": H,
+    table = {"dataset": name, "seed": args.seed, "teacher": stem, "scale": args.scale, "temperature": temperature, "H": H,
              "threads": 1, "layouts": "held-out" if args.first_layout is None else f"from {args.first_layout}",
              "rows": {}}
     cfg = folder.config(EvalConfig, name)
@@ -132,7 +136,8 @@ def main(argv=None) -> dict:
               (f", success {row['successes']}/{row['episodes']}" if "successes" in row else ""), flush=True)
     batches = [1, evaluation_batch(len(tasks), cfg.episodes_per_task, cfg.max_envs)]
     table["latency"] = latency(teacher, sweeps, batches, args.repeats, temperature)
-    write_json(folder.paths.results / f"jacobi_{name.replace('/', '_')}_s{args.seed}.json", table)
+    own = "" if args.teacher == "nfiql" else f"_{args.teacher}"  # an IL table does not overwrite the teacher's
+    write_json(folder.paths.results / f"jacobi_{name.replace('/', '_')}_s{args.seed}{own}.json", table)
     print(markdown(table))
     return table
 
@@ -142,7 +147,8 @@ def markdown(table: dict) -> str:
     batches = sorted({r["batch"] for r in table["latency"]})
     head = ("| k | success | z-response slope per dim (min) | " +
             " | ".join(f"ms, batch {b} (cpu)" for b in batches) + " |")
-    lines = [f"Jacobi decoder, {table['dataset']} seed {table['seed']}, T = {table['temperature']}, "
+    of = {series.NFIQL: "the NF-IQL teacher", series.IL_FLOW: "the IL flow"}[table.get("teacher", series.NFIQL)]
+    lines = [f"Jacobi decoder of {of}, {table['dataset']} seed {table['seed']}, T = {table['temperature']}, "
              f"H = {table['H']}, 1 thread", "", head, "|" + "---|" * (3 + len(batches))]
     for k, row in table["rows"].items():
         slope = row["z_response"]["slope"]
