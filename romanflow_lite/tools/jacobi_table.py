@@ -1,6 +1,6 @@
 """The Jacobi decoder of a trained NF-IQL teacher (or, with --teacher il, notebook 02's IL flow)
-against its sweeps k: success, z-response and
-latency, the training-free points a student has to beat on the speed-success plane.
+against its sweeps k: success, z-response and latency, the training-free points a student has
+to beat on the speed-success plane.
 
     python -m romanflow_lite.tools.jacobi_table --run-dir runs/lite --dataset metaworld --seed 0 \\
         [--sweeps 1,2,4,H] [--episodes 4] [--repeats 30]
@@ -31,6 +31,15 @@ from ..config import EvalConfig, ILConfig
 from ..run_folder import RunFolder
 from ..sim import rollout
 from .latency import evaluation_batch, observation_batch
+
+
+# --teacher: the flow a probe decodes or distils, its checkpoint stem and its name in a table
+TEACHERS = {"nfiql": (series.NFIQL, "the NF-IQL teacher"), "il": (series.IL_FLOW, "the IL flow")}
+
+
+def add_teacher_argument(ap: argparse.ArgumentParser) -> None:
+    ap.add_argument("--teacher", choices=sorted(TEACHERS), default="nfiql",
+                    help="notebook 03's NF-IQL actor (default) or notebook 02's IL flow (there before 03 has run)")
 
 
 def parse_sweeps(text: str, chunk: int) -> list[int]:
@@ -99,14 +108,13 @@ def main(argv=None) -> dict:
     ap.add_argument("--latents", type=int, default=16)
     ap.add_argument("--repeats", type=int, default=30)
     ap.add_argument("--no-rollouts", action="store_true", help="z-response and latency only")
-    ap.add_argument("--teacher", choices=("nfiql", "il"), default="nfiql",
-                    help="notebook 03's NF-IQL actor (default) or notebook 02's IL flow (there before 03 has run)")
+    add_teacher_argument(ap)
     args = ap.parse_args(argv)
 
     folder = RunFolder("05", args.scale, args.seed, args.run_dir, args.data_dir,
                        [args.dataset.split("/")[0]], threads=1)
     name = args.dataset
-    stem = {"nfiql": series.NFIQL, "il": series.IL_FLOW}[args.teacher]
+    stem = TEACHERS[args.teacher][0]
     teacher = policies.load(folder, stem, name, args.seed)
     H = teacher.flow_cfg.chunk
     sweeps = parse_sweeps(args.sweeps, H)
@@ -147,7 +155,7 @@ def markdown(table: dict) -> str:
     batches = sorted({r["batch"] for r in table["latency"]})
     head = ("| k | success | z-response slope per dim (min) | " +
             " | ".join(f"ms, batch {b} (cpu)" for b in batches) + " |")
-    of = {series.NFIQL: "the NF-IQL teacher", series.IL_FLOW: "the IL flow"}[table.get("teacher", series.NFIQL)]
+    of = {stem: label for stem, label in TEACHERS.values()}[table.get("teacher", series.NFIQL)]
     lines = [f"Jacobi decoder of {of}, {table['dataset']} seed {table['seed']}, T = {table['temperature']}, "
              f"H = {table['H']}, 1 thread", "", head, "|" + "---|" * (3 + len(batches))]
     for k, row in table["rows"].items():

@@ -21,12 +21,12 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import distill, il, policies, series, trainer
+from .. import distill, il, policies, trainer
 from ..base.files import write_json
 from ..config import DistillConfig, EvalConfig, ILConfig
 from ..run_folder import RunFolder
 from ..sim import rollout
-from .jacobi_table import response_against_teacher
+from .jacobi_table import TEACHERS, add_teacher_argument, response_against_teacher
 
 
 def parse_changes(items: list[str]) -> dict:
@@ -63,8 +63,7 @@ def main(argv=None) -> dict:
     ap.add_argument("--first-layout", type=int, help="layouts first.. for every task (see jacobi_table)")
     ap.add_argument("--out", required=True, help="folder for the student's checkpoint and probe.json")
     ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--teacher", choices=("nfiql", "il"), default="nfiql",
-                    help="notebook 03's NF-IQL actor (default) or notebook 02's IL flow")
+    add_teacher_argument(ap)
     ap.add_argument("--no-rollouts", action="store_true", help="the z-response only")
     args = ap.parse_args(argv)
 
@@ -72,7 +71,7 @@ def main(argv=None) -> dict:
     folder = RunFolder("05", args.scale, args.seed, args.run_dir, args.data_dir, [name.split("/")[0]],
                        threads=args.threads)
     cfg = folder.config(DistillConfig, name, **parse_changes(args.set))
-    stem = {"nfiql": series.NFIQL, "il": series.IL_FLOW}[args.teacher]
+    stem = TEACHERS[args.teacher][0]
     teacher = policies.load(folder, stem, name, args.seed)
     il_cfg = folder.config(ILConfig, name)
     temperature = il_cfg.temperature
