@@ -226,7 +226,7 @@ for name, data in data_of.items():
                         inputs=folder.inputs(name, **upstream))
         target = offline_rl.load_nfiql(ckpt, critics, value, {k: a.model for k, a in actors.items()})
         runs[(name, seed)] = dict(target=target, value=value, actors=actors, history=h,
-                                  adv_std=math.sqrt(agent.adv_var))
+                                  adv_std=offline_rl.adv_scale(agent.adv_var, cfg.adv_norm))
         print(f"{name} seed {seed}: critic loss {h['q_loss'][-1]:.2e}, V mean {h['v_mean'][-1]:.3f}, "
               f"std(A) {h['adv_std'][-1]:.4f}, flow weighted NLL {h['flow/loss'][-1]:.3f}, "
               f"ESS/n {h['flow/ess'][-1]:.2f}, clipped {h['flow/clipped'][-1]:.3f}")
@@ -275,7 +275,7 @@ check_critics, check_value = offline_rl.build_critics(check_data.obs_dim, check_
 check_target = offline_rl.load_nfiql(folder.checkpoint(series.NFIQL, check_name, check_seed, tag),
                                      check_critics, check_value, {})
 check_flow = runs[(check_name, check_seed)]["actors"]["flow"]
-check_std = math.sqrt(runs[(check_name, check_seed)]["adv_std"] ** 2 + 1e-12)  # as NFIQL.advantages divides
+check_std = runs[(check_name, check_seed)]["adv_std"]  # offline_rl.adv_scale: what training divided A by
 check_idx = np.random.default_rng(SEED).choice(len(check_data.train), size=min(64, len(check_data.train)),
                                                replace=False)
 b = check_data.train.batch(check_idx)
@@ -603,8 +603,11 @@ summary = {"scale": SCALE, "seed": SEED, "seeds": {name: folder.seeds(name) for 
            "weight_checks": weight_checks, "inputs": folder.consumed}
 for benchmark, entry in summary["benchmarks"].items():
     if METHOD["il"] in results[benchmark] and main_flow in results[benchmark]:
-        diff = res.seed_difference(results[benchmark][main_flow], results[benchmark][METHOD["il"]],
-                                   result_groups(results, benchmark))
+        groups = result_groups(results, benchmark)
+        if not res.paired_seeds(results[benchmark][main_flow], results[benchmark][METHOD["il"]], groups):
+            print(f"{benchmark}: no seed has every task yet (a cluster part): no NF-IQL - IL difference here")
+            continue
+        diff = res.seed_difference(results[benchmark][main_flow], results[benchmark][METHOD["il"]], groups)
         entry[series.CLAIM["NF-IQL - IL"].summary] = diff
         print(f"{benchmark}: NF-IQL - IL on the mean over groups, per seed "
               f"{[round(d, 3) for d in diff['diffs']]}: mean {diff['mean']:+.3f}, "

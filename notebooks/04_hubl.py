@@ -354,7 +354,7 @@ for name, data in data_of.items():
                                 inputs=folder.inputs(name, **upstream))
             target = offline_rl.load_nfiql(ckpt, critics, value, {"flow": flow})
             runs[(name, alpha, seed)] = dict(target=target, value=value, flow=flow, history=h,
-                                             adv_std=math.sqrt(agent.adv_var), cfg=cfg, checkpoint=ckpt)
+                                             adv_std=offline_rl.adv_scale(agent.adv_var, cfg.adv_norm), cfg=cfg, checkpoint=ckpt)
             print(f"{name} alpha {alpha:g} seed {seed}: critic loss {h['q_loss'][-1]:.2e}, V mean "
                   f"{h['v_mean'][-1]:.3f}, std(A) {h['adv_std'][-1]:.4f}, ESS/n {h['flow/ess'][-1]:.2f}")
             assert all(np.isfinite(h[k][-1]) for k in ("q_loss", "v_loss", "flow/loss")), (name, alpha, seed)
@@ -625,12 +625,17 @@ folder.write_tables(results, lambda b: (
 
 
 def paired(benchmark, a, b_):
+    """a - b on the mean over groups, paired by seed; None where a row is missing or no seed has
+    every task of both yet (a part of a cluster run: its merged notebook has them all)."""
     if a not in results[benchmark] or b_ not in results[benchmark]:
         return None
     b_runs = results[benchmark][b_]
     if series.seed_kind(b_) == series.DETERMINISTIC:  # a one-run row meets every seed of a
         b_runs = res.one_run_as_seeds(b_runs, results[benchmark][a])
-    return res.seed_difference(results[benchmark][a], b_runs, result_groups(results, benchmark))
+    groups = result_groups(results, benchmark)
+    if not res.paired_seeds(results[benchmark][a], b_runs, groups):
+        return None
+    return res.seed_difference(results[benchmark][a], b_runs, groups)
 
 
 def show(d):
@@ -639,7 +644,7 @@ def show(d):
 
 
 differences = {}
-for benchmark in results:
+for benchmark in main_of_benchmark:  # this run's benchmarks (a cluster part's results file holds the others' rows too)
     main = main_of_benchmark[benchmark]
     pairs = {f"HUBL alpha {a:g} - no HUBL": (row_of(a), row_of(0.0))
              for a in sorted(alphas_of_benchmark[benchmark]) if a > 0}

@@ -738,6 +738,9 @@ for benchmark, entry in summary["benchmarks"].items():
     if not {TEACHER, STUDENT} <= set(results[benchmark]):
         continue
     groups = result_groups(results, benchmark)
+    if not res.paired_seeds(results[benchmark][STUDENT], results[benchmark][TEACHER], groups):
+        print(f"{benchmark}: no seed has every task yet (a cluster part): no student / teacher ratio here")
+        continue
     ratio = res.seed_ratio(results[benchmark][STUDENT], results[benchmark][TEACHER], groups)
     diff = res.seed_difference(results[benchmark][STUDENT], results[benchmark][TEACHER], groups)
     entry[series.CLAIM["One-Step / NF-IQL"].summary] = ratio

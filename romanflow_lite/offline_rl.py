@@ -108,6 +108,17 @@ def check_window_gamma(batch: dict, gamma: float) -> None:
                          f"{gamma}; build the ChunkDataset with gamma={gamma}")
 
 
+def adv_scale(adv_var: float, adv_norm: bool = True) -> float:
+    """What A is divided by before eq. 12's weights: the running std of A where adv_norm, else 1.
+    The floor makes a run whose advantages are all equal (a dataset without a reward in its
+    sampled windows) give A / s = 0 and uniform weights rather than 0 / 0."""
+    if not adv_norm:
+        return 1.0
+    if adv_var is None or not adv_var >= 0:
+        raise ValueError(f"adv_scale: adv_var must be a variance >= 0, got {adv_var!r}")
+    return math.sqrt(adv_var + 1e-12)
+
+
 class NFIQL(Learner):
     """NF-IQL post-training of `actors` (name -> Actor) with prefix critics and V (trainer.fit).
 
@@ -212,8 +223,7 @@ class NFIQL(Learner):
         decay = self.cfg.adv_norm_decay
         self.adv_var = (batch_var if self.adv_var is None
                         else decay * self.adv_var + (1 - decay) * batch_var)
-        scaled = adv / math.sqrt(self.adv_var + 1e-12) if self.cfg.adv_norm else adv
-        return scaled, v.mean(), adv.std()
+        return adv / adv_scale(self.adv_var, self.cfg.adv_norm), v.mean(), adv.std()
 
     def actor_lr_factor(self, step: int) -> float:
         """0 during the critic warm-up, then a linear ramp over actor_warmup steps, then 1."""

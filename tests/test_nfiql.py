@@ -480,3 +480,32 @@ def test_resume_is_exact_under_bf16(tmp_path):
                   progress=False)
     again = state_of(critics, value, actors["flow"].model, actors["gauss"].model)
     assert all(torch.equal(a, b) for a, b in zip(reference, again)) and exactly_equal(resumed, full)
+
+
+def test_adv_scale_is_the_running_std_with_a_floor():
+    assert offline_rl.adv_scale(4.0) == pytest.approx(2.0, rel=1e-12)
+    assert offline_rl.adv_scale(0.0) == pytest.approx(1e-6)
+    assert offline_rl.adv_scale(0.0, adv_norm=False) == 1.0
+    for bad in (None, -1.0, math.nan):
+        with pytest.raises(ValueError, match="adv_var"):
+            offline_rl.adv_scale(bad)
+
+
+def test_a_dataset_without_reward_gives_uniform_weights_not_nan(tmp_path):
+    """No reward anywhere: Q-bar = V = 0 exactly (zero-initialised heads, zero targets), so the
+    running variance of A is 0; A / adv_scale is 0 and every eq. 12 weight is 1."""
+    eps = [episode(10, np.zeros(10), np.r_[np.zeros(9), 1.0], seed=i, task=f"t{i % 2}") for i in range(4)]
+    data = ChunkDataset(eps, H, ["state"], {"t0": 0, "t1": 1}, drop_truncated=True)
+    stats = {"mean": data.obs.mean(0), "std": data.obs.std(0)}
+    critics, value = offline_rl.build_critics(OBS_DIM, 2, H, ACT_DIM, CFG, stats, seed=0)
+    torch.manual_seed(0)
+    actors = {"flow": offline_rl.Actor(FlowPolicy(OBS_DIM, 2, FLOW, hidden=16), 1.0, 5.0)}
+    agent = offline_rl.NFIQL(critics, value, actors, CFG)
+    hist = trainer.fit(agent, data, tmp_path / "r0.pt", progress=False)
+    joint = [p == "joint" for p in hist["phase"]]  # warm-up rows log no actor loss (nan)
+    assert agent.adv_var == 0.0 and any(joint) and np.isfinite(np.asarray(hist["flow/loss"])[joint]).all()
+    target = offline_rl.load_nfiql(tmp_path / "r0.pt", *offline_rl.build_critics(
+        OBS_DIM, 2, H, ACT_DIM, CFG, stats, seed=0), {})
+    adv = offline_rl.dataset_advantages(target, value, data, np.arange(len(data)))
+    a = torch.as_tensor(adv["adv"] / offline_rl.adv_scale(agent.adv_var, CFG.adv_norm))
+    assert torch.equal(advantage_weights(a, 1.0, 5.0), torch.ones_like(a))

@@ -101,6 +101,11 @@ def test_seeds_run_on_some_tasks_count_only_in_their_columns():
     assert sq["seeds"] == ["0", "1"] and sq["diffs"] == pytest.approx([0.1, 0.0])
     with pytest.raises(ValueError, match="share no seed with every task of column 'Mean'"):
         ev.seed_difference({"1": per_seed["1"]}, other, groups)
+    # what the notebooks check first: a cluster part holding Square of seed 1 beside seed 0's
+    # Lift and Can has no pair yet
+    assert ev.paired_seeds(per_seed, other, groups) == ["0"]
+    assert ev.paired_seeds({"1": per_seed["1"]}, other, groups) == []
+    assert ev.paired_seeds({"1": per_seed["1"]}, other, groups, "NutAssemblySquare") == ["1"]
 
 
 def test_add_result_accumulates_tasks_of_one_row():

@@ -64,7 +64,7 @@ ckpt0 = folder.upstream(series.NFIQL, name0, seed0)
 critics0, value0 = offline_rl.build_critics(data0.obs_dim, data0.n_tasks, record0.chunk, record0.action_dim,
                                             rl_cfg0, data0.stats, seed=seed0)
 run0 = {"target": offline_rl.load_nfiql(ckpt0, critics0, value0, {}), "value": value0,
-        "adv_std": math.sqrt(load_checkpoint(ckpt0)["adv_var"])}
+        "adv_std": offline_rl.adv_scale(load_checkpoint(ckpt0)["adv_var"], rl_cfg0.adv_norm)}
 
 # section 5's sample, drawn as notebook 03 draws it
 n_sample = min(len(data0.train), {"smoke": 2000, "lite": 30000, "full": 60000}[SCALE])

@@ -148,9 +148,17 @@ def t_interval(values: Sequence[float]) -> dict:
     return dict(mean=mean, std=std, ci=(mean - half, mean + half))
 
 
+def paired_seeds(per_seed_a: Mapping, per_seed_b: Mapping, groups: Mapping[str, Sequence[str]],
+                 column: str = "Mean") -> list[str]:
+    """The seeds at which both methods have every task of `column`: what a paired comparison can
+    use. Empty in a part of a cluster run that holds one task of a seed while the other tasks'
+    rows come from other seeds (its merged notebook has them all)."""
+    return sorted(set(complete_seeds(per_seed_a, groups, column)) & set(complete_seeds(per_seed_b, groups, column)),
+                  key=str)
+
+
 def _paired_means(per_seed_a, per_seed_b, groups, column, name):
-    seeds = sorted(set(complete_seeds(per_seed_a, groups, column)) & set(complete_seeds(per_seed_b, groups, column)),
-                   key=str)
+    seeds = paired_seeds(per_seed_a, per_seed_b, groups, column)
     if not seeds:
         raise ValueError(f"{name}: the two methods share no seed with every task of column {column!r}")
     return seeds, [(column_mean(per_seed_a[s], groups, column), column_mean(per_seed_b[s], groups, column))
