@@ -153,8 +153,8 @@ def fixed(teacher, train_ctx, val_ctx, cfg: DistillConfig, kind: str, latents: i
             decode = lambda zz, cc: student(zz, cc).actions  # noqa: E731
             tr = response(flow, decode, train_ctx, temperature, 16, seed + 11)
             va = response(flow, decode, val_ctx, temperature, 16, seed + 12)
-            rows.append({"step": step, "s": round(time.perf_counter() - start), "loss": round(float(loss), 4),
-                         "action_error": round(float(act), 4),
+            rows.append({"step": step, "s": round(time.perf_counter() - start), "loss": round(float(loss.detach()), 4),
+                         "action_error": round(float(act.detach()), 4),
                          "train_contexts": {"slope": tr["slope"], "explained": tr["explained"]},
                          "val_contexts": {"slope": va["slope"], "explained": va["explained"]}})
             print(json.dumps(rows[-1]), flush=True)
