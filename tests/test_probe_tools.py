@@ -75,6 +75,8 @@ def test_taylor_actions_is_the_first_order_expansion_and_keeps_the_flow_dtype():
     # the exact inverse scored against itself: slope and explained 1 in every band that has contexts
     flow.float()
     ratios = np.array([1.0, 10.0, 30.0])
-    scores = by_bucket(flow, lambda zz, cc: flow.inverse(zz, cc).actions, c, ratios, 0.5, 0)
+    from types import SimpleNamespace  # a teacher whose encoder passes the contexts through
+    teacher = SimpleNamespace(flow=flow, flow_cfg=cfg, encoder=lambda obs, task: obs)
+    scores = by_bucket(teacher, lambda zz, cc: flow.inverse(zz, cc).actions, c, None, ratios, 0.5, 0)
     assert set(scores) == set(BUCKETS) and all(s["contexts"] == 1 for s in scores.values())
     assert all(s["slope"] == pytest.approx(1.0) and s["explained"] == pytest.approx(1.0) for s in scores.values())

@@ -53,17 +53,23 @@ def parse_sweeps(text: str, chunk: int) -> list[int]:
     return sorted(set(out))
 
 
-def response_against_teacher(teacher, decode, obs, task, temperature: float, latents: int, seed: int) -> dict:
-    """distill.z_response of `decode(z, context) -> actions` against the teacher's exact inverse,
-    both on the same contexts (obs, task) repeated `latents` times and the same z ~ N(0, T^2 I)."""
+def paired_actions(teacher, decode, obs, task, temperature: float, latents: int, seed: int):
+    """(exact, approx), each (contexts, latents, H, d): the teacher's exact inverse and
+    `decode(z, context) -> actions` on the same contexts (obs, task) repeated `latents` times and
+    the same z ~ N(0, T^2 I)."""
     f = teacher.flow_cfg
     g = torch.Generator().manual_seed(seed)
     with torch.no_grad():
         ctx = teacher.encoder(obs, task).repeat_interleave(latents, 0)
         z = temperature * torch.randn(len(ctx), f.chunk, f.action_dim, generator=g)
         shape = (-1, latents, f.chunk, f.action_dim)
-        exact = teacher.flow.inverse(z, ctx).actions.reshape(shape)
-        approx = decode(z, ctx).reshape(shape)
+        return teacher.flow.inverse(z, ctx).actions.reshape(shape), decode(z, ctx).reshape(shape)
+
+
+def response_against_teacher(teacher, decode, obs, task, temperature: float, latents: int, seed: int) -> dict:
+    """distill.z_response of `decode(z, context) -> actions` against the teacher's exact inverse
+    (`paired_actions`)."""
+    exact, approx = paired_actions(teacher, decode, obs, task, temperature, latents, seed)
     return {k: [round(float(x), 4) for x in v] for k, v in distill.z_response(exact, approx).items()}
 
 

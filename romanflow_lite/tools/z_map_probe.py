@@ -34,7 +34,7 @@ from ..base.files import write_json
 from ..config import DistillConfig, ILConfig
 from ..run_folder import RunFolder
 from ..student import make_student
-from .jacobi_table import TEACHERS, add_teacher_argument
+from .jacobi_table import TEACHERS, add_teacher_argument, paired_actions, response_against_teacher
 
 
 def taylor_actions(flow, z, context, eps: float = 1e-6):
@@ -57,31 +57,14 @@ def jump_ratio(chunks) -> float:
     return float(steps.max() / steps.median())
 
 
-def response(flow, decode, context, temperature: float, latents: int, seed: int) -> dict:
-    """distill.z_response of decode(z, C) against the exact inverse on `context` (N, n, c_dim)
-    repeated `latents` times with the same z ~ N(0, T^2 I)."""
-    g = torch.Generator().manual_seed(seed)
-    c = context.repeat_interleave(latents, 0)
-    z = temperature * torch.randn(len(c), flow.cfg.chunk, flow.cfg.action_dim, generator=g)
-    shape = (-1, latents, flow.cfg.chunk, flow.cfg.action_dim)
-    with torch.no_grad():
-        r = distill.z_response(flow.inverse(z, c).actions.reshape(shape), decode(z, c).reshape(shape))
-    return {k: [round(float(x), 3) for x in v] for k, v in r.items()}
-
-
 BUCKETS = {"under 5": (0, 5), "5 to 20": (5, 20), "20 and over": (20, np.inf)}  # jump ratio
 
 
-def by_bucket(flow, decode, context, ratios, temperature: float, seed: int, latents: int = 16) -> dict:
+def by_bucket(teacher, decode, obs, task, ratios, temperature: float, seed: int, latents: int = 16) -> dict:
     """The z-response (slope and explained pooled over every action dimension) of decode against
     the exact inverse in each jump-ratio bucket of contexts."""
-    g = torch.Generator().manual_seed(seed)
-    c = context.repeat_interleave(latents, 0)
-    z = temperature * torch.randn(len(c), flow.cfg.chunk, flow.cfg.action_dim, generator=g)
-    shape = (-1, latents, flow.cfg.chunk, flow.cfg.action_dim)
-    with torch.no_grad():
-        dev_t, dev_s = (x - x.mean(1, keepdim=True) for x in (flow.inverse(z, c).actions.reshape(shape),
-                                                               decode(z, c).reshape(shape)))
+    exact, approx = paired_actions(teacher, decode, obs, task, temperature, latents, seed)
+    dev_t, dev_s = (x - x.mean(1, keepdim=True) for x in (exact, approx))
     out = {}
     for label, (lo, hi) in BUCKETS.items():
         m = torch.as_tensor((ratios >= lo) & (ratios < hi))
@@ -93,15 +76,17 @@ def by_bucket(flow, decode, context, ratios, temperature: float, seed: int, late
     return out
 
 
-def taylor(teacher, context, temperature: float, seed: int, students: dict | None = None,
+def taylor(teacher, obs, task, temperature: float, seed: int, students: dict | None = None,
            lines: int = 8, points: int = 101) -> dict:
     flow = teacher.flow
     H, d = flow.cfg.chunk, flow.cfg.action_dim
-    out = {"taylor": response(flow, lambda z, c: taylor_actions(flow, z, c), context, temperature, 16, seed)}
+    out = {"taylor": response_against_teacher(teacher, lambda z, c: taylor_actions(flow, z, c), obs, task,
+                                              temperature, 16, seed)}
     g = torch.Generator().manual_seed(seed + 1)
     t = torch.linspace(-1, 1, points)
     ratios, variation = [], []
     with torch.no_grad():
+        context = teacher.encoder(obs, task)
         for ci in range(len(context)):
             lines_z = temperature * t[None, :, None, None] * torch.randn(lines, 1, H, d, generator=g)
             a = flow.inverse(lines_z.reshape(-1, H, d), context[ci:ci + 1].expand(lines * points, -1, -1)).actions
@@ -112,7 +97,7 @@ def taylor(teacher, context, temperature: float, seed: int, students: dict | Non
     out["jump_ratio_quantiles_10_50_90"] = [round(float(q), 1) for q in np.quantile(ratios, [0.1, 0.5, 0.9])]
     out["share_of_variation_above"] = {str(k): round(float(variation[ratios >= k].sum() / variation.sum()), 3)
                                        for k in (5, 20)}
-    out["students_by_jump_ratio"] = {label: by_bucket(flow, decode, context, ratios, temperature, seed + 3)
+    out["students_by_jump_ratio"] = {label: by_bucket(teacher, decode, obs, task, ratios, temperature, seed + 3)
                                      for label, decode in (students or {}).items()}
     return out
 
@@ -127,11 +112,13 @@ def load_probe_students(teacher, folder: RunFolder, name: str, dirs: list[str]) 
     return out
 
 
-def fixed(teacher, train_ctx, val_ctx, cfg: DistillConfig, kind: str, latents: int, steps: int, lr: float,
+def fixed(teacher, train: dict, val: dict, cfg: DistillConfig, kind: str, latents: int, steps: int, lr: float,
           temperature: float, seed: int, batch: int = 256, reports: int = 6) -> list[dict]:
+    """train, val: batches of windows (obs, task): the fixed training contexts and the validation ones."""
     flow = teacher.flow
     g = torch.Generator().manual_seed(seed)
-    c = train_ctx.repeat_interleave(latents, 0)
+    with torch.no_grad():
+        c = teacher.encoder(train["obs"], train["task"]).repeat_interleave(latents, 0)
     z = temperature * torch.randn(len(c), flow.cfg.chunk, flow.cfg.action_dim, generator=g)
     with torch.no_grad():
         inv = flow.inverse(z, c)
@@ -151,8 +138,8 @@ def fixed(teacher, train_ctx, val_ctx, cfg: DistillConfig, kind: str, latents: i
         opt.step()
         if step % every == 0 or step == steps:
             decode = lambda zz, cc: student(zz, cc).actions  # noqa: E731
-            tr = response(flow, decode, train_ctx, temperature, 16, seed + 11)
-            va = response(flow, decode, val_ctx, temperature, 16, seed + 12)
+            tr, va = (response_against_teacher(teacher, decode, b["obs"], b["task"], temperature, 16, seed + k)
+                      for b, k in ((train, 11), (val, 12)))
             rows.append({"step": step, "s": round(time.perf_counter() - start), "loss": round(float(loss.detach()), 4),
                          "action_error": round(float(act.detach()), 4),
                          "train_contexts": {"slope": tr["slope"], "explained": tr["explained"]},
@@ -189,20 +176,16 @@ def main(argv=None) -> dict:
     il_cfg = folder.config(ILConfig, name)
     data = folder.data(name, il_cfg.val_fraction)
     val = data.val.sample(min(len(data.val), args.contexts), np.random.default_rng(args.seed + 2))
-    with torch.no_grad():
-        val_ctx = teacher.encoder(val["obs"], val["task"])
     result = {"probe": args.probe, "dataset": name, "seed": args.seed, "teacher": args.teacher,
               "temperature": il_cfg.temperature}
     if args.probe == "taylor":
         students = load_probe_students(teacher, folder, name, args.probes)
-        result.update(taylor(teacher, val_ctx, il_cfg.temperature, args.seed + 2, students))
+        result.update(taylor(teacher, val["obs"], val["task"], il_cfg.temperature, args.seed + 2, students))
     else:
         train = data.train.sample(min(len(data.train), args.contexts), np.random.default_rng(args.seed + 5))
-        with torch.no_grad():
-            train_ctx = teacher.encoder(train["obs"], train["task"])
         cfg = folder.config(DistillConfig, name)
         result.update(latents=args.latents, steps=args.steps, lr=args.lr, student=args.student,
-                      rows=fixed(teacher, train_ctx, val_ctx, cfg, args.student, args.latents, args.steps,
+                      rows=fixed(teacher, train, val, cfg, args.student, args.latents, args.steps,
                                  args.lr, il_cfg.temperature, args.seed + 7))
     print(json.dumps({k: v for k, v in result.items() if k != "rows"}, indent=1))
     if args.out:
